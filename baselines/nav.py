@@ -1,0 +1,292 @@
+"""The paper's analytic controller: event-driven navigation-function parts moving.
+
+Karagöz, Bozma & Koditschek (2004), as used by the seed (§2): select a part by the next-part
+rule ``h(b)`` (over unfinished parts), *engage* it by the saturated descent of ``log φ_i``
+while turning the gripper towards it, close the gripper, *move* it in SE(2) by the descent of
+``log ψ_i``, release it at its goal, repeat. Every decision is taken on the *estimate* of the
+state (the raw observation, or a filter's output): the controller never sees the truth.
+
+Events (not in any source; SPEC.md §2, PAPER_NOTES.md §3; all tolerances live in the
+:class:`~parts_env.task.Task`):
+
+* **grasp**: in engage, when the estimated gap ``||r̂ − b̂_i|| − c_ri <= engage_tol`` and the
+  bearing error is within half of ``grasp_half_angle``, close the gripper. If the next
+  observation shows nothing held (a failed grasp), reopen and keep approaching; the grasp is
+  retried after ``GRASP_COOLDOWN`` steps.
+* **grasp distance**: on a successful grasp the controller estimates the rigid offset
+  ``d̂ = ||b̂_i − r̂||`` clipped to the reachable ``[c_ri, c_ri + grasp_reach]``; in move the
+  carried part is predicted at ``q̂ = r̂ + d̂ u(θ̂)``.
+* **release**: in move, when ``||q̂ − g_i|| <= goal_tol``.
+* **stall**: progress (the gap in engage, ``||q̂ − g_i||`` in move) is averaged over windows
+  of ``stall_window`` steps; if a window's mean is not below the previous window's mean by
+  ``stall_progress``, the subtask is abandoned (in move the part is released where it is) and
+  the part is skipped by the next selection for one window. Averaging over a window that is
+  long compared with the estimate noise keeps the rule working under noise.
+
+The controller holding a part it did not target (a grasp that took a neighbour) simply moves
+the part it holds.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from parts_env import control
+from parts_env.control import Subtask
+from parts_env.geometry import heading_vector, wrap_angle
+from parts_env.potentials import next_part
+from parts_env.spaces import split_observation
+from parts_env.task import Task
+
+__all__ = ["GRASP_COOLDOWN", "NavigationController"]
+
+#: Steps to wait after a failed grasp before closing the gripper again.
+GRASP_COOLDOWN = 3
+
+Phase = Literal["select", "engage", "move", "done"]
+
+
+class NavigationController:
+    """Event-driven navigation-function controller (implements :class:`baselines.Policy`).
+
+    Attributes
+    ----------
+    phase : {"select", "engage", "move", "done"}
+        Current phase ("done": every part looks placed on the estimate).
+    target : int or None
+        The part of the current subtask.
+    subtask : Subtask or None
+        The subtask whose law produced the last action (None when the last action was a
+        grip-only step: the closed-loop map is then the identity).
+    events : list of (step, name, part)
+        Log of the events, for diagnostics.
+
+    Examples
+    --------
+    >>> import parts_env, gymnasium as gym
+    >>> env = gym.make("PartsRearrange-v0", n_parts=2, noise="none")
+    >>> obs, info = env.reset(seed=1)
+    >>> ctrl = NavigationController()
+    >>> ctrl.reset(obs, env.unwrapped.task)
+    >>> a = ctrl.act(None, obs)
+    >>> a.shape, a.dtype.name, ctrl.phase
+    ((4,), 'float32', 'engage')
+    """
+
+    def __init__(self) -> None:
+        self._task: Task | None = None
+        self.phase: Phase = "select"
+        self.target: int | None = None
+        self.subtask: Subtask | None = None
+        self.events: list[tuple[int, str, int]] = []
+        self._parts: NDArray[np.float64] | None = None
+        self._grasp_distance: float | None = None
+        self._cooldown = 0
+        self._step = 0
+        self._progress: list[float] = []
+        self._prev_window_mean: float | None = None
+        self._skip: deque[tuple[int, int]] = deque()
+
+    # ------------------------------------------------------------------ protocol
+    def reset(self, obs: dict[str, NDArray[np.float32]], task: Task) -> None:
+        """Start an episode on ``task`` (its goals must be set: ``env.unwrapped.task``)."""
+        task.goals_array  # noqa: B018  (raises a clear error when the goals are missing)
+        self._task = task
+        self.phase = "select"
+        self.target = None
+        self.subtask = None
+        self.events = []
+        self._parts = None
+        self._grasp_distance = None
+        self._cooldown = 0
+        self._step = 0
+        self._skip.clear()
+        self._start_subtask()
+
+    @property
+    def task(self) -> Task:
+        """The episode's task (after :meth:`reset`)."""
+        if self._task is None:
+            raise RuntimeError("call reset(obs, task) before act()")
+        return self._task
+
+    def act(self, estimate: Any, obs: dict[str, NDArray[np.float32]]) -> NDArray[np.float32]:
+        """Action for this step from the estimate (``None``: use the raw observation).
+
+        Parameters
+        ----------
+        estimate : Estimate or None
+            Needs ``robot_mean`` ``(3,)`` and ``parts_mean`` ``(p, 2)``.
+        obs : dict
+            The observation; only the exact gripper flag and held index are read from it
+            (and the noisy readings when ``estimate`` is None).
+
+        Returns
+        -------
+        (4,) float32 ndarray
+            ``vx, vy, ω, grip`` in ``[-1, 1]``.
+        """
+        task = self.task
+        o = split_observation(obs["observation"], task.n_parts)
+        if estimate is None:
+            pose, parts = o.robot, o.parts
+        else:
+            pose = np.asarray(estimate.robot_mean, dtype=float)
+            parts = np.asarray(estimate.parts_mean, dtype=float)
+        self._step += 1
+        while self._skip and self._skip[0][0] <= self._step:
+            self._skip.popleft()
+        self._parts = parts.copy()
+        if o.held is not None:
+            return self._act_move(pose, parts, o.held)
+        if o.gripper_closed:
+            # closed with nothing held: the grasp failed; reopen and re-approach
+            self._event("grasp_failed", -1 if self.target is None else self.target)
+            self._cooldown = GRASP_COOLDOWN
+            self.subtask = None
+            return self._action(np.zeros(3), grip=False)
+        if self.phase == "move":
+            # the part was released (by us or by a stall): pick the next one
+            self.phase = "select"
+        return self._act_engage(pose, parts)
+
+    # ------------------------------------------------------------------ closed loop
+    def closed_loop_map(self, poses: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The seed's ``f(x) = x + τ u(x)`` for the subtask of the last action.
+
+        Parameters
+        ----------
+        poses : (M, 3) ndarray
+            Robot poses (particles).
+
+        Returns
+        -------
+        (M, 3) ndarray
+            Poses after one step of the control law evaluated *at each pose* with the
+            estimated parts used for the last action (the identity after a grip-only step).
+        """
+        poses = np.asarray(poses, dtype=float)
+        if self.subtask is None or self._parts is None:
+            return poses.copy()
+        return control.closed_loop_map(poses, self._parts, self.task, self.subtask)
+
+    def closed_loop_jacobian(self, poses: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``∂f/∂x`` of :meth:`closed_loop_map`, shape ``(M, 3, 3)``."""
+        poses = np.asarray(poses, dtype=float)
+        eye = np.broadcast_to(np.eye(3), (len(poses), 3, 3)).copy()
+        if self.subtask is None or self._parts is None:
+            return eye
+        jac = control.nav_displacement_jacobian(poses, self._parts, self.task, self.subtask)
+        return eye + jac
+
+    # ------------------------------------------------------------------ phases
+    def _act_engage(self, pose: NDArray[np.float64], parts: NDArray[np.float64]) -> Any:
+        task = self.task
+        if self.phase in ("select", "done") or self.target is None or self._is_placed(
+            parts, self.target
+        ):
+            self._select(parts)
+        if self.target is None:
+            self.phase = "done"
+            self.subtask = None
+            return self._action(np.zeros(3), grip=False)
+        i = self.target
+        self.phase = "engage"
+        self.subtask = Subtask("engage", i)
+        delta = control.nav_displacement(pose[None, :], parts, task, self.subtask)[0]
+        offset = parts[i] - pose[:2]
+        gap = float(np.hypot(*offset)) - float(task.robot_part_contact[i])
+        bearing_err = float(wrap_angle(math.atan2(offset[1], offset[0]) - pose[2]))
+        if self._stalled(gap):
+            self._abandon(i, "stall_engage")
+            return self._action(np.zeros(3), grip=False)
+        if self._cooldown > 0:
+            self._cooldown -= 1
+            return self._action(delta, grip=False)
+        if gap <= task.engage_tol and abs(bearing_err) <= 0.5 * task.grasp_half_angle:
+            self._event("grasp", i)
+            d = float(np.clip(np.hypot(*offset), task.robot_part_contact[i],
+                              task.robot_part_contact[i] + task.grasp_reach))
+            self._grasp_distance = d
+            self.subtask = None
+            return self._action(np.zeros(3), grip=True)
+        return self._action(delta, grip=False)
+
+    def _act_move(self, pose: NDArray[np.float64], parts: NDArray[np.float64], held: int) -> Any:
+        task = self.task
+        if self.phase != "move" or self.target != held or self._grasp_distance is None:
+            if self._grasp_distance is None or self.target != held:
+                c = float(task.robot_part_contact[held])
+                dist = float(np.hypot(*(parts[held] - pose[:2])))
+                self._grasp_distance = float(np.clip(dist, c, c + task.grasp_reach))
+            self.target = held
+            self.phase = "move"
+            self._start_subtask()
+            self._event("move", held)
+        d = self._grasp_distance
+        q = pose[:2] + d * heading_vector(pose[2])
+        dist = float(np.hypot(*(q - task.goals_array[held])))
+        if dist <= task.goal_tol:
+            self._event("release", held)
+            self._release()
+            return self._action(np.zeros(3), grip=False)
+        if self._stalled(dist):
+            self._abandon(held, "stall_move")
+            return self._action(np.zeros(3), grip=False)
+        self.subtask = Subtask("move", held, d)
+        delta = control.nav_displacement(pose[None, :], parts, task, self.subtask)[0]
+        return self._action(delta, grip=True)
+
+    # ------------------------------------------------------------------ helpers
+    def _is_placed(self, parts: NDArray[np.float64], i: int) -> bool:
+        g = self.task.goals_array[i]
+        return bool(np.hypot(*(parts[i] - g)) <= self.task.goal_tol)
+
+    def _select(self, parts: NDArray[np.float64]) -> None:
+        skip = tuple(i for _, i in self._skip)
+        i = next_part(parts, self.task, exclude=skip)
+        if i is None and skip:
+            self._skip.clear()
+            i = next_part(parts, self.task)
+        if i != self.target:
+            self._start_subtask()
+        self.target = i
+        if i is not None:
+            self._event("select", i)
+
+    def _release(self) -> None:
+        self.phase = "select"
+        self.subtask = None
+        self._grasp_distance = None
+        self._start_subtask()
+
+    def _abandon(self, i: int, why: str) -> None:
+        self._event(why, i)
+        self._skip.append((self._step + self.task.stall_window, i))
+        self._release()
+
+    def _start_subtask(self) -> None:
+        self._progress = []
+        self._prev_window_mean = None
+
+    def _stalled(self, metric: float) -> bool:
+        """Window-mean progress test (robust to estimate noise)."""
+        self._progress.append(metric)
+        w = int(self.task.stall_window)
+        if len(self._progress) < w:
+            return False
+        mean = float(np.mean(self._progress))
+        self._progress = []
+        prev, self._prev_window_mean = self._prev_window_mean, mean
+        return prev is not None and prev - mean < self.task.stall_progress
+
+    def _event(self, name: str, part: int) -> None:
+        self.events.append((self._step, name, part))
+
+    def _action(self, delta: NDArray[np.float64], *, grip: bool) -> NDArray[np.float32]:
+        return control.displacement_to_action(delta, self.task, grip)

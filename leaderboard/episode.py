@@ -1,0 +1,140 @@
+"""Run one episode of a policy (and optionally an estimator) and score it on the truth."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from leaderboard import metrics
+from parts_env.arrangement import difficulty
+from parts_env.metrics import episode_collisions
+
+__all__ = ["EpisodeResult", "run_episode"]
+
+
+@dataclass
+class EpisodeResult:
+    """Recorded truth, estimates and scores of one episode.
+
+    Attributes
+    ----------
+    robot : (K+1, 3) ndarray
+        True robot poses.
+    parts : (K+1, p, 2) ndarray
+        True part positions.
+    estimates : (K+1, 3) ndarray or None
+        Estimated robot poses (None without an estimator: the raw observation is used).
+    infos : list of dict
+        The env's per-step ``info``.
+    """
+
+    seed: int | None
+    robot: NDArray[np.float64]
+    parts: NDArray[np.float64]
+    estimates: NDArray[np.float64] | None
+    parts_estimates: NDArray[np.float64] | None
+    infos: list[dict[str, Any]]
+    success: bool
+    steps: int
+    truncated: bool
+    wall_time: float
+    summary: dict[str, Any] = field(default_factory=dict)
+
+
+def run_episode(
+    env: Any,
+    policy: Any,
+    estimator: Any = None,
+    *,
+    seed: int | None = None,
+    options: dict[str, Any] | None = None,
+    estimator_rng: np.random.Generator | None = None,
+    frames: list[NDArray[np.uint8]] | None = None,
+    frame_every: int = 1,
+) -> EpisodeResult:
+    """Run ``policy`` (fed by ``estimator``, or the raw observation) until the episode ends.
+
+    Parameters
+    ----------
+    env : gymnasium.Env
+        A ``PartsRearrange`` env (any wrappers); the truth is read from ``env.unwrapped``.
+    policy : baselines.Policy
+    estimator : estimators.Estimator, optional
+        Without one, the policy gets ``None`` and uses the raw observation.
+    seed : int, optional
+        Reset seed.
+    estimator_rng : numpy.random.Generator, optional
+        The estimator's stream (required with an estimator).
+    frames : list, optional
+        If given (and the env renders ``rgb_array``), frames are appended to it.
+    """
+    t0 = time.perf_counter()
+    obs, _ = env.reset(seed=seed, options=options)
+    base = env.unwrapped
+    task = base.task
+    truth = [base.true_state()]
+    est = None
+    est_hist: list[NDArray[np.float64]] = []
+    part_hist: list[NDArray[np.float64]] = []
+    if estimator is not None:
+        if estimator_rng is None:
+            raise ValueError("an estimator needs estimator_rng= (its own random stream)")
+        est = estimator.reset(obs, task, rng=estimator_rng)
+        est_hist.append(np.asarray(est.robot_mean, dtype=float))
+        part_hist.append(np.asarray(est.parts_mean, dtype=float))
+    if hasattr(estimator, "bind_closed_loop") and hasattr(policy, "closed_loop_map"):
+        if getattr(estimator, "motion", None) == "closed-loop":
+            estimator.bind_closed_loop(policy.closed_loop_map)
+    policy.reset(obs, task)
+    infos: list[dict[str, Any]] = []
+    terminated = truncated = False
+    k = 0
+    if frames is not None:
+        frames.append(env.render())
+    while not (terminated or truncated):
+        action = policy.act(est, obs)
+        obs, _, terminated, truncated, info = env.step(action)
+        k += 1
+        infos.append(info)
+        truth.append(base.true_state())
+        if estimator is not None:
+            est = estimator.step(action, obs)
+            est_hist.append(np.asarray(est.robot_mean, dtype=float))
+            part_hist.append(np.asarray(est.parts_mean, dtype=float))
+        if frames is not None and (k % frame_every == 0 or terminated or truncated):
+            frames.append(env.render())
+    robot = np.array([s.robot for s in truth])
+    parts = np.array([s.parts for s in truth])
+    result = EpisodeResult(
+        seed=seed,
+        robot=robot,
+        parts=parts,
+        estimates=np.array(est_hist) if est_hist else None,
+        parts_estimates=np.array(part_hist) if part_hist else None,
+        infos=infos,
+        success=bool(terminated),
+        steps=k,
+        truncated=bool(truncated),
+        wall_time=time.perf_counter() - t0,
+    )
+    n_coll, by_kind = episode_collisions(infos)
+    result.summary = {
+        "success": result.success,
+        "steps": k,
+        "dry": metrics.dry(robot[:, :2], parts[0], task),
+        "kh": metrics.kh(parts[-1], task),
+        "collisions": int(n_coll),
+        "collisions_by_kind": {key: int(v) for key, v in by_kind.items()},
+        "difficulty": difficulty(task.goals_array, task.radii),
+        "seed": seed,
+    }
+    if result.estimates is not None:
+        err = result.estimates[:, :2] - robot[:, :2]
+        result.summary["rmse_robot"] = float(np.sqrt(np.mean(np.sum(err**2, axis=1))))
+        perr = result.parts_estimates - parts  # type: ignore[operator]
+        result.summary["rmse_parts"] = float(np.sqrt(np.mean(np.sum(perr**2, axis=2))))
+    return result
