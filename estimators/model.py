@@ -1,0 +1,122 @@
+"""What the filters know of the system: command decoding, floored noise, observation checks.
+
+The command decoding mirrors the environment's documented action meaning (SPEC.md §3): the
+planar part ``(vx, vy)`` of an action is in units of the speed limit and is scaled into the
+unit disk (a vector longer than 1 is shortened to length 1, so ``(1, 1)`` moves at the
+limit), the turn command is ``ω = a[2] · max_turn_rate``; the displacement of one control
+step is ``τ · (v, ω)``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from parts_env.spaces import ObservationParts, split_observation
+from parts_env.task import Task
+
+__all__ = [
+    "command_displacement",
+    "floored_cov",
+    "parse_observation",
+]
+
+FloatArray = NDArray[np.float64]
+
+
+def command_displacement(action: NDArray[np.floating], task: Task) -> FloatArray:
+    """The commanded pose displacement ``τ·u_k`` of one control step.
+
+    Parameters
+    ----------
+    action : (..., 4) array_like
+        ``[vx, vy, ω, grip]`` in ``[-1, 1]``; any leading shape.
+    task : Task
+        Supplies ``tau``, ``max_speed``, ``max_turn_rate``.
+
+    Returns
+    -------
+    (..., 3) ndarray
+        ``[dx, dy, dθ]``.
+
+    Raises
+    ------
+    ValueError
+        On a wrong trailing shape or a non-finite action.
+
+    Examples
+    --------
+    >>> from parts_env.task import make_task
+    >>> d = command_displacement([1.0, 1.0, 0.5, 0.0], make_task(2))
+    >>> round(float(np.hypot(d[0], d[1])), 6), round(float(d[2]), 6)
+    (0.6, 0.15)
+    """
+    a = np.asarray(action, dtype=float)
+    if a.ndim < 1 or a.shape[-1] != 4:
+        raise ValueError(f"action must have shape (4,) [vx, vy, ω, grip], got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"action must be finite, got {a}")
+    v = a[..., :2]
+    norm = np.sqrt(v[..., 0] ** 2 + v[..., 1] ** 2)
+    scale = task.tau * task.max_speed / np.maximum(norm, 1.0)
+    out = np.empty((*a.shape[:-1], 3))
+    out[..., 0] = v[..., 0] * scale
+    out[..., 1] = v[..., 1] * scale
+    out[..., 2] = a[..., 2] * (task.tau * task.max_turn_rate)
+    return out
+
+
+def floored_cov(cov: NDArray[np.floating], floor: float) -> FloatArray:
+    """Raise every diagonal variance below ``floor`` to ``floor`` (keeps filters defined at
+    noise ``none``, where the task's covariances are exactly zero).
+
+    Parameters
+    ----------
+    cov : (..., d, d) array_like
+    floor : float
+
+    Returns
+    -------
+    (..., d, d) ndarray
+        A new array.
+    """
+    c = np.array(cov, dtype=float)
+    d = c.shape[-1]
+    idx = np.arange(d)
+    c[..., idx, idx] = np.maximum(c[..., idx, idx], floor)
+    return c
+
+
+def parse_observation(obs: dict[str, Any] | NDArray[np.floating], n_parts: int) -> ObservationParts:
+    """Split ``obs["observation"]`` into its fields and reject non-finite readings.
+
+    Parameters
+    ----------
+    obs : dict or (4 + 3p,) ndarray
+        A Dict observation (its ``"observation"`` key is used) or the flat vector.
+    n_parts : int
+
+    Raises
+    ------
+    ValueError
+        On a wrong length, a missing key, or a NaN / inf reading (naming its index).
+    """
+    if isinstance(obs, dict):
+        if "observation" not in obs:
+            raise ValueError(
+                f"obs must be the env's Dict observation with key 'observation', got keys "
+                f"{sorted(obs)}"
+            )
+        flat = obs["observation"]
+    else:
+        flat = obs
+    arr = np.asarray(flat, dtype=float)
+    if arr.ndim == 1 and not np.all(np.isfinite(arr)):
+        bad = np.flatnonzero(~np.isfinite(arr)).tolist()
+        raise ValueError(
+            f"observation has non-finite entries at indices {bad} (values {arr[bad].tolist()}); "
+            "estimators need finite readings: check the sensor / wrapper upstream"
+        )
+    return split_observation(arr, n_parts)

@@ -1,0 +1,132 @@
+"""Estimate validation, the registry and spec strings, the raw estimator."""
+
+from __future__ import annotations
+
+import textwrap
+
+import numpy as np
+import pytest
+
+from estimators import (
+    ESTIMATORS,
+    Estimate,
+    Estimator,
+    RawEstimator,
+    make_estimator,
+    validate_estimate,
+)
+from parts_env.task import make_task
+
+
+def good_estimate(p=3, n=None):
+    e = Estimate(np.zeros(3), np.eye(3), np.zeros((p, 2)), np.tile(np.eye(2), (p, 1, 1)))
+    if n:
+        e.particles, e.weights = np.zeros((n, 3)), np.full(n, 1 / n)
+    return e
+
+
+def test_valid_estimate_passes():
+    assert good_estimate(3, 10).validate(3) is not None
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "message"),
+    [
+        ("parts_mean", np.zeros((5, 2)), r"parts_mean has shape \(5, 2\), expected \(6, 2\)"),
+        ("robot_mean", np.zeros(2), r"robot_mean has shape \(2,\), expected \(3,\)"),
+        ("robot_cov", np.eye(2), r"robot_cov has shape \(2, 2\), expected \(3, 3\)"),
+        ("parts_cov", np.zeros((6, 2)), r"parts_cov has shape \(6, 2\), expected \(6, 2, 2\)"),
+    ],
+)
+def test_wrong_shapes_name_the_shape(field, value, message):
+    e = good_estimate(6)
+    setattr(e, field, value)
+    with pytest.raises(ValueError, match=message):
+        e.validate(6)
+
+
+def test_nan_and_particle_errors():
+    e = good_estimate(2)
+    e.robot_mean = np.array([0.0, np.nan, 0.0])
+    with pytest.raises(ValueError, match=r"robot_mean has a non-finite entry at index \(1,\)"):
+        e.validate(2)
+    e = good_estimate(2, 4)
+    e.weights = np.full(5, 0.2)
+    with pytest.raises(ValueError, match=r"weights has shape \(5,\), expected \(4,\)"):
+        e.validate(2)
+    e = good_estimate(2, 4)
+    e.particles = np.zeros((4, 2))
+    with pytest.raises(ValueError, match=r"particles has shape \(4, 2\), expected \(N, 3\)"):
+        e.validate(2)
+    with pytest.raises(TypeError, match=r"must return estimators\.Estimate"):
+        validate_estimate({"robot_mean": 0}, 2)
+
+
+THIRD_PARTY = textwrap.dedent(
+    """
+    import numpy as np
+    from estimators import Estimate
+
+    class Broken:
+        def __init__(self, n_out=5):
+            self.n_out = n_out
+        def reset(self, obs, task, *, rng):
+            return self._est()
+        def step(self, action, obs):
+            return self._est()
+        def _est(self):
+            n = self.n_out
+            return Estimate(np.zeros(3), np.eye(3), np.zeros((n, 2)), np.zeros((n, 2, 2)))
+
+    class NotAnEstimator:
+        pass
+    """
+)
+
+
+def test_file_spec_and_third_party_shape_error(tmp_path):
+    path = tmp_path / "my_filter.py"
+    path.write_text(THIRD_PARTY)
+    est = make_estimator(f"{path}:Broken", n_out=5)
+    assert isinstance(est, Estimator)
+    e = est.reset({}, make_task(6), rng=np.random.default_rng(0))
+    with pytest.raises(ValueError, match=r"parts_mean has shape \(5, 2\), expected \(6, 2\)"):
+        validate_estimate(e, 6)
+    with pytest.raises(TypeError, match="lacks reset"):
+        make_estimator(f"{path}:NotAnEstimator")
+    with pytest.raises(ValueError, match="did you mean"):
+        make_estimator(f"{path}:Brokn")
+
+
+def test_module_spec_and_builtins():
+    for name in ESTIMATORS:
+        assert isinstance(make_estimator(name), Estimator)
+    assert isinstance(make_estimator("estimators.raw:RawEstimator"), RawEstimator)
+    est = make_estimator("opt-pf", n_particles=7, resampler="residual")
+    assert est.n_particles == 7
+
+
+@pytest.mark.parametrize(
+    ("bad", "hint"), [("opt_pf", "opt-pf"), ("kalmann", "kalman"), ("sir", "sir-pf")]
+)
+def test_unknown_name_did_you_mean(bad, hint):
+    with pytest.raises(ValueError, match=f"did you mean '{hint}'"):
+        make_estimator(bad)
+
+
+def test_unimportable_module():
+    with pytest.raises(ValueError, match="cannot import module"):
+        make_estimator("no_such_pkg.mod:Cls")
+
+
+def test_raw_estimator_reports_the_reading():
+    task = make_task(2, noise="high")
+    vec = np.array([1, 2, 3.5, 0, 0, 0, 5, 6, 7, 8], np.float32)
+    obs = {"observation": vec, "achieved_goal": vec[6:], "desired_goal": vec[6:]}
+    est = RawEstimator()
+    e = est.reset(obs, task, rng=np.random.default_rng(0)).validate(2)
+    np.testing.assert_allclose(e.robot_mean, [1, 2, 3.5 - 2 * np.pi], rtol=1e-6)
+    np.testing.assert_allclose(e.parts_mean, [[5, 6], [7, 8]])
+    np.testing.assert_allclose(e.robot_cov, task.meas_cov)
+    e = est.step(np.zeros(4), obs)
+    np.testing.assert_allclose(e.parts_cov[1], task.part_meas_cov)
