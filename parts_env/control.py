@@ -1,0 +1,426 @@
+r"""The control law: one saturated log-gradient step, its Jacobian and the closed-loop map.
+
+The controller, the particle filters' closed-loop motion model and the Cramér–Rao bounds
+all use the functions of this module (SPEC.md §2, §3, §6), so the three agree by
+construction.
+
+The law
+-------
+For the current :class:`Subtask` with potential ``Φ`` (engage: ``φ_i`` of the robot centre;
+move: ``ψ_i`` of the pose, :mod:`parts_env.potentials`) the displacement per control step is
+``Δ(x) = τ·u(x)``, the direction of ``−∇ log Φ`` with a capped norm::
+
+    g = ∇ log Φ(x)                            (engage: ∂/∂(x, y); move: ∂/∂(x, y, s))
+    S = min( κ·||g||,                          proportional zone (task.gain)
+             τ·v_max,                          speed limit (task.step_length)
+             f_c·clearance(x),                 clearance cap (task.clearance_fraction)
+             f_g·||q − g_i|| )                 move only (task.goal_fraction)
+    Δ = −S · g / ||g||                         (Δ = 0 where g = 0)
+
+*Why saturate.* ``|∇φ|`` spans 10⁹–10¹⁹ over the workspace (PAPER_NOTES.md §12 a): any
+fixed Euler step on ``φ`` jumps hundreds of units at some points and stalls at others. The
+log-gradient has the same direction (``∇ log φ = ∇φ / φ``) and is well scaled (0.1–4 away
+from contact), so only its norm needs shaping.
+
+*Why the caps.* The speed cap is the robot's actuator limit. The clearance cap makes each
+step shorter than the free distance around the robot (and around the carried part), so a
+step can never jump into or through an obstacle: in engage the robot moves at most
+``f_c·clearance``; in move the carried part moves at most
+``||Δr|| + d|Δθ| ≤ √2·S ≤ √2 f_c·clearance < clearance`` for ``f_c < 1/√2``. The clearance is
+floored at :data:`~parts_env.potentials.EPS_GAP`, so the step never becomes exactly 0 inside
+an obstacle and ``−∇ log Φ`` (which keeps pointing outwards there) can get the robot out.
+
+*Proportional zone.* Where ``κ||g||`` is the smallest cap the law is a plain Euler step
+``Δ = −κ ∇ log Φ``, which vanishes smoothly at a minimum instead of chattering at constant
+speed around it. In move, ``log γ`` is singular at the goal (``||g|| ≈ 2k3/||q − g_i||``), so
+the proportional zone there is the goal cap: the carried part covers at most the fraction
+``f_g`` of its remaining distance per step and converges geometrically.
+
+*Singular cross-track eigenvalue.* Saturated at constant norm ``v`` towards a point target
+``e = x − x*``, the law is ``Δ = −v ê``; its Jacobian ``I + ∂Δ/∂x = I − (v/|e|)(I − êêᵀ)`` has
+along-track eigenvalue 1 and cross-track eigenvalue ``1 − v/|e|``, which reaches 0 at
+``|e| = v`` (the map folds; the seed-form bound needs ``F̃⁻¹`` and breaks there). For a pure
+translation the goal cap takes over at ``|e| = v/f_g > v``, which keeps that eigenvalue
+``≥ 1 − f_g``; the move law couples rotation, though, and its ``I + ∂Δ/∂x`` still comes
+arbitrarily close to singular within about one unit of the goal (measured: smallest
+``|eigenvalue|`` ≈ 0 for ``||q − g_i|| < 2``, largest ≈ 1.4). On the engage stand-off ring the
+proportional branch is radially unstable whenever ``κ·λ > 2`` (``λ`` the radial curvature of
+``log φ_i`` there: about 9 for ``k2 = 4``, 28 for ``k2 = 7``), so with the default ``κ = 0.5``
+the law chatters across the ring, its amplitude bounded by the clearance cap (no contact),
+and ``I + ∂Δ/∂x`` has eigenvalues of modulus up to ≈ 3.5 (``p = 3``) or ≈ 15 (``p = 6``)
+there. Bounds built on ``F̃`` must handle all of this, and the kinks at switching surfaces.
+
+Move in metric coordinates
+--------------------------
+The move pose space mixes units and radians; the law works in ``(x, y, s = d·θ)`` (``s`` is
+the arc length the carried part sweeps), so ``g_s = g_θ / d``, the step norm is
+``||(Δx, Δy, d·Δθ)||`` and ``Δθ = Δs / d``. Afterwards, if ``|Δθ| > τ·ω_max``, the whole step
+is scaled by ``τ·ω_max / |Δθ|`` (direction kept).
+
+Engage heading law
+------------------
+In engage the gripper turns towards the part:
+``Δθ = clip(k_h · wrap(atan2(b_i − r) − θ), ±τ·ω_max)`` (``k_h`` = ``task.heading_gain``); the
+potential does not depend on ``θ``, so nothing else enters ``Δθ``.
+
+Jacobian
+--------
+:func:`nav_displacement_jacobian` differentiates whichever cap is active (``n = g/||g||``,
+``P = I − nnᵀ``, ``H`` the Hessian of ``log Φ`` in the law's coordinates)::
+
+    proportional      ∂Δ = −κ H
+    other caps        ∂Δ = −n (∇S)ᵀ − (S/||g||) P H,
+                      ∇S = 0 (speed), f_c ∇clearance, f_g ∇||q − g_i|| (goal)
+
+then the turn-rate rescale ``Δ ← cΔ`` (``c = τω_max/|Δθ|``), whose derivative is
+``c (I − Δ e_θᵀ/Δθ) ∂Δ``, and the heading law. The law is continuous but only piecewise
+smooth: on the switching surfaces (two caps equal, two obstacles equally close, the heading
+clip, the ``±π`` cut of ``wrap``) the Jacobian is one-sided.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal, NamedTuple
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from parts_env.geometry import wrap_angle
+from parts_env.potentials import (
+    EPS_GAP,
+    _engage_eval,
+    _in_chunks,
+    _index,
+    _move_eval,
+    _others,
+    _parts,
+    _points,
+)
+from parts_env.task import Task
+
+__all__ = [
+    "ACTION_TOLERANCE",
+    "Subtask",
+    "closed_loop_map",
+    "displacement_to_action",
+    "nav_displacement",
+    "nav_displacement_jacobian",
+]
+
+FloatArray = NDArray[np.float64]
+
+#: Largest round-off excess over ``[-1, 1]`` that :func:`displacement_to_action` clips.
+ACTION_TOLERANCE: float = 1e-6
+_TINY = 1e-300
+
+# Indices of the caps in the stacked candidates (see _law).
+_PROP, _SPEED, _CLEAR, _GOAL = 0, 1, 2, 3
+
+
+@dataclass(frozen=True)
+class Subtask:
+    """The subtask the control law descends.
+
+    Parameters
+    ----------
+    phase : {"engage", "move"}
+        Engage: drive to part ``part``; move: carry it to its goal.
+    part : int
+        Target part index.
+    grasp_distance : float or None
+        ``d = ||r − b_i||`` at the grasp; required (> 0) in move, ignored in engage.
+    """
+
+    phase: Literal["engage", "move"]
+    part: int
+    grasp_distance: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.phase not in ("engage", "move"):
+            raise ValueError(f"phase must be 'engage' or 'move', got {self.phase!r}")
+        if isinstance(self.part, bool) or not isinstance(self.part, (int, np.integer)):
+            raise ValueError(f"part must be an int >= 0, got {self.part!r}")
+        if self.part < 0:
+            raise ValueError(f"part must be an int >= 0, got {self.part!r}")
+        object.__setattr__(self, "part", int(self.part))
+        d = self.grasp_distance
+        if self.phase == "move":
+            if d is None or not (math.isfinite(float(d)) and float(d) > 0):
+                raise ValueError(
+                    f"a move subtask needs grasp_distance = ||r - b_i|| at the grasp, a finite "
+                    f"float > 0, got {d!r}"
+                )
+        if d is not None:
+            object.__setattr__(self, "grasp_distance", float(d))
+
+
+class _Law(NamedTuple):
+    delta: FloatArray  # (M, 3)
+    jac: FloatArray | None  # (M, 3, 3)
+
+
+def _engage_law(poses: FloatArray, parts: FloatArray, task: Task, i: int, jac: bool) -> _Law:
+    m = poses.shape[0]
+    r = poses[:, :2]
+    ev = _engage_eval(r, parts, i, task, order=2 if jac else 1, value=False)
+    assert ev.grad is not None
+    gx, gy = ev.grad[:, 0], ev.grad[:, 1]
+    ng = np.sqrt(gx * gx + gy * gy)
+    gaps = np.sqrt(ev.fac.n2) - task.robot_part_contact[:, None]  # (p, M)
+    gmin = gaps.min(axis=0)
+    caps = np.empty((4, m))
+    caps[_PROP] = task.gain * ng
+    caps[_SPEED] = task.step_length
+    caps[_CLEAR] = task.clearance_fraction * np.maximum(gmin, EPS_GAP)
+    caps[_GOAL] = np.inf
+    s = np.minimum(np.minimum(caps[_PROP], caps[_SPEED]), caps[_CLEAR])
+    ngs = np.maximum(ng, _TINY)
+    alpha = s / ngs
+    turn = task.tau * task.max_turn_rate
+    delta = np.empty((m, 3))
+    delta[:, 0] = -alpha * gx
+    delta[:, 1] = -alpha * gy
+    vx = parts[i, 0] - r[:, 0]
+    vy = parts[i, 1] - r[:, 1]
+    raw = task.heading_gain * wrap_angle(np.arctan2(vy, vx) - poses[:, 2])
+    delta[:, 2] = np.clip(raw, -turn, turn)
+    if not jac:
+        return _Law(delta, None)
+
+    assert ev.hess is not None
+    h = ev.hess
+    active = caps[:3].argmin(axis=0)
+    n = ev.grad / ngs[:, None]
+    grad_s = np.zeros((m, 2))
+    jmin = gaps.argmin(axis=0)
+    rows = np.arange(m)
+    ejx, ejy = ev.fac.ex[jmin, rows], ev.fac.ey[jmin, rows]
+    dj = np.maximum(np.sqrt(ejx * ejx + ejy * ejy), _TINY)
+    on = (active == _CLEAR) & (gmin > EPS_GAP)
+    grad_s[on, 0] = task.clearance_fraction * ejx[on] / dj[on]
+    grad_s[on, 1] = task.clearance_fraction * ejy[on] / dj[on]
+    proj = np.eye(2) - n[:, :, None] * n[:, None, :]
+    j2 = -n[:, :, None] * grad_s[:, None, :] - alpha[:, None, None] * (proj @ h)
+    prop = active == _PROP
+    j2[prop] = -task.gain * h[prop]
+    out = np.zeros((m, 3, 3))
+    out[:, :2, :2] = j2
+    free = np.abs(raw) < turn
+    v2 = np.maximum(vx * vx + vy * vy, _TINY)
+    hg = task.heading_gain
+    out[:, 2, 0] = np.where(free, hg * vy / v2, 0.0)
+    out[:, 2, 1] = np.where(free, -hg * vx / v2, 0.0)
+    out[:, 2, 2] = np.where(free, -hg, 0.0)
+    return _Law(delta, out)
+
+
+def _move_law(
+    poses: FloatArray, parts: FloatArray, task: Task, i: int, d: float, jac: bool
+) -> _Law:
+    m = poses.shape[0]
+    ev = _move_eval(poses, parts, i, d, task, order=2 if jac else 1, value=False)
+    assert ev.grad is not None
+    gx, gy, gs = ev.grad[:, 0], ev.grad[:, 1], ev.grad[:, 2] / d
+    ng = np.sqrt(gx * gx + gy * gy + gs * gs)
+    dist = np.sqrt(ev.egx * ev.egx + ev.egy * ev.egy)
+    caps = np.empty((4, m))
+    caps[_PROP] = task.gain * ng
+    caps[_SPEED] = task.step_length
+    caps[_GOAL] = task.goal_fraction * dist
+    k = ev.fr.n2.shape[0]
+    others = _others(task, i)
+    if k:
+        gaps = np.concatenate(
+            [
+                np.sqrt(ev.fr.n2) - task.robot_part_contact[others, None],
+                np.sqrt(ev.fq.n2) - task.part_part_contact[i, others, None],
+            ],
+            axis=0,
+        )  # (2(p − 1), M): robot gaps, then carried-part gaps
+        gmin = gaps.min(axis=0)
+        caps[_CLEAR] = task.clearance_fraction * np.maximum(gmin, EPS_GAP)
+    else:
+        caps[_CLEAR] = np.inf
+    s = np.minimum(np.minimum(caps[0], caps[1]), np.minimum(caps[2], caps[3]))
+    ngs = np.maximum(ng, _TINY)
+    alpha = s / ngs
+    delta = np.empty((m, 3))
+    delta[:, 0] = -alpha * gx
+    delta[:, 1] = -alpha * gy
+    delta[:, 2] = -alpha * gs / d
+    turn = task.tau * task.max_turn_rate
+    adth = np.abs(delta[:, 2])
+    over = adth > turn
+    scale = turn / np.maximum(adth, turn)
+    pre = delta.copy() if jac else delta
+    delta = delta * scale[:, None]
+    if not jac:
+        return _Law(delta, None)
+
+    assert ev.hess is not None
+    # Hessian in metric coordinates (x, y, s = dθ): D⁻¹ H D⁻¹, D = diag(1, 1, d).
+    hm = ev.hess.copy()
+    hm[:, :2, 2] /= d
+    hm[:, 2, :2] /= d
+    hm[:, 2, 2] /= d * d
+    gm = np.stack([gx, gy, gs], axis=1)
+    n = gm / ngs[:, None]
+    active = caps.argmin(axis=0)
+    grad_s = np.zeros((m, 3))
+    rows = np.arange(m)
+    ux, uy = -ev.sin, ev.cos  # u'(θ) = ∂q/∂s
+    if k:
+        jmin = gaps.argmin(axis=0)
+        on = (active == _CLEAR) & (gmin > EPS_GAP)
+        robot = jmin < k
+        jj = np.where(robot, jmin, jmin - k)
+        ex = np.where(robot, ev.fr.ex[jj, rows], ev.fq.ex[jj, rows])
+        ey = np.where(robot, ev.fr.ey[jj, rows], ev.fq.ey[jj, rows])
+        dj = np.maximum(np.sqrt(ex * ex + ey * ey), _TINY)
+        fc = task.clearance_fraction
+        grad_s[on, 0] = fc * ex[on] / dj[on]
+        grad_s[on, 1] = fc * ey[on] / dj[on]
+        carried = on & ~robot
+        grad_s[carried, 2] = fc * (ex * ux + ey * uy)[carried] / dj[carried]
+    goal = active == _GOAL
+    dg = np.maximum(dist, _TINY)
+    fg = task.goal_fraction
+    grad_s[goal, 0] = fg * ev.egx[goal] / dg[goal]
+    grad_s[goal, 1] = fg * ev.egy[goal] / dg[goal]
+    grad_s[goal, 2] = fg * (ev.egx * ux + ev.egy * uy)[goal] / dg[goal]
+    proj = np.eye(3) - n[:, :, None] * n[:, None, :]
+    jm = -n[:, :, None] * grad_s[:, None, :] - alpha[:, None, None] * (proj @ hm)
+    prop = active == _PROP
+    jm[prop] = -task.gain * hm[prop]
+    # Back to pose coordinates: ∂Δ/∂x = D⁻¹ Jm D.
+    jm[:, 2, :] /= d
+    jm[:, :, 2] *= d
+    if np.any(over):
+        jo = jm[over]
+        po = pre[over]
+        corr = jo - po[:, :, None] * (jo[:, 2, :] / po[:, 2, None])[:, None, :]
+        jm[over] = scale[over, None, None] * corr
+    return _Law(delta, jm)
+
+
+def _law(poses: ArrayLike, parts: ArrayLike, task: Task, subtask: Subtask, jac: bool) -> _Law:
+    x = _points(poses, 3, "poses")
+    b = _parts(parts, task)
+    i = _index(subtask.part, task)
+    if subtask.phase == "engage":
+        delta, jm = _in_chunks(lambda z: _engage_law(z, b, task, i, jac), x)
+    else:
+        d = subtask.grasp_distance
+        assert d is not None
+        delta, jm = _in_chunks(lambda z: _move_law(z, b, task, i, d, jac), x)
+    assert delta is not None
+    return _Law(delta, jm)
+
+
+def nav_displacement(
+    poses: ArrayLike, parts: ArrayLike, task: Task, subtask: Subtask
+) -> FloatArray:
+    """Displacement per control step ``Δ = τ·u(x)`` of the saturated log-gradient law.
+
+    Parameters
+    ----------
+    poses : (M, 3) array_like
+        Robot poses ``(x, y, θ)`` (estimates or particles).
+    parts : (p, 2) array_like
+        Part centres (estimates); in move, row ``subtask.part`` is ignored.
+    task : Task
+    subtask : Subtask
+
+    Returns
+    -------
+    (M, 3) ndarray
+        ``(Δx, Δy, Δθ)`` with ``||(Δx, Δy)|| ≤ task.step_length`` and
+        ``|Δθ| ≤ τ · max_turn_rate``.
+    """
+    return _law(poses, parts, task, subtask, jac=False).delta
+
+
+def nav_displacement_jacobian(
+    poses: ArrayLike, parts: ArrayLike, task: Task, subtask: Subtask
+) -> FloatArray:
+    """Analytic Jacobian ``∂Δ/∂x`` of :func:`nav_displacement` (module docstring).
+
+    The closed-loop map's Jacobian (the bounds' ``F̃``) is ``I + ∂Δ/∂x``.
+
+    Returns
+    -------
+    (M, 3, 3) ndarray
+        ``J[m, a, b] = ∂Δ_a / ∂x_b`` with rows and columns in ``(x, y, θ)`` order.
+    """
+    jac = _law(poses, parts, task, subtask, jac=True).jac
+    assert jac is not None
+    return jac
+
+
+def closed_loop_map(poses: ArrayLike, parts: ArrayLike, task: Task, subtask: Subtask) -> FloatArray:
+    """``f(x) = x + Δ(x)`` with the heading wrapped to ``(−π, π]``; ``(M, 3)``."""
+    x = _points(poses, 3, "poses")
+    out = x + _law(x, parts, task, subtask, jac=False).delta
+    out[:, 2] = wrap_angle(out[:, 2])
+    return out
+
+
+def displacement_to_action(delta: ArrayLike, task: Task, grip: bool) -> NDArray[np.float32]:
+    """Turn one displacement ``(Δx, Δy, Δθ)`` into the env's action ``(vx, vy, ω, grip)``.
+
+    ``(vx, vy) = Δxy / (τ·max_speed)``, ``ω = Δθ / (τ·max_turn_rate)``, ``grip = ±1``. A
+    displacement from :func:`nav_displacement` lies inside the action box (and the planar
+    part inside the unit disk) up to round-off; excesses up to :data:`ACTION_TOLERANCE` are
+    clipped, larger ones raise.
+
+    Parameters
+    ----------
+    delta : (3,) array_like
+    task : Task
+    grip : bool
+        Gripper closed (+1) or open (−1).
+
+    Returns
+    -------
+    (4,) float32 ndarray
+
+    Raises
+    ------
+    ValueError
+        If ``delta`` has the wrong shape, is not finite, or exceeds the limits by more than
+        round-off.
+
+    Examples
+    --------
+    >>> from parts_env.task import make_task
+    >>> task = make_task(2, noise="none")
+    >>> displacement_to_action([0.3, 0.0, -0.15], task, grip=True).tolist()
+    [0.5, 0.0, -0.5, 1.0]
+    """
+    dl = np.asarray(delta, dtype=float)
+    if dl.shape != (3,) or not np.all(np.isfinite(dl)):
+        raise ValueError(f"delta must be a finite (3,) array (dx, dy, dtheta), got {dl!r}")
+    a = np.array(
+        [
+            dl[0] / task.step_length,
+            dl[1] / task.step_length,
+            dl[2] / (task.tau * task.max_turn_rate),
+        ]
+    )
+    planar = math.hypot(a[0], a[1])
+    excess = max(planar, abs(a[2])) - 1.0
+    if excess > ACTION_TOLERANCE:
+        raise ValueError(
+            f"displacement {dl.tolist()} exceeds the step limits (step_length "
+            f"{task.step_length}, turn {task.tau * task.max_turn_rate} rad) by a factor "
+            f"{1.0 + excess:.6g}; only nav_displacement outputs (or smaller) are valid"
+        )
+    if planar > 1.0:
+        a[:2] /= planar
+    a[2] = min(max(a[2], -1.0), 1.0)
+    out = np.empty(4, dtype=np.float32)
+    out[:3] = a
+    out[3] = 1.0 if grip else -1.0
+    return np.clip(out, np.float32(-1.0), np.float32(1.0))
