@@ -1,0 +1,638 @@
+"""The leaderboard: tables derived from result records only (``LEADERBOARD.md``, a site).
+
+:func:`build_board` turns records (:mod:`leaderboard.records`) into rows, one per suite ×
+split × cell × method × metric, with ``n``, failures, the mean and the IQM with 95 %
+percentile-bootstrap CIs, paired differences and probabilities of improvement against two
+baselines (``raw`` and ``opt-pf``), and tie-group ranks (:mod:`leaderboard.stats`).
+:func:`write_board` renders them as Markdown and as one self-contained HTML page with
+sortable tables (a few lines of inline JavaScript; works from ``file://``).
+
+Rules
+-----
+* Only ``ok`` records enter statistics; ``error`` and ``timeout`` records are counted as
+  failures per method and cell and left out of the means. When an episode was retried
+  (``--retry-errors``) the latest record wins.
+* Pairs are episodes with the same (suite, split, episode index): the same arrangement and
+  the same noise for both methods.
+* ``dry_ratio`` and ``kh_ratio`` (the seed's normalisation) divide by the noise-free
+  reference run of the same arrangement, ``kh`` with the floor ``max(kh_ref, kh_floor)``
+  (the record's ``metrics["kh_floor"]`` if the episode function reports one, else
+  :data:`DEFAULT_KH_FLOOR` = ``ε_g/ρ`` with the default task).
+* The oracle (true state as the estimate) is shown as a reference row and not ranked.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import math
+import os
+from collections import defaultdict
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from leaderboard import stats
+from leaderboard.records import latest_records, read_records
+
+__all__ = [
+    "DEFAULT_KH_FLOOR",
+    "Board",
+    "Row",
+    "add_reference_ratios",
+    "build_board",
+    "render_html",
+    "render_markdown",
+    "write_board",
+]
+
+#: ``ε_g / ρ`` with the default task (goal_tol 0.25, unit radii): the ``kh_ratio`` floor.
+DEFAULT_KH_FLOOR: float = 0.25
+#: Metrics shown when a suite's file cannot be found (in this order, if present).
+FALLBACK_METRICS: tuple[str, ...] = (
+    "dry_ratio",
+    "kh_ratio",
+    "dry",
+    "kh",
+    "collisions",
+    "success",
+    "rmse_robot",
+    "crlb_gap",
+)
+#: Preferred baseline labels; a missing one falls back to the first method whose
+#: estimator has that name.
+DEFAULT_BASELINES: dict[str, str] = {"raw": "nav(raw)", "opt-pf": "nav(opt-pf, closed-loop)"}
+
+
+def _cell_key(cell: Mapping[str, Any], axes: Sequence[str]) -> str:
+    return ", ".join(f"{a}={cell.get(a)}" for a in axes) if axes else "all"
+
+
+def add_reference_ratios(
+    records: Iterable[Mapping[str, Any]], kh_floor: float = DEFAULT_KH_FLOOR
+) -> list[dict[str, Any]]:
+    """Add ``dry_ratio`` and ``kh_ratio`` to ok records that have a noise-free reference.
+
+    The reference of an episode is the ok record with ``episode.reference`` true in the same
+    suite and split whose ``seed_key`` has the same seed cell and arrangement.
+
+    Returns
+    -------
+    list of dict
+        Copies of the records (metrics dicts copied too).
+    """
+    recs = [dict(r) for r in records]
+    refs: dict[tuple[Any, ...], Mapping[str, Any]] = {}
+    for r in recs:
+        ep = r["episode"]
+        if ep.get("reference") and r["status"] == "ok":
+            refs[(r["suite"], r["split"], *ep["seed_key"][:2])] = r["metrics"]
+    for r in recs:
+        ep = r["episode"]
+        r["metrics"] = dict(r.get("metrics") or {})
+        if ep.get("reference") or r["status"] != "ok":
+            continue
+        ref = refs.get((r["suite"], r["split"], *ep["seed_key"][:2]))
+        if ref is None:
+            continue
+        m = r["metrics"]
+        if _finite(m.get("dry")) and _finite(ref.get("dry")) and ref["dry"] > 0:
+            m["dry_ratio"] = m["dry"] / ref["dry"]
+        if _finite(m.get("kh")) and _finite(ref.get("kh")):
+            floor = ref.get("kh_floor", m.get("kh_floor", kh_floor))
+            m["kh_ratio"] = m["kh"] / max(float(ref["kh"]), float(floor))
+    return recs
+
+
+def _finite(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _value(v: Any) -> float:
+    if isinstance(v, bool):
+        return float(v)
+    if isinstance(v, (int, float)) and math.isfinite(v):
+        return float(v)
+    return float("nan")
+
+
+@dataclass(frozen=True)
+class Row:
+    """One method's statistics for one metric in one cell of one suite split."""
+
+    suite: str
+    split: str
+    cell: str
+    metric: str
+    label: str
+    oracle: bool
+    n: int
+    failures: int
+    mean: stats.CI
+    iqm: stats.CI
+    rank: int | None
+    vs: dict[str, tuple[stats.CI, stats.CI] | None] = field(default_factory=dict)
+
+
+@dataclass
+class Board:
+    """Everything :func:`render_markdown` / :func:`render_html` show."""
+
+    rows: list[Row]
+    failures: list[dict[str, Any]]
+    references: list[dict[str, Any]]
+    baselines: dict[str, dict[str, str | None]]  # suite -> baseline name -> label
+    metrics: dict[str, list[str]]  # suite -> metrics in display order
+    n_records: int
+    truncated: list[str]
+    sources: list[str]
+    n_boot: int = stats.DEFAULT_N_BOOT
+
+
+def _suite_metrics(suite: str, present: set[str]) -> list[str]:
+    base = suite.removesuffix("-quick")
+    try:
+        from leaderboard.suites import load_suite
+
+        wanted = list(load_suite(base).metrics)
+    except ValueError:
+        wanted = list(FALLBACK_METRICS)
+    extra = ["dry_ratio", "kh_ratio"] if {"dry_ratio", "kh_ratio"} & present else []
+    order = [m for m in [*wanted, *extra] if m in present]
+    return list(dict.fromkeys(order))
+
+
+def _pick_baselines(
+    methods: Mapping[str, Mapping[str, Any]], wanted: Mapping[str, str]
+) -> dict[str, str | None]:
+    out: dict[str, str | None] = {}
+    for name, label in wanted.items():
+        if label in methods:
+            out[name] = label
+            continue
+        cands = sorted(lbl for lbl, spec in methods.items() if spec.get("estimator") == name)
+        out[name] = cands[0] if cands else None
+    return out
+
+
+def build_board(
+    records: Iterable[Mapping[str, Any]],
+    *,
+    baselines: Mapping[str, str] | None = None,
+    kh_floor: float = DEFAULT_KH_FLOOR,
+    n_boot: int = stats.DEFAULT_N_BOOT,
+    seed: int = 0,
+    truncated: Sequence[str] = (),
+    sources: Sequence[str] = (),
+) -> Board:
+    """Compute the board from records.
+
+    Parameters
+    ----------
+    records : iterable of dict
+        Result records (any suites, splits, methods).
+    baselines : mapping, optional
+        Baseline name -> preferred label (default :data:`DEFAULT_BASELINES`).
+    kh_floor : float
+        Floor of the ``kh_ratio`` denominator when records do not report one.
+    n_boot, seed : int
+        Bootstrap resamples and the fixed seed (reproducible boards).
+
+    Returns
+    -------
+    Board
+    """
+    recs = add_reference_ratios(latest_records(records), kh_floor)
+    wanted = dict(baselines or DEFAULT_BASELINES)
+    by_suite: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for r in recs:
+        by_suite[r["suite"]].append(r)
+    rows: list[Row] = []
+    failures: list[dict[str, Any]] = []
+    references: list[dict[str, Any]] = []
+    chosen: dict[str, dict[str, str | None]] = {}
+    suite_metrics: dict[str, list[str]] = {}
+    for suite in sorted(by_suite):
+        srecs = sorted(by_suite[suite], key=lambda r: (r["split"], r["episode"]["index"]))
+        main = [r for r in srecs if not r["episode"].get("reference")]
+        refs = [r for r in srecs if r["episode"].get("reference")]
+        cells = [r["episode"]["cell"] for r in main]
+        axes = [
+            k
+            for k in dict.fromkeys(k for c in cells for k in c)
+            if len({repr(c.get(k)) for c in cells}) > 1
+        ]
+        specs = {r["method"]["label"]: r["method"] for r in main}
+        chosen[suite] = _pick_baselines(specs, wanted)
+        present = {k for r in main if r["status"] == "ok" for k in r["metrics"]}
+        metrics = _suite_metrics(suite, present)
+        suite_metrics[suite] = metrics
+        # failures per method and split
+        fail: dict[tuple[bool, str, str], dict[str, Any]] = {}
+        for r in srecs:
+            key = (bool(r["episode"].get("reference")), r["method"]["label"], r["split"])
+            f = fail.setdefault(
+                key,
+                {
+                    "suite": suite,
+                    "label": key[1],
+                    "split": key[2],
+                    "episodes": 0,
+                    "ok": 0,
+                    "error": 0,
+                    "timeout": 0,
+                    "example": None,
+                    "reference": key[0],
+                },
+            )
+            f["episodes"] += 1
+            f[r["status"]] += 1
+            if r["status"] != "ok" and f["example"] is None:
+                f["example"] = f"episode {r['episode']['index']}: {r['message']}"
+        failures.extend(fail[k] for k in sorted(fail))
+        # reference runs
+        ref_groups: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
+        ref_axes = [a for a in axes if a not in ("noise", "noise_model")]
+        for r in refs:
+            ref_groups[(r["split"], _cell_key(r["episode"]["cell"], ref_axes))].append(r)
+        for (split, cell), group in ref_groups.items():
+            ok = [g for g in group if g["status"] == "ok"]
+            entry: dict[str, Any] = {
+                "suite": suite,
+                "split": split,
+                "cell": cell,
+                "label": group[0]["method"]["label"],
+                "n": len(ok),
+                "failures": len(group) - len(ok),
+            }
+            for m in ("dry", "kh", "success", "collisions"):
+                v = np.array([_value(g["metrics"].get(m)) for g in ok], dtype=float)
+                entry[m] = float(np.nanmean(v)) if np.isfinite(v).any() else float("nan")
+            references.append(entry)
+        # statistics per split x cell
+        groups: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
+        for r in main:
+            groups[(r["split"], _cell_key(r["episode"]["cell"], axes))].append(r)
+        for (split, cell), group in groups.items():
+            labels = list(dict.fromkeys(r["method"]["label"] for r in group))
+            oracle = {r["method"]["label"] for r in group if r["method"]["estimator"] == "oracle"}
+            nfail = {lbl: 0 for lbl in labels}
+            for r in group:
+                if r["status"] != "ok":
+                    nfail[r["method"]["label"]] += 1
+            for metric in metrics:
+                lower = stats.lower_is_better(metric)
+                vals: dict[str, dict[int, float]] = {lbl: {} for lbl in labels}
+                for r in group:
+                    if r["status"] == "ok":
+                        val = _value(r["metrics"].get(metric))
+                        if math.isfinite(val):
+                            vals[r["method"]["label"]][int(r["episode"]["index"])] = val
+                ranked = stats.tie_groups(
+                    {lbl: vv for lbl, vv in vals.items() if lbl not in oracle and vv},
+                    lower_is_better=lower,
+                    n_boot=n_boot,
+                    seed=seed,
+                )
+                ranks = {e.label: e.rank for e in ranked}
+                order = [e.label for e in ranked] + sorted(
+                    lbl for lbl in labels if lbl not in ranks
+                )
+                for lbl in order:
+                    x = np.fromiter(vals[lbl].values(), dtype=float, count=len(vals[lbl]))
+                    if x.size == 0 and nfail[lbl] == 0:
+                        continue
+                    vs: dict[str, tuple[stats.CI, stats.CI] | None] = {}
+                    for bname, blabel in chosen[suite].items():
+                        if blabel is None or blabel == lbl or blabel not in vals:
+                            vs[bname] = None
+                            continue
+                        keys = sorted(set(vals[lbl]) & set(vals[blabel]))
+                        if not keys:
+                            vs[bname] = None
+                            continue
+                        a = np.array([vals[lbl][k] for k in keys])
+                        b = np.array([vals[blabel][k] for k in keys])
+                        vs[bname] = (
+                            stats.paired_difference(a, b, n_boot=n_boot, seed=seed),
+                            stats.probability_of_improvement(
+                                a, b, lower_is_better=lower, n_boot=n_boot, seed=seed
+                            ),
+                        )
+                    rows.append(
+                        Row(
+                            suite=suite,
+                            split=split,
+                            cell=cell,
+                            metric=metric,
+                            label=lbl,
+                            oracle=lbl in oracle,
+                            n=int(x.size),
+                            failures=nfail[lbl],
+                            mean=stats.bootstrap_ci(x, "mean", n_boot=n_boot, seed=seed),
+                            iqm=stats.bootstrap_ci(x, "iqm", n_boot=n_boot, seed=seed),
+                            rank=ranks.get(lbl),
+                            vs=vs,
+                        )
+                    )
+    return Board(
+        rows=rows,
+        failures=failures,
+        references=references,
+        baselines=chosen,
+        metrics=suite_metrics,
+        n_records=len(recs),
+        truncated=list(truncated),
+        sources=list(sources),
+        n_boot=int(n_boot),
+    )
+
+
+# --------------------------------------------------------------------------- rendering
+_HEAD = (
+    "cell",
+    "rank",
+    "method",
+    "split",
+    "n",
+    "failed",
+    "mean [95% CI]",
+    "IQM [95% CI]",
+)
+
+
+def _label(row: Row) -> str:
+    return f"{row.label} (reference: true state)" if row.oracle else row.label
+
+
+def _table_rows(board: Board, suite: str, metric: str) -> tuple[list[str], list[list[str]]]:
+    bl = board.baselines.get(suite, {})
+    head = list(_HEAD)
+    for blabel in bl.values():
+        if blabel is None:
+            continue
+        head += [f"Δ mean vs {blabel}", f"P(better than {blabel})"]
+    body = []
+    for r in board.rows:
+        if r.suite != suite or r.metric != metric:
+            continue
+        cells = [
+            r.cell,
+            "ref" if r.oracle else ("–" if r.rank is None else str(r.rank)),
+            _label(r),
+            r.split,
+            str(r.n),
+            str(r.failures),
+            r.mean.fmt(),
+            r.iqm.fmt(),
+        ]
+        for bname, blabel in bl.items():
+            if blabel is None:
+                continue
+            pair = r.vs.get(bname)
+            cells += ["–", "–"] if pair is None else [pair[0].fmt(), pair[1].fmt(2)]
+        body.append(cells)
+    return head, body
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, float):
+        return "–" if not math.isfinite(v) else f"{v:.3g}"
+    return "–" if v is None else str(v)
+
+
+def _md_table(head: Sequence[str], body: Sequence[Sequence[str]]) -> str:
+    def esc(s: str) -> str:
+        return s.replace("|", "\\|")
+
+    lines = ["| " + " | ".join(esc(h) for h in head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join(esc(c) for c in row) + " |" for row in body]
+    return "\n".join(lines)
+
+
+def _preamble(board: Board) -> list[str]:
+    src = ", ".join(f"`{s}`" for s in board.sources) or "the given records"
+    out = [
+        f"Generated by `parts-bench board` from {board.n_records} records ({src}). "
+        "Do not edit by hand: rerun the command.",
+        "",
+        "Each row is one method in one cell, from the split named in the row (`dev`: public "
+        "seeds; `test`: entropy given at run time). `n` counts ok episodes; failed ones "
+        "(errors and timeouts) are listed and left out of every statistic. Intervals are "
+        f"95 % percentile-bootstrap CIs ({board.n_boot} resamples, fixed seed). Differences and "
+        "probabilities of improvement are paired over the episodes both methods finished "
+        "(same arrangement, same noise). Methods share a rank while the paired CI of their "
+        "mean difference to the best of their group contains 0. Rows marked *reference* "
+        "(the oracle, fed the true state) are not ranked.",
+    ]
+    if board.truncated:
+        out += ["", f"Skipped incomplete last lines: {', '.join(board.truncated)}."]
+    return out
+
+
+def render_markdown(board: Board) -> str:
+    """The board as Markdown (``LEADERBOARD.md``)."""
+    out = ["# Leaderboard", "", *_preamble(board)]
+    for suite in sorted(board.metrics):
+        out += ["", f"## {suite}", ""]
+        bl = {k: v for k, v in board.baselines.get(suite, {}).items() if v}
+        if bl:
+            out.append("Baselines: " + ", ".join(f"{k} = `{v}`" for k, v in bl.items()) + ".")
+            out.append("")
+        for metric in board.metrics[suite]:
+            head, body = _table_rows(board, suite, metric)
+            if not body:
+                continue
+            direction = "lower" if stats.lower_is_better(metric) else "higher"
+            out += [f"### {metric} ({direction} is better)", "", _md_table(head, body), ""]
+        refs = [r for r in board.references if r["suite"] == suite]
+        if refs:
+            out += ["### Noise-free reference runs (the ratios' denominators)", ""]
+            head = ["cell", "method", "split", "n", "failed", "dry", "kh", "success"]
+            body = [
+                [
+                    r["cell"],
+                    r["label"],
+                    r["split"],
+                    str(r["n"]),
+                    str(r["failures"]),
+                    _fmt(r["dry"]),
+                    _fmt(r["kh"]),
+                    _fmt(r["success"]),
+                ]
+                for r in refs
+            ]
+            out += [_md_table(head, body), ""]
+        fails = [f for f in board.failures if f["suite"] == suite]
+        if fails:
+            out += ["### Episodes and failures per method", ""]
+            head = ["method", "split", "episodes", "ok", "error", "timeout", "first failure"]
+            body = [
+                [
+                    f["label"] + (" (noise-free reference)" if f["reference"] else ""),
+                    f["split"],
+                    str(f["episodes"]),
+                    str(f["ok"]),
+                    str(f["error"]),
+                    str(f["timeout"]),
+                    (f["example"] or "")[:160],
+                ]
+                for f in fails
+            ]
+            out += [_md_table(head, body), ""]
+    return "\n".join(out).rstrip() + "\n"
+
+
+_JS = """
+document.querySelectorAll("table.sortable th").forEach(function (th) {
+  th.addEventListener("click", function () {
+    var table = th.closest("table"), body = table.tBodies[0];
+    var idx = Array.prototype.indexOf.call(th.parentNode.children, th);
+    var asc = th.dataset.dir !== "asc"; th.dataset.dir = asc ? "asc" : "desc";
+    var key = function (tr) {
+      var t = tr.children[idx].textContent.trim(), v = parseFloat(t);
+      return isNaN(v) ? t : v;
+    };
+    Array.from(body.rows).sort(function (a, b) {
+      var x = key(a), y = key(b), c = (typeof x === typeof y) ? (x < y ? -1 : x > y ? 1 : 0)
+        : (typeof x === "number" ? -1 : 1);
+      return asc ? c : -c;
+    }).forEach(function (tr) { body.appendChild(tr); });
+  });
+});
+"""
+
+_CSS = """
+body { font-family: system-ui, sans-serif; margin: 2em; max-width: 110em; }
+table { border-collapse: collapse; margin: 0.5em 0 1.5em; font-size: 0.9em; }
+th, td { border: 1px solid #ccc; padding: 0.25em 0.5em; text-align: left; }
+th { background: #f0f0f0; cursor: pointer; user-select: none; }
+th[data-dir="asc"]::after { content: " \\25B2"; } th[data-dir="desc"]::after { content: " \\25BC"; }
+tr.ref td { font-style: italic; color: #555; }
+img { max-width: 48em; display: block; margin: 1em 0; }
+"""
+
+
+def _html_table(head: Sequence[str], body: Sequence[Sequence[str]], ref_rows: set[int]) -> str:
+    h = "".join(f"<th>{html.escape(c)}</th>" for c in head)
+    rows = []
+    for i, row in enumerate(body):
+        cls = ' class="ref"' if i in ref_rows else ""
+        rows.append(f"<tr{cls}>" + "".join(f"<td>{html.escape(c)}</td>" for c in row) + "</tr>")
+    return (
+        f'<table class="sortable"><thead><tr>{h}</tr></thead><tbody>'
+        + "".join(rows)
+        + "</tbody></table>"
+    )
+
+
+def render_html(board: Board, figures: Sequence[str | os.PathLike[str]] = ()) -> str:
+    """The board as one self-contained HTML page (figures embedded as data URIs)."""
+    parts = [
+        "<!DOCTYPE html>",
+        '<html lang="en"><head><meta charset="utf-8"><title>parts-rearrange leaderboard</title>',
+        f"<style>{_CSS}</style></head><body>",
+        "<h1>parts-rearrange leaderboard</h1>",
+    ]
+    parts += [f"<p>{html.escape(p)}</p>" for p in _preamble(board) if p]
+    parts.append("<p>Click a column header to sort.</p>")
+    for suite in sorted(board.metrics):
+        parts.append(f"<h2>{html.escape(suite)}</h2>")
+        for metric in board.metrics[suite]:
+            head, body = _table_rows(board, suite, metric)
+            if not body:
+                continue
+            direction = "lower" if stats.lower_is_better(metric) else "higher"
+            refs = {i for i, row in enumerate(body) if row[1] == "ref"}
+            parts.append(f"<h3>{html.escape(metric)} ({direction} is better)</h3>")
+            parts.append(_html_table(head, body, refs))
+        fails = [f for f in board.failures if f["suite"] == suite]
+        if fails:
+            parts.append("<h3>Episodes and failures per method</h3>")
+            head = ["method", "split", "episodes", "ok", "error", "timeout", "first failure"]
+            body = [
+                [
+                    f["label"] + (" (noise-free reference)" if f["reference"] else ""),
+                    f["split"],
+                    str(f["episodes"]),
+                    str(f["ok"]),
+                    str(f["error"]),
+                    str(f["timeout"]),
+                    (f["example"] or "")[:160],
+                ]
+                for f in fails
+            ]
+            parts.append(_html_table(head, body, set()))
+    for fig in figures:
+        p = Path(fig)
+        mime = "image/svg+xml" if p.suffix == ".svg" else "image/png"
+        data = base64.b64encode(p.read_bytes()).decode("ascii")
+        parts.append(f'<figure><img alt="{html.escape(p.stem)}" src="data:{mime};base64,{data}">')
+        parts.append(f"<figcaption>{html.escape(p.name)}</figcaption></figure>")
+    parts.append(f"<script>{_JS}</script></body></html>")
+    return "\n".join(parts) + "\n"
+
+
+def write_board(
+    records: Iterable[Mapping[str, Any]]
+    | str
+    | os.PathLike[str]
+    | Sequence[str | os.PathLike[str]],
+    *,
+    out_md: str | os.PathLike[str] = "leaderboard/LEADERBOARD.md",
+    out_html: str | os.PathLike[str] | None = "leaderboard/site/index.html",
+    figures: Sequence[str | os.PathLike[str]] = (),
+    baselines: Mapping[str, str] | None = None,
+    n_boot: int = stats.DEFAULT_N_BOOT,
+    seed: int = 0,
+) -> Board:
+    """Build the board and write ``LEADERBOARD.md`` and (optionally) the HTML page.
+
+    Parameters
+    ----------
+    records : records, or a path / paths of ``.jsonl`` files or directories
+        Directories contribute every ``*.jsonl`` in them.
+    out_md, out_html : path-like
+        Outputs (parents created); ``out_html=None`` skips the page.
+    figures : sequence of path-like
+        PNG/SVG files embedded in the page.
+    baselines, n_boot, seed
+        As in :func:`build_board`.
+
+    Returns
+    -------
+    Board
+    """
+    truncated: list[str] = []
+    sources: list[str] = []
+    if isinstance(records, (str, os.PathLike)) or (
+        isinstance(records, Sequence)
+        and records
+        and all(isinstance(p, (str, os.PathLike)) for p in records)
+    ):
+        paths = [records] if isinstance(records, (str, os.PathLike)) else list(records)
+        res = read_records(paths)
+        recs: list[Mapping[str, Any]] = list(res.records)
+        truncated = res.truncated
+        sources = [str(p) for p in paths]
+    else:
+        recs = list(records)  # type: ignore[arg-type]
+    board = build_board(
+        recs,
+        baselines=baselines,
+        n_boot=n_boot,
+        seed=seed,
+        truncated=truncated,
+        sources=sources,
+    )
+    md = Path(out_md)
+    md.parent.mkdir(parents=True, exist_ok=True)
+    md.write_text(render_markdown(board), encoding="utf-8")
+    if out_html is not None:
+        page = Path(out_html)
+        page.parent.mkdir(parents=True, exist_ok=True)
+        page.write_text(render_html(board, figures), encoding="utf-8")
+    return board

@@ -1,0 +1,532 @@
+"""Run a suite: every (method, episode) once, in parallel, resumable, one record each.
+
+:func:`run_suite` lists the suite's (method, episode) pairs, skips those already recorded
+in ``OUT_DIR/SUITE-SPLIT.jsonl``, runs the rest through an episode function on any
+:class:`concurrent.futures.Executor` (default: in-process for one worker, a
+``ProcessPoolExecutor`` otherwise; a Dask cluster through
+``Client(...).get_executor(pure=False)`` works unchanged) and appends one record per pair
+as results arrive (:class:`leaderboard.records.RecordWriter`: atomic appends).
+
+The episode function is the harness's contract with the environment::
+
+    def episode_fn(method: MethodSpec, episode: EpisodeSpec) -> dict[str, JSON]: ...
+
+It must be a picklable top-level callable (or a ``"module:function"`` string, resolved in
+each worker); it builds the env, estimator and policy from the two specs (seeds from
+``episode.env_seed`` / ``episode.rng("estimator")`` / ``episode.rng("policy")``), runs the
+episode and returns the metrics. Methods travel as strings (``module:Class`` or
+``path/to/file.py:Class``) and are imported in each worker the same way
+(:func:`load_object`, :func:`estimators.base.make_estimator`).
+
+Failures never stop a run: an exception becomes an ``error`` record with its message; an
+episode that exceeds ``episode.time_budget_s`` becomes a ``timeout`` record. The budget is
+enforced in the worker with ``SIGALRM`` where the episode runs on a process's main thread
+(process pools, the in-process runner); elsewhere (thread-based executors such as Dask
+workers) the episode may check ``episode.deadline`` and an over-budget result is turned
+into a ``timeout`` afterwards. An episode stuck inside C code cannot be interrupted.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import contextlib
+import difflib
+import functools
+import hashlib
+import importlib
+import importlib.util
+import multiprocessing
+import os
+import signal
+import sys
+import threading
+import time
+import traceback
+from collections.abc import Callable, Iterable, Iterator, Mapping
+from dataclasses import dataclass, replace
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+from leaderboard.records import (
+    MethodSpec,
+    RecordWriter,
+    done_keys,
+    jsonable,
+    make_record,
+    read_records,
+    records_path,
+    versions,
+)
+from leaderboard.suites import EpisodeSpec, Suite, load_suite
+
+__all__ = [
+    "EpisodeFn",
+    "EpisodeTimeout",
+    "RunSummary",
+    "dask_executor",
+    "load_object",
+    "run_one",
+    "run_suite",
+]
+
+EpisodeFn = Callable[[MethodSpec, EpisodeSpec], Mapping[str, Any]]
+
+
+class EpisodeTimeout(Exception):
+    """Raised in the worker when an episode exceeds its time budget."""
+
+
+def _is_path_spec(module_part: str) -> bool:
+    return module_part.endswith(".py") or "/" in module_part or "\\" in module_part
+
+
+def load_object(spec: str) -> Any:
+    """Import ``"package.module:attr"`` or ``"path/to/file.py:attr"`` (``attr`` may be dotted).
+
+    A file is imported once per process under a stable module name derived from its
+    absolute path, so every worker imports it the same way.
+
+    Raises
+    ------
+    ValueError
+        A malformed spec, a missing file or module, or a missing attribute (with a
+        did-you-mean hint).
+
+    Examples
+    --------
+    >>> load_object("leaderboard.stats:iqm").__name__
+    'iqm'
+    """
+    if not isinstance(spec, str) or ":" not in spec:
+        raise ValueError(
+            f"object spec must be 'package.module:Name' or 'path/to/file.py:Name', got {spec!r}"
+        )
+    module_name, _, attr = spec.rpartition(":")
+    if not module_name or not attr:
+        raise ValueError(
+            f"object spec must be 'package.module:Name' or 'path/to/file.py:Name', got {spec!r}"
+        )
+    if _is_path_spec(module_name):
+        path = Path(module_name).expanduser().resolve()
+        if not path.is_file():
+            raise ValueError(f"file {str(path)!r} (from spec {spec!r}) does not exist")
+        mod_name = "_parts_bench_file_" + hashlib.sha1(str(path).encode()).hexdigest()[:16]
+        module = sys.modules.get(mod_name)
+        if module is None:
+            ispec = importlib.util.spec_from_file_location(mod_name, path)
+            if ispec is None or ispec.loader is None:
+                raise ValueError(f"cannot load {str(path)!r} as a Python module")
+            module = importlib.util.module_from_spec(ispec)
+            sys.modules[mod_name] = module
+            try:
+                ispec.loader.exec_module(module)
+            except BaseException:
+                del sys.modules[mod_name]
+                raise
+    else:
+        try:
+            module = importlib.import_module(module_name)
+        except ImportError as exc:
+            raise ValueError(
+                f"cannot import module {module_name!r} of spec {spec!r}: {exc}"
+            ) from exc
+    obj: Any = module
+    for part in attr.split("."):
+        try:
+            obj = getattr(obj, part)
+        except AttributeError:
+            names = [n for n in dir(obj) if not n.startswith("_")]
+            hint = difflib.get_close_matches(part, names, n=3)
+            extra = f"; did you mean {hint}?" if hint else ""
+            raise ValueError(f"{module_name!r} has no attribute {attr!r}{extra}") from None
+    return obj
+
+
+def _absolute(spec: str) -> str:
+    """``path/file.py:Name`` (or an existing file, e.g. a saved SB3 model) with the path made
+    absolute, since workers may run in another directory."""
+    if ":" in spec:
+        mod, _, attr = spec.rpartition(":")
+        if _is_path_spec(mod):
+            return f"{Path(mod).expanduser().resolve()}:{attr}"
+        return spec
+    if ("/" in spec or "\\" in spec or "." in spec) and Path(spec).expanduser().is_file():
+        return str(Path(spec).expanduser().resolve())
+    return spec
+
+
+def _worker_method(method: MethodSpec) -> MethodSpec:
+    return MethodSpec(
+        policy=_absolute(method.policy),
+        estimator=_absolute(method.estimator),
+        estimator_kwargs=method.estimator_kwargs,
+        policy_kwargs=method.policy_kwargs,
+        name=method.label,
+    )
+
+
+def _check_loadable(method: MethodSpec) -> None:
+    """Fail early (in the parent) for a third-party spec that cannot be imported."""
+    if ":" in method.policy:
+        load_object(method.policy)
+    if ":" in method.estimator:
+        try:
+            from estimators.base import resolve_estimator_class
+        except ImportError:  # pragma: no cover - estimators is part of the package
+            load_object(method.estimator)
+        else:
+            resolve_estimator_class(method.estimator)
+
+
+@functools.lru_cache(maxsize=1)
+def _versions() -> dict[str, str | None]:
+    return versions()
+
+
+def _on_alarm(signum: int, frame: FrameType | None) -> None:
+    raise EpisodeTimeout
+
+
+def _describe(exc: BaseException) -> str:
+    text = "".join(traceback.format_exception_only(type(exc), exc)).strip()
+    tb = traceback.extract_tb(exc.__traceback__)
+    if tb:
+        last = tb[-1]
+        text += f" (at {Path(last.filename).name}:{last.lineno} in {last.name})"
+    return text
+
+
+def run_one(
+    episode_fn: EpisodeFn | str, method: MethodSpec, episode: EpisodeSpec
+) -> dict[str, Any]:
+    """Run one episode in the current process under its time budget; never raises.
+
+    Parameters
+    ----------
+    episode_fn : callable or str
+        The episode function, or its ``"module:function"`` spec.
+    method, episode : MethodSpec, EpisodeSpec
+
+    Returns
+    -------
+    dict
+        ``{"status", "message", "metrics", "wall_time", "versions"}``.
+    """
+    budget = float(episode.time_budget_s)
+    t0 = time.perf_counter()
+    spec = replace(episode, deadline=time.monotonic() + budget)
+    use_alarm = threading.current_thread() is threading.main_thread() and hasattr(
+        signal, "setitimer"
+    )
+    old_handler: Any = None
+    old_timer = (0.0, 0.0)
+    status, message, metrics = "ok", None, None
+    try:
+        if use_alarm:
+            old_handler = signal.signal(signal.SIGALRM, _on_alarm)
+            old_timer = signal.setitimer(signal.ITIMER_REAL, budget)
+        try:
+            try:
+                fn = load_object(episode_fn) if isinstance(episode_fn, str) else episode_fn
+                out = fn(method, spec)
+            finally:
+                if use_alarm:
+                    signal.setitimer(signal.ITIMER_REAL, 0.0)
+            if not isinstance(out, Mapping):
+                raise TypeError(
+                    f"the episode function must return a dict of metrics, got {type(out).__name__}"
+                )
+            metrics = jsonable(out)
+        except EpisodeTimeout:
+            status, message = "timeout", f"exceeded the time budget of {budget:g} s"
+        except Exception as exc:
+            status, message = "error", _describe(exc)
+    finally:
+        if use_alarm:
+            signal.signal(
+                signal.SIGALRM, old_handler if old_handler is not None else signal.SIG_DFL
+            )
+            if old_timer[0] > 0:  # give a caller's pending alarm its remaining time back
+                left = max(old_timer[0] - (time.perf_counter() - t0), 1e-3)
+                signal.setitimer(signal.ITIMER_REAL, left, old_timer[1])
+    wall = time.perf_counter() - t0
+    if status == "ok" and wall > budget:
+        status, message, metrics = (
+            "timeout",
+            f"took {wall:.3g} s, over the time budget of {budget:g} s",
+            None,
+        )
+    return {
+        "status": status,
+        "message": message,
+        "metrics": metrics or {},
+        "wall_time": wall,
+        "versions": _versions(),
+    }
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    """What :func:`run_suite` did.
+
+    Attributes
+    ----------
+    path : Path
+        The records file.
+    total : int
+        (method, episode) pairs in the run.
+    skipped : int
+        Pairs already recorded (resume).
+    ok, error, timeout : int
+        Records written by this call, by status.
+    wall_time : float
+        Seconds.
+    """
+
+    path: Path
+    total: int
+    skipped: int
+    ok: int
+    error: int
+    timeout: int
+    wall_time: float
+
+
+@contextlib.contextmanager
+def dask_executor(address: str) -> Iterator[cf.Executor]:
+    """A Dask cluster as a ``concurrent.futures.Executor`` (``--executor dask://HOST:PORT``).
+
+    Parameters
+    ----------
+    address : str
+        ``dask://HOST:PORT`` or ``tcp://HOST:PORT`` of a running scheduler. The workers need
+        this package (and any third-party method files, by the same absolute path).
+
+    Yields
+    ------
+    concurrent.futures.Executor
+        ``Client(address).get_executor(pure=False)``; the client closes on exit.
+
+    Raises
+    ------
+    ValueError
+        For another scheme; ``ImportError`` (with the install hint) without ``distributed``.
+    """
+    if address.startswith("dask://"):
+        address = "tcp://" + address.removeprefix("dask://")
+    if not address.startswith(("tcp://", "tls://", "inproc://")):
+        raise ValueError(
+            f"executor address must be dask://HOST:PORT (or tcp://HOST:PORT), got {address!r}"
+        )
+    try:
+        from distributed import Client
+    except ImportError as exc:  # pragma: no cover - depends on the environment
+        raise ImportError(
+            "--executor dask://... needs the 'distributed' package: "
+            "pip install 'parts-rearrange[dask]'"
+        ) from exc
+    client = Client(address)
+    try:
+        yield client.get_executor(pure=False)
+    finally:
+        client.close()
+
+
+def _check_labels(methods: Iterable[MethodSpec]) -> None:
+    seen: dict[str, MethodSpec] = {}
+    for m in methods:
+        prev = seen.setdefault(m.label, m)
+        if prev.to_dict() != m.to_dict():
+            raise ValueError(
+                f"two different methods share the label {m.label!r}: {prev.to_dict()} and "
+                f"{m.to_dict()}; give one of them another --name"
+            )
+
+
+def _check_existing(
+    existing: list[dict[str, Any]], suite: Suite, methods: Iterable[MethodSpec], path: Path
+) -> None:
+    specs = {m.label: m.to_dict() for m in methods}
+    for rec in existing:
+        if rec.get("suite") != suite.run_name or rec.get("suite_version") != suite.version:
+            raise ValueError(
+                f"{path} holds records of suite {rec.get('suite')!r} v{rec.get('suite_version')}, "
+                f"not {suite.run_name!r} v{suite.version}; use another --out directory"
+            )
+        label = rec["method"]["label"]
+        if label in specs and rec["method"] != specs[label]:
+            raise ValueError(
+                f"{path} already has records labelled {label!r} for a different method "
+                f"({rec['method']} vs {specs[label]}); pick another --name or --out"
+            )
+
+
+def run_suite(
+    suite: Suite | str,
+    methods: Iterable[MethodSpec],
+    episode_fn: EpisodeFn | str,
+    *,
+    out_dir: str | os.PathLike[str],
+    split: str = "dev",
+    entropy: int | str | None = None,
+    quick: bool = False,
+    executor: cf.Executor | None = None,
+    workers: int = 1,
+    retry_errors: bool = False,
+    progress: bool = True,
+    start_method: str = "spawn",
+    fsync: bool = True,
+) -> RunSummary:
+    """Run every method on every episode of a suite and append one record per pair.
+
+    Parameters
+    ----------
+    suite : Suite or str
+        A loaded suite, or a name / TOML path for :func:`leaderboard.suites.load_suite`.
+    methods : iterable of MethodSpec
+        The methods; labels must be unique. The suite's reference method runs the
+        reference episodes on its own.
+    episode_fn : callable or str
+        ``episode_fn(method, episode) -> metrics dict``, picklable top-level (or its
+        ``"module:function"`` spec).
+    out_dir : path-like
+        Records go to ``OUT_DIR/SUITE-SPLIT.jsonl`` (``SUITE`` with ``-quick`` on quick).
+    split : {"dev", "test"}
+    entropy : int or str, optional
+        Required for the ``test`` split (see :mod:`leaderboard.suites`).
+    quick : bool
+        Apply the suite's ``[quick]`` reduction (when ``suite`` is a name).
+    executor : concurrent.futures.Executor, optional
+        Any executor (e.g. ``distributed.Client(...).get_executor(pure=False)``); it is not
+        shut down here. Default: in-process for ``workers == 1``, else a
+        ``ProcessPoolExecutor(workers)`` with the ``start_method`` context.
+    workers : int
+        Worker processes of the default pool.
+    retry_errors : bool
+        Run again pairs whose latest record is an ``error`` or ``timeout``.
+    progress : bool
+        Show a tqdm bar (episodes done, ETA) on stderr.
+    start_method : str
+        ``multiprocessing`` start method of the default pool (``spawn``: workers import
+        everything afresh, safe with threads in the parent).
+    fsync : bool
+        ``fsync`` after each record.
+
+    Returns
+    -------
+    RunSummary
+
+    Raises
+    ------
+    ValueError
+        Duplicate labels, records in ``out_dir`` that belong to another suite or another
+        method of the same label, or a third-party spec that cannot be imported.
+    RuntimeError
+        If the worker pool breaks (a worker died); rerun to resume.
+    """
+    t_start = time.perf_counter()
+    if isinstance(suite, str):
+        suite = load_suite(suite, quick=quick)
+    elif quick:
+        suite = suite.quick()
+    methods = list(methods)
+    if not methods:
+        raise ValueError("run_suite needs at least one method")
+    if int(workers) < 1:
+        raise ValueError(f"workers must be an int >= 1, got {workers!r}")
+    ref = suite.reference_method
+    _check_labels([*methods, *([ref] if ref is not None else [])])
+    for m in methods:
+        _check_loadable(m)
+    tasks = suite.tasks(methods, split, entropy)
+    path = records_path(out_dir, suite.run_name, split)
+    existing = read_records(path).records if path.exists() else []
+    _check_existing(existing, suite, [*methods, *([ref] if ref is not None else [])], path)
+    done = done_keys(existing, retry_errors=retry_errors)
+    todo = [(m, e) for m, e in tasks if (m.label, split, e.index) not in done]
+    counts = {"ok": 0, "error": 0, "timeout": 0}
+    wmethods = {m.label: _worker_method(m) for m, _ in todo}
+
+    from tqdm.auto import tqdm
+
+    bar = tqdm(
+        total=len(tasks),
+        initial=len(tasks) - len(todo),
+        desc=f"{suite.run_name}/{split}",
+        unit="ep",
+        disable=not progress,
+        file=sys.stderr,
+        dynamic_ncols=True,
+    )
+    writer = RecordWriter(path, fsync=fsync)
+
+    def record(m: MethodSpec, e: EpisodeSpec, res: Mapping[str, Any]) -> None:
+        rec = make_record(
+            suite=e.suite,
+            suite_version=e.suite_version,
+            split=e.split,
+            method=m,
+            episode=e.record_fields(),
+            seeds=e.record_seeds(),
+            metrics=res["metrics"],
+            status=res["status"],
+            message=res["message"],
+            wall_time=res["wall_time"],
+            versions_=res["versions"],
+        )
+        writer.append(rec)
+        counts[res["status"]] += 1
+        bar.update(1)
+        if counts["error"] or counts["timeout"]:
+            bar.set_postfix(error=counts["error"], timeout=counts["timeout"], refresh=False)
+
+    own: cf.Executor | None = None
+    try:
+        if executor is None and workers == 1:
+            for m, e in todo:
+                record(m, e, run_one(episode_fn, wmethods[m.label], e))
+        else:
+            if executor is None:
+                ctx = multiprocessing.get_context(start_method)
+                own = executor = cf.ProcessPoolExecutor(max_workers=int(workers), mp_context=ctx)
+            futures = {
+                executor.submit(run_one, episode_fn, wmethods[m.label], e): (m, e) for m, e in todo
+            }
+            try:
+                for fut in cf.as_completed(futures):
+                    m, e = futures[fut]
+                    try:
+                        res = fut.result()
+                    except cf.BrokenExecutor as exc:
+                        raise RuntimeError(
+                            f"the worker pool broke ({exc}); {sum(counts.values())} records were "
+                            f"written to {path}; rerun the same command to resume"
+                        ) from exc
+                    except Exception as exc:  # e.g. a pickling error in transit
+                        res = {
+                            "status": "error",
+                            "message": f"worker failed: {_describe(exc)}",
+                            "metrics": {},
+                            "wall_time": 0.0,
+                            "versions": _versions(),
+                        }
+                    record(m, e, res)
+            except BaseException:
+                for fut in futures:
+                    fut.cancel()
+                raise
+    finally:
+        writer.close()
+        bar.close()
+        if own is not None:
+            own.shutdown(wait=True, cancel_futures=True)
+    return RunSummary(
+        path=path,
+        total=len(tasks),
+        skipped=len(tasks) - len(todo),
+        ok=counts["ok"],
+        error=counts["error"],
+        timeout=counts["timeout"],
+        wall_time=time.perf_counter() - t_start,
+    )
