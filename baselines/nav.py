@@ -13,15 +13,25 @@ Events (not in any source; SPEC.md §2, PAPER_NOTES.md §3; all tolerances live 
   bearing error is within half of ``grasp_half_angle``, close the gripper. If the next
   observation shows nothing held (a failed grasp), reopen and keep approaching; the grasp is
   retried after ``GRASP_COOLDOWN`` steps.
-* **grasp distance**: on a successful grasp the controller estimates the rigid offset
-  ``d̂ = ||b̂_i − r̂||`` clipped to the reachable ``[c_ri, c_ri + grasp_reach]``; in move the
-  carried part is predicted at ``q̂ = r̂ + d̂ u(θ̂)``.
-* **release**: in move, when ``||q̂ − g_i|| <= goal_tol``.
+* **grasp offset**: the gripper holds the part rigidly at its relative pose at the grasp
+  (SPEC.md §2), which need not lie exactly on the heading. At the grasp the controller
+  estimates the offset, distance ``d̂ = ||b̂_i − r̂||`` clipped to the reachable
+  ``[c_ri, c_ri + grasp_reach]`` and bearing ``δ̂ = atan2(b̂_i − r̂) − θ̂``; in move it runs
+  the move law on the gripper-frame pose ``(x, y, θ + δ̂)``, so the carried part is
+  predicted at ``q̂ = r̂ + d̂ u(θ̂ + δ̂)``.
+* **release**: in move, when ``||q̂ − g_i|| <= release_fraction · goal_tol``; the part then
+  counts as placed until its estimate leaves the goal by more than ``unplace_tol``
+  (hysteresis: the estimate of a placed part jitters by the noise, and without it ``h``
+  would re-select placed parts for ever).
 * **stall**: progress (the gap in engage, ``||q̂ − g_i||`` in move) is averaged over windows
   of ``stall_window`` steps; if a window's mean is not below the previous window's mean by
   ``stall_progress``, the subtask is abandoned (in move the part is released where it is) and
   the part is skipped by the next selection for one window. Averaging over a window that is
   long compared with the estimate noise keeps the rule working under noise.
+* **escape** (ours; the seed's potentials have spurious minima behind clusters of placed parts
+  and next to walls): every stall on part ``i`` doubles the exponents ``k2, k3`` of part
+  ``i``'s subtasks, up to ``2**MAX_BOOST`` times. By Rimon & Koditschek (1992) a large enough
+  exponent removes the spurious minima of ``γ^k/β``; the boost is reset when ``i`` is placed.
 
 The controller holding a part it did not target (a grasp that took a neighbour) simply moves
 the part it holds.
@@ -43,10 +53,12 @@ from parts_env.potentials import next_part
 from parts_env.spaces import split_observation
 from parts_env.task import Task
 
-__all__ = ["GRASP_COOLDOWN", "NavigationController"]
+__all__ = ["GRASP_COOLDOWN", "MAX_BOOST", "NavigationController"]
 
 #: Steps to wait after a failed grasp before closing the gripper again.
 GRASP_COOLDOWN = 3
+#: Most doublings of the exponents of a part's subtasks by the escape rule.
+MAX_BOOST = 4
 
 Phase = Literal["select", "engage", "move", "done"]
 
@@ -86,6 +98,11 @@ class NavigationController:
         self.events: list[tuple[int, str, int]] = []
         self._parts: NDArray[np.float64] | None = None
         self._grasp_distance: float | None = None
+        self._grasp_offset = 0.0
+        self._placed: set[int] = set()
+        self._boost: dict[int, int] = {}
+        self._law_tasks: dict[int, Task] = {}
+        self._law_task: Task | None = None
         self._cooldown = 0
         self._step = 0
         self._progress: list[float] = []
@@ -103,6 +120,11 @@ class NavigationController:
         self.events = []
         self._parts = None
         self._grasp_distance = None
+        self._grasp_offset = 0.0
+        self._placed = set()
+        self._boost = {}
+        self._law_tasks = {0: task}
+        self._law_task = task
         self._cooldown = 0
         self._step = 0
         self._skip.clear()
@@ -173,7 +195,10 @@ class NavigationController:
         poses = np.asarray(poses, dtype=float)
         if self.subtask is None or self._parts is None:
             return poses.copy()
-        return control.closed_loop_map(poses, self._parts, self.task, self.subtask)
+        shift = self._frame_shift()
+        out = control.closed_loop_map(poses + shift, self._parts, self._law(), self.subtask)
+        out[:, 2] = wrap_angle(out[:, 2] - shift[2])
+        return out
 
     def closed_loop_jacobian(self, poses: NDArray[np.float64]) -> NDArray[np.float64]:
         """``∂f/∂x`` of :meth:`closed_loop_map`, shape ``(M, 3, 3)``."""
@@ -181,8 +206,17 @@ class NavigationController:
         eye = np.broadcast_to(np.eye(3), (len(poses), 3, 3)).copy()
         if self.subtask is None or self._parts is None:
             return eye
-        jac = control.nav_displacement_jacobian(poses, self._parts, self.task, self.subtask)
+        shift = self._frame_shift()
+        jac = control.nav_displacement_jacobian(
+            poses + shift, self._parts, self._law(), self.subtask
+        )
         return eye + jac
+
+    def _frame_shift(self) -> NDArray[np.float64]:
+        """Pose offset from the robot frame to the gripper frame of the current subtask."""
+        if self.subtask is not None and self.subtask.phase == "move":
+            return np.array([0.0, 0.0, self._grasp_offset])
+        return np.zeros(3)
 
     # ------------------------------------------------------------------ phases
     def _act_engage(self, pose: NDArray[np.float64], parts: NDArray[np.float64]) -> Any:
@@ -198,7 +232,8 @@ class NavigationController:
         i = self.target
         self.phase = "engage"
         self.subtask = Subtask("engage", i)
-        delta = control.nav_displacement(pose[None, :], parts, task, self.subtask)[0]
+        self._law_task = self._boosted(i)
+        delta = control.nav_displacement(pose[None, :], parts, self._law_task, self.subtask)[0]
         offset = parts[i] - pose[:2]
         gap = float(np.hypot(*offset)) - float(task.robot_part_contact[i])
         bearing_err = float(wrap_angle(math.atan2(offset[1], offset[0]) - pose[2]))
@@ -210,9 +245,7 @@ class NavigationController:
             return self._action(delta, grip=False)
         if gap <= task.engage_tol and abs(bearing_err) <= 0.5 * task.grasp_half_angle:
             self._event("grasp", i)
-            d = float(np.clip(np.hypot(*offset), task.robot_part_contact[i],
-                              task.robot_part_contact[i] + task.grasp_reach))
-            self._grasp_distance = d
+            self._estimate_grasp(pose, parts, i)
             self.subtask = None
             return self._action(np.zeros(3), grip=True)
         return self._action(delta, grip=False)
@@ -221,38 +254,61 @@ class NavigationController:
         task = self.task
         if self.phase != "move" or self.target != held or self._grasp_distance is None:
             if self._grasp_distance is None or self.target != held:
-                c = float(task.robot_part_contact[held])
-                dist = float(np.hypot(*(parts[held] - pose[:2])))
-                self._grasp_distance = float(np.clip(dist, c, c + task.grasp_reach))
+                self._estimate_grasp(pose, parts, held)
             self.target = held
             self.phase = "move"
             self._start_subtask()
             self._event("move", held)
+        assert self._grasp_distance is not None
         d = self._grasp_distance
-        q = pose[:2] + d * heading_vector(pose[2])
+        gripper_pose = pose + np.array([0.0, 0.0, self._grasp_offset])
+        q = pose[:2] + d * heading_vector(gripper_pose[2])
         dist = float(np.hypot(*(q - task.goals_array[held])))
-        if dist <= task.goal_tol:
+        if dist <= task.release_fraction * task.goal_tol:
             self._event("release", held)
+            self._placed.add(held)
+            self._boost.pop(held, None)
             self._release()
             return self._action(np.zeros(3), grip=False)
         if self._stalled(dist):
             self._abandon(held, "stall_move")
             return self._action(np.zeros(3), grip=False)
         self.subtask = Subtask("move", held, d)
-        delta = control.nav_displacement(pose[None, :], parts, task, self.subtask)[0]
+        self._law_task = self._boosted(held)
+        delta = control.nav_displacement(
+            gripper_pose[None, :], parts, self._law_task, self.subtask
+        )[0]
         return self._action(delta, grip=True)
 
     # ------------------------------------------------------------------ helpers
+    def _estimate_grasp(
+        self, pose: NDArray[np.float64], parts: NDArray[np.float64], i: int
+    ) -> None:
+        """Estimate the rigid grasp offset (distance and bearing) of part ``i``."""
+        task = self.task
+        offset = parts[i] - pose[:2]
+        c = float(task.robot_part_contact[i])
+        self._grasp_distance = float(np.clip(np.hypot(*offset), c, c + task.grasp_reach))
+        bearing = float(wrap_angle(math.atan2(offset[1], offset[0]) - pose[2]))
+        half = task.grasp_half_angle
+        self._grasp_offset = float(np.clip(bearing, -half, half))
+
     def _is_placed(self, parts: NDArray[np.float64], i: int) -> bool:
-        g = self.task.goals_array[i]
-        return bool(np.hypot(*(parts[i] - g)) <= self.task.goal_tol)
+        """Placed judgement on the estimate, with hysteresis for parts we released."""
+        dist = float(np.hypot(*(parts[i] - self.task.goals_array[i])))
+        if i in self._placed:
+            if dist <= self.task.unplace_tol:
+                return True
+            self._placed.discard(i)
+        return dist <= self.task.goal_tol
 
     def _select(self, parts: NDArray[np.float64]) -> None:
-        skip = tuple(i for _, i in self._skip)
+        placed = [i for i in range(self.task.n_parts) if self._is_placed(parts, i)]
+        skip = tuple(i for _, i in self._skip) + tuple(placed)
         i = next_part(parts, self.task, exclude=skip)
-        if i is None and skip:
+        if i is None and self._skip:
             self._skip.clear()
-            i = next_part(parts, self.task)
+            i = next_part(parts, self.task, exclude=placed)
         if i != self.target:
             self._start_subtask()
         self.target = i
@@ -265,8 +321,24 @@ class NavigationController:
         self._grasp_distance = None
         self._start_subtask()
 
+    def _law(self) -> Task:
+        """The task (with boosted exponents) of the law that produced the last action."""
+        return self._law_task if self._law_task is not None else self.task
+
+    def _boosted(self, i: int) -> Task:
+        """The task whose exponents the escape rule uses for part ``i``."""
+        n = self._boost.get(i, 0)
+        law = self._law_tasks.get(n)
+        if law is None:
+            base = self.task
+            assert base.k2 is not None and base.k3 is not None
+            law = base.replace(k2=base.k2 * 2**n, k3=base.k3 * 2**n)
+            self._law_tasks[n] = law
+        return law
+
     def _abandon(self, i: int, why: str) -> None:
         self._event(why, i)
+        self._boost[i] = min(self._boost.get(i, 0) + 1, MAX_BOOST)
         self._skip.append((self._step + self.task.stall_window, i))
         self._release()
 

@@ -135,6 +135,7 @@ def run_episode(
     if result.estimates is not None:
         err = result.estimates[:, :2] - robot[:, :2]
         result.summary["rmse_robot"] = float(np.sqrt(np.mean(np.sum(err**2, axis=1))))
-        perr = result.parts_estimates - parts  # type: ignore[operator]
+        assert result.parts_estimates is not None
+        perr = result.parts_estimates - parts
         result.summary["rmse_parts"] = float(np.sqrt(np.mean(np.sum(perr**2, axis=2))))
     return result

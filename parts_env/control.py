@@ -90,6 +90,7 @@ from numpy.typing import ArrayLike, NDArray
 from parts_env.geometry import wrap_angle
 from parts_env.potentials import (
     EPS_GAP,
+    WALL_NORMALS,
     _engage_eval,
     _in_chunks,
     _index,
@@ -97,6 +98,7 @@ from parts_env.potentials import (
     _others,
     _parts,
     _points,
+    wall_gaps,
 )
 from parts_env.task import Task
 
@@ -168,7 +170,10 @@ def _engage_law(poses: FloatArray, parts: FloatArray, task: Task, i: int, jac: b
     assert ev.grad is not None
     gx, gy = ev.grad[:, 0], ev.grad[:, 1]
     ng = np.sqrt(gx * gx + gy * gy)
+    p = task.n_parts
     gaps = np.sqrt(ev.fac.n2) - task.robot_part_contact[:, None]  # (p, M)
+    if task.workspace_boundary:  # then the wall gaps, rows p..p+3
+        gaps = np.concatenate([gaps, wall_gaps(r[:, 0], r[:, 1], task.robot_radius, task)])
     gmin = gaps.min(axis=0)
     caps = np.empty((4, m))
     caps[_PROP] = task.gain * ng
@@ -196,11 +201,18 @@ def _engage_law(poses: FloatArray, parts: FloatArray, task: Task, i: int, jac: b
     grad_s = np.zeros((m, 2))
     jmin = gaps.argmin(axis=0)
     rows = np.arange(m)
-    ejx, ejy = ev.fac.ex[jmin, rows], ev.fac.ey[jmin, rows]
+    part = jmin < p
+    jp = np.where(part, jmin, 0)
+    ejx, ejy = ev.fac.ex[jp, rows], ev.fac.ey[jp, rows]
     dj = np.maximum(np.sqrt(ejx * ejx + ejy * ejy), _TINY)
+    nx, ny = ejx / dj, ejy / dj  # ∇ of the gap to the nearest part
+    if task.workspace_boundary:
+        wall = np.where(part, 0, jmin - p)
+        nx = np.where(part, nx, WALL_NORMALS[wall, 0])
+        ny = np.where(part, ny, WALL_NORMALS[wall, 1])
     on = (active == _CLEAR) & (gmin > EPS_GAP)
-    grad_s[on, 0] = task.clearance_fraction * ejx[on] / dj[on]
-    grad_s[on, 1] = task.clearance_fraction * ejy[on] / dj[on]
+    grad_s[on, 0] = task.clearance_fraction * nx[on]
+    grad_s[on, 1] = task.clearance_fraction * ny[on]
     proj = np.eye(2) - n[:, :, None] * n[:, None, :]
     j2 = -n[:, :, None] * grad_s[:, None, :] - alpha[:, None, None] * (proj @ h)
     prop = active == _PROP
@@ -231,14 +243,20 @@ def _move_law(
     caps[_GOAL] = task.goal_fraction * dist
     k = ev.fr.n2.shape[0]
     others = _others(task, i)
+    rows_list = []
     if k:
-        gaps = np.concatenate(
-            [
-                np.sqrt(ev.fr.n2) - task.robot_part_contact[others, None],
-                np.sqrt(ev.fq.n2) - task.part_part_contact[i, others, None],
-            ],
-            axis=0,
-        )  # (2(p − 1), M): robot gaps, then carried-part gaps
+        rows_list += [
+            np.sqrt(ev.fr.n2) - task.robot_part_contact[others, None],
+            np.sqrt(ev.fq.n2) - task.part_part_contact[i, others, None],
+        ]  # (2(p − 1), M): robot gaps, then carried-part gaps
+    if task.workspace_boundary:  # then robot wall gaps (4), carried-part wall gaps (4)
+        qx, qy = poses[:, 0] + d * ev.cos, poses[:, 1] + d * ev.sin
+        rows_list += [
+            wall_gaps(poses[:, 0], poses[:, 1], task.robot_radius, task),
+            wall_gaps(qx, qy, float(task.radii[i]), task),
+        ]
+    if rows_list:
+        gaps = np.concatenate(rows_list, axis=0)
         gmin = gaps.min(axis=0)
         caps[_CLEAR] = task.clearance_fraction * np.maximum(gmin, EPS_GAP)
     else:
@@ -271,19 +289,34 @@ def _move_law(
     grad_s = np.zeros((m, 3))
     rows = np.arange(m)
     ux, uy = -ev.sin, ev.cos  # u'(θ) = ∂q/∂s
-    if k:
+    if rows_list:
         jmin = gaps.argmin(axis=0)
         on = (active == _CLEAR) & (gmin > EPS_GAP)
-        robot = jmin < k
-        jj = np.where(robot, jmin, jmin - k)
-        ex = np.where(robot, ev.fr.ex[jj, rows], ev.fq.ex[jj, rows])
-        ey = np.where(robot, ev.fr.ey[jj, rows], ev.fq.ey[jj, rows])
-        dj = np.maximum(np.sqrt(ex * ex + ey * ey), _TINY)
+        nx = np.zeros(m)
+        ny = np.zeros(m)
+        on_part = np.zeros(m, dtype=bool)  # the nearest obstacle is the carried part's
+        if k:
+            obst = jmin < 2 * k
+            robot = jmin < k
+            jj = np.where(robot, jmin, jmin - k) % k
+            ex = np.where(robot, ev.fr.ex[jj, rows], ev.fq.ex[jj, rows])
+            ey = np.where(robot, ev.fr.ey[jj, rows], ev.fq.ey[jj, rows])
+            dj = np.maximum(np.sqrt(ex * ex + ey * ey), _TINY)
+            nx = np.where(obst, ex / dj, 0.0)
+            ny = np.where(obst, ey / dj, 0.0)
+            on_part = obst & ~robot
+        if task.workspace_boundary:
+            w = jmin - 2 * k  # 0..3 robot walls, 4..7 carried-part walls
+            is_wall = w >= 0
+            wn = WALL_NORMALS[np.where(is_wall, w % 4, 0)]
+            nx = np.where(is_wall, wn[:, 0], nx)
+            ny = np.where(is_wall, wn[:, 1], ny)
+            on_part = on_part | (w >= 4)
         fc = task.clearance_fraction
-        grad_s[on, 0] = fc * ex[on] / dj[on]
-        grad_s[on, 1] = fc * ey[on] / dj[on]
-        carried = on & ~robot
-        grad_s[carried, 2] = fc * (ex * ux + ey * uy)[carried] / dj[carried]
+        grad_s[on, 0] = fc * nx[on]
+        grad_s[on, 1] = fc * ny[on]
+        carried = on & on_part
+        grad_s[carried, 2] = fc * (nx * ux + ny * uy)[carried]
     goal = active == _GOAL
     dg = np.maximum(dist, _TINY)
     fg = task.goal_fraction

@@ -66,12 +66,13 @@ __all__ = [
     "next_part",
     "obstacle_floor",
     "unfinished_mask",
+    "wall_gaps",
 ]
 
 FloatArray = NDArray[np.float64]
 
 #: Gap (workspace units) at which an obstacle factor is floored: ``β_floor = (c+ε)² − c²``.
-EPS_GAP: float = 0.05
+EPS_GAP: float = 1e-3
 #: Floor of the attractive ``γ`` so that ``log γ`` stays finite.
 GAMMA_FLOOR: float = 1e-12
 #: Rows per block in batched evaluations: the ``(p, block)`` temporaries then stay in cache
@@ -192,6 +193,43 @@ def _neg_log_hess(f: _Factors) -> tuple[FloatArray, FloatArray, FloatArray]:
     return hxx, hxy, hyy
 
 
+#: Outward normals of the four walls as (∂w/∂x, ∂w/∂y) of the gap ``w``: left, right, bottom,
+#: top. The gap of a disk of radius ρ at p to the left wall is ``p_x − xmin − ρ``, etc.
+WALL_NORMALS: FloatArray = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+
+
+def wall_gaps(px: FloatArray, py: FloatArray, radius: float, task: Task) -> FloatArray:
+    """Gaps ``(4, M)`` from disks of ``radius`` centred at ``(px, py)`` to the four walls."""
+    xmin, ymin, xmax, ymax = task.workspace
+    out = np.empty((4, px.shape[0]))
+    out[0] = px - (xmin + radius)
+    out[1] = (xmax - radius) - px
+    out[2] = py - (ymin + radius)
+    out[3] = (ymax - radius) - py
+    return out
+
+
+class _Walls(NamedTuple):
+    """``−Σ_walls L(w)`` of one disk with its gradient and (diagonal) Hessian."""
+
+    value: FloatArray  # (M,)
+    gx: FloatArray  # (M,)
+    gy: FloatArray
+    hxx: FloatArray
+    hyy: FloatArray
+
+
+def _walls(px: FloatArray, py: FloatArray, radius: float, task: Task) -> _Walls:
+    """Boundary factors (``task.workspace_boundary``): each wall gap ``w`` enters as a factor
+    of ``β``, with the same linear extension ``L`` below :data:`EPS_GAP` as the obstacles."""
+    w = wall_gaps(px, py, radius, task)
+    wc = np.maximum(w, EPS_GAP)
+    inv = 1.0 / wc
+    value = -(np.log(wc).sum(axis=0) + np.einsum("km,km->m", w - wc, inv))
+    v = np.where(w >= wc, inv * inv, 0.0)
+    return _Walls(value, inv[1] - inv[0], inv[3] - inv[2], v[0] + v[1], v[2] + v[3])
+
+
 class _EngageEval(NamedTuple):
     logv: FloatArray | None
     grad: FloatArray | None  # (M, 2)
@@ -206,19 +244,26 @@ def _engage_eval(
     fac = _factors(r[:, 0], r[:, 1], parts, task.robot_part_contact)
     gam = fac.n2[i]
     gc = np.maximum(gam, GAMMA_FLOOR)
+    walls = _walls(r[:, 0], r[:, 1], task.robot_radius, task) if task.workspace_boundary else None
     logv = k * np.log(gc) - _sum_log(fac) if value else None
+    if logv is not None and walls is not None:
+        logv = logv + walls.value
     if order == 0:
         return _EngageEval(logv, None, None, fac)
     ig = (gam > GAMMA_FLOOR) / gc  # 1/γ, 0 where γ is floored
     exi, eyi = fac.ex[i], fac.ey[i]
     a = 2.0 * k * ig
     ox, oy = _neg_log_grad(fac)
+    if walls is not None:
+        ox, oy = ox + walls.gx, oy + walls.gy
     grad = np.empty((r.shape[0], 2))
     grad[:, 0] = a * exi + ox
     grad[:, 1] = a * eyi + oy
     if order == 1:
         return _EngageEval(logv, grad, None, fac)
     hxx, hxy, hyy = _neg_log_hess(fac)
+    if walls is not None:
+        hxx, hyy = hxx + walls.hxx, hyy + walls.hyy
     b4 = 4.0 * k * ig * ig
     hess = np.empty((r.shape[0], 2, 2))
     hess[:, 0, 0] = a - b4 * exi * exi + hxx
@@ -310,13 +355,22 @@ def _move_eval(
     gc = np.maximum(gam, GAMMA_FLOOR)
     fr = _factors(x, y, bo, task.robot_part_contact[others])
     fq = _factors(qx, qy, bo, task.part_part_contact[i, others])
+    wr = wq = None
+    if task.workspace_boundary:
+        wr = _walls(x, y, task.robot_radius, task)
+        wq = _walls(qx, qy, float(task.radii[i]), task)
     logv = k * np.log(gc) - _sum_log(fr) - _sum_log(fq) if value else None
+    if logv is not None and wr is not None and wq is not None:
+        logv = logv + wr.value + wq.value
     if order == 0:
         return _MoveEval(logv, None, None, fr, fq, egx, egy, ct, st)
     ig = (gam > GAMMA_FLOOR) / gc
     a = 2.0 * k * ig
     rx, ry = _neg_log_grad(fr)
     qgx, qgy = _neg_log_grad(fq)
+    if wr is not None and wq is not None:
+        rx, ry = rx + wr.gx, ry + wr.gy
+        qgx, qgy = qgx + wq.gx, qgy + wq.gy
     gqx = a * egx + qgx  # ∂/∂q of the q-terms
     gqy = a * egy + qgy
     grad = np.empty((pose.shape[0], 3))
@@ -327,10 +381,14 @@ def _move_eval(
         return _MoveEval(logv, grad, None, fr, fq, egx, egy, ct, st)
     b4 = 4.0 * k * ig * ig
     qxx, qxy, qyy = _neg_log_hess(fq)
+    if wq is not None:
+        qxx, qyy = qxx + wq.hxx, qyy + wq.hyy
     hqxx = a - b4 * egx * egx + qxx
     hqxy = -b4 * egx * egy + qxy
     hqyy = a - b4 * egy * egy + qyy
     rxx, rxy, ryy = _neg_log_hess(fr)
+    if wr is not None:
+        rxx, ryy = rxx + wr.hxx, ryy + wr.hyy
     # H_q u'(θ), u' = (−sin θ, cos θ)
     hux = -st * hqxx + ct * hqxy
     huy = -st * hqxy + ct * hqyy

@@ -150,6 +150,11 @@ class Task:
         Use the literal move ``γ = ||q - g_i||² + C_i`` (True) or the decoupled ``C_i = 0``.
     h_skip_finished : bool
         Take the next-part argmax over unfinished parts only (SPEC.md §2).
+    workspace_boundary : bool
+        Add the four wall gaps of the robot (and of the carried part) as factors of the
+        engage and move potentials' ``β`` (Rimon-Koditschek's boundary term for a rectangle;
+        not in the seed, which has no walls in its model). Without it the move law can swing
+        the robot into a wall and stall there (PAPER_NOTES.md §2.5; README "Controller").
     gain : float
         ``κ`` of the control law ``u = sat(-κ ∇ log Φ)`` (units² per step).
     clearance_fraction : float
@@ -161,6 +166,14 @@ class Task:
         Proportional gain of the engage heading law (per step).
     goal_tol : float
         ``ε_g``: a part is placed when within this distance of its goal.
+    release_fraction : float
+        The controller releases a carried part when its predicted position is within
+        ``release_fraction · goal_tol`` of the goal (a margin inside the success tolerance,
+        so that the settling of the released part cannot undo the placement).
+    unplace_tol : float
+        Hysteresis of the controller's "placed" judgement: a part it released at its goal
+        counts as placed until its estimate is farther than this from the goal (estimates of
+        a placed part jitter by the noise; without hysteresis ``h`` re-selects it forever).
     engage_tol : float
         ``δ_e``: the engage subtask ends when the gap to the part is at most this.
     grasp_reach : float
@@ -197,11 +210,14 @@ class Task:
     k3: float | None = None
     move_gamma_offset: bool = False
     h_skip_finished: bool = True
-    gain: float = 0.5
+    workspace_boundary: bool = True
+    gain: float = 5.0
     clearance_fraction: float = 0.3
     goal_fraction: float = 0.5
     heading_gain: float = 0.5
     goal_tol: float = 0.25
+    release_fraction: float = 0.6
+    unplace_tol: float = 1.0
     engage_tol: float = 0.5
     grasp_reach: float = 0.5
     grasp_half_angle: float = math.radians(30.0)
@@ -288,7 +304,11 @@ class Task:
         for name in ("gain", "heading_gain"):
             v = getattr(self, name)
             _check(v > 0 and math.isfinite(v), f"{name} must be a finite float > 0, got {v!r}")
-        for name in ("clearance_fraction", "goal_fraction"):
+        _check(
+            self.unplace_tol >= self.goal_tol,
+            f"unplace_tol must be >= goal_tol={self.goal_tol}, got {self.unplace_tol!r}",
+        )
+        for name in ("clearance_fraction", "goal_fraction", "release_fraction"):
             v = getattr(self, name)
             _check(0 < v <= 1, f"{name} must be in (0, 1], got {v!r}")
         _check(self.engage_tol >= 0, f"engage_tol must be >= 0, got {self.engage_tol!r}")
@@ -368,16 +388,14 @@ class Task:
     @property
     def meas_cov(self) -> FloatArray:
         """``(3, 3)`` robot pose measurement covariance ``Σ_ν`` (x, y, θ)."""
-        return self._array(
-            "R", lambda: np.diag([self.meas_var, self.meas_var, float(self.meas_var_heading)])
-        )
+        h = float(self.meas_var_heading or 0.0)
+        return self._array("R", lambda: np.diag(np.array([self.meas_var, self.meas_var, h])))
 
     @property
     def proc_cov(self) -> FloatArray:
         """``(3, 3)`` robot pose process covariance ``Σ_η`` per control step."""
-        return self._array(
-            "Q", lambda: np.diag([self.proc_var, self.proc_var, float(self.proc_var_heading)])
-        )
+        h = float(self.proc_var_heading or 0.0)
+        return self._array("Q", lambda: np.diag(np.array([self.proc_var, self.proc_var, h])))
 
     @property
     def part_meas_cov(self) -> FloatArray:

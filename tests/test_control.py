@@ -34,7 +34,9 @@ LAYOUTS: dict[str, tuple[list[list[float]], list[list[float]]]] = {
 
 
 def make(name: str, **kw: object) -> tuple[Task, np.ndarray]:
+    """The seed's law (no boundary term) unless ``workspace_boundary=True``."""
     parts, goals = LAYOUTS[name]
+    kw.setdefault("workspace_boundary", False)
     task = make_task(3, noise="none").replace(goals=tuple(tuple(g) for g in goals), **kw)
     return task, np.array(parts, dtype=float)
 
@@ -277,8 +279,10 @@ def active_cap(poses: np.ndarray, parts: np.ndarray, task: Task, sub: Subtask) -
     return np.asarray(caps.argmin(axis=0))
 
 
-def test_jacobian_engage() -> None:
-    task, parts = make("C")
+@pytest.mark.parametrize("boundary", [False, True])
+def test_jacobian_engage(boundary: bool) -> None:
+    # a small gain so that the proportional zone is active somewhere too
+    task, parts = make("C", gain=0.5, workspace_boundary=boundary)
     rng = np.random.default_rng(31)
     poses = random_poses(rng, 600)
     poses[:250, :2] = parts[rng.integers(0, 3, 250)] + rng.normal(0, 2.0, (250, 2))
@@ -294,8 +298,15 @@ def test_jacobian_engage() -> None:
 
 @pytest.mark.parametrize("turn_rate", [3.0, 1.2])
 @pytest.mark.parametrize("offset", [False, True])
-def test_jacobian_move(turn_rate: float, offset: bool) -> None:
-    task, parts = make("B", max_turn_rate=turn_rate, move_gamma_offset=offset)
+@pytest.mark.parametrize("boundary", [False, True])
+def test_jacobian_move(turn_rate: float, offset: bool, boundary: bool) -> None:
+    task, parts = make(
+        "B",
+        max_turn_rate=turn_rate,
+        move_gamma_offset=offset,
+        gain=0.5,
+        workspace_boundary=boundary,
+    )
     rng = np.random.default_rng(32)
     d = 2.2
     turn = task.tau * task.max_turn_rate

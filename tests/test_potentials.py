@@ -36,7 +36,9 @@ LAYOUTS: dict[int, tuple[list[list[float]], list[list[float]]]] = {
 
 
 def make(p: int, **kw: object) -> tuple[Task, np.ndarray]:
+    """The seed's potentials (no boundary term) unless ``workspace_boundary=True``."""
     parts, goals = LAYOUTS[p]
+    kw.setdefault("workspace_boundary", False)
     task = make_task(p, noise="none").replace(goals=tuple(tuple(g) for g in goals), **kw)
     return task, np.array(parts, dtype=float)
 
@@ -270,12 +272,12 @@ def test_clamped_inside_obstacle() -> None:
 
     # value continuous across the floor surface (gap = EPS_GAP) and the gradient too (C¹)
     u = np.array([math.cos(0.7), math.sin(0.7)])
-    for s in (1e-7, 1e-9):
+    for s in (1e-9, 1e-10):
         a = parts[j] + (c + EPS_GAP + s) * u
         b = parts[j] + (c + EPS_GAP - s) * u
         la, ga, _ = engage_log_potential(np.stack([a, b]), parts, i, task, order=1)
         assert ga is not None
-        assert abs(la[0] - la[1]) < 1e3 * s
+        assert abs(la[0] - la[1]) < 10.0 / EPS_GAP * s  # Lipschitz: |∇L| ≈ 2|e|/β_floor
         np.testing.assert_allclose(ga[0], ga[1], rtol=1e-5)
 
     # inside the floor the returned derivatives are those of the returned value
@@ -431,3 +433,55 @@ def test_next_part_skips_finished() -> None:
     # the literal rule ranks finished parts too
     literal = task.replace(h_skip_finished=False)
     assert next_part(goals, literal) is not None
+
+
+# ------------------------------------------------------------------ workspace boundary
+def _ref_walls(c: np.ndarray, rho: float, task: Task) -> float:
+    """−Σ log(wall gaps) of a disk, written plainly."""
+    xmin, ymin, xmax, ymax = task.workspace
+    gaps = [c[0] - xmin - rho, xmax - rho - c[0], c[1] - ymin - rho, ymax - rho - c[1]]
+    return -sum(math.log(g) for g in gaps)
+
+
+@pytest.mark.parametrize("p", [2, 3])
+def test_boundary_terms_value_gradient_hessian(p: int) -> None:
+    off, parts = make(p)
+    on = off.replace(workspace_boundary=True)
+    rng = np.random.default_rng(70 + p)
+    pts = free_points(rng, parts, off, 10)
+    pts = pts[np.all((pts > 2.5) & (pts < 27.5), axis=1)]  # gaps to the walls > EPS_GAP
+    for i in range(p):
+        lv_on = engage_log_potential(pts, parts, i, on, order=0)[0]
+        lv_off = engage_log_potential(pts, parts, i, off, order=0)[0]
+        ref = np.array([_ref_walls(r, on.robot_radius, on) for r in pts])
+        np.testing.assert_allclose(lv_on - lv_off, ref, rtol=1e-10, atol=1e-10)
+        _, grad, hess = engage_log_potential(pts, parts, i, on)
+        assert grad is not None and hess is not None
+        for m, r in enumerate(pts):
+
+            def f(z: np.ndarray, i: int = i) -> float:
+                return float(engage_log_potential(z[None], parts, i, on, order=0)[0][0])
+
+            np.testing.assert_allclose(grad[m], fd_grad(f, r), rtol=1e-6, atol=1e-7)
+            np.testing.assert_allclose(hess[m], fd_hess(f, r), rtol=1e-4, atol=1e-5)
+    d = 2.3
+    poses = free_poses(rng, parts, off, 0, d, 10)
+    poses = poses[np.all((poses[:, :2] > 4.5) & (poses[:, :2] < 25.5), axis=1)]
+    for m, x in enumerate(poses):
+        q = x[:2] + d * np.array([math.cos(x[2]), math.sin(x[2])])
+        lv_on = move_log_potential(x[None], parts, 0, d, on, order=0)[0][0]
+        lv_off = move_log_potential(x[None], parts, 0, d, off, order=0)[0][0]
+        ref = _ref_walls(x[:2], on.robot_radius, on) + _ref_walls(q, float(on.radii[0]), on)
+        assert lv_on - lv_off == pytest.approx(ref, rel=1e-10, abs=1e-10)
+
+        def fm(z: np.ndarray) -> float:
+            return float(move_log_potential(z[None], parts, 0, d, on, order=0)[0][0])
+
+        _, g, h = move_log_potential(x[None], parts, 0, d, on)
+        assert g is not None and h is not None
+        np.testing.assert_allclose(g[0], fd_grad(fm, x), rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(h[0], fd_hess(fm, x), rtol=1e-4, atol=1e-5)
+    # the wall pushes back: near the left wall −∇ points inwards
+    near = np.array([[2.05, 15.0]])
+    g_wall = engage_log_potential(near, parts, 0, on, order=1)[1]
+    assert g_wall is not None and -g_wall[0, 0] > 0

@@ -1,0 +1,481 @@
+"""``PartsRearrangeEnv``: the Gymnasium environment (SPEC.md §1-3, §8)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Any, NamedTuple, SupportsFloat
+
+import gymnasium as gym
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from parts_env.arrangement import Layout, sample_layout, validate_layout
+from parts_env.geometry import wrap_angle
+from parts_env.physics import CONTACT_KINDS, PhysicsParams, StepEvents, World
+from parts_env.spaces import action_space, make_observation_space
+from parts_env.task import Task, make_task
+
+__all__ = ["REWARD_TYPES", "PartsRearrangeEnv", "TrueState"]
+
+FloatArray = NDArray[np.float64]
+ObsDict = dict[str, NDArray[np.float32]]
+
+#: Reward options of :class:`PartsRearrangeEnv`.
+REWARD_TYPES: tuple[str, ...] = ("dense", "sparse")
+_ENV_ARGS = (
+    "n_parts",
+    "difficulty",
+    "noise",
+    "noise_model",
+    "reward_type",
+    "render_mode",
+    "task",
+    "physics",
+)
+
+
+class TrueState(NamedTuple):
+    """The simulator's true state (for the harness and metrics only; copies)."""
+
+    robot: FloatArray  #: (3,) robot pose [x, y, θ], θ wrapped to (-π, π]
+    parts: FloatArray  #: (p, 2) part centres
+    held: int | None  #: index of the held part
+    gripper_closed: bool  #: gripper state
+
+
+def _psd_sqrt(cov: ArrayLike) -> FloatArray:
+    """A matrix ``L`` with ``L Lᵀ = cov`` for a symmetric PSD ``cov`` (zeros allowed).
+
+    Diagonal: ``diag(sqrt(cov_ii))`` (so noise axis ``i`` is draw ``i``); otherwise the
+    Cholesky factor, or an eigen square root when ``cov`` is singular.
+    """
+    c = np.asarray(cov, dtype=float)
+    if np.count_nonzero(c - np.diag(np.diag(c))) == 0:
+        return np.diag(np.sqrt(np.clip(np.diag(c), 0.0, None)))
+    try:
+        return np.linalg.cholesky(c)
+    except np.linalg.LinAlgError:
+        vals, vecs = np.linalg.eigh(c)
+        return np.asarray(vecs * np.sqrt(np.clip(vals, 0.0, None)))
+
+
+class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
+    """A disk robot with a gripper rearranges disk parts under noisy sensing.
+
+    ## Description
+
+    The task of Bayram, Ertüzün and Bozma (particle filter performance analysis of
+    parts-moving robots under sensing uncertainty; controller of Karagöz, Bozma and
+    Koditschek, IEEE T-RO 2004). A disk robot (radius ``ρ_r``, gripper heading ``θ``) shares a
+    walled rectangle with ``p`` disk parts; each part has a goal. The robot pushes parts by
+    contact or grasps one (gripper, SPEC.md §2) and carries it rigidly. Physics is pymunk 7
+    (``parts_env.physics``): top-down floor friction, force-limited drive, walls. The robot's
+    pose and the part positions are observed through a noisy sensor; the true state is never
+    in an observation or ``info`` (``true_state()`` gives it to the harness).
+
+    ## Action Space
+
+    ``Box(-1, 1, (4,), float32)``; any float dtype is accepted, a wrong shape, NaN or a value
+    outside ``[-1, 1]`` raises ``ValueError`` (clipping is the user's choice, e.g.
+    ``gymnasium.wrappers.ClipAction``).
+
+    | Num | Action | Meaning |
+    |-----|--------|---------|
+    | 0   | vx     | planar velocity x, in units of ``task.max_speed`` |
+    | 1   | vy     | planar velocity y (``(vx, vy)`` is scaled into the unit disk) |
+    | 2   | ω      | heading rate, in units of ``task.max_turn_rate`` |
+    | 3   | grip   | ``> 0`` closed, ``<= 0`` open; closing grasps per SPEC.md §2 |
+
+    Actuation noise ``η ~ N(0, task.proc_cov)`` per control step perturbs the commanded pose
+    increment ``τ u``; in free space the realised increment is exactly ``τ u + η``. The planar
+    command is scaled into the unit disk, so ``(1, 1)`` moves at the speed limit, not √2 times it.
+
+    ## Observation Space
+
+    A ``Dict`` of flat float32 Boxes in workspace units (SPEC.md §3). Position bounds are the
+    sensor range (``task.sensor_low`` .. ``task.sensor_high``: the workspace grown by
+    ``task.sensor_margin``); a reading beyond it saturates to the bound and is counted in
+    ``info["saturated"]``.
+
+    | Key | Index | Observation | Noisy |
+    |-----|-------|-------------|-------|
+    | ``observation`` | 0, 1 | robot x, y | yes (``task.meas_cov``) |
+    | | 2 | robot heading θ, wrapped to (-π, π] | yes |
+    | | 3 | gripper closed (0/1) | no |
+    | | 4 .. 3+p | one-hot of the held part (zeros if none) | no |
+    | | 4+p .. 3+3p | part positions x1, y1, ..., xp, yp (held part too) | yes (``part_meas_cov``) |
+    | ``achieved_goal`` | 0 .. 2p-1 | the perceived part positions (as above) | yes |
+    | ``desired_goal`` | 0 .. 2p-1 | the goals, same order | no |
+
+    ``noise_model`` ``"gaussian"`` adds Gaussian noise, ``"student_t"`` Student-t noise with
+    ``task.student_t_dof`` degrees of freedom scaled to the same variance, ``"outliers"``
+    Gaussian noise where each reading (the robot pose, or one part) is replaced with
+    probability ``task.outlier_prob`` by a uniform draw over the sensor range. Noise level
+    ``"none"`` gives exact readings (rounded to float32).
+
+    ## Rewards
+
+    ``compute_reward(achieved_goal, desired_goal, info)`` (vectorised over leading axes,
+    HER-ready) on the *perceived* positions: ``"dense"`` (default) ``-mean_i ||ag_i - dg_i||``;
+    ``"sparse"`` ``-1`` unless every part is within ``task.goal_tol`` of its goal, else ``0``.
+    Collisions are not in the reward: ``info["cost"]`` counts them (Safety-Gymnasium style).
+
+    ## Starting State
+
+    ``parts_env.arrangement.sample_layout`` draws goals that hit the task's difficulty (seed
+    §5 formula), part centres and a robot pose with no overlaps, from the layout stream.
+    ``reset(options={"layout": Layout | {"robot", "parts", "goals"}})`` runs a fixed
+    arrangement (validated: no overlap, inside the workspace).
+
+    ## Episode End
+
+    1. Termination: every part is within ``task.goal_tol`` of its goal on the true state
+       (``info["is_success"]``).
+    2. Truncation: the env's own limit ``task.max_episode_steps`` (``800 + 500 p`` control
+       steps); it is registered with ``max_episode_steps=None``, so a ``max_episode_steps``
+       given to ``gym.make`` adds a ``TimeLimit`` on top.
+
+    ## Info
+
+    ``is_success`` (bool), ``contacts`` (dict ``robot_part``/``held_part``/``part_part``/``wall``
+    → contact onsets this step, debounced across substeps), ``touched`` (sorted part indices in
+    those onsets), ``grasped`` (the part taken this step or None), ``grasp_failed`` (closed with
+    nothing in reach), ``grasp_touch`` (1 when the part just grasped was touching the robot: that
+    contact is not a collision, SPEC.md §5), ``saturated`` (readings clipped to the sensor range
+    this step), ``cost`` (float: contact onsets this step, walls apart). Episode collisions are
+    ``sum(cost) - sum(grasp_touch)`` (``parts_env.metrics.episode_collisions``).
+
+    ## Arguments
+
+    ``gym.make("PartsRearrange-v0", n_parts=6, difficulty=None, noise="medium",
+    noise_model="gaussian", reward_type="dense", render_mode=None, task=None, physics=None,
+    **task_overrides)``
+
+    * ``n_parts``: ``p`` (sizes the spaces).
+    * ``difficulty``: ``"easy" | "medium" | "hard"``, a float, or None (medium for p >= 2, free
+      goals for p = 1).
+    * ``noise``: ``"none" | "low" | "medium" | "high"`` or a measurement variance.
+    * ``noise_model``: ``"gaussian" | "student_t" | "outliers"``.
+    * ``reward_type``: ``"dense" | "sparse"``.
+    * ``render_mode``: None, ``"rgb_array"`` or ``"human"`` (pygame window).
+    * ``task``: a complete :class:`~parts_env.task.Task`; it replaces the four task arguments
+      above (which are then ignored) and cannot be combined with ``task_overrides``.
+    * ``physics``: :class:`~parts_env.physics.PhysicsParams` (simulator constants).
+    * ``task_overrides``: any other :class:`~parts_env.task.Task` field (e.g. ``tau=0.05``).
+
+    After ``reset``, ``env.unwrapped.task`` is the episode's task (goals set): the constants
+    the robot knows a priori. Seeds: ``reset(seed=s)`` spawns the layout, measurement and
+    actuation streams from ``SeedSequence(s)``; an unseeded reset draws their entropy from
+    ``self.np_random`` (reproducible after a seeded one).
+
+    ## Version History
+
+    * v0: initial version (pymunk 7 physics, 100 substeps per 0.1 s control step).
+    """
+
+    metadata: dict[str, Any] = {"render_modes": ["human", "rgb_array"], "render_fps": 10}  # noqa: RUF012
+
+    def __init__(
+        self,
+        n_parts: int = 6,
+        difficulty: str | float | None = None,
+        noise: str | float = "medium",
+        noise_model: str = "gaussian",
+        reward_type: str = "dense",
+        render_mode: str | None = None,
+        task: Task | None = None,
+        physics: PhysicsParams | None = None,
+        **task_overrides: Any,
+    ) -> None:
+        if task is None:
+            fields = set(Task.__dataclass_fields__) - {"_cache"}
+            unknown = sorted(set(task_overrides) - fields)
+            if unknown:
+                raise TypeError(
+                    f"PartsRearrangeEnv got unknown keyword argument(s) {unknown}; valid are "
+                    f"{list(_ENV_ARGS)} and the Task fields {sorted(fields)}"
+                )
+            task = make_task(
+                n_parts,
+                noise=noise,
+                difficulty=difficulty,
+                noise_model=noise_model,
+                **task_overrides,
+            )
+        elif task_overrides:
+            raise TypeError(
+                f"pass either task= or Task field overrides, not both; got task and "
+                f"{sorted(task_overrides)}"
+            )
+        elif not isinstance(task, Task):
+            raise TypeError(f"task must be a parts_env.Task, got {type(task).__name__}")
+        if reward_type not in REWARD_TYPES:
+            raise ValueError(f"reward_type must be one of {REWARD_TYPES}, got {reward_type!r}")
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(
+                f"render_mode must be None or one of {self.metadata['render_modes']}, "
+                f"got {render_mode!r}"
+            )
+        if physics is not None and not isinstance(physics, PhysicsParams):
+            raise TypeError(f"physics must be a PhysicsParams, got {type(physics).__name__}")
+        self.base_task: Task = task
+        self.task: Task = task
+        self.reward_type = reward_type
+        self.render_mode = render_mode
+        self.physics_params = physics if physics is not None else PhysicsParams()
+        self.metadata = {**type(self).metadata, "render_fps": max(1, round(1.0 / task.tau))}
+        self.n_parts = task.n_parts
+        self.observation_space = make_observation_space(task)
+        self.action_space = action_space()
+        self._meas_L = _psd_sqrt(task.meas_cov)
+        self._part_L = _psd_sqrt(task.part_meas_cov)
+        self._proc_L = _psd_sqrt(task.proc_cov)
+        self._exact = task.meas_var == 0 and task.meas_var_heading == 0
+        self._lo = np.asarray(task.sensor_low, dtype=float)
+        self._hi = np.asarray(task.sensor_high, dtype=float)
+        self._world: World | None = None
+        self._goals_flat = np.zeros(2 * task.n_parts, dtype=np.float32)
+        self._elapsed = 0
+        self._layout_rng: np.random.Generator | None = None
+        self._meas_rng = np.random.default_rng(0)
+        self._act_rng = np.random.default_rng(0)
+        self._overlay: Any = None
+        self._renderer: Any = None
+
+    # ------------------------------------------------------------------ API
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[ObsDict, dict[str, Any]]:
+        """Start an episode (see the class docstring: Starting State, seeds)."""
+        super().reset(seed=seed)
+        options = dict(options or {})
+        unknown = sorted(set(options) - {"layout"})
+        if unknown:
+            raise ValueError(f"unknown reset option(s) {unknown}; valid options: ['layout']")
+        if seed is not None:
+            ss = np.random.SeedSequence(seed)
+        else:
+            ss = np.random.SeedSequence(self.np_random.integers(0, 2**63, size=4).tolist())
+        layout_ss, meas_ss, act_ss = ss.spawn(3)
+        self._layout_rng = np.random.default_rng(layout_ss)
+        self._meas_rng = np.random.default_rng(meas_ss)
+        self._act_rng = np.random.default_rng(act_ss)
+        base = self.base_task
+        layout_opt = options.get("layout")
+        if layout_opt is not None:
+            if not isinstance(layout_opt, (Layout, Mapping)):
+                raise ValueError(
+                    f"options['layout'] must be a Layout or a mapping, got "
+                    f"{type(layout_opt).__name__}"
+                )
+            layout = validate_layout(base, layout_opt)
+        else:
+            goals = base.goals_array if base.goals is not None else None
+            layout = sample_layout(base, self._layout_rng, goals=goals)
+        self.task = base.replace(goals=tuple((float(x), float(y)) for x, y in layout.goals))
+        self._goals_flat = np.asarray(layout.goals, dtype=np.float32).reshape(-1)
+        self._world = World(self.task, layout.robot, layout.parts, self.physics_params)
+        self._elapsed = 0
+        parts = self._world.part_positions()
+        obs, saturated = self._observe(parts)
+        events = StepEvents(dict.fromkeys(CONTACT_KINDS, 0), [], None, False, 0)
+        info = self._info(events, self._success(parts), saturated)
+        if self.render_mode == "human":
+            self.render()
+        return obs, info
+
+    def step(self, action: ArrayLike) -> tuple[ObsDict, SupportsFloat, bool, bool, dict[str, Any]]:
+        """Advance one control step of ``task.tau`` seconds."""
+        world = self._world
+        if world is None:
+            raise RuntimeError("call reset() before step()")
+        a = self._check_action(action)
+        task = self.task
+        v = a[:2]
+        n = math.hypot(float(v[0]), float(v[1]))
+        if n > 1.0:
+            v = v / n
+        velocity = v * task.max_speed
+        omega = float(a[2]) * task.max_turn_rate
+        eta = self._proc_L @ self._act_rng.standard_normal(3)
+        events = world.step(velocity, omega, eta, bool(a[3] > 0.0))
+        self._elapsed += 1
+        parts = world.part_positions()
+        terminated = self._success(parts)
+        truncated = (not terminated) and self._elapsed >= task.max_episode_steps
+        obs, saturated = self._observe(parts)
+        info = self._info(events, terminated, saturated)
+        reward = float(self.compute_reward(obs["achieved_goal"], obs["desired_goal"], info))
+        if self.render_mode == "human":
+            self.render()
+        return obs, reward, terminated, truncated, info
+
+    def compute_reward(self, achieved_goal: ArrayLike, desired_goal: ArrayLike, info: Any) -> Any:
+        """Reward of perceived part positions against goals, vectorised.
+
+        Parameters
+        ----------
+        achieved_goal, desired_goal : (..., 2p) array_like
+            Perceived part positions and goals (``obs["achieved_goal"]``,
+            ``obs["desired_goal"]``), any leading axes.
+        info : Any
+            Unused (the reward is pure in the goals, so HER relabelling is exact).
+
+        Returns
+        -------
+        float or (...) float32 ndarray
+            A Python float for a single ``(2p,)`` pair, else a float32 array of the leading
+            shape. Dense: ``-mean_i ||ag_i - dg_i||``; sparse: ``-1.0`` unless all parts are
+            within ``task.goal_tol``, then ``0.0``.
+        """
+        ag = np.asarray(achieved_goal, dtype=np.float64)
+        dg = np.asarray(desired_goal, dtype=np.float64)
+        p = self.n_parts
+        if ag.shape == dg.shape == (2 * p,):  # the per-step case, without the batch machinery
+            d = ag - dg
+            dist1 = np.sqrt(d[0::2] ** 2 + d[1::2] ** 2)
+            if self.reward_type == "dense":
+                return float(np.float32(-dist1.mean()))
+            return float(np.float32(0.0 if bool(np.all(dist1 <= self.task.goal_tol)) else -1.0))
+        if ag.shape[-1:] != (2 * p,) or dg.shape[-1:] != (2 * p,):
+            raise ValueError(
+                f"achieved_goal and desired_goal must end in an axis of length 2p = {2 * p}, "
+                f"got shapes {ag.shape} and {dg.shape}"
+            )
+        ag, dg = np.broadcast_arrays(ag, dg)
+        diff = (ag - dg).reshape((*ag.shape[:-1], p, 2))
+        dist = np.sqrt(np.sum(diff * diff, axis=-1))
+        if self.reward_type == "dense":
+            r = -np.mean(dist, axis=-1)
+        else:
+            r = -(~np.all(dist <= self.task.goal_tol, axis=-1)).astype(np.float64)
+        out = np.asarray(r, dtype=np.float32)
+        if out.ndim == 0:
+            return float(out)
+        return out
+
+    def true_state(self) -> TrueState:
+        """The true state (copies): robot pose, part centres, held part, gripper flag."""
+        world = self._require_world()
+        pose = world.robot_pose()
+        pose[2] = float(wrap_angle(pose[2]))
+        return TrueState(pose, world.part_positions(), world.held, world.gripper_closed)
+
+    def set_overlay(self, estimate: Any | None) -> None:
+        """Draw an estimate over the scene (duck-typed: ``robot_mean``, ``robot_cov``,
+        ``parts_mean``, optional ``particles``); None removes it."""
+        self._overlay = estimate
+
+    def render(self) -> NDArray[np.uint8] | None:
+        """Render per ``render_mode``: ``rgb_array`` → ``(H, W, 3)`` uint8; ``human`` → None."""
+        if self.render_mode is None:
+            gym.logger.warn(
+                "render() called without a render_mode; pass render_mode='rgb_array' or "
+                "'human' to gym.make / PartsRearrangeEnv"
+            )
+            return None
+        from parts_env.rendering import Renderer
+
+        if self._renderer is None:
+            self._renderer = Renderer(self.base_task, fps=self.metadata["render_fps"])
+        frame = self._renderer.draw(self.task, self.true_state(), self._overlay)
+        if self.render_mode == "human":
+            self._renderer.show(frame)
+            return None
+        return self._renderer.to_array(frame)
+
+    def close(self) -> None:
+        """Release the window and the world (idempotent)."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        super().close()
+
+    # ------------------------------------------------------------------ internals
+    def _require_world(self) -> World:
+        if self._world is None:
+            raise RuntimeError("call reset() first")
+        return self._world
+
+    def _check_action(self, action: ArrayLike) -> FloatArray:
+        a = np.asarray(action)
+        if a.dtype.kind not in "fiu":
+            raise ValueError(
+                f"action must be a real float array of shape (4,), got dtype {a.dtype}"
+            )
+        if a.shape != (4,):
+            raise ValueError(
+                f"action must have shape (4,) (vx, vy, omega, grip), got shape {a.shape}"
+            )
+        a = a.astype(np.float64)
+        lo, hi = float(a.min()), float(a.max())
+        if math.isnan(lo) or math.isnan(hi):
+            raise ValueError(f"action must be finite, got {a.tolist()}")
+        if lo < -1.0 or hi > 1.0:
+            raise ValueError(
+                f"action must lie in [-1, 1] (the action space), got {a.tolist()}; "
+                "wrap the env in gymnasium.wrappers.ClipAction to clip"
+            )
+        return a
+
+    def _success(self, parts: FloatArray) -> bool:
+        d = parts - self.task.goals_array
+        return bool(np.all(np.hypot(d[:, 0], d[:, 1]) <= self.task.goal_tol))
+
+    def _observe(self, parts: FloatArray) -> tuple[ObsDict, int]:
+        world = self._require_world()
+        task = self.task
+        p = task.n_parts
+        pose = world.robot_pose()
+        xy = np.empty((1 + p, 2))
+        xy[0] = pose[:2]
+        xy[1:] = parts
+        theta = float(pose[2])
+        if not self._exact:
+            rng = self._meas_rng
+            if task.noise_model == "student_t":
+                dof = task.student_t_dof
+                z = rng.standard_t(dof, size=3 + 2 * p) * math.sqrt((dof - 2.0) / dof)
+            else:
+                z = rng.standard_normal(3 + 2 * p)
+            nr = self._meas_L @ z[:3]
+            xy[0] += nr[:2]
+            theta += float(nr[2])
+            xy[1:] += z[3:].reshape(p, 2) @ self._part_L.T
+            if task.noise_model == "outliers":
+                hit = rng.random(1 + p) < task.outlier_prob
+                uni = rng.uniform(self._lo, self._hi, size=(1 + p, 2))
+                uth = rng.uniform(-math.pi, math.pi)
+                if hit[0]:
+                    theta = float(uth)
+                xy = np.where(hit[:, None], uni, xy)
+        theta = math.pi - (math.pi - theta) % (2.0 * math.pi)  # wrap to (-π, π]
+        clipped = np.clip(xy, self._lo, self._hi)
+        saturated = int(np.count_nonzero(clipped != xy))
+        vec = np.zeros(4 + 3 * p, dtype=np.float32)
+        vec[0:2] = clipped[0]
+        vec[2] = theta
+        vec[3] = 1.0 if world.gripper_closed else 0.0
+        if world.held is not None:
+            vec[4 + world.held] = 1.0
+        vec[4 + p :] = clipped[1:].reshape(-1)
+        obs = {
+            "observation": vec,
+            "achieved_goal": vec[4 + p :].copy(),
+            "desired_goal": self._goals_flat.copy(),
+        }
+        return obs, saturated
+
+    def _info(self, events: StepEvents, success: bool, saturated: int) -> dict[str, Any]:
+        c = events.contacts
+        return {
+            "is_success": bool(success),
+            "contacts": dict(c),
+            "touched": list(events.touched),
+            "grasped": events.grasped,
+            "grasp_failed": bool(events.grasp_failed),
+            "grasp_touch": int(events.grasp_touch),
+            "saturated": saturated,
+            "cost": float(c["robot_part"] + c["held_part"] + c["part_part"]),
+        }

@@ -1,0 +1,412 @@
+"""The Gymnasium environment: API conformance, seeding, noise, errors, rewards, info."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import parts_env
+from parts_env.env import PartsRearrangeEnv
+from parts_env.spaces import split_observation
+from parts_env.task import NOISE_LEVELS, make_task
+
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+ENV_ID = "PartsRearrange-v0"
+INFO_KEYS = {
+    "is_success",
+    "contacts",
+    "touched",
+    "grasped",
+    "grasp_failed",
+    "grasp_touch",
+    "saturated",
+    "cost",
+}
+CENTRE = {"robot": [15.0, 15.0, 0.0], "parts": [[4.0, 4.0]], "goals": [[24.0, 24.0]]}
+
+
+def _rollout(env, seed: int, n: int, action_seed: int = 0):
+    obs, info = env.reset(seed=seed)
+    rng = np.random.default_rng(action_seed)
+    out = [(obs, 0.0, False, False, info)]
+    for _ in range(n):
+        a = rng.uniform(-1, 1, 4).astype(np.float32)
+        step = env.step(a)
+        out.append(step)
+        if step[2] or step[3]:
+            break
+    return out
+
+
+# ---------------------------------------------------------------- conformance
+@pytest.mark.parametrize("noise", list(NOISE_LEVELS))
+@pytest.mark.parametrize("p", [1, 3, 6])
+def test_gymnasium_check_env(p: int, noise: str) -> None:
+    env = gym.make(ENV_ID, n_parts=p, noise=noise)
+    assert env.spec is not None  # check_env re-makes it for every render mode
+    check_env(env.unwrapped, skip_render_check=False)
+    env.close()
+
+
+@pytest.mark.parametrize("model", ["student_t", "outliers"])
+def test_check_env_heavy_tailed(model: str) -> None:
+    env = gym.make(ENV_ID, n_parts=3, noise_model=model)
+    check_env(env.unwrapped)
+    env.close()
+
+
+def test_sb3_check_env() -> None:
+    sb3_checker = pytest.importorskip("stable_baselines3.common.env_checker")
+    for p in (1, 6):
+        env = gym.make(ENV_ID, n_parts=p)
+        sb3_checker.check_env(env.unwrapped, warn=True)
+        env.close()
+
+
+@pytest.mark.parametrize("mode", ["sync", "async"])
+def test_make_vec(mode: str) -> None:
+    envs = gym.make_vec(f"parts_env:{ENV_ID}", num_envs=2, vectorization_mode=mode, n_parts=2)
+    obs, _ = envs.reset(seed=3)
+    assert obs["observation"].shape == (2, 4 + 3 * 2)
+    for _ in range(3):
+        obs, r, _, _, _ = envs.step(envs.action_space.sample())
+    assert r.shape == (2,)
+    envs.close()
+
+
+def test_make_without_import() -> None:
+    code = (
+        "import gymnasium as gym, sys\n"
+        "assert 'parts_env' not in sys.modules\n"
+        "env = gym.make('parts_env:PartsRearrange-v0', n_parts=2)\n"
+        "obs, info = env.reset(seed=0)\n"
+        "print(obs['observation'].shape)\n"
+    )
+    res = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False
+    )
+    assert res.returncode == 0, res.stderr
+    assert "(10,)" in res.stdout
+
+
+def test_registration_and_exports() -> None:
+    assert ENV_ID in gym.registry
+    spec = gym.registry[ENV_ID]
+    assert spec.max_episode_steps is None
+    assert parts_env.__version__ == "0.1.0"
+    for name in ("Task", "make_task", "PartsRearrangeEnv", "Layout", "sample_layout"):
+        assert hasattr(parts_env, name)
+    env = gym.make(ENV_ID)
+    assert env.unwrapped.n_parts == 6
+    env.close()
+
+
+# ---------------------------------------------------------------- determinism and streams
+def test_same_seed_same_rollout_500_steps() -> None:
+    a = _rollout(PartsRearrangeEnv(n_parts=4), seed=7, n=500)
+    b = _rollout(PartsRearrangeEnv(n_parts=4), seed=7, n=500)
+    assert len(a) == len(b)
+    for (o1, r1, t1, u1, i1), (o2, r2, t2, u2, i2) in zip(a, b, strict=True):
+        for k in o1:
+            np.testing.assert_array_equal(o1[k], o2[k])
+        assert r1 == r2 and t1 == t2 and u1 == u2
+        assert i1 == i2
+
+
+def test_different_seeds_differ() -> None:
+    env = PartsRearrangeEnv(n_parts=3)
+    o1, _ = env.reset(seed=1)
+    o2, _ = env.reset(seed=2)
+    assert not np.array_equal(o1["desired_goal"], o2["desired_goal"])
+    assert not np.array_equal(o1["observation"], o2["observation"])
+
+
+def test_unseeded_reset_after_seeded_is_reproducible() -> None:
+    env = PartsRearrangeEnv(n_parts=3)
+    env.reset(seed=5)
+    o1, _ = env.reset()
+    env.reset(seed=5)
+    o2, _ = env.reset()
+    np.testing.assert_array_equal(o1["observation"], o2["observation"])
+
+
+def test_streams_are_independent() -> None:
+    # noise level only changes the measurement and actuation streams, never the layout
+    quiet, noisy = PartsRearrangeEnv(n_parts=4, noise="none"), PartsRearrangeEnv(n_parts=4)
+    oq, _ = quiet.reset(seed=11)
+    on, _ = noisy.reset(seed=11)
+    np.testing.assert_array_equal(oq["desired_goal"], on["desired_goal"])
+    np.testing.assert_array_equal(quiet.true_state().parts, noisy.true_state().parts)
+    np.testing.assert_array_equal(quiet.true_state().robot, noisy.true_state().robot)
+    # the measurement model never shifts the actuation stream: same true trajectory
+    g = PartsRearrangeEnv(n_parts=4, noise="high")
+    t = PartsRearrangeEnv(n_parts=4, noise="high", noise_model="outliers")
+    g.reset(seed=3)
+    t.reset(seed=3)
+    rng = np.random.default_rng(0)
+    for _ in range(30):
+        a = rng.uniform(-1, 1, 4).astype(np.float32)
+        og = g.step(a)[0]
+        ot = t.step(a)[0]
+        np.testing.assert_array_equal(g.true_state().robot, t.true_state().robot)
+        np.testing.assert_array_equal(g.true_state().parts, t.true_state().parts)
+    assert not np.array_equal(og["observation"], ot["observation"])
+
+
+def test_free_space_matches_actuation_stream() -> None:
+    seed = 21
+    env = PartsRearrangeEnv(n_parts=1, noise="medium")
+    env.reset(seed=seed, options={"layout": CENTRE})
+    task = env.unwrapped.task
+    act = np.random.default_rng(np.random.SeedSequence(seed).spawn(3)[2])
+    std = np.sqrt(np.diag(task.proc_cov))
+    rng = np.random.default_rng(0)
+    for k in range(25):
+        a = rng.uniform(-1, 1, 4).astype(np.float32)
+        a[3] = -1.0
+        centre = env.true_state().robot[:2] - 15.0
+        if np.hypot(*centre) > 3.0:
+            a[:2] = -centre / np.hypot(*centre)
+        before = env.true_state().robot
+        env.step(a)
+        eta = std * act.standard_normal(3)
+        v = a[:2].astype(float)
+        v = v / max(1.0, float(np.hypot(*v)))
+        expected = before + np.r_[task.tau * task.max_speed * v, task.tau * 3.0 * a[2]] + eta
+        got = env.true_state().robot
+        dth = np.angle(np.exp(1j * (got[2] - expected[2])))
+        assert np.max(np.abs(got[:2] - expected[:2])) < 0.01 * task.step_length, k
+        assert abs(dth) < 0.01 * task.step_length
+
+
+# ---------------------------------------------------------------- noise and truth
+def test_observation_noise_levels() -> None:
+    for noise, exact in (("none", True), ("medium", False)):
+        env = PartsRearrangeEnv(n_parts=3, noise=noise)
+        obs, _ = env.reset(seed=0)
+        for _ in range(3):
+            obs = env.step(env.action_space.sample())[0]
+        st = env.true_state()
+        fields = split_observation(obs["observation"], 3)
+        truth = np.concatenate([st.robot, st.parts.ravel()]).astype(np.float32)
+        seen = np.concatenate([fields.robot, fields.parts.ravel()]).astype(np.float32)
+        assert np.array_equal(seen, truth) == exact
+        np.testing.assert_array_equal(obs["achieved_goal"], obs["observation"][7:])
+        assert obs["observation"].dtype == np.float32
+
+
+def test_measurement_variance_matches_task() -> None:
+    env = PartsRearrangeEnv(n_parts=2, noise="high", noise_model="student_t")
+    env.reset(
+        seed=0,
+        options={"layout": {**CENTRE, "parts": [[4, 4], [26, 4]], "goals": [[24, 24], [6, 24]]}},
+    )
+    errs = []
+    for _ in range(2000):
+        obs = env.step(np.zeros(4, dtype=np.float32))[0]
+        st = env.true_state()
+        errs.append(obs["achieved_goal"] - st.parts.ravel())
+    var = np.var(np.array(errs), axis=0)
+    assert np.allclose(var, 5.0, rtol=0.25)
+
+
+def test_saturation_is_counted() -> None:
+    env = PartsRearrangeEnv(n_parts=1, noise=400.0, sensor_margin=1.0)
+    env.reset(seed=0)
+    total = 0
+    for _ in range(20):
+        obs, _, _, _, info = env.step(np.zeros(4, dtype=np.float32))
+        total += info["saturated"]
+        assert obs in env.observation_space
+    assert total > 0
+
+
+def test_no_info_value_holds_the_truth() -> None:
+    env = PartsRearrangeEnv(n_parts=3, noise="none")
+    _, info = env.reset(seed=0)
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        st = env.true_state()
+        truth = set(np.round(np.concatenate([st.robot, st.parts.ravel()]), 9).tolist())
+        assert set(info) == INFO_KEYS
+
+        def scan(v, truth=truth):
+            if isinstance(v, dict):
+                for x in v.values():
+                    scan(x, truth)
+            elif isinstance(v, (list, tuple)):
+                for x in v:
+                    scan(x, truth)
+            elif isinstance(v, float):
+                assert round(v, 9) not in truth or v in (0.0, 1.0)
+            else:
+                assert not isinstance(v, np.ndarray)
+
+        scan(info)
+        info = env.step(rng.uniform(-1, 1, 4).astype(np.float32))[4]
+
+
+def test_fresh_arrays_every_call() -> None:
+    env = PartsRearrangeEnv(n_parts=2)
+    o1, _ = env.reset(seed=0)
+    o2 = env.step(np.zeros(4, dtype=np.float32))[0]
+    for k in o1:
+        assert o1[k] is not o2[k] and not np.shares_memory(o1[k], o2[k])
+    assert not np.shares_memory(o2["observation"], o2["achieved_goal"])
+    s1, s2 = env.true_state(), env.true_state()
+    assert s1.parts is not s2.parts
+
+
+# ---------------------------------------------------------------- rewards and episode end
+def test_compute_reward_vectorised() -> None:
+    for reward_type in ("dense", "sparse"):
+        env = PartsRearrangeEnv(n_parts=3, reward_type=reward_type)
+        obs, info = env.reset(seed=0)
+        obs, r, _, _, info = env.step(np.zeros(4, dtype=np.float32))
+        assert isinstance(r, float)
+        assert r == env.compute_reward(obs["achieved_goal"], obs["desired_goal"], info)
+        ag = np.stack([obs["achieved_goal"], obs["desired_goal"]])
+        dg = np.stack([obs["desired_goal"], obs["desired_goal"]])
+        batch = env.compute_reward(ag, dg, [info, info])
+        assert batch.shape == (2,) and batch.dtype == np.float32
+        assert batch[0] == np.float32(r) and batch[1] == 0.0
+        assert env.compute_reward(ag[None], dg[None], None).shape == (1, 2)
+    env = PartsRearrangeEnv(n_parts=1)
+    assert env.compute_reward(np.array([3.0, 4.0]), np.zeros(2), {}) == -5.0
+
+
+def test_success_terminates_on_true_state() -> None:
+    layout = {"robot": [15.0, 15.0, 0.0], "parts": [[5.0, 5.0]], "goals": [[5.1, 5.0]]}
+    env = PartsRearrangeEnv(n_parts=1, noise="high")
+    _, info = env.reset(seed=0, options={"layout": layout})
+    assert info["is_success"]
+    _, _, term, trunc, info = env.step(np.zeros(4, dtype=np.float32))
+    assert term is True and trunc is False and info["is_success"] is True
+
+
+def test_truncation_at_own_limit() -> None:
+    env = PartsRearrangeEnv(n_parts=1, noise="none")
+    env.reset(seed=0, options={"layout": CENTRE})
+    limit = env.unwrapped.task.max_episode_steps
+    assert limit == 800 + 500 * 1
+    zero = np.zeros(4, dtype=np.float32)
+    for k in range(limit):
+        _, _, term, trunc, _ = env.step(zero)
+        assert trunc is (k == limit - 1) and term is False
+
+
+def test_task_after_reset_has_goals() -> None:
+    env = PartsRearrangeEnv(n_parts=3, difficulty="hard")
+    obs, _ = env.reset(seed=0)
+    task = env.unwrapped.task
+    assert task.goals is not None and task.difficulty == 30.0
+    np.testing.assert_allclose(task.goals_array.ravel(), obs["desired_goal"], atol=1e-5)
+
+
+def test_action_dtypes_accepted() -> None:
+    env = PartsRearrangeEnv(n_parts=1)
+    env.reset(seed=0)
+    for a in (np.zeros(4, np.float64), np.zeros(4, np.float16), [0.0, 0.5, -1.0, 1.0]):
+        env.step(a)
+
+
+# ---------------------------------------------------------------- errors
+@pytest.mark.parametrize(
+    ("action", "match"),
+    [
+        (np.array([np.nan, 0, 0, 0], dtype=np.float32), "finite"),
+        (np.zeros(3, dtype=np.float32), r"shape \(4,\).*got shape \(3,\)"),
+        (np.zeros((1, 4), dtype=np.float32), "shape"),
+        (np.array([1.5, 0, 0, 0], dtype=np.float32), r"\[-1, 1\].*1\.5"),
+        (np.array(["a", "b", "c", "d"]), "dtype"),
+    ],
+)
+def test_bad_actions(action, match: str) -> None:
+    env = PartsRearrangeEnv(n_parts=1)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=match):
+        env.step(action)
+
+
+def test_bad_configurations() -> None:
+    with pytest.raises(ValueError, match="noise variance"):
+        PartsRearrangeEnv(noise=-1.0)
+    with pytest.raises(ValueError, match="proc_var"):
+        PartsRearrangeEnv(proc_var=-0.1)
+    with pytest.raises(TypeError, match="valid are"):
+        PartsRearrangeEnv(n_part=3)
+    with pytest.raises(ValueError, match="reward_type"):
+        PartsRearrangeEnv(reward_type="shaped")
+    with pytest.raises(ValueError, match="render_mode"):
+        PartsRearrangeEnv(render_mode="ansi")
+    with pytest.raises(TypeError, match="either task"):
+        PartsRearrangeEnv(task=make_task(2), tau=0.2)
+    env = PartsRearrangeEnv(n_parts=2)
+    with pytest.raises(ValueError, match="overlap"):
+        env.reset(
+            options={
+                "layout": {
+                    "robot": [15, 15, 0],
+                    "parts": [[5, 5], [5.5, 5]],
+                    "goals": [[10, 10], [20, 20]],
+                }
+            }
+        )
+    with pytest.raises(ValueError, match="outside the workspace"):
+        env.reset(
+            options={
+                "layout": {
+                    "robot": [15, 15, 0],
+                    "parts": [[5, 5], [9, 5]],
+                    "goals": [[10, 10], [40, 20]],
+                }
+            }
+        )
+    with pytest.raises(ValueError, match="unknown reset option"):
+        env.reset(options={"layuot": {}})
+    with pytest.raises(RuntimeError, match="reset"):
+        PartsRearrangeEnv(n_parts=1).step(np.zeros(4))
+
+
+def test_task_argument() -> None:
+    task = make_task(2, noise="low", tau=0.05)
+    env = PartsRearrangeEnv(task=task)
+    env.reset(seed=0)
+    assert env.unwrapped.task.tau == 0.05 and env.metadata["render_fps"] == 20
+
+
+# ---------------------------------------------------------------- rendering
+class _Est:
+    robot_mean = np.array([15.0, 15.0, 0.0])
+    robot_cov = np.diag([1.0, 0.5, 0.1])
+    parts_mean = np.array([[10.0, 10.0], [20.0, 20.0]])
+    particles = np.random.default_rng(0).normal(15.0, 1.0, size=(50, 3))
+
+
+def test_render_rgb_array_and_overlay() -> None:
+    env = PartsRearrangeEnv(n_parts=2, render_mode="rgb_array")
+    env.reset(seed=0)
+    plain = env.render()
+    assert plain is not None and plain.dtype == np.uint8 and plain.shape[2] == 3
+    env.unwrapped.set_overlay(_Est())
+    over = env.render()
+    assert over is not None and over.shape == plain.shape and not np.array_equal(over, plain)
+    env.step(np.array([0, 0, 0, 1], dtype=np.float32))
+    assert env.render() is not None
+    env.close()
+    env.close()
+
+
+def test_render_human_headless() -> None:
+    env = PartsRearrangeEnv(n_parts=1, render_mode="human")
+    env.reset(seed=0)
+    assert env.render() is None
+    env.step(np.zeros(4, dtype=np.float32))
+    env.close()
+    env.close()
