@@ -221,8 +221,10 @@ class NavigationController:
     # ------------------------------------------------------------------ phases
     def _act_engage(self, pose: NDArray[np.float64], parts: NDArray[np.float64]) -> Any:
         task = self.task
-        if self.phase in ("select", "done") or self.target is None or self._is_placed(
-            parts, self.target
+        if (
+            self.phase in ("select", "done")
+            or self.target is None
+            or self._is_placed(parts, self.target)
         ):
             self._select(parts)
         if self.target is None:

@@ -42,9 +42,7 @@ def _add_episode(sub: Any) -> None:
         default=None,
         help="easy | medium | hard | a float | none (default: medium for p >= 2)",
     )
-    p.add_argument(
-        "--noise", default="medium", help="none | low | medium | high (default medium)"
-    )
+    p.add_argument("--noise", default="medium", help="none | low | medium | high (default medium)")
     p.add_argument(
         "--noise-model",
         default="gaussian",
@@ -99,9 +97,7 @@ def _write_gif(path: str, frames: list[Any], fps: int) -> None:
     from PIL import Image
 
     images = [Image.fromarray(f) for f in frames]
-    images[0].save(
-        path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0
-    )
+    images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -119,8 +119,8 @@ def difficulty(goals: ArrayLike, radii: ArrayLike) -> float | None:
 
     Examples
     --------
-    >>> round(difficulty([[0.0, 0.0], [7.1, 0.0]], [1.0, 1.0]), 2)
-    25.99
+    >>> round(difficulty([[0.0, 0.0], [7.1, 0.0]], [1.0, 1.0]), 2)  # 100 / ln(7.1² − 2²)
+    26.06
     """
     g = np.asarray(goals, dtype=float)
     r = np.broadcast_to(np.asarray(radii, dtype=float), (len(g),))
@@ -324,8 +324,10 @@ def sample_layout(
             m = r[j] + settings.wall_gap
             for _try in range(200):
                 cand = np.array(
-                    [xmin + m + rng.random() * (xmax - xmin - 2 * m),
-                     ymin + m + rng.random() * (ymax - ymin - 2 * m)]
+                    [
+                        xmin + m + rng.random() * (xmax - xmin - 2 * m),
+                        ymin + m + rng.random() * (ymax - ymin - 2 * m),
+                    ]
                 )
                 if _min_gap_ok(parts, r[: len(parts)], cand, r[j], settings.part_gap) and (
                     _min_gap_ok(g, r, cand, r[j], settings.part_gap)
@@ -341,8 +343,10 @@ def sample_layout(
         m = rr + settings.robot_gap
         for _try in range(500):
             cand = np.array(
-                [xmin + m + rng.random() * (xmax - xmin - 2 * m),
-                 ymin + m + rng.random() * (ymax - ymin - 2 * m)]
+                [
+                    xmin + m + rng.random() * (xmax - xmin - 2 * m),
+                    ymin + m + rng.random() * (ymax - ymin - 2 * m),
+                ]
             )
             if _min_gap_ok(parts, r, cand, rr, settings.robot_gap):
                 theta = float(wrap_angle(rng.uniform(-np.pi, np.pi)))

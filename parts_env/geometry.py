@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["heading_vector", "heading_normal", "wrap_angle"]
+__all__ = ["heading_normal", "heading_vector", "wrap_angle"]
 
 
 def wrap_angle(theta: ArrayLike) -> NDArray[np.float64]:

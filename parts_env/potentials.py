@@ -304,7 +304,7 @@ def engage_log_potential(
     Examples
     --------
     >>> from parts_env.task import make_task
-    >>> task = make_task(1, noise="none")
+    >>> task = make_task(1, noise="none", workspace_boundary=False)  # the seed's form
     >>> lv, g, _ = engage_log_potential([[3.0, 0.0]], [[0.0, 0.0]], 0, task, order=1)
     >>> round(float(lv[0]), 6), g.round(6).tolist()  # 2·log 9 − log 5; 4·3/9 − 2·3/5
     (2.785011, [[0.133333, 0.0]])

@@ -80,12 +80,10 @@ def make_observation_space(task: Task) -> spaces.Dict:
     lo_xy, hi_xy = task.sensor_low, task.sensor_high
     pos_lo = np.tile(lo_xy, p).astype(np.float32)
     pos_hi = np.tile(hi_xy, p).astype(np.float32)
-    obs_lo = np.concatenate(
-        [lo_xy, [-np.pi, 0.0], np.zeros(p), np.tile(lo_xy, p)]
-    ).astype(np.float32)
-    obs_hi = np.concatenate(
-        [hi_xy, [np.pi, 1.0], np.ones(p), np.tile(hi_xy, p)]
-    ).astype(np.float32)
+    obs_lo = np.concatenate([lo_xy, [-np.pi, 0.0], np.zeros(p), np.tile(lo_xy, p)]).astype(
+        np.float32
+    )
+    obs_hi = np.concatenate([hi_xy, [np.pi, 1.0], np.ones(p), np.tile(hi_xy, p)]).astype(np.float32)
     ws = task.workspace
     goal_lo = np.tile(np.array(ws[:2]), p).astype(np.float32)
     goal_hi = np.tile(np.array(ws[2:]), p).astype(np.float32)

@@ -34,8 +34,13 @@ def test_difficulty_matches_formula() -> None:
     for p in (2, 3, 6):
         goals = rng.random((p, 2)) * 30
         radii = 0.5 + rng.random(p)
-        if min(np.hypot(*(goals[i] - goals[j])) - radii[i] - radii[j]
-               for i, j in itertools.combinations(range(p), 2)) < 0.5:
+        if (
+            min(
+                np.hypot(*(goals[i] - goals[j])) - radii[i] - radii[j]
+                for i, j in itertools.combinations(range(p), 2)
+            )
+            < 0.5
+        ):
             continue
         assert difficulty(goals, radii) == pytest.approx(_difficulty_by_hand(goals, radii))
     assert difficulty([[1.0, 1.0]], [1.0]) is None
@@ -94,7 +99,7 @@ def test_validate_layout_errors() -> None:
     assert isinstance(layout, Layout) and layout.robot[2] == 0.0
     with pytest.raises(ValueError, match="robot and part 0 overlap"):
         validate_layout(task, {"robot": [10.0, 24.0], "parts": good["parts"]})
-    with pytest.raises(ValueError, match="part 1 .* outside the workspace"):
+    with pytest.raises(ValueError, match=r"part 1 .* outside the workspace"):
         validate_layout(task, {"robot": [5.0, 5.0], "parts": [[10.0, 25.0], [29.5, 25.0]]})
     with pytest.raises(ValueError, match=r"parts must have shape \(2, 2\)"):
         validate_layout(task, {"robot": [5.0, 5.0], "parts": [[10.0, 25.0]]})

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import warnings
 
 import gymnasium as gym
 import numpy as np
@@ -63,10 +64,13 @@ def test_check_env_heavy_tailed(model: str) -> None:
 
 def test_sb3_check_env() -> None:
     sb3_checker = pytest.importorskip("stable_baselines3.common.env_checker")
-    for p in (1, 6):
-        env = gym.make(ENV_ID, n_parts=p)
-        sb3_checker.check_env(env.unwrapped, warn=True)
-        env.close()
+    for p in (1, 3, 6):
+        for noise in ("none", "high"):
+            env = gym.make(ENV_ID, n_parts=p, noise=noise)
+            with warnings.catch_warnings():
+                warnings.simplefilter("error")  # SB3's advice counts as a failure here
+                sb3_checker.check_env(env.unwrapped, warn=True)
+            env.close()
 
 
 @pytest.mark.parametrize("mode", ["sync", "async"])

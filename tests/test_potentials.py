@@ -467,7 +467,7 @@ def test_boundary_terms_value_gradient_hessian(p: int) -> None:
     d = 2.3
     poses = free_poses(rng, parts, off, 0, d, 10)
     poses = poses[np.all((poses[:, :2] > 4.5) & (poses[:, :2] < 25.5), axis=1)]
-    for m, x in enumerate(poses):
+    for x in poses:
         q = x[:2] + d * np.array([math.cos(x[2]), math.sin(x[2])])
         lv_on = move_log_potential(x[None], parts, 0, d, on, order=0)[0][0]
         lv_off = move_log_potential(x[None], parts, 0, d, off, order=0)[0][0]

@@ -1,0 +1,93 @@
+"""The analytic navigation-function controller on the environment (issue 2, acceptance 3)."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import parts_env  # noqa: F401  (registers the env)
+from baselines.nav import NavigationController
+from baselines.policy import Policy
+from leaderboard.episode import run_episode
+from parts_env import control
+
+
+def _rates(p: int, difficulty: str, seeds: range) -> tuple[int, int, list[int]]:
+    env = gym.make("PartsRearrange-v0", n_parts=p, noise="none", difficulty=difficulty)
+    ok = clean = 0
+    steps = []
+    for s in seeds:
+        r = run_episode(env, NavigationController(), seed=s)
+        ok += r.success
+        clean += r.summary["collisions"] == 0
+        steps.append(r.steps)
+    env.close()
+    return ok, clean, steps
+
+
+@pytest.mark.parametrize("difficulty", ["easy", "medium", "hard"])
+def test_noise_free_p3_quick(difficulty: str) -> None:
+    ok, clean, _ = _rates(3, difficulty, range(8))
+    assert ok == 8 and clean >= 7
+
+
+def test_noise_free_p6_quick() -> None:
+    ok, clean, _ = _rates(6, "medium", range(4))
+    assert ok >= 3 and clean >= 3
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("difficulty", ["easy", "medium", "hard"])
+def test_noise_free_acceptance(difficulty: str) -> None:
+    """Issue 2 acceptance 3: p = 6 ≥ 95 % success and collision-free; p = 3 30/30, ≥ 29."""
+    ok, clean, _ = _rates(6, difficulty, range(30))
+    assert ok >= 29 and clean >= 29
+    ok, clean, _ = _rates(3, difficulty, range(30))
+    assert ok == 30 and clean >= 29
+
+
+def test_protocol_and_closed_loop_map() -> None:
+    env = gym.make("PartsRearrange-v0", n_parts=3, noise="none", difficulty="hard")
+    obs, _ = env.reset(seed=4)
+    ctrl = NavigationController()
+    assert isinstance(ctrl, Policy)
+    ctrl.reset(obs, env.unwrapped.task)
+    rng = np.random.default_rng(0)
+    seen = set()
+    for _ in range(400):
+        action = ctrl.act(None, obs)
+        assert action.shape == (4,) and action.dtype == np.float32
+        assert np.all(np.abs(action) <= 1.0)
+        sub = ctrl.subtask
+        if sub is not None and sub.phase not in seen:
+            seen.add(sub.phase)
+            pose = obs["observation"][:3].astype(float)
+            poses = pose + rng.normal(0, 0.3, (16, 3))
+            mapped = ctrl.closed_loop_map(poses)
+            assert mapped.shape == (16, 3)
+            # the map is the law the action came from: at the observed pose it reproduces it
+            if sub.phase == "engage":
+                parts = obs["observation"][7:].reshape(3, 2).astype(float)
+                ref = control.closed_loop_map(pose[None], parts, env.unwrapped.task, sub)[0]
+                np.testing.assert_allclose(ctrl.closed_loop_map(pose[None])[0], ref)
+            # its Jacobian against central differences
+            jac = ctrl.closed_loop_jacobian(poses)
+            h = 1e-6
+            for a in range(3):
+                e = np.zeros(3)
+                e[a] = h
+                fd = (ctrl.closed_loop_map(poses + e) - ctrl.closed_loop_map(poses - e)) / (2 * h)
+                fd[:, 2] = (fd[:, 2] + np.pi / h) % (2 * np.pi / h) - np.pi / h  # unwrap θ
+                good = np.all(np.isfinite(fd), axis=1)
+                np.testing.assert_allclose(jac[good, :, a], fd[good], rtol=1e-4, atol=1e-4)
+        obs, _, terminated, truncated, _ = env.step(action)
+        if terminated or truncated:
+            break
+    assert seen == {"engage", "move"}
+    env.close()
+
+
+def test_act_before_reset_is_a_clear_error() -> None:
+    with pytest.raises(RuntimeError, match="call reset"):
+        NavigationController().act(None, {"observation": np.zeros(13, np.float32)})
