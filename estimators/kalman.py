@@ -131,9 +131,14 @@ class KalmanEstimator:
     part_process_var : float, optional
         Process variance per axis of the parts' static model; default ``task.proc_var``
         (0.06 as the seed); ``0`` for truly static parts.
+    backend : {"auto", "numpy", "numba"}
+        Implementation of the parts' filters (:class:`estimators.parts.PartsTracker`).
     """
 
-    def __init__(self, *, part_process_var: float | None = None) -> None:
+    def __init__(self, *, part_process_var: float | None = None, backend: str = "auto") -> None:
+        from estimators.particle import resolve_backend
+
+        self.backend = resolve_backend(backend)
         if part_process_var is not None and not (
             np.isfinite(part_process_var) and part_process_var >= 0
         ):
@@ -154,7 +159,9 @@ class KalmanEstimator:
         self._mean = o.robot.copy()
         self._mean[2] = float(wrap_angle(self._mean[2]))
         self._cov = self._r.copy()
-        self._parts = PartsTracker(task, part_process_var=self.part_process_var)
+        self._parts = PartsTracker(
+            task, part_process_var=self.part_process_var, backend=self.backend
+        )
         parts_mean, parts_cov = self._parts.reset(o, self._mean, self._cov)
         return Estimate(self._mean.copy(), self._cov.copy(), parts_mean, parts_cov)
 

@@ -9,6 +9,7 @@ step is ``τ · (v, ω)``.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -54,6 +55,14 @@ def command_displacement(action: NDArray[np.floating], task: Task) -> FloatArray
     (0.6, 0.15)
     """
     a = np.asarray(action, dtype=float)
+    if a.shape == (4,):  # the per-step case: scalar arithmetic, same formulas
+        vx, vy, om = float(a[0]), float(a[1]), float(a[2])
+        if not (math.isfinite(vx) and math.isfinite(vy) and math.isfinite(om)):
+            raise ValueError(f"action must be finite, got {a}")
+        if not math.isfinite(float(a[3])):
+            raise ValueError(f"action must be finite, got {a}")
+        sc = task.tau * task.max_speed / max(math.sqrt(vx * vx + vy * vy), 1.0)
+        return np.array([vx * sc, vy * sc, om * (task.tau * task.max_turn_rate)])
     if a.ndim < 1 or a.shape[-1] != 4:
         raise ValueError(f"action must have shape (4,) [vx, vy, ω, grip], got {a.shape}")
     if not np.all(np.isfinite(a)):

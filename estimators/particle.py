@@ -33,7 +33,10 @@ no particle explains the reading within ``recovery_sigma`` standard deviations
 
 from __future__ import annotations
 
+import functools
+import importlib.util
 import math
+import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -43,12 +46,13 @@ from numpy.typing import NDArray
 
 from estimators.base import Estimate
 from estimators.model import command_displacement, parse_observation
-from estimators.noise import PoseNoise, diag_or_none, mat_apply, quad_form
+from estimators.noise import PoseNoise, _is_diag, diag_or_none, mat_apply, quad_form
 from estimators.parts import PartsTracker
 from estimators.resampling import Resampler, counts_to_indices, get_resampler
 from parts_env.task import Task
 
 __all__ = [
+    "BACKENDS",
     "MOTION_MODELS",
     "PROPOSALS",
     "BootstrapProposal",
@@ -58,6 +62,8 @@ __all__ = [
     "ParticleEstimator",
     "ParticleFilter",
     "SIRParticleEstimator",
+    "numba_available",
+    "resolve_backend",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -213,6 +219,70 @@ def _check_positive_int(name: str, value: Any) -> int:
     return int(value)
 
 
+BACKENDS: tuple[str, ...] = ("auto", "numpy", "numba")
+
+
+def numba_available() -> bool:
+    """Whether the optional compiled backend (``pip install parts-rearrange[fast]``) is
+    importable (checked without importing numba)."""
+    return importlib.util.find_spec("numba") is not None
+
+
+def resolve_backend(backend: str) -> str:
+    """``"auto"`` → ``"numba"`` if numba is installed, else ``"numpy"``; validates names.
+
+    Raises
+    ------
+    ValueError
+        For an unknown name, or ``"numba"`` without numba installed.
+    """
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {list(BACKENDS)}, got {backend!r}")
+    if backend == "auto":
+        return "numba" if numba_available() else "numpy"
+    if backend == "numba" and not numba_available():
+        raise ValueError(
+            "backend='numba' needs numba: pip install 'parts-rearrange[fast]' (or numba>=0.59); "
+            "or use backend='numpy'"
+        )
+    return backend
+
+
+def _kernels() -> Any:
+    from estimators import _kernels
+
+    return _kernels
+
+
+class _BufferPool:
+    """Reuse large step arrays once nothing outside the pool references them.
+
+    A fresh multi-megabyte array costs a page fault per 4 KiB page on first touch (about
+    0.5 ms for the ``(1, 3, 10⁵)`` particle array on a VM), more than the whole filter
+    arithmetic. A pooled array is handed out again only when ``sys.getrefcount`` shows the
+    pool holds the sole reference (no earlier ``FilterStep``, ``Estimate`` or view of it is
+    alive), so nothing a caller holds is ever overwritten. Small arrays bypass the pool.
+    """
+
+    MIN_SIZE = 8192  # elements
+
+    def __init__(self) -> None:
+        self._free: dict[tuple[tuple[int, ...], str], list[NDArray[Any]]] = {}
+
+    def empty(self, shape: tuple[int, ...], dtype: Any = np.float64) -> NDArray[Any]:
+        if math.prod(shape) < self.MIN_SIZE:
+            return np.empty(shape, dtype)
+        key = (shape, np.dtype(dtype).str)
+        bufs = self._free.setdefault(key, [])
+        for i in range(len(bufs)):
+            if sys.getrefcount(bufs[i]) == 2:  # the list's reference and the argument's
+                return bufs[i]
+        a = np.empty(shape, dtype)
+        if len(bufs) < 6:
+            bufs.append(a)
+        return a
+
+
 class ParticleFilter:
     """``B`` robot-pose particle filters stepped as one ``(B, 3, N)`` computation.
 
@@ -231,6 +301,12 @@ class ParticleFilter:
     recovery_sigma : float or None
         Re-initialise when no particle explains a reading within this many standard
         deviations (Gaussian noise); ``None`` only recovers from all-zero likelihoods.
+    backend : {"auto", "numpy", "numba"}
+        ``numpy`` is the reference implementation; ``numba`` runs the same arithmetic on the
+        same random draws in compiled kernels (:mod:`estimators._kernels`; agrees with numpy
+        to ~1e-12, batched still equals one-by-one bit for bit); ``auto`` (default) picks
+        ``numba`` when it is installed. Under non-Gaussian noise the numba backend uses the
+        numpy proposal and compiles the rest.
     """
 
     def __init__(
@@ -243,6 +319,7 @@ class ParticleFilter:
         resampler: str = "systematic",
         threshold: float = 0.5,
         recovery_sigma: float | None = 100.0,
+        backend: str = "auto",
     ) -> None:
         self.n = _check_positive_int("n_particles", n_particles)
         if proposal not in PROPOSALS:
@@ -254,6 +331,7 @@ class ParticleFilter:
             raise ValueError(f"threshold must be in [0, 1] (a fraction of N), got {threshold!r}")
         if recovery_sigma is not None and not (recovery_sigma > 0):
             raise ValueError(f"recovery_sigma must be > 0 or None, got {recovery_sigma!r}")
+        self.backend = resolve_backend(backend)
         self.noise = noise
         self.proposal = PROPOSALS[proposal](noise)
         self.motion = motion
@@ -262,10 +340,26 @@ class ParticleFilter:
         self.recovery_sigma = recovery_sigma
         self._rec2 = math.inf if recovery_sigma is None else float(recovery_sigma) ** 2
         self._init_chol = np.linalg.cholesky(noise.meas_cov)
+        self._init_chol_d = diag_or_none(self._init_chol)
         self._maps: list[ClosedLoopMap | None] = []
         self.x = np.zeros((0, 3, self.n))
         self.logw = np.zeros((0, self.n))
         self.rngs: list[np.random.Generator] = []
+        self._k: Any = None
+        if self.backend == "numba":
+            self._k = _kernels()
+            prop = self.proposal
+            self._kgain = prop.gain if isinstance(prop, OptimalGaussianProposal) else np.eye(3)
+            self._kprec = prop.pred_prec if isinstance(prop, OptimalGaussianProposal) else prop.prec
+            self._kdiag = all(_is_diag(m) for m in (self._kgain, prop.chol, self._kprec))
+            self._kopt = isinstance(prop, OptimalGaussianProposal)
+            self._klog_norm = float(prop.log_norm)
+        self._thr_n = self.threshold * self.n
+        self._eps = np.empty((0, 3, self.n))
+        self._eps_fill: list[Callable[[], Any]] = []
+        self._lnn = -math.log(self.n)
+        self._pool = _BufferPool()
+        self._marks = np.empty(self.n + 1, np.int64)  # resampling scratch (numba)
 
     @property
     def batch(self) -> int:
@@ -298,40 +392,53 @@ class ParticleFilter:
             raise ValueError(f"need one generator per filter: B={z.shape[0]}, got {len(rngs)}")
         self.rngs = list(rngs)
         b = z.shape[0]
+        # reused buffer of the proposal's normals and one bound fill per filter
+        self._eps = np.empty((b, 3, self.n))
+        self._eps_fill = [
+            functools.partial(g.standard_normal, out=self._eps[i]) for i, g in enumerate(self.rngs)
+        ]
+        self._pooled = 3 * b * self.n >= _BufferPool.MIN_SIZE
+        self._scratch = (np.empty((b, self.n)), np.empty(b), np.empty(b, np.int64), np.empty(b))
+        self._all_rows = np.ones(b, np.bool_)
+        self._one_row = np.zeros(1, np.intp)
         self.x = np.empty((b, 3, self.n))
-        self._init_rows(np.arange(b), z)
-        self.logw = np.full((b, self.n), -math.log(self.n))
+        self._init_rows(np.arange(b), z, self.x)
+        self.logw = np.full((b, self.n), self._lnn)
         w = np.full((b, self.n), 1.0 / self.n)
         mean, cov = self._moments(self.x, w)
         return FilterStep(
             mean, cov, self.x, w, np.full(b, float(self.n)), np.zeros(b, bool), np.zeros(b, bool)
         )
 
-    def _init_rows(self, rows: NDArray[np.intp], z: FloatArray) -> None:
+    def _init_rows(self, rows: NDArray[np.intp], z: FloatArray, target: FloatArray) -> None:
         eps = np.empty((len(rows), 3, self.n))
         for k, b in enumerate(rows):
             self.rngs[b].standard_normal(out=eps[k])
-        x = mat_apply(self._init_chol, eps, diag_or_none(self._init_chol))
+        x = mat_apply(self._init_chol, eps, self._init_chol_d)
         x += z[rows][:, :, None]
         _wrap_inplace(x[:, 2])
-        self.x[rows] = x
+        target[rows] = x
 
     def _check_z(self, z: NDArray[np.floating]) -> FloatArray:
         zz = np.asarray(z, dtype=float)
         if zz.ndim != 2 or zz.shape[1] != 3:
             raise ValueError(f"observations must have shape (B, 3) [x, y, θ], got {zz.shape}")
-        if not np.all(np.isfinite(zz)):
+        # a finite sum proves every entry finite (NaN / inf propagate); else check each
+        if not math.isfinite(_sum(zz, axis=None)) and not np.isfinite(zz).all():
             raise ValueError(f"observation must be finite, got {zz.tolist()}")
         return zz
 
+    def _delta(self, delta: NDArray[np.floating] | None) -> FloatArray:
+        if delta is None:
+            raise ValueError("the control-input motion model needs the command displacement")
+        d = np.asarray(delta, dtype=float)
+        if d.shape != (self.batch, 3):
+            raise ValueError(f"delta must have shape ({self.batch}, 3), got {d.shape}")
+        return d
+
     def _predict(self, delta: NDArray[np.floating] | None) -> FloatArray:
         if self.motion == "control-input":
-            if delta is None:
-                raise ValueError("the control-input motion model needs the command displacement")
-            d = np.asarray(delta, dtype=float)
-            if d.shape != (self.batch, 3):
-                raise ValueError(f"delta must have shape ({self.batch}, 3), got {d.shape}")
-            return self.x + d[:, :, None]
+            return self.x + self._delta(delta)[:, :, None]
         if len(self._maps) != self.batch or any(m is None for m in self._maps):
             raise RuntimeError(
                 "motion='closed-loop' needs the controller's closed-loop map: call "
@@ -350,6 +457,95 @@ class ParticleFilter:
             f[b] = out.T
         return f
 
+    def _step_compiled(self, zz: FloatArray, delta: NDArray[np.floating] | None) -> FilterStep:
+        """:meth:`step` under Gaussian noise with the numba backend (same draws, same
+        order; see :mod:`estimators._kernels`)."""
+        bsz, n, k = zz.shape[0], self.n, self._k
+        # predict (and validate) before drawing, as the numpy path does
+        if self.motion == "control-input":
+            d, f, use_f = self._delta(delta), self.x, False
+        else:
+            d, f, use_f = np.zeros((bsz, 3)), self._predict(delta), True
+        for fill in self._eps_fill:
+            fill()
+        prop = self.proposal
+        new = self._pool.empty if self._pooled else np.empty
+        x = new((bsz, 3, n))
+        lw = new((bsz, n))  # a separate buffer from logw keeps the loops vectorised
+        w = new((bsz, n))
+        q, mx, kmax, qmin = self._scratch
+        lost = np.empty(bsz, np.bool_)
+        mean = np.empty((bsz, 3))
+        cov = np.empty((bsz, 3, 3))
+        ess = np.empty(bsz)
+        common = (
+            self.x, f, d, use_f, zz, self._eps, self._kopt, self._kdiag, self._kgain,
+            prop.chol, self._kprec, self._klog_norm,
+        )  # fmt: skip
+        if n <= self.FUSED_MAX_N:
+            n_lost = k.step(*common, self._rec2, self.logw, x, lw, q, w, mx, kmax, qmin, lost,
+                            mean, cov, ess)  # fmt: skip
+        else:
+            # large N: numpy's SIMD exp beats the kernel's scalar math.exp
+            k.propose(*common, self.logw, x, lw, q, mx, kmax, qmin)
+            np.isfinite(mx, out=lost)
+            if self._rec2 < math.inf:
+                lost &= qmin <= self._rec2
+            np.logical_not(lost, out=lost)
+            n_lost = int(np.count_nonzero(lost))
+        if n_lost:
+            # recovery: re-initialise around the reading with uniform weights (lw = mx = 0)
+            rows = np.flatnonzero(lost)
+            self._init_rows(rows, zz, x)
+            lw[rows] = 0.0
+            mx[rows] = 0.0
+            kmax[rows] = 0
+        if n > self.FUSED_MAX_N:
+            np.subtract(lw, mx[:, None], out=w)
+            np.exp(w, out=w)
+            k.moments(x, w, lw, mx, kmax, self._all_rows, mean, cov, ess)
+        elif n_lost:
+            w[rows] = 1.0  # exp(0 - 0)
+            k.moments(x, w, lw, mx, kmax, lost, mean, cov, ess)
+        resampled = ess < self._thr_n
+        if n_lost:
+            resampled &= ~lost
+        self.x = x
+        self.logw = lw
+        if bsz == 1:
+            if resampled[0]:
+                self._resample_rows(x, w, lw, resampled, self._one_row)
+        elif np.count_nonzero(resampled):
+            self._resample_rows(x, w, lw, resampled, np.flatnonzero(resampled))
+        return FilterStep(mean, cov, x, w, ess, resampled, lost)
+
+    def _resample_rows(
+        self,
+        x: FloatArray,
+        w: FloatArray,
+        lw: FloatArray,
+        which: NDArray[np.bool_],
+        rows: NDArray[np.intp],
+    ) -> None:
+        """Resample rows ``rows`` (mask ``which``) of the step's particles into ``self.x``."""
+        bsz, n = x.shape[0], self.n
+        k = self._k
+        if k is not None and self.resampler.name == "systematic":
+            u = np.zeros(bsz)
+            for b in rows:
+                u[b] = self.rngs[b].random()  # = random(1)[0], the scheme's draw
+            self.x = self._pool.empty((bsz, 3, n)) if self._pooled else np.empty_like(x)
+            k.resample_systematic(x, w, u, which, self.x, self._marks)
+        else:
+            draws = np.stack([self.resampler.draw(self.rngs[b], n) for b in rows])
+            idx = counts_to_indices(self.resampler.counts(w[rows], draws))
+            self.x = _gather(x, rows, idx)
+        lw[rows] = self._lnn
+
+    #: numba backend: up to this N one fused kernel call per step (``math.exp``); above,
+    #: propose / numpy ``exp`` / moments (numpy's SIMD exp is ~5x faster than libm's)
+    FUSED_MAX_N = 2048
+
     def step(self, z: NDArray[np.floating], delta: NDArray[np.floating] | None) -> FilterStep:
         """One predict / weight / estimate / resample step of all ``B`` filters.
 
@@ -365,56 +561,56 @@ class ParticleFilter:
         zz = self._check_z(z)
         if zz.shape[0] != self.batch:
             raise ValueError(f"observations must have shape ({self.batch}, 3), got {zz.shape}")
-        n, bsz = self.n, self.batch
+        bsz = self.batch
+        k = self._k
+        if k is not None and self.noise.kind == "gaussian":
+            return self._step_compiled(zz, delta)
         f = self._predict(delta)
-        eps = np.empty((bsz, 3, n))
-        for b in range(bsz):
-            self.rngs[b].standard_normal(out=eps[b])
-        x, inc, mahal2 = self.proposal.propose(f, zz, eps)
+        for fill in self._eps_fill:
+            fill()
+        x, inc, mahal2 = self.proposal.propose(f, zz, self._eps)
         _wrap_inplace(x[:, 2])
-        lw = self.logw + inc
-        mx = _max(lw, axis=-1)
+        lw = self.logw
+        lw += inc
+        if k is not None:
+            kmax = np.argmax(lw, axis=-1)
+            mx = lw[np.arange(bsz), kmax]
+        else:
+            mx = _max(lw, axis=-1)
         lost = ~np.isfinite(mx)
         if mahal2 is not None and self._rec2 < math.inf:
             lost |= _min(mahal2, axis=-1) > self._rec2
-        any_lost = bool(lost.any())
+        any_lost = bool(np.count_nonzero(lost))
         if any_lost:
-            lw[lost] = 0.0
-            mx = np.where(lost, 0.0, mx)
-        mx = mx[:, None]
-        w = np.subtract(lw, mx)
-        np.exp(w, out=w)
-        s = _sum(w, axis=-1)[:, None]
-        w /= s
-        np.log(s, out=s)
-        s += mx
-        lw -= s
-        if any_lost:
+            # recovery: re-initialise around the reading with uniform weights (lw = mx = 0)
             rows = np.flatnonzero(lost)
-            self.x = x
-            self._init_rows(rows, zz)
-            x = self.x
-            lw[rows] = -math.log(n)
-            w[rows] = 1.0 / n
-        ess = 1.0 / np.einsum("bn,bn->b", w, w)
-        mean, cov = self._moments(x, w)
-        resampled = ess < self.threshold * n
+            self._init_rows(rows, zz, x)
+            lw[rows] = 0.0
+            mx = np.where(lost, 0.0, mx)
+            if k is not None:
+                kmax[rows] = 0
+        w = np.subtract(lw, mx[:, None])
+        np.exp(w, out=w)
+        if k is not None:
+            mean = np.empty((bsz, 3))
+            cov = np.empty((bsz, 3, 3))
+            ess = np.empty(bsz)
+            k.moments(x, w, lw, mx, kmax, self._all_rows, mean, cov, ess)
+        else:
+            s = _sum(w, axis=-1)[:, None]
+            w /= s
+            np.log(s, out=s)
+            s += mx[:, None]
+            lw -= s
+            ess = 1.0 / np.einsum("bn,bn->b", w, w)
+            mean, cov = self._moments(x, w)
+        resampled = ess < self._thr_n
         if any_lost:
             resampled &= ~lost
-        self.x, self.logw = x, lw
-        if resampled.any():
-            rows = np.flatnonzero(resampled)
-            draws = np.stack([self.resampler.draw(self.rngs[b], n) for b in rows])
-            idx = counts_to_indices(self.resampler.counts(w[rows], draws))
-            if len(rows) == bsz:
-                self.x = np.take_along_axis(x, idx[:, None, :], axis=-1)
-                self.logw = np.full((bsz, n), -math.log(n))
-            else:
-                new_x = x.copy()
-                new_x[rows] = np.take_along_axis(x[rows], idx[:, None, :], axis=-1)
-                new_lw = lw.copy()
-                new_lw[rows] = -math.log(n)
-                self.x, self.logw = new_x, new_lw
+        self.x = x
+        self.logw = lw
+        if np.count_nonzero(resampled):
+            self._resample_rows(x, w, lw, resampled, np.flatnonzero(resampled))
         return FilterStep(mean, cov, x, w, ess, resampled, lost)
 
     @staticmethod
@@ -429,7 +625,8 @@ class ParticleFilter:
         _wrap_inplace(d[:, 2])
         wd = d * w[:, None, :]
         cov = np.einsum("bin,bjn->bij", wd, d)
-        cov = 0.5 * (cov + cov.transpose(0, 2, 1))
+        cov += cov.transpose(0, 2, 1)
+        cov *= 0.5
         return mean, cov
 
     @property
@@ -441,6 +638,22 @@ class ParticleFilter:
     def weights(self) -> FloatArray:
         """Current normalised weights ``(B, N)``."""
         return np.exp(self.logw)
+
+
+def _gather(x: FloatArray, rows: NDArray[np.intp], idx: NDArray[np.int64]) -> FloatArray:
+    """``x`` with rows ``rows`` replaced by their particles ``idx`` (R, N) (a new array)."""
+    bsz, _, n = x.shape
+    if len(rows) == bsz:
+        src, out = x, None
+    else:
+        src, out = x[rows], x.copy()
+    r = len(rows)
+    flat = idx[:, None, :] + (np.arange(r * 3) * n).reshape(r, 3, 1)
+    new = np.take(src.reshape(-1), flat)
+    if out is None:
+        return new
+    out[rows] = new
+    return out
 
 
 # ---------------------------------------------------------------------------- estimators
@@ -463,6 +676,9 @@ class ParticleEstimator:
         ``task.proc_var``).
     recovery_sigma : float or None
         See :class:`ParticleFilter`.
+    backend : {"auto", "numpy", "numba"}
+        Implementation of the robot filter and the parts' Kalman filters (see
+        :class:`ParticleFilter`); ``auto`` (default) uses numba when it is installed.
 
     Notes
     -----
@@ -482,8 +698,10 @@ class ParticleEstimator:
         threshold: float = 0.5,
         part_process_var: float | None = None,
         recovery_sigma: float | None = 100.0,
+        backend: str = "auto",
     ) -> None:
         self.n_particles = _check_positive_int("n_particles", n_particles)
+        self.backend = resolve_backend(backend)
         self.proposal = self.proposal_name if proposal is None else proposal
         self.options: dict[str, Any] = dict(
             proposal=self.proposal,
@@ -491,12 +709,13 @@ class ParticleEstimator:
             resampler=resampler,
             threshold=threshold,
             recovery_sigma=recovery_sigma,
+            backend=self.backend,
         )
-        # validate now (fail at construction, not at reset)
+        # validate now (fail at construction, not at reset; numpy: no kernel load here)
         ParticleFilter(
             self.n_particles,
             PoseNoise(np.eye(3), np.eye(3)),
-            **self.options,
+            **{**self.options, "backend": "numpy"},
         )
         self.part_process_var = part_process_var
         self.motion = motion
@@ -523,9 +742,12 @@ class ParticleEstimator:
         if self._map is not None:
             self._filter.bind_closed_loop(self._map)
         res = self._filter.reset(o.robot[None, :], [rng])
-        self._parts = PartsTracker(task, part_process_var=self.part_process_var)
-        pm, pc = self._parts.reset(o, res.mean[0], self._floor(res.cov[0]))
-        return self._estimate(res, pm, pc)
+        self._parts = PartsTracker(
+            task, part_process_var=self.part_process_var, backend=self.backend
+        )
+        cov = self._floor(res.cov[0])
+        pm, pc = self._parts.reset(o, res.mean[0], cov)
+        return self._estimate(res, cov, pm, pc)
 
     def step(self, action: NDArray[np.floating], obs: dict[str, Any]) -> Estimate:
         """Propagate with the commanded ``action`` (4,), weight by ``obs``, resample."""
@@ -537,19 +759,21 @@ class ParticleEstimator:
         res = self._filter.step(o.robot[None, :], delta)
         cov = self._floor(res.cov[0])
         pm, pc = self._parts.step(o, res.mean[0], cov)
-        return self._estimate(res, pm, pc)
+        return self._estimate(res, cov, pm, pc)
 
     def _floor(self, cov: FloatArray) -> FloatArray:
         assert self._task is not None
         c = cov.copy()
-        idx = np.arange(3)
-        c[idx, idx] = np.maximum(c[idx, idx], self._task.variance_floor)
+        diag = c.reshape(-1)[::4]  # a view of the diagonal of the (3, 3) copy
+        np.maximum(diag, self._task.variance_floor, out=diag)
         return c
 
-    def _estimate(self, res: FilterStep, pm: FloatArray, pc: FloatArray) -> Estimate:
+    def _estimate(
+        self, res: FilterStep, cov: FloatArray, pm: FloatArray, pc: FloatArray
+    ) -> Estimate:
         return Estimate(
             robot_mean=res.mean[0],
-            robot_cov=self._floor(res.cov[0]),
+            robot_cov=cov.copy(),
             parts_mean=pm,
             parts_cov=pc,
             particles=res.particles[0].T,

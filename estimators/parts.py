@@ -23,7 +23,7 @@ from parts_env.geometry import heading_normal, heading_vector
 from parts_env.spaces import ObservationParts
 from parts_env.task import Task
 
-__all__ = ["PartsTracker", "carried_part"]
+__all__ = ["PartsTracker", "carried_part", "static_kf_step"]
 
 FloatArray = NDArray[np.float64]
 
@@ -41,6 +41,63 @@ def carried_part(
     return mean, 0.5 * (cov + cov.T)
 
 
+def static_kf_step(
+    mean: NDArray[np.floating],
+    cov: NDArray[np.floating],
+    z: NDArray[np.floating],
+    q: NDArray[np.floating],
+    r: NDArray[np.floating],
+) -> tuple[FloatArray, FloatArray]:
+    """Static-model Kalman predict ``P⁻ = P + Q`` and update with ``z = x + ν`` (Joseph form),
+    all ``p`` 2-D filters at once in closed form (no ``solve``, no matmul).
+
+    Equal to ``kf_update(*kf_predict(mean, cov, q), z, r)`` up to round-off; the numba
+    kernel :func:`estimators._kernels.parts_kf_step` runs the same formulas.
+
+    Parameters
+    ----------
+    mean : (p, 2) array_like
+    cov : (p, 2, 2) array_like
+    z : (p, 2) array_like
+    q, r : (2, 2) array_like
+
+    Returns
+    -------
+    mean : (p, 2) ndarray
+    cov : (p, 2, 2) ndarray
+    """
+    m = np.asarray(mean, dtype=float)
+    c = np.asarray(cov, dtype=float)
+    a = c[:, 0, 0] + q[0, 0]
+    b = 0.5 * (c[:, 0, 1] + c[:, 1, 0]) + q[0, 1]
+    d = c[:, 1, 1] + q[1, 1]
+    s00, s01, s11 = a + r[0, 0], b + r[0, 1], d + r[1, 1]
+    det = s00 * s11 - s01 * s01
+    i00, i01, i11 = s11 / det, -s01 / det, s00 / det
+    k00, k01 = a * i00 + b * i01, a * i01 + b * i11
+    k10, k11 = b * i00 + d * i01, b * i01 + d * i11
+    v = np.asarray(z, dtype=float) - m
+    out_m = np.empty_like(m)
+    out_m[:, 0] = m[:, 0] + (k00 * v[:, 0] + k01 * v[:, 1])
+    out_m[:, 1] = m[:, 1] + (k10 * v[:, 0] + k11 * v[:, 1])
+    # Joseph: (I − K) P⁻ (I − K)ᵀ + K R Kᵀ
+    a00, a01, a10, a11 = 1.0 - k00, -k01, -k10, 1.0 - k11
+    t00, t01 = a00 * a + a01 * b, a00 * b + a01 * d
+    t10, t11 = a10 * a + a11 * b, a10 * b + a11 * d
+    u00, u01 = k00 * r[0, 0] + k01 * r[0, 1], k00 * r[0, 1] + k01 * r[1, 1]
+    u10, u11 = k10 * r[0, 0] + k11 * r[0, 1], k10 * r[0, 1] + k11 * r[1, 1]
+    out_c = np.empty_like(c)
+    out_c[:, 0, 0] = t00 * a00 + t01 * a01 + u00 * k00 + u01 * k01
+    off = 0.5 * (
+        (t00 * a10 + t01 * a11 + u00 * k10 + u01 * k11)
+        + (t10 * a00 + t11 * a01 + u10 * k00 + u11 * k01)
+    )
+    out_c[:, 0, 1] = off
+    out_c[:, 1, 0] = off
+    out_c[:, 1, 1] = t10 * a10 + t11 * a11 + u10 * k10 + u11 * k11
+    return out_m, out_c
+
+
 class PartsTracker:
     """Kalman filters for the parts plus the carried-part rule (module docstring).
 
@@ -49,9 +106,18 @@ class PartsTracker:
     task : Task
     part_process_var : float, optional
         Static-model process variance per axis (default ``task.proc_var``; 0 allowed).
+    backend : {"auto", "numpy", "numba"}
+        ``numba``: the 2×2 updates run in one compiled call (same formulas as
+        :func:`static_kf_step`); ``auto`` picks it when numba is installed.
     """
 
-    def __init__(self, task: Task, *, part_process_var: float | None = None) -> None:
+    def __init__(
+        self, task: Task, *, part_process_var: float | None = None, backend: str = "numpy"
+    ) -> None:
+        from estimators.particle import _kernels, resolve_backend
+
+        self.backend = resolve_backend(backend)
+        self._k = _kernels() if self.backend == "numba" else None
         self.task = task
         q = task.proc_var if part_process_var is None else float(part_process_var)
         self.q = q * np.eye(2)
@@ -77,18 +143,20 @@ class PartsTracker:
         self, obs: ObservationParts, robot_mean: FloatArray, robot_cov: FloatArray
     ) -> tuple[FloatArray, FloatArray]:
         """One predict/update of the free parts, then the carried-part rule."""
-        from estimators.kalman import kf_predict, kf_update
-
         prev_held = self.held
         if prev_held is not None and obs.held != prev_held:
             # released (or swapped): re-initialise at the last carried estimate
             self.held = None
             self.grasp_distance = None
-        m, c = kf_predict(self.mean, self.cov, self.q)
-        m, c = kf_update(m, c, obs.parts, self.r)
-        if prev_held is not None and obs.held == prev_held:
-            m[prev_held] = self.mean[prev_held]
-            c[prev_held] = self.cov[prev_held]
+        keep = prev_held if prev_held is not None and obs.held == prev_held else -1
+        if self._k is not None:
+            m, c = self.mean.copy(), self.cov.copy()
+            self._k.parts_kf_step(m, c, obs.parts, self.q, self.r, keep)
+        else:
+            m, c = static_kf_step(self.mean, self.cov, obs.parts, self.q, self.r)
+            if keep >= 0:
+                m[keep] = self.mean[keep]
+                c[keep] = self.cov[keep]
         self.mean, self.cov = m, c
         self._apply_held(obs.held, robot_mean, robot_cov)
         return self.mean.copy(), self.cov.copy()

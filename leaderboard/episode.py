@@ -55,6 +55,8 @@ def run_episode(
     estimator_rng: np.random.Generator | None = None,
     frames: list[NDArray[np.uint8]] | None = None,
     frame_every: int = 1,
+    on_estimate: Any = None,
+    deadline: float | None = None,
 ) -> EpisodeResult:
     """Run ``policy`` (fed by ``estimator``, or the raw observation) until the episode ends.
 
@@ -71,6 +73,11 @@ def run_episode(
         The estimator's stream (required with an estimator).
     frames : list, optional
         If given (and the env renders ``rgb_array``), frames are appended to it.
+    on_estimate : callable, optional
+        ``on_estimate(k, estimate)`` after every estimator update (diagnostics such as the
+        posterior kurtosis need the particles).
+    deadline : float, optional
+        A ``time.monotonic()`` deadline; past it the episode raises ``TimeoutError``.
     """
     t0 = time.perf_counter()
     obs, _ = env.reset(seed=seed, options=options)
@@ -86,9 +93,16 @@ def run_episode(
         est = estimator.reset(obs, task, rng=estimator_rng)
         est_hist.append(np.asarray(est.robot_mean, dtype=float))
         part_hist.append(np.asarray(est.parts_mean, dtype=float))
-    if hasattr(estimator, "bind_closed_loop") and hasattr(policy, "closed_loop_map"):
-        if getattr(estimator, "motion", None) == "closed-loop":
-            estimator.bind_closed_loop(policy.closed_loop_map)
+        if on_estimate is not None:
+            on_estimate(0, est)
+    if getattr(estimator, "motion", None) == "closed-loop":
+        if not hasattr(policy, "closed_loop_map"):
+            raise ValueError(
+                "the closed-loop motion model evaluates the analytic controller's law at each "
+                f"particle, but the policy {type(policy).__name__} exposes no closed_loop_map; "
+                "use the 'nav' policy or motion='control-input'"
+            )
+        estimator.bind_closed_loop(policy.closed_loop_map)
     policy.reset(obs, task)
     infos: list[dict[str, Any]] = []
     terminated = truncated = False
@@ -105,6 +119,10 @@ def run_episode(
             est = estimator.step(action, obs)
             est_hist.append(np.asarray(est.robot_mean, dtype=float))
             part_hist.append(np.asarray(est.parts_mean, dtype=float))
+            if on_estimate is not None:
+                on_estimate(k, est)
+        if deadline is not None and k % 64 == 0 and time.monotonic() > deadline:
+            raise TimeoutError(f"episode exceeded its time budget after {k} steps")
         if frames is not None and (k % frame_every == 0 or terminated or truncated):
             frames.append(env.render())
     robot = np.array([s.robot for s in truth])

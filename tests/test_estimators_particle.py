@@ -160,7 +160,8 @@ def test_optimal_proposal_moments_use_sigma_k():
 @pytest.mark.parametrize("proposal", ["optimal", "bootstrap"])
 @pytest.mark.parametrize("scheme", ["systematic", "stratified", "residual", "multinomial"])
 @pytest.mark.parametrize("kind", ["gaussian", "student_t"])
-def test_batched_equals_one_by_one_bit_for_bit(proposal, scheme, kind):
+@pytest.mark.parametrize("backend", ["numpy", "auto"])
+def test_batched_equals_one_by_one_bit_for_bit(proposal, scheme, kind, backend):
     b, n, steps = 5, 64, 12
     task = make_task(1, noise="high", noise_model=kind)
     pn = PoseNoise.from_task(task)
@@ -170,7 +171,7 @@ def test_batched_equals_one_by_one_bit_for_bit(proposal, scheme, kind):
     zs = z0 + np.cumsum(rng.normal(size=(steps, b, 3)), axis=0)
     zs[5, 3] += 1e7  # one filter loses track once (recovery path)
     deltas = rng.uniform(-0.5, 0.5, size=(steps, b, 3))
-    opts = dict(proposal=proposal, resampler=scheme, threshold=0.9)
+    opts = dict(proposal=proposal, resampler=scheme, threshold=0.9, backend=backend)
     batched = ParticleFilter(n, pn, **opts)
     rb = [batched.reset(z0, gens(3, b))]
     rb += [batched.step(zs[k], deltas[k]) for k in range(steps)]
