@@ -4,11 +4,13 @@ Each part that is not carried has its own 2-D Kalman filter under the static mod
 (seed §3.2, PAPER_NOTES.md §6): predict ``P⁻ = P + Q_b``, update with the part's reading.
 The filters for all parts run as one batched computation over the leading ``(p,)`` axis.
 
-A carried part is not filtered: it rides with the gripper, so its estimate is
-``b̂_i = r̂ + d̂·u(θ̂)``. The grasp distance ``d̂`` is ``||b̂_i − r̂||`` on the step the held
-flag appears, clipped to ``[c_ri, c_ri + task.grasp_reach]`` (the part must be in contact
-reach to be taken). Its covariance is the robot's pushed through the Jacobian
-``J = [I₂, d̂·u'(θ̂)]`` (``J Σ_r Jᵀ``, plus the variance floor). On release the part's Kalman
+A carried part is not filtered: the gripper holds it rigidly at its relative pose at the
+grasp (SPEC.md §2), so its estimate is ``b̂_i = r̂ + d̂·u(θ̂ + δ̂)``. The grasp distance
+``d̂`` is ``||b̂_i − r̂||`` on the step the held flag appears, clipped to
+``[c_ri, c_ri + task.grasp_reach]`` (the part must be in reach to be taken), and the grasp
+bearing ``δ̂ = atan2(b̂_i − r̂) − θ̂`` clipped to ``±task.grasp_half_angle`` (the gripper
+takes parts within that cone). Its covariance is the robot's pushed through the Jacobian
+``J = [I₂, d̂·u'(θ̂ + δ̂)]`` (``J Σ_r Jᵀ``, plus the variance floor). On release the part's Kalman
 filter is re-initialised with the last carried estimate (where the gripper left it) and
 that covariance, then updated with the step's reading.
 """
@@ -19,7 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from estimators.model import floored_cov
-from parts_env.geometry import heading_normal, heading_vector
+from parts_env.geometry import heading_normal, heading_vector, wrap_angle
 from parts_env.spaces import ObservationParts
 from parts_env.task import Task
 
@@ -29,14 +31,17 @@ FloatArray = NDArray[np.float64]
 
 
 def carried_part(
-    robot_mean: NDArray[np.floating], robot_cov: NDArray[np.floating], distance: float
+    robot_mean: NDArray[np.floating],
+    robot_cov: NDArray[np.floating],
+    distance: float,
+    bearing: float = 0.0,
 ) -> tuple[FloatArray, FloatArray]:
-    """Mean ``r̂ + d̂·u(θ̂)`` (2,) and covariance ``J Σ_r Jᵀ`` (2, 2) of a carried part."""
+    """Mean ``r̂ + d̂·u(θ̂ + δ̂)`` (2,) and covariance ``J Σ_r Jᵀ`` (2, 2) of a carried part."""
     m = np.asarray(robot_mean, dtype=float)
     jac = np.zeros((2, 3))
     jac[0, 0] = jac[1, 1] = 1.0
-    jac[:, 2] = distance * heading_normal(m[2])
-    mean = m[:2] + distance * heading_vector(m[2])
+    jac[:, 2] = distance * heading_normal(m[2] + bearing)
+    mean = m[:2] + distance * heading_vector(m[2] + bearing)
     cov = jac @ np.asarray(robot_cov, dtype=float) @ jac.T
     return mean, 0.5 * (cov + cov.T)
 
@@ -127,6 +132,7 @@ class PartsTracker:
         self.cov = np.zeros((p, 2, 2))
         self.held: int | None = None
         self.grasp_distance: float | None = None
+        self.grasp_bearing = 0.0
 
     def reset(
         self, obs: ObservationParts, robot_mean: FloatArray, robot_cov: FloatArray
@@ -166,10 +172,14 @@ class PartsTracker:
             return
         if self.held != held:
             c_ri = float(self.task.robot_part_contact[held])
-            dist = float(np.hypot(*(self.mean[held] - robot_mean[:2])))
+            off = self.mean[held] - robot_mean[:2]
+            dist = float(np.hypot(*off))
             self.grasp_distance = float(np.clip(dist, c_ri, c_ri + self.task.grasp_reach))
+            half = self.task.grasp_half_angle
+            bearing = float(wrap_angle(np.arctan2(off[1], off[0]) - robot_mean[2]))
+            self.grasp_bearing = float(np.clip(bearing, -half, half))
             self.held = held
         assert self.grasp_distance is not None
-        mean, cov = carried_part(robot_mean, robot_cov, self.grasp_distance)
+        mean, cov = carried_part(robot_mean, robot_cov, self.grasp_distance, self.grasp_bearing)
         self.mean[held] = mean
         self.cov[held] = floored_cov(cov, self.task.variance_floor)

@@ -3,17 +3,24 @@
 Subcommands
 -----------
 episode
-    Run one episode of the analytic controller and print one JSON object with its metrics.
+    Run one episode of a method and print one JSON object with its metrics.
+run
+    Run a method on a benchmark suite, one JSON record per episode.
+board
+    Build the leaderboard from records.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
 from collections.abc import Sequence
 from typing import Any
+
+import numpy as np
 
 __all__ = ["main"]
 
@@ -50,6 +57,7 @@ def _add_episode(sub: Any) -> None:
         help="measurement noise distribution (default gaussian)",
     )
     p.add_argument("--seed", type=int, default=0, help="reset seed (default 0)")
+    _add_method_flags(p)
     p.add_argument("--gif", default=None, metavar="PATH", help="write an animation here")
     p.add_argument(
         "--gif-every", type=int, default=4, help="keep every n-th frame in the GIF (default 4)"
@@ -57,12 +65,70 @@ def _add_episode(sub: Any) -> None:
     p.set_defaults(func=_cmd_episode)
 
 
+def _add_method_flags(p: argparse.ArgumentParser) -> None:
+    """The flags that name a method (policy + estimator), shared by every command."""
+    p.add_argument(
+        "--policy",
+        default="nav",
+        help="nav (the analytic controller) | module:Class | path/file.py:Class | a saved "
+        "SB3 model (.zip) (default nav)",
+    )
+    p.add_argument(
+        "--estimator",
+        default=None,
+        help="raw | kalman | sir-pf | opt-pf | module:Class | path/file.py:Class "
+        "(default: raw observations)",
+    )
+    p.add_argument(
+        "--estimator-kwargs",
+        default=None,
+        metavar="JSON",
+        help="keyword arguments of the estimator as JSON, e.g. '{\"n_particles\": 1000}'",
+    )
+    p.add_argument(
+        "--particles", type=int, default=None, help="shorthand for estimator kwarg n_particles"
+    )
+    p.add_argument(
+        "--motion",
+        choices=["control-input", "closed-loop"],
+        default=None,
+        help="shorthand for estimator kwarg motion (particle filters)",
+    )
+    p.add_argument("--name", default=None, help="board label (default policy(estimator, ...))")
+
+
+def _method(args: argparse.Namespace) -> Any:
+    """The MethodSpec named by the method flags."""
+    from leaderboard.records import MethodSpec
+
+    kwargs: dict[str, Any] = {}
+    if args.estimator_kwargs:
+        try:
+            kwargs = json.loads(args.estimator_kwargs)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"--estimator-kwargs must be a JSON object: {exc}") from exc
+        if not isinstance(kwargs, dict):
+            raise ValueError(
+                f"--estimator-kwargs must be a JSON object, got {type(kwargs).__name__}"
+            )
+    if args.particles is not None:
+        kwargs["n_particles"] = args.particles
+    if args.motion is not None:
+        kwargs["motion"] = args.motion
+    estimator = args.estimator or "raw"
+    if kwargs and args.estimator is None:
+        raise ValueError("estimator options need --estimator NAME")
+    return MethodSpec(
+        policy=args.policy, estimator=estimator, estimator_kwargs=kwargs, name=args.name
+    )
+
+
 def _cmd_episode(args: argparse.Namespace) -> int:
     import gymnasium as gym
 
     import parts_env  # noqa: F401  (registers the env)
-    from baselines.nav import NavigationController
     from leaderboard.episode import run_episode
+    from leaderboard.evaluate import build_estimator, build_policy
 
     noise: str | float = args.noise
     try:
@@ -81,15 +147,113 @@ def _cmd_episode(args: argparse.Namespace) -> int:
         render_mode=render_mode,
     )
     frames: list[Any] | None = [] if args.gif else None
+    method = _method(args)
     try:
+        policy = build_policy(method.policy)
+        estimator = None
+        if args.estimator is not None:
+            estimator = build_estimator(method.estimator, dict(method.estimator_kwargs), env)
+        rng = np.random.default_rng(np.random.SeedSequence(args.seed, spawn_key=(3,)))
         result = run_episode(
-            env, NavigationController(), seed=args.seed, frames=frames, frame_every=args.gif_every
+            env,
+            policy,
+            estimator,
+            seed=args.seed,
+            estimator_rng=rng,
+            frames=frames,
+            frame_every=args.gif_every,
         )
     finally:
         env.close()
     if args.gif and frames:
-        _write_gif(args.gif, frames, fps=max(1, round(10 / 1)))
-    print(json.dumps(result.summary))
+        fps = max(1, round(env.metadata.get("render_fps", 10) / args.gif_every))
+        _write_gif(args.gif, frames, fps=fps)
+    summary = dict(result.summary)
+    if estimator is not None:
+        summary["method"] = method.label
+    print(json.dumps(summary))
+    return 0
+
+
+def _add_run(sub: Any) -> None:
+    p = sub.add_parser(
+        "run",
+        help="run a method on a benchmark suite, appending one JSON record per episode",
+        description="Run one method on every episode of a suite (paper-v1, crlb-v1, robust-v1, "
+        "rl-v1 or a TOML path). Records are appended atomically to OUT/SUITE-SPLIT.jsonl; a "
+        "killed run resumes where it stopped.",
+    )
+    p.add_argument("--suite", required=True, help="suite name or TOML path")
+    p.add_argument("--quick", action="store_true", help="the suite's quick reduction")
+    _add_method_flags(p)
+    p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    p.add_argument(
+        "--executor", default=None, metavar="dask://HOST:PORT", help="run on a Dask cluster"
+    )
+    p.add_argument("--out", default="results", help="records folder (default results/)")
+    p.add_argument("--split", default="dev", choices=["dev", "test"])
+    p.add_argument(
+        "--entropy",
+        default=None,
+        help="root entropy of the test split (or $PARTS_BENCH_TEST_ENTROPY); never stored",
+    )
+    p.add_argument("--retry-errors", action="store_true", help="rerun error/timeout records")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_run)
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from leaderboard.runner import dask_executor, run_suite
+    from leaderboard.suites import load_suite
+
+    suite = load_suite(args.suite, quick=args.quick)
+    kw: dict[str, Any] = dict(
+        out_dir=args.out,
+        split=args.split,
+        entropy=args.entropy,
+        workers=args.workers,
+        retry_errors=args.retry_errors,
+        progress=not args.no_progress,
+    )
+    methods = [_method(args)]
+    fn = "leaderboard.evaluate:evaluate_episode"
+    try:
+        if args.executor:
+            with dask_executor(args.executor) as ex:
+                summary = run_suite(suite, methods, fn, executor=ex, **kw)
+        else:
+            summary = run_suite(suite, methods, fn, **kw)
+    except RuntimeError as exc:
+        print(f"parts-bench: {exc}; rerun the same command to resume", file=sys.stderr)
+        return 1
+    print(json.dumps(dataclasses.asdict(summary), default=str))
+    return 0
+
+
+def _add_board(sub: Any) -> None:
+    p = sub.add_parser(
+        "board",
+        help="derive the leaderboard (markdown and a static site) from records",
+        description="Build LEADERBOARD.md and site/index.html from the records only.",
+    )
+    p.add_argument("records", nargs="*", default=["results"], help="record files or folders")
+    p.add_argument("--out-md", default="leaderboard/LEADERBOARD.md")
+    p.add_argument("--out-html", default="leaderboard/site/index.html")
+    p.add_argument("--figures", nargs="*", default=[], help="PNG files to embed in the site")
+    p.set_defaults(func=_cmd_board)
+
+
+def _cmd_board(args: argparse.Namespace) -> int:
+    from leaderboard.board import write_board
+
+    board = write_board(
+        args.records or ["results"],
+        out_md=args.out_md,
+        out_html=args.out_html,
+        figures=args.figures,
+    )
+    n = len(getattr(board, "rows", []))
+    print(f"wrote {args.out_md} and {args.out_html} ({n} rows)")
     return 0
 
 
@@ -108,6 +272,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True)
     _add_episode(sub)
+    _add_run(sub)
+    _add_board(sub)
     return parser
 
 

@@ -82,6 +82,10 @@ def _fmt_value(v: Any) -> str:
     return json.dumps(v, sort_keys=True, separators=(",", ":"))
 
 
+#: Built-in particle filters: their labels name the motion model (SPEC.md §4).
+PARTICLE_FILTERS = ("sir-pf", "opt-pf")
+
+
 def method_label(
     policy: str, estimator: str, estimator_kwargs: Mapping[str, Any] | None = None
 ) -> str:
@@ -98,8 +102,12 @@ def method_label(
     'nav(opt-pf, control-input, n_particles=1000)'
     >>> method_label("nav", "my_filters/ukf.py:UKF")
     'nav(UKF)'
+    >>> method_label("nav", "sir-pf")  # a particle filter's label always names its model
+    'nav(sir-pf, control-input)'
     """
     kw = dict(estimator_kwargs or {})
+    if estimator in PARTICLE_FILTERS:
+        kw.setdefault("motion", "control-input")
     opts = [_fmt_value(kw.pop(k)) for k in _BARE_OPTIONS if k in kw]
     opts += [f"{k}={_fmt_value(kw[k])}" for k in sorted(kw)]
     inner = ", ".join([_short(estimator), *opts])

@@ -1,0 +1,217 @@
+"""The harness's episode function: build a method, run it on a suite episode, score it.
+
+:func:`evaluate_episode` is what :func:`leaderboard.runner.run_suite` calls in every worker
+(``"leaderboard.evaluate:evaluate_episode"``). It builds the env of the episode's cell, the
+method's policy (``nav``, ``module:Class``, ``path.py:Class`` or a saved SB3 model) and
+estimator (a built-in name, a third-party spec, or the harness-internal ``oracle``), runs the
+episode, and returns JSON metrics. The method only ever sees observations and the task; the
+truth is read here, from the unwrapped env.
+
+Suites whose truth is the seed's eq. 9 (``crlb-v1``) are run by :mod:`leaderboard.eq9`.
+"""
+
+from __future__ import annotations
+
+import inspect
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from estimators.base import Estimate, make_estimator, resolve_estimator_class
+from leaderboard import crlb
+from leaderboard.episode import EpisodeResult, run_episode
+from leaderboard.records import MethodSpec
+from leaderboard.runner import load_object
+from leaderboard.suites import EpisodeSpec
+from parts_env.env import PartsRearrangeEnv
+from parts_env.task import Task
+
+__all__ = [
+    "OracleEstimator",
+    "build_estimator",
+    "build_policy",
+    "env_bound",
+    "evaluate_episode",
+    "excess_kurtosis",
+]
+
+
+class OracleEstimator:
+    """Harness-internal reference: the true state as the estimate (never a real method)."""
+
+    def __init__(self, env: Any) -> None:
+        self._env = env.unwrapped
+
+    def _estimate(self) -> Estimate:
+        st = self._env.true_state()
+        task: Task = self._env.task
+        floor = task.variance_floor
+        p = task.n_parts
+        return Estimate(
+            robot_mean=np.asarray(st.robot, dtype=float),
+            robot_cov=floor * np.eye(3),
+            parts_mean=np.asarray(st.parts, dtype=float),
+            parts_cov=np.broadcast_to(floor * np.eye(2), (p, 2, 2)).copy(),
+        )
+
+    def reset(self, obs: Any, task: Task, *, rng: np.random.Generator) -> Estimate:
+        return self._estimate()
+
+    def step(self, action: Any, obs: Any) -> Estimate:
+        return self._estimate()
+
+
+def _accepted(cls: Any, kwargs: dict[str, Any], explicit: dict[str, Any]) -> dict[str, Any]:
+    """Suite defaults the class accepts, plus every explicit (method) keyword."""
+    try:
+        params = inspect.signature(cls).parameters
+    except (TypeError, ValueError):
+        return {**kwargs, **explicit}
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+        return {**kwargs, **explicit}
+    kept = {k: v for k, v in kwargs.items() if k in params}
+    return {**kept, **explicit}
+
+
+def build_estimator(
+    spec: str, kwargs: dict[str, Any], env: Any, defaults: dict[str, Any] | None = None
+) -> Any:
+    """The estimator of a method (``raw`` and the built-ins, third-party specs, ``oracle``).
+
+    ``defaults`` (suite settings such as ``n_particles``) are passed only where the class
+    accepts them; ``kwargs`` (the method's own) always are, so a typo fails loudly.
+    """
+    if spec == "oracle":
+        return OracleEstimator(env)
+    cls = resolve_estimator_class(spec)
+    return make_estimator(spec, **_accepted(cls, dict(defaults or {}), dict(kwargs)))
+
+
+def build_policy(spec: str, kwargs: dict[str, Any] | None = None) -> Any:
+    """The policy of a method: ``nav``, ``module:Class``, ``path.py:Class`` or an SB3 model."""
+    kwargs = dict(kwargs or {})
+    if spec == "nav":
+        from baselines.nav import NavigationController
+
+        return NavigationController(**kwargs)
+    if spec.endswith(".zip") or (":" not in spec):
+        from baselines.rl.policy import load_policy  # optional extra
+
+        return load_policy(spec, **kwargs)
+    obj = load_object(spec)
+    return obj(**kwargs) if isinstance(obj, type) else obj
+
+
+def env_bound(task: Task, steps: int) -> NDArray[np.float64]:
+    """Position CRLB per step for the environment's truth (``F̃ = I``, SPEC.md §6).
+
+    With the command a known input the full bound is the Kalman covariance of the position;
+    returns ``(steps + 1,)`` values of ``sqrt(J⁻¹[x,x] + J⁻¹[y,y])``.
+    """
+    eye = np.broadcast_to(np.eye(2), (steps, 2, 2))
+    q = task.proc_cov[:2, :2]
+    r = np.maximum(task.meas_cov[:2, :2], task.variance_floor * np.eye(2))
+    j = crlb.posterior_crlb(eye, q, r)
+    return crlb.crlb_position(j)
+
+
+def excess_kurtosis(particles: NDArray[np.float64], weights: NDArray[np.float64]) -> float:
+    """Weighted excess kurtosis ``Σw(x−μ)⁴/σ⁴ − 3`` of the position, averaged over x and y."""
+    w = np.asarray(weights, dtype=float)
+    w = w / w.sum()
+    out = []
+    for a in range(2):
+        x = np.asarray(particles)[:, a]
+        mu = float(w @ x)
+        var = float(w @ (x - mu) ** 2)
+        if var <= 0:
+            continue
+        out.append(float(w @ (x - mu) ** 4) / var**2 - 3.0)
+    return float(np.mean(out)) if out else float("nan")
+
+
+def _make_env(episode: EpisodeSpec) -> PartsRearrangeEnv:
+    cell = dict(episode.cell)
+    known = {"n_parts", "difficulty", "noise", "noise_model"}
+    overrides = {k: v for k, v in cell.items() if k not in known}
+    return PartsRearrangeEnv(
+        n_parts=int(cell.get("n_parts", 6)),
+        difficulty=cell.get("difficulty"),
+        noise=cell.get("noise", "medium"),
+        noise_model=cell.get("noise_model", "gaussian"),
+        **overrides,
+    )
+
+
+def _layout_options(env: PartsRearrangeEnv, episode: EpisodeSpec) -> dict[str, Any] | None:
+    """Reset options that fix the arrangement when it comes from another seed."""
+    if episode.arrangement_seed == episode.env_seed:
+        return None
+    env.reset(seed=episode.arrangement_seed)
+    st = env.true_state()
+    goals = env.task.goals_array
+    return {"layout": {"robot": st.robot.tolist(), "parts": st.parts.tolist(), "goals": goals}}
+
+
+def score(result: EpisodeResult, task: Task, extra: dict[str, Any]) -> dict[str, Any]:
+    """JSON metrics of an episode on the environment's truth."""
+    metrics: dict[str, Any] = dict(result.summary)
+    metrics.pop("seed", None)
+    contact = np.zeros(result.steps + 1, dtype=bool)
+    for k, info in enumerate(result.infos, start=1):
+        c = info["contacts"]
+        contact[k] = bool(c["robot_part"] or c["held_part"] or c["wall"]) or bool(info["touched"])
+    metrics["contact_steps"] = int(contact.sum())
+    if result.estimates is not None and not task.noise_free:
+        err = result.estimates[:, :2] - result.robot[:, :2]
+        bound = env_bound(task, result.steps)
+        metrics["crlb_gap"] = crlb.crlb_gap(err, bound)
+        # contact-free stretches: a contact step and the one after it are left out
+        free = ~(contact | np.roll(contact, 1))
+        free[0] = True
+        metrics["crlb_gap_free"] = crlb.crlb_gap(err, bound, mask=free)
+    metrics.update(extra)
+    return metrics
+
+
+def evaluate_episode(method: MethodSpec, episode: EpisodeSpec) -> dict[str, Any]:
+    """Run ``method`` on ``episode`` and return its metrics (the runner's episode function)."""
+    if episode.truth == "eq9":
+        from leaderboard.eq9 import evaluate_eq9
+
+        return evaluate_eq9(method, episode)
+    if episode.truth != "env":
+        raise ValueError(f"unknown truth process {episode.truth!r}; expected 'env' or 'eq9'")
+    env = _make_env(episode)
+    try:
+        options = _layout_options(env, episode)
+        policy = build_policy(method.policy, dict(method.policy_kwargs))
+        estimator = build_estimator(
+            method.estimator,
+            dict(method.estimator_kwargs),
+            env,
+            defaults=episode.estimator_defaults,
+        )
+        kurt: list[float] = []
+
+        def on_estimate(k: int, est: Estimate) -> None:
+            if est.particles is not None and est.weights is not None:
+                kurt.append(excess_kurtosis(est.particles, est.weights))
+
+        result = run_episode(
+            env,
+            policy,
+            estimator,
+            seed=episode.env_seed,
+            options=options,
+            estimator_rng=episode.rng("estimator"),
+            on_estimate=on_estimate,
+            deadline=episode.deadline,
+        )
+        extra: dict[str, Any] = {}
+        if kurt:
+            extra["kurtosis_excess"] = float(np.nanmean(kurt))
+        return score(result, env.task, extra)
+    finally:
+        env.close()
