@@ -1,20 +1,26 @@
 """Benchmark the robot particle filters (issue 3, acceptance 5).
 
 Prints µs per filter-step for ``opt-pf`` and ``sir-pf`` at N ∈ {100, 1000, 10⁵} (single
-filter) and batched (B = 100 filters at N = 100): the robot filter alone and the whole
-estimator step (robot filter + the parts' Kalman filters, p = 6), a minimal reference
-numpy bootstrap PF written here as the baseline, and the floor: drawing the same ``3N``
-standard normals. Control-input model, medium noise; the time is the mean over all steps,
-including those that resample (best of ``--repeats`` runs of that mean).
+filter) and batched (B = 100 filters at N = 100), for each backend (``numpy``, the reference,
+and ``numba`` when installed): the robot filter alone and the whole estimator step (obs
+parsing, robot PF, the parts' Kalman filters with p = 6, the ``Estimate``; single filters
+only: the estimator is one filter), a minimal reference numpy bootstrap PF written here as the
+baseline, and the floor: drawing the same ``3N`` standard normals with a per-filter
+Generator. Control-input model, medium noise. Each figure is the mean over all steps of a
+run, including those that resample; the median of ``--repeats`` runs is reported. The
+kernels are compiled (or loaded from numba's on-disk cache) and warmed up before any timed
+region; that one-off time is printed separately.
 
 Usage::
 
-    .venv/bin/python benchmarks/bench_filters.py [--quick] [--repeats 3]
+    .venv/bin/python benchmarks/bench_filters.py [--quick] [--repeats 5] [--backends numpy,numba]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import statistics
 import time
 from collections.abc import Callable
 
@@ -22,6 +28,7 @@ import numpy as np
 
 from estimators import OptimalParticleEstimator, ParticleFilter, SIRParticleEstimator
 from estimators.noise import PoseNoise
+from estimators.particle import numba_available
 from parts_env.task import make_task
 
 TASK = make_task(6, noise="medium")
@@ -43,19 +50,24 @@ def _inputs(steps: int, b: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
 
 
 def best_mean(fn: Callable[[], float], repeats: int) -> float:
-    return min(fn() for _ in range(repeats))
+    """Median over ``repeats`` runs of ``fn`` (each returns its mean µs per step)."""
+    return statistics.median(fn() for _ in range(repeats))
 
 
-def time_filter(proposal: str, n: int, b: int, steps: int, repeats: int) -> tuple[float, float]:
+def time_filter(
+    proposal: str, n: int, b: int, steps: int, repeats: int, backend: str = "numpy"
+) -> tuple[float, float]:
     """µs per filter-step of the robot filter alone; fraction of steps that resampled."""
     z, delta = _inputs(steps, b)
     pn = PoseNoise.from_task(TASK)
     frac = [0.0]
 
     def run() -> float:
-        pf = ParticleFilter(n, pn, proposal=proposal)
+        pf = ParticleFilter(n, pn, proposal=proposal, backend=backend)
         gens = [np.random.default_rng(s) for s in np.random.SeedSequence(1).spawn(b)]
         pf.reset(z[0], gens)
+        for k in range(min(3, steps)):  # warm-up (first calls, buffer pool), not timed
+            pf.step(z[k], delta[k])
         count = 0
         t0 = time.perf_counter()
         for k in range(steps):
@@ -73,7 +85,9 @@ def _obs(robot: np.ndarray, parts: np.ndarray) -> dict[str, np.ndarray]:
     return {"observation": vec, "achieved_goal": vec[4 + p :], "desired_goal": vec[4 + p :]}
 
 
-def time_estimator(cls: type, n: int, steps: int, repeats: int) -> float:
+def time_estimator(
+    cls: Callable[..., object], n: int, steps: int, repeats: int, backend: str = "numpy"
+) -> float:
     """µs per whole estimator step (obs parsing, robot PF, parts' KFs, Estimate)."""
     z, delta = _inputs(steps, 1)
     rng = np.random.default_rng(2)
@@ -85,11 +99,13 @@ def time_estimator(cls: type, n: int, steps: int, repeats: int) -> float:
     ]
 
     def run() -> float:
-        est = cls(n)
-        est.reset(obs[0], TASK, rng=np.random.default_rng(3))
+        est: object = cls(n, backend=backend)
+        est.reset(obs[0], TASK, rng=np.random.default_rng(3))  # type: ignore[attr-defined]
+        for k in range(1, min(4, steps)):  # warm-up, not timed
+            est.step(actions[k], obs[k])  # type: ignore[attr-defined]
         t0 = time.perf_counter()
         for k in range(1, steps):
-            est.step(actions[k], obs[k])
+            est.step(actions[k], obs[k])  # type: ignore[attr-defined]
         return (time.perf_counter() - t0) / (steps - 1) * 1e6
 
     return best_mean(run, repeats)
@@ -141,57 +157,120 @@ def normals_floor(n: int, b: int, steps: int, repeats: int) -> float:
     return best_mean(run, repeats)
 
 
+def _env_note() -> str:
+    keys = ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE", "OMP_NUM_THREADS")
+    env = ", ".join(f"{k}={os.environ.get(k, '(unset)')}" for k in keys)
+    try:
+        from threadpoolctl import threadpool_info
+
+        blas = "; ".join(
+            f"{i.get('internal_api')} {i.get('architecture')} x{i.get('num_threads')}"
+            for i in threadpool_info()
+        )
+    except ImportError:
+        blas = "threadpoolctl not installed"
+    return f"env: {env}; BLAS: {blas} (the filters use no BLAS call in their step)"
+
+
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(description=(__doc__ or "").split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer steps (smoke run)")
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument(
+        "--backends",
+        default="numpy,numba" if numba_available() else "numpy",
+        help="comma-separated: numpy, numba",
+    )
     args = ap.parse_args(argv)
     rep = args.repeats
-    rows = []
+    backends = [b for b in args.backends.split(",") if b]
+    print(_env_note())
+    if "numba" in backends:
+        from estimators import _kernels
+
+        secs = _kernels.compile_seconds()
+        print(f"numba kernels: first call (compile, or load from numba's cache) {secs:.2f} s")
     configs = [(100, 1), (1000, 1), (100_000, 1), (100, 100)]
+    rows: list[dict[str, float | str]] = []
     for n, b in configs:
         steps = _steps_for(n, args.quick)
         if b > 1:
             steps = max(10, steps // 20)
         row: dict[str, float | str] = {"config": f"N={n:g}" + (f" B={b}" if b > 1 else "")}
-        for name, prop, cls in (
-            ("opt", "optimal", OptimalParticleEstimator),
-            ("sir", "bootstrap", SIRParticleEstimator),
-        ):
-            t, frac = time_filter(prop, n, b, steps, rep)
-            row[f"{name}-pf filter"] = t
-            row[f"{name} resampled"] = frac
+        # one run of everything per repeat, interleaved, so that the ratios (medians of the
+        # per-repeat ratios) compare runs made under the same load on a noisy machine
+        runs: dict[str, list[float]] = {}
+        for _ in range(rep):
+            fl = normals_floor(n, b, steps, 1)
+            runs.setdefault("normals floor", []).append(fl)
             if b == 1:
-                row[f"{name}-pf estimator"] = time_estimator(cls, n, steps, rep)
-        row["reference PF"] = reference_pf(n, steps, rep) if b == 1 else float("nan")
-        row["normals floor"] = normals_floor(n, b, steps, rep)
+                runs.setdefault("reference PF", []).append(reference_pf(n, steps, 1))
+            for be in backends:
+                for name, prop, cls in (
+                    ("opt", "optimal", OptimalParticleEstimator),
+                    ("sir", "bootstrap", SIRParticleEstimator),
+                ):
+                    t, frac = time_filter(prop, n, b, steps, 1, be)
+                    runs.setdefault(f"{name}/{be} filter", []).append(t)
+                    runs.setdefault(f"{name}/{be} filter/floor", []).append(t / fl)
+                    row[f"{name}/{be} resampled"] = frac
+                    if b == 1:
+                        te = time_estimator(cls, n, steps, 1, be)
+                        runs.setdefault(f"{name}/{be} estimator", []).append(te)
+                opt, sir = runs[f"opt/{be} filter"][-1], runs[f"sir/{be} filter"][-1]
+                runs.setdefault(f"opt/sir {be}", []).append(opt / sir)
+        for key, vals in runs.items():
+            row[key] = statistics.median(vals)
+        if b > 1:
+            row["reference PF"] = float("nan")
         rows.append(row)
-    cols = [
-        "opt-pf filter",
-        "sir-pf filter",
-        "opt-pf estimator",
-        "sir-pf estimator",
-        "reference PF",
-        "normals floor",
-    ]
-    print("µs per filter-step (control-input model, medium noise, p = 6; mean over steps)")
-    print(f"{'config':<14}" + "".join(f"{c:>18}" for c in cols))
-    for row in rows:
-        vals = "".join(f"{float(row.get(c, float('nan'))):>18.1f}" for c in cols)
-        print(f"{row['config']:<14}" + vals)
-    print()
-    print("ratios")
-    print(f"{'config':<14}{'opt/sir':>10}{'opt/floor':>11}{'opt/ref':>9}{'resampled opt/sir':>20}")
-    for row in rows:
-        o, s = float(row["opt-pf filter"]), float(row["sir-pf filter"])
-        fl, ref = float(row["normals floor"]), float(row["reference PF"])
-        rs = f"{float(row['opt resampled']):.2f}/{float(row['sir resampled']):.2f}"
-        print(f"{row['config']:<14}{o / s:>10.2f}{o / fl:>11.2f}{o / ref:>9.2f}{rs:>20}")
+    cols = [f"{p}/{be} {kind}" for be in backends for kind in ("filter", "estimator")
+            for p in ("opt", "sir")]  # fmt: skip
+    cols += ["reference PF", "normals floor"]
     print()
     print(
-        "targets: N=100 single <= 15 µs, B=100 N=100 <= 5 µs per filter-step, "
-        "N=1e5 <= 1.5 x floor, opt <= 1.1 x sir"
+        "µs per filter-step (control-input model, medium noise, p = 6; mean over the steps "
+        f"of a run, median of {rep} runs; estimator = whole step with the parts' KFs)"
     )
+    print(f"{'config':<12}" + "".join(f"{c:>20}" for c in cols))
+    for row in rows:
+        vals = "".join(f"{float(row.get(c, float('nan'))):>20.1f}" for c in cols)
+        print(f"{row['config']:<12}" + vals)
+    print()
+    print("ratios per backend (filter alone; medians of the per-repeat ratios)")
+    print(
+        f"{'config':<12}{'backend':>8}{'opt/sir':>9}{'opt/floor':>11}{'sir/floor':>11}"
+        f"{'opt/ref':>9}{'resampled opt/sir':>19}"
+    )
+    for row in rows:
+        for be in backends:
+            o, ref = float(row[f"opt/{be} filter"]), float(row["reference PF"])
+            ratio = float(row[f"opt/sir {be}"])
+            of, sf = float(row[f"opt/{be} filter/floor"]), float(row[f"sir/{be} filter/floor"])
+            rs = f"{float(row[f'opt/{be} resampled']):.2f}/{float(row[f'sir/{be} resampled']):.2f}"
+            print(
+                f"{row['config']:<12}{be:>8}{ratio:>9.2f}{of:>11.2f}{sf:>11.2f}"
+                f"{o / ref:>9.2f}{rs:>19}"
+            )
+    print()
+    print("targets (issue 3, acceptance 5; filter alone, control-input model)")
+    by = {str(r["config"]): r for r in rows}
+    for be in backends:
+        checks = []
+        for p in ("opt", "sir"):
+            single = float(by["N=100"][f"{p}/{be} filter"])
+            batched = float(by["N=100 B=100"][f"{p}/{be} filter"])
+            big = float(by["N=100000"][f"{p}/{be} filter/floor"])
+            checks += [
+                (f"{p} N=100 single <= 15 µs", single, single <= 15.0),
+                (f"{p} B=100 N=100 <= 5 µs", batched, batched <= 5.0),
+                (f"{p} N=1e5 <= 1.5 x floor", big, big <= 1.5),
+            ]
+        for cfg in ("N=100", "N=1000", "N=100000", "N=100 B=100"):
+            ratio = float(by[cfg][f"opt/sir {be}"])
+            checks.append((f"opt/sir {cfg} <= 1.1", ratio, ratio <= 1.1))
+        for label, val, ok in checks:
+            print(f"  [{be:>5}] {label:<28} {val:>9.2f}  {'met' if ok else 'MISSED'}")
 
 
 if __name__ == "__main__":
