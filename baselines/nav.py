@@ -178,38 +178,45 @@ class NavigationController:
         return self._act_engage(pose, parts)
 
     # ------------------------------------------------------------------ closed loop
-    def closed_loop_map(self, poses: NDArray[np.float64]) -> NDArray[np.float64]:
+    def closed_loop_map(
+        self, poses: NDArray[np.float64], parts: NDArray[np.float64] | None = None
+    ) -> NDArray[np.float64]:
         """The seed's ``f(x) = x + τ u(x)`` for the subtask of the last action.
 
         Parameters
         ----------
         poses : (M, 3) ndarray
             Robot poses (particles).
+        parts : (p, 2) ndarray, optional
+            Part positions to evaluate the law with; default the estimate the last action
+            was computed from (a filter passes its own parts estimate).
 
         Returns
         -------
         (M, 3) ndarray
-            Poses after one step of the control law evaluated *at each pose* with the
-            estimated parts used for the last action (the identity after a grip-only step).
+            Poses after one step of the control law evaluated *at each pose* (the identity
+            after a grip-only step).
         """
         poses = np.asarray(poses, dtype=float)
         if self.subtask is None or self._parts is None:
             return poses.copy()
+        b = self._parts if parts is None else np.asarray(parts, dtype=float)
         shift = self._frame_shift()
-        out = control.closed_loop_map(poses + shift, self._parts, self._law(), self.subtask)
+        out = control.closed_loop_map(poses + shift, b, self._law(), self.subtask)
         out[:, 2] = wrap_angle(out[:, 2] - shift[2])
         return out
 
-    def closed_loop_jacobian(self, poses: NDArray[np.float64]) -> NDArray[np.float64]:
-        """``∂f/∂x`` of :meth:`closed_loop_map`, shape ``(M, 3, 3)``."""
+    def closed_loop_jacobian(
+        self, poses: NDArray[np.float64], parts: NDArray[np.float64] | None = None
+    ) -> NDArray[np.float64]:
+        """``∂f/∂x`` of :meth:`closed_loop_map`, shape ``(M, 3, 3)`` (eq. 11's ``F̃``)."""
         poses = np.asarray(poses, dtype=float)
         eye = np.broadcast_to(np.eye(3), (len(poses), 3, 3)).copy()
         if self.subtask is None or self._parts is None:
             return eye
+        b = self._parts if parts is None else np.asarray(parts, dtype=float)
         shift = self._frame_shift()
-        jac = control.nav_displacement_jacobian(
-            poses + shift, self._parts, self._law(), self.subtask
-        )
+        jac = control.nav_displacement_jacobian(poses + shift, b, self._law(), self.subtask)
         return eye + jac
 
     def _frame_shift(self) -> NDArray[np.float64]:

@@ -2,8 +2,13 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+if TYPE_CHECKING:
+    from parts_env.task import Task
 
 __all__ = ["heading_normal", "heading_vector", "wrap_angle"]
 
@@ -41,3 +46,29 @@ def heading_normal(theta: ArrayLike) -> NDArray[np.float64]:
     """``u'(θ) = (-sin θ, cos θ)``; shape ``theta.shape + (2,)``."""
     t = np.asarray(theta, dtype=float)
     return np.stack([-np.sin(t), np.cos(t)], axis=-1)
+
+
+def grasp_candidate(pose: ArrayLike, parts: ArrayLike, task: Task) -> int | None:
+    """The part the gripper takes when it closes (SPEC.md §2 grasp rule), or None.
+
+    The nearest part whose gap ``||r − b_j|| − c_rj`` is at most ``task.grasp_reach`` and whose
+    bearing is within ``±task.grasp_half_angle`` of the heading.
+
+    Parameters
+    ----------
+    pose : (3,) array_like
+        Robot ``[x, y, θ]``.
+    parts : (p, 2) array_like
+        Part centres.
+    task : Task
+        Radii, reach and cone.
+    """
+    x = np.asarray(pose, dtype=float)
+    d = np.asarray(parts, dtype=float) - x[:2]
+    gap = np.hypot(d[:, 0], d[:, 1]) - task.robot_part_contact
+    bearing = np.abs(wrap_angle(np.arctan2(d[:, 1], d[:, 0]) - x[2]))
+    ok = (gap <= task.grasp_reach) & (bearing <= task.grasp_half_angle)
+    if not np.any(ok):
+        return None
+    cand = np.flatnonzero(ok)
+    return int(cand[np.argmin(gap[cand])])

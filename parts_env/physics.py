@@ -93,6 +93,7 @@ import numpy as np
 import pymunk
 from numpy.typing import ArrayLike, NDArray
 
+from parts_env.geometry import grasp_candidate
 from parts_env.task import Task
 
 try:  # chipmunk's step without pymunk's per-call wrapper (same function pymunk calls)
@@ -348,18 +349,7 @@ class World:
     # ------------------------------------------------------------------ gripper
     def grasp_candidate(self) -> int | None:
         """The part the gripper would take now (SPEC.md §2 grasp rule), or None."""
-        task = self.task
-        pose = self.robot_pose()
-        d = self.part_positions() - pose[:2]
-        dist = np.hypot(d[:, 0], d[:, 1])
-        gap = dist - task.robot_part_contact
-        bearing = np.arctan2(d[:, 1], d[:, 0]) - pose[2]
-        bearing = np.abs(np.pi - np.mod(np.pi - bearing, 2.0 * np.pi))
-        ok = (gap <= task.grasp_reach) & (bearing <= task.grasp_half_angle)
-        if not np.any(ok):
-            return None
-        cand = np.flatnonzero(ok)
-        return int(cand[np.argmin(gap[cand])])
+        return grasp_candidate(self.robot_pose(), self.part_positions(), self.task)
 
     def _grasp(self, j: int) -> None:
         body = self.part_bodies[j]

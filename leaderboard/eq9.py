@@ -1,0 +1,243 @@
+"""The seed's CRLB study (suite ``crlb-v1``): truth by eq. 9 and both Cramér-Rao bounds.
+
+Truth (SPEC.md §3, "Truth in the seed's CRLB study"): ``r_{k+1} = f(r_k) + η_k`` with
+``f(x) = x + τ·u(x)``, the control law of the analytic controller evaluated at the *true*
+state with the *true* parts; no physics, parts move only when carried (rigidly, at their
+grasp pose). The subtask schedule is the controller's own plan, run on the truth, and is
+known to the filter. The filter sees ``z_k = r_k + ν_k`` (and noisy part readings) and, with
+the ``closed-loop`` motion model, evaluates the same law at each particle with its own
+*estimated* parts. The bound's ``F̃_k = I + τ ∂u/∂x`` is the analytic Jacobian of the law at
+the true state (eq. 11), and both bounds run along the true trajectory:
+
+* full (Tichavský et al. 1998): ``J_{k+1} = (Σ_η + F̃ J_k⁻¹ F̃ᵀ)⁻¹ + Σ_ν⁻¹``;
+* the seed's eq. 10 (no process noise): ``J_{k+1} = F̃⁻ᵀ J_k F̃⁻¹ + Σ_ν⁻¹``, flagged invalid
+  where ``F̃`` is singular (pseudo-inverse there).
+
+Each episode returns per-step lists (``sq_err``, ``bound_full_sq``, ``bound_seed_sq``,
+``seed_valid``, ``phase``) so that the Monte-Carlo RMSE and the bounds combine across runs in
+the squared domain (SPEC.md §6).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from baselines.nav import NavigationController
+from estimators.base import Estimate
+from estimators.model import command_displacement
+from leaderboard import crlb
+from leaderboard.evaluate import build_estimator, excess_kurtosis
+from leaderboard.records import MethodSpec
+from leaderboard.suites import EpisodeSpec
+from parts_env.env import PartsRearrangeEnv
+from parts_env.geometry import grasp_candidate, wrap_angle
+from parts_env.spaces import observation_size
+from parts_env.task import Task
+
+__all__ = ["evaluate_eq9", "simulate_eq9"]
+
+FloatArray = NDArray[np.float64]
+
+
+def _rot(theta: float) -> FloatArray:
+    c, s = np.cos(theta), np.sin(theta)
+    return np.array([[c, -s], [s, c]])
+
+
+def _obs(
+    task: Task,
+    pose: FloatArray,
+    parts: FloatArray,
+    closed: bool,
+    held: int | None,
+    rng: np.random.Generator | None,
+) -> dict[str, NDArray[np.float32]]:
+    """An observation in the env's layout; noisy (Gaussian, SPEC.md §3) when ``rng`` is given."""
+    p = task.n_parts
+    z_pose = pose.copy()
+    z_parts = parts.copy()
+    if rng is not None:
+        z_pose = z_pose + rng.standard_normal(3) * np.sqrt(np.diag(task.meas_cov))
+        z_parts = z_parts + rng.standard_normal((p, 2)) * np.sqrt(task.meas_var)
+    z_pose[2] = float(wrap_angle(z_pose[2]))
+    lo, hi = task.sensor_low, task.sensor_high
+    z_pose[:2] = np.clip(z_pose[:2], lo, hi)
+    z_parts = np.clip(z_parts, lo, hi)
+    flat = np.empty(observation_size(p))
+    flat[0:3] = z_pose
+    flat[3] = 1.0 if closed else 0.0
+    flat[4 : 4 + p] = 0.0
+    if held is not None:
+        flat[4 + held] = 1.0
+    flat[4 + p :] = z_parts.reshape(-1)
+    return {
+        "observation": flat.astype(np.float32),
+        "achieved_goal": z_parts.reshape(-1).astype(np.float32),
+        "desired_goal": task.goals_array.reshape(-1).astype(np.float32),
+    }
+
+
+class _Truth:
+    """The true state as an estimate, for the controller that runs the truth's plan."""
+
+    def __init__(self, pose: FloatArray, parts: FloatArray) -> None:
+        self.robot_mean = pose
+        self.parts_mean = parts
+
+
+def _position_bound(j: FloatArray) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """``sqrt(J⁻¹[x,x] + J⁻¹[y,y])`` per step, tolerating the seed form's singular or
+    overflowing information (pseudo-inverse there; such steps are flagged False)."""
+    out = np.empty(len(j))
+    ok = np.ones(len(j), dtype=bool)
+    for k, jk in enumerate(j):
+        if not np.all(np.isfinite(jk)):
+            out[k], ok[k] = 0.0, False
+            continue
+        try:
+            cov = np.linalg.inv(jk)
+        except np.linalg.LinAlgError:
+            cov, ok[k] = np.linalg.pinv(jk), False
+        out[k] = float(np.sqrt(max(cov[0, 0] + cov[1, 1], 0.0)))
+    return out, ok
+
+
+def simulate_eq9(
+    task: Task,
+    robot: FloatArray,
+    parts: FloatArray,
+    estimator: Any,
+    *,
+    meas_rng: np.random.Generator,
+    act_rng: np.random.Generator,
+    estimator_rng: np.random.Generator,
+    max_steps: int | None = None,
+) -> dict[str, Any]:
+    """Run one eq.-9 episode and return per-step errors, bounds and phases.
+
+    Parameters
+    ----------
+    task : Task
+        With goals set; Gaussian noise only (the bounds are Gaussian).
+    robot : (3,) ndarray
+        Initial true pose.
+    parts : (p, 2) ndarray
+        Initial true part centres.
+    estimator : Estimator
+        The filter; a ``closed-loop`` particle filter is bound to the truth's plan evaluated
+        with the filter's own parts estimate.
+    meas_rng, act_rng, estimator_rng : numpy.random.Generator
+        Measurement, process-noise and estimator streams.
+    """
+    if task.noise_model != "gaussian":
+        raise ValueError(
+            f"the eq. 9 study has Gaussian bounds only; noise_model={task.noise_model!r}"
+        )
+    steps_max = int(max_steps or task.max_episode_steps)
+    x = np.asarray(robot, dtype=float).copy()
+    b = np.asarray(parts, dtype=float).copy()
+    closed, held = False, None
+    offset = np.zeros(2)
+    ctrl = NavigationController()
+    ctrl.reset(_obs(task, x, b, closed, held, None), task)
+    obs = _obs(task, x, b, closed, held, meas_rng)
+    est: Estimate = estimator.reset(obs, task, rng=estimator_rng)
+    holder = {"parts": np.asarray(est.parts_mean, dtype=float)}
+    if getattr(estimator, "motion", None) == "closed-loop":
+        estimator.bind_closed_loop(lambda poses: ctrl.closed_loop_map(poses, holder["parts"]))
+    q_sd = np.sqrt(np.diag(task.proc_cov))
+    sq_err = [float(np.sum((np.asarray(est.robot_mean)[:2] - x[:2]) ** 2))]
+    phase = ["engage"]
+    jac: list[FloatArray] = []
+    kurt: list[float] = []
+    success = False
+    k = 0
+    for k in range(1, steps_max + 1):
+        obs_true = _obs(task, x, b, closed, held, None)
+        action = ctrl.act(_Truth(x.copy(), b.copy()), obs_true)
+        jac.append(ctrl.closed_loop_jacobian(x[None])[0])
+        grip = bool(action[3] > 0)
+        if grip and not closed:
+            closed = True
+            held = grasp_candidate(x, b, task)
+            if held is not None:
+                offset = _rot(-x[2]) @ (b[held] - x[:2])
+        elif not grip and closed:
+            closed, held = False, None
+        x = x + command_displacement(action, task) + act_rng.standard_normal(3) * q_sd
+        x[2] = float(wrap_angle(x[2]))
+        if held is not None:
+            b[held] = x[:2] + _rot(x[2]) @ offset
+        obs = _obs(task, x, b, closed, held, meas_rng)
+        est = estimator.step(action, obs)
+        holder["parts"] = np.asarray(est.parts_mean, dtype=float)
+        if est.particles is not None and est.weights is not None:
+            kurt.append(excess_kurtosis(est.particles, est.weights))
+        sq_err.append(float(np.sum((np.asarray(est.robot_mean)[:2] - x[:2]) ** 2)))
+        phase.append("move" if held is not None else "engage")
+        if bool(np.all(np.hypot(*(b - task.goals_array).T) <= task.goal_tol)):
+            success = True
+            break
+    f = np.array(jac)
+    r = np.maximum(task.meas_cov, task.variance_floor * np.eye(3))
+    full = crlb.posterior_crlb(f, task.proc_cov, r)
+    seed = crlb.seed_crlb(f, r)
+    bound_full = crlb.crlb_position(full)
+    bound_seed, seed_ok = _position_bound(seed.J)
+    seed_valid = np.asarray(seed.valid, dtype=bool) & seed_ok
+    err = np.sqrt(np.asarray(sq_err))
+    return {
+        "steps": k,
+        "success": success,
+        "rmse_robot": float(np.sqrt(np.mean(sq_err))),
+        "crlb_gap": crlb.crlb_gap(err, bound_full),
+        "kurtosis_excess": float(np.nanmean(kurt)) if kurt else None,
+        "sq_err": [round(v, 9) for v in sq_err],
+        "bound_full_sq": [round(float(v) ** 2, 9) for v in bound_full],
+        "bound_seed_sq": [round(float(v) ** 2, 12) for v in bound_seed],
+        "seed_valid": [bool(v) for v in seed_valid],
+        "phase": phase,
+    }
+
+
+def evaluate_eq9(method: MethodSpec, episode: EpisodeSpec) -> dict[str, Any]:
+    """The runner's episode function for suites with ``truth = "eq9"``."""
+    if method.policy != "nav":
+        raise ValueError(
+            f"the eq. 9 truth is the analytic controller's own law; policy must be 'nav', got "
+            f"{method.policy!r}"
+        )
+    if method.estimator == "oracle":
+        raise ValueError("the oracle reference runs on the environment's truth, not eq. 9")
+    cell = dict(episode.cell)
+    env = PartsRearrangeEnv(
+        n_parts=int(cell.get("n_parts", 3)),
+        difficulty=cell.get("difficulty", "hard"),
+        noise=cell.get("noise", "medium"),
+        noise_model=cell.get("noise_model", "gaussian"),
+    )
+    try:
+        env.reset(seed=episode.arrangement_seed)
+        st = env.true_state()
+        task = env.task
+    finally:
+        env.close()
+    estimator = build_estimator(
+        method.estimator,
+        dict(method.estimator_kwargs),
+        env,
+        defaults=episode.estimator_defaults,
+    )
+    _, meas, act = np.random.SeedSequence(episode.env_seed).spawn(3)
+    return simulate_eq9(
+        task,
+        st.robot,
+        st.parts,
+        estimator,
+        meas_rng=np.random.default_rng(meas),
+        act_rng=np.random.default_rng(act),
+        estimator_rng=episode.rng("estimator"),
+    )
