@@ -154,8 +154,7 @@ def simulate_eq9(
     jac: list[FloatArray] = []
     kurt: list[float] = []
     success = False
-    k = 0
-    for k in range(1, steps_max + 1):
+    for _ in range(steps_max):
         obs_true = _obs(task, x, b, closed, held, None)
         action = ctrl.act(_Truth(x.copy(), b.copy()), obs_true)
         jac.append(ctrl.closed_loop_jacobian(x[None])[0])
@@ -190,7 +189,7 @@ def simulate_eq9(
     seed_valid = np.asarray(seed.valid, dtype=bool) & seed_ok
     err = np.sqrt(np.asarray(sq_err))
     return {
-        "steps": k,
+        "steps": len(phase) - 1,
         "success": success,
         "rmse_robot": float(np.sqrt(np.mean(sq_err))),
         "crlb_gap": crlb.crlb_gap(err, bound_full),
