@@ -1,0 +1,228 @@
+"""The harness end to end with the real episode function (issue 4, acceptance 2 and 4)."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from leaderboard.board import write_board
+from leaderboard.cli import main
+from leaderboard.records import MethodSpec, read_records
+from leaderboard.runner import run_suite
+
+FN = "leaderboard.evaluate:evaluate_episode"
+
+SUITE = """
+name = "tiny-v1"
+version = 1
+description = "test suite: one part, medium noise"
+truth = "env"
+bound = "env"
+time_budget_s = 60.0
+metrics = ["dry", "kh", "rmse_robot", "success"]
+
+[task]
+n_parts = 1
+noise_model = "gaussian"
+
+[grid]
+noise = ["medium"]
+
+[episodes]
+arrangements = 3
+replicates = 1
+seed_axes = []
+
+[estimator_defaults]
+n_particles = 50
+"""
+
+FILTERS = '''
+"""Third-party estimators living outside the package."""
+import numpy as np
+from estimators import Estimate
+from parts_env.spaces import split_observation
+
+SEEN = []
+
+
+class MeanFilter:
+    """Exponential smoothing of the readings: a deliberately simple third-party filter."""
+
+    def __init__(self, alpha: float = 0.3) -> None:
+        self.alpha = alpha
+
+    def _estimate(self):
+        p = self.parts.shape[0]
+        return Estimate(
+            robot_mean=self.pose.copy(),
+            robot_cov=np.eye(3),
+            parts_mean=self.parts.copy(),
+            parts_cov=np.broadcast_to(np.eye(2), (p, 2, 2)).copy(),
+        )
+
+    def reset(self, obs, task, *, rng):
+        o = split_observation(obs["observation"], task.n_parts)
+        self.n = task.n_parts
+        self.pose, self.parts = o.robot, o.parts
+        SEEN.append(("reset", obs, task))
+        return self._estimate()
+
+    def step(self, action, obs):
+        o = split_observation(obs["observation"], self.n)
+        a = self.alpha
+        self.pose = (1 - a) * self.pose + a * o.robot
+        self.parts = (1 - a) * self.parts + a * o.parts
+        SEEN.append(("step", obs, action))
+        return self._estimate()
+
+
+class Boom(MeanFilter):
+    """Raises in the middle of every episode."""
+
+    def step(self, action, obs):
+        if len(SEEN) > 5:
+            raise RuntimeError("boom: a third-party estimator failed")
+        return super().step(action, obs)
+'''
+
+
+@pytest.fixture()
+def workspace(tmp_path: Path) -> Path:
+    (tmp_path / "tiny-v1.toml").write_text(SUITE)
+    (tmp_path / "my_filters.py").write_text(textwrap.dedent(FILTERS))
+    return tmp_path
+
+
+def _strip(recs: list[dict]) -> list[str]:
+    out = []
+    for r in recs:
+        r = dict(r)
+        r.pop("wall_time", None)
+        out.append(json.dumps(r, sort_keys=True))
+    return sorted(out)
+
+
+def test_records_identical_across_workers(workspace: Path) -> None:
+    suite = str(workspace / "tiny-v1.toml")
+    methods = [MethodSpec("nav", "kalman"), MethodSpec("nav", "opt-pf")]
+    for n, workers in ((1, 1), (2, 2)):
+        run_suite(suite, methods, FN, out_dir=workspace / f"w{n}", workers=workers, progress=False)
+    a = read_records(workspace / "w1").records
+    b = read_records(workspace / "w2").records
+    assert len(a) == 6 and all(r["status"] == "ok" for r in a)
+    assert _strip(a) == _strip(b)
+    # more particles for one method changes no record of the other
+    more = [MethodSpec("nav", "kalman"), MethodSpec("nav", "opt-pf", {"n_particles": 200})]
+    run_suite(suite, more, FN, out_dir=workspace / "w3", workers=1, progress=False)
+    c = read_records(workspace / "w3").records
+    kal = lambda recs: _strip([r for r in recs if r["method"]["estimator"] == "kalman"])  # noqa: E731
+    assert kal(a) == kal(c)
+    assert _strip(a) != _strip(c)
+
+
+def test_dask_cluster_gives_the_same_records(workspace: Path) -> None:
+    distributed = pytest.importorskip("distributed")
+    suite = str(workspace / "tiny-v1.toml")
+    methods = [MethodSpec("nav", "kalman")]
+    run_suite(suite, methods, FN, out_dir=workspace / "local", workers=1, progress=False)
+    with distributed.LocalCluster(n_workers=2, processes=False, dashboard_address=None) as cl:
+        with distributed.Client(cl) as client:
+            ex = client.get_executor(pure=False)
+            run_suite(suite, methods, FN, out_dir=workspace / "dask", executor=ex, progress=False)
+    a = read_records(workspace / "local").records
+    b = read_records(workspace / "dask").records
+    assert _strip(a) == _strip(b)
+
+
+def test_third_party_estimator_episode_run_board(workspace: Path) -> None:
+    spec = f"{workspace / 'my_filters.py'}:MeanFilter"
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        rc = main(
+            [
+                "episode",
+                "--parts",
+                "1",
+                "--noise",
+                "medium",
+                "--seed",
+                "2",
+                "--estimator",
+                spec,
+                "--estimator-kwargs",
+                '{"alpha": 0.5}',
+            ]
+        )
+    assert rc == 0
+    summary = json.loads(out.getvalue())
+    assert summary["method"] == "nav(MeanFilter, alpha=0.5)" and "rmse_robot" in summary
+    suite = str(workspace / "tiny-v1.toml")
+    boom = f"{workspace / 'my_filters.py'}:Boom"
+    methods = [MethodSpec("nav", spec), MethodSpec("nav", boom)]
+    run_suite(suite, methods, FN, out_dir=workspace / "res", workers=2, progress=False)
+    recs = read_records(workspace / "res").records
+    by = {m: [r for r in recs if r["method"]["estimator"] == m] for m in (spec, boom)}
+    assert len(by[spec]) == 3 and all(r["status"] == "ok" for r in by[spec])
+    assert len(by[boom]) == 3 and all(r["status"] == "error" for r in by[boom])
+    assert all("boom" in r["message"] for r in by[boom])
+    board = write_board(
+        workspace / "res",
+        out_md=workspace / "LEADERBOARD.md",
+        out_html=workspace / "site" / "index.html",
+    )
+    md = (workspace / "LEADERBOARD.md").read_text()
+    assert "nav(MeanFilter)" in md and "nav(Boom)" in md
+    assert (workspace / "site" / "index.html").exists() and board is not None
+
+
+def test_estimator_never_sees_the_truth(workspace: Path) -> None:
+    """Everything an estimator is handed, searched for the true positions: none found."""
+    import gymnasium as gym
+
+    import parts_env  # noqa: F401
+    from leaderboard.episode import run_episode
+    from leaderboard.runner import load_object
+
+    mod = load_object(f"{workspace / 'my_filters.py'}:MeanFilter")
+    seen = __import__(mod.__module__).SEEN
+    seen.clear()
+    env = gym.make("PartsRearrange-v0", n_parts=3, noise="medium")
+    truths = []
+
+    class Recorder(mod):  # type: ignore[misc, valid-type]
+        def step(self, action, obs):
+            truths.append(env.unwrapped.true_state())
+            return super().step(action, obs)
+
+    from baselines.nav import NavigationController
+
+    run_episode(
+        env, NavigationController(), Recorder(), seed=7, estimator_rng=np.random.default_rng(0)
+    )
+    assert len(seen) > 10
+
+    def arrays(x: object):  # every array reachable in what the estimator got
+        if isinstance(x, dict):
+            for v in x.values():
+                yield from arrays(v)
+        elif isinstance(x, np.ndarray):
+            yield x
+        elif hasattr(x, "to_dict"):
+            yield from arrays(x.to_dict())
+
+    steps = [s for s in seen if s[0] == "step"]
+    for (_, obs, _), truth in zip(steps, truths, strict=False):
+        for arr in arrays(obs):
+            flat = np.asarray(arr, dtype=float).ravel()
+            for value in np.concatenate([truth.robot[:2], truth.parts.ravel()]):
+                assert not np.any(np.isclose(flat, value, atol=1e-6, rtol=0))
+    _, _, task = seen[0]
+    text = json.dumps(task.to_dict())
+    assert "parts" not in json.loads(text) and "robot" not in json.loads(text)
