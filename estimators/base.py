@@ -9,15 +9,13 @@ An estimator is any object with ``reset(obs, task, *, rng) -> Estimate`` and
 from __future__ import annotations
 
 import difflib
-import importlib
-import importlib.util
-import sys
 from dataclasses import dataclass
-from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
+
+from parts_env.plugins import load_object
 
 if TYPE_CHECKING:
     from parts_env.task import Task
@@ -176,33 +174,7 @@ def _load_target(target: str) -> Any:
             f"estimator spec {target!r} must be a built-in name {sorted(ESTIMATORS)}, "
             "'package.module:Class' or 'path/to/file.py:Class'"
         )
-    if module_name.endswith(".py") or "/" in module_name or "\\" in module_name:
-        path = Path(module_name).expanduser().resolve()
-        if not path.is_file():
-            raise ValueError(f"estimator file {str(path)!r} (from spec {target!r}) does not exist")
-        mod_name = f"_estimator_file_{abs(hash(str(path)))}"
-        module = sys.modules.get(mod_name)
-        if module is None:
-            spec = importlib.util.spec_from_file_location(mod_name, path)
-            if spec is None or spec.loader is None:
-                raise ValueError(f"cannot load estimator file {str(path)!r}")
-            module = importlib.util.module_from_spec(spec)
-            sys.modules[mod_name] = module
-            spec.loader.exec_module(module)
-    else:
-        try:
-            module = importlib.import_module(module_name)
-        except ImportError as exc:
-            raise ValueError(
-                f"cannot import module {module_name!r} of estimator spec {target!r}: {exc}"
-            ) from exc
-    try:
-        return getattr(module, attr)
-    except AttributeError:
-        names = [n for n in dir(module) if not n.startswith("_")]
-        hint = difflib.get_close_matches(attr, names, n=3)
-        extra = f"; did you mean {hint}?" if hint else ""
-        raise ValueError(f"module {module_name!r} has no attribute {attr!r}{extra}") from None
+    return load_object(target)
 
 
 def resolve_estimator_class(spec: str) -> Any:
