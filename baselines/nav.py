@@ -131,6 +131,15 @@ class NavigationController:
         self._start_subtask()
 
     @property
+    def done(self) -> bool:
+        """True once every part looks placed on the estimate (the seed's ``t_f``).
+
+        The harness ends the episode there: the robot stops when it believes the task is
+        finished, and ``kh`` is measured on the true state at that moment.
+        """
+        return self.phase == "done"
+
+    @property
     def task(self) -> Task:
         """The episode's task (after :meth:`reset`)."""
         if self._task is None:

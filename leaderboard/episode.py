@@ -60,6 +60,10 @@ def run_episode(
 ) -> EpisodeResult:
     """Run ``policy`` (fed by ``estimator``, or the raw observation) until the episode ends.
 
+    The episode ends when the env terminates (true success) or truncates, or when the policy
+    reports ``done`` (the analytic controller does once every part looks placed on its
+    estimate: the seed's ``t_f``; ``summary["policy_done"]`` then says so).
+
     Parameters
     ----------
     env : gymnasium.Env
@@ -109,8 +113,13 @@ def run_episode(
     k = 0
     if frames is not None:
         frames.append(env.render())
+    policy_done = False
     while not (terminated or truncated):
         action = policy.act(est, obs)
+        if getattr(policy, "done", False):
+            # the policy believes the task is finished (the seed's t_f): stop here
+            policy_done = True
+            break
         obs, _, terminated, truncated, info = env.step(action)
         k += 1
         infos.append(info)
@@ -145,6 +154,7 @@ def run_episode(
         "steps": k,
         "dry": metrics.dry(robot[:, :2], parts[0], task),
         "kh": metrics.kh(parts[-1], task),
+        "policy_done": policy_done,
         "collisions": int(n_coll),
         "collisions_by_kind": {key: int(v) for key, v in by_kind.items()},
         "difficulty": difficulty(task.goals_array, task.radii),

@@ -64,6 +64,8 @@ class LayoutSettings:
 
 
 DEFAULT_SETTINGS = LayoutSettings()
+#: Failed goal draws after which :func:`sample_goals` checks that the target is reachable.
+EARLY_CHECK = 100
 
 
 @dataclass(frozen=True, eq=False)
@@ -222,7 +224,12 @@ def sample_goals(
     lo, hi = _goal_box(task, settings)
     centre = 0.5 * (lo + hi)
     target = task.difficulty
-    for _ in range(settings.max_tries):
+    for attempt in range(settings.max_tries):
+        if target is not None and attempt == EARLY_CHECK:
+            # many misses: give up early if the target lies outside the reachable range
+            lo_d, hi_d = difficulty_range(task, settings, n_shapes=60)
+            if not lo_d <= target <= hi_d:
+                break
         if target is None:
             # free goals: uniform in the goal region with the minimum gap
             margin = task.radii[:, None]

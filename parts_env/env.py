@@ -10,7 +10,7 @@ import gymnasium as gym
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from parts_env.arrangement import Layout, sample_layout, validate_layout
+from parts_env.arrangement import Layout, sample_goals, sample_layout, validate_layout
 from parts_env.geometry import wrap_angle
 from parts_env.physics import CONTACT_KINDS, PhysicsParams, StepEvents, World
 from parts_env.spaces import action_space, make_observation_space
@@ -219,6 +219,9 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
             )
         if physics is not None and not isinstance(physics, PhysicsParams):
             raise TypeError(f"physics must be a PhysicsParams, got {type(physics).__name__}")
+        if task.difficulty is not None and task.goals is None:
+            # fail at construction, not at the first reset, for an unreachable difficulty
+            sample_goals(task, np.random.default_rng(0))
         self.base_task: Task = task
         self.task: Task = task
         self.reward_type = reward_type

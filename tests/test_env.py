@@ -351,6 +351,10 @@ def test_bad_configurations() -> None:
         PartsRearrangeEnv(render_mode="ansi")
     with pytest.raises(TypeError, match="either task"):
         PartsRearrangeEnv(task=make_task(2), tau=0.2)
+    with pytest.raises(ValueError, match=r"difficulty 90.0 cannot be reached .* range"):
+        PartsRearrangeEnv(n_parts=6, difficulty=90.0)
+    with pytest.raises(ValueError, match="undefined for n_parts=1"):
+        PartsRearrangeEnv(n_parts=1, difficulty="hard")
     env = PartsRearrangeEnv(n_parts=2)
     with pytest.raises(ValueError, match="overlap"):
         env.reset(
