@@ -8,6 +8,8 @@ run
     Run a method on a benchmark suite, one JSON record per episode.
 board
     Build the leaderboard from records.
+reproduce
+    Reproduce the paper's experiments (paper-v1 and crlb-v1): figures and summary.md.
 """
 
 from __future__ import annotations
@@ -274,6 +276,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_episode(sub)
     _add_run(sub)
     _add_board(sub)
+    from leaderboard.reproduce import add_reproduce_parser
+
+    add_reproduce_parser(sub)
     return parser
 
 

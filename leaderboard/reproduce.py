@@ -1,0 +1,1277 @@
+"""``parts-bench reproduce``: the paper's experiments, figures and claims from records.
+
+:func:`reproduce` runs ``paper-v1`` (seed Figs 1–3) for the paper's methods and the two
+that answer the motion-model question, with the suite's noise-free reference runs, and
+``crlb-v1`` (seed Figs 4–6, the eq. 9 truth of :mod:`leaderboard.eq9`) for the seed's
+particle filter; then :func:`summarize` derives, from the records only,
+
+* ``figures/fig1.png`` … ``fig3.png`` (``dry`` and ``kh`` ratios against difficulty per
+  noise level) and ``fig4.png`` … ``fig6.png`` (CRLB and PF RMSE against step and
+  phase-aligned time), with the curves of Figs 4–6 as ``fig4.csv`` … ``fig6.csv``;
+* ``summary.md``: the numbers behind every figure, the posterior (excess) kurtosis, each
+  claim of SPEC.md §7 marked **held**, **not held** or **inconclusive** with paired
+  bootstrap evidence (:mod:`leaderboard.stats`), and the answer to "with the commanded
+  velocity known, does the seed's closed-loop motion model beat a Kalman filter with the
+  control input?".
+
+:func:`summarize` is deterministic (fixed bootstrap seeds, records sorted by episode), so
+running it again on the same records writes the same ``summary.md``. Records already
+present are reused (the runner resumes), so an interrupted reproduction is continued by
+running it again.
+
+Decision rules (stated in the summary too): a paired difference is *significant* when its
+95 % CI excludes 0; "markedly" means a relative reduction of at least :data:`MARKED`
+(20 %) of the baseline's mean on the same pairs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import json
+import math
+import sys
+import time
+from collections import defaultdict
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from leaderboard import stats
+from leaderboard.board import DEFAULT_KH_FLOOR, add_reference_ratios
+from leaderboard.figures import (
+    CRLB_KEYS,
+    DIFFICULTY_X,
+    NOISE_LEVELS,
+    CrlbCurves,
+    crlb_curves,
+    plot_crlb_figure,
+    plot_task_figure,
+    step_array,
+)
+from leaderboard.records import MethodSpec, latest_records, read_records
+
+__all__ = [
+    "CRLB_METHODS",
+    "EPISODE_FN",
+    "KURTOSIS_RANGE",
+    "MARKED",
+    "PAPER_METHODS",
+    "Verdict",
+    "add_reproduce_parser",
+    "crlb_unavailable",
+    "reproduce",
+    "summarize",
+]
+
+#: The episode function of both suites (it hands eq. 9 suites to :mod:`leaderboard.eq9`).
+EPISODE_FN = "leaderboard.evaluate:evaluate_episode"
+
+RAW = MethodSpec(policy="nav", estimator="raw")
+PF = MethodSpec(policy="nav", estimator="opt-pf", estimator_kwargs={"motion": "closed-loop"})
+KALMAN = MethodSpec(policy="nav", estimator="kalman")
+PF_CI = MethodSpec(policy="nav", estimator="opt-pf", estimator_kwargs={"motion": "control-input"})
+
+#: ``paper-v1`` methods: the paper's two, and the two that answer the motion-model question.
+PAPER_METHODS: tuple[MethodSpec, ...] = (RAW, PF, KALMAN, PF_CI)
+#: ``crlb-v1`` methods: the seed's particle filter.
+CRLB_METHODS: tuple[MethodSpec, ...] = (PF,)
+#: A relative reduction at least this large (of the baseline's mean) counts as "marked".
+MARKED: float = 0.20
+#: The seed's claimed range of the posterior kurtosis (read here as *excess* kurtosis).
+KURTOSIS_RANGE: tuple[float, float] = (1.5, 2.0)
+
+HELD, NOT_HELD, INCONCLUSIVE = "held", "not held", "inconclusive"
+_PAPER, _CRLB = "paper-v1", "crlb-v1"
+_TABLE_METRICS = ("dry_ratio", "kh_ratio", "collisions", "rmse_robot", "crlb_gap", "success")
+
+Rec = dict[str, Any]
+
+
+# ---------------------------------------------------------------------------------------
+# running
+
+
+def crlb_unavailable() -> str | None:
+    """Why ``crlb-v1`` cannot run here (``leaderboard.eq9`` missing or incomplete), or None."""
+    if importlib.util.find_spec("leaderboard.eq9") is None:
+        return "leaderboard.eq9 (the eq. 9 truth process) is not installed in this checkout"
+    try:
+        mod = importlib.import_module("leaderboard.eq9")
+    except Exception as exc:  # a half-written module must not stop the paper-v1 part
+        return f"leaderboard.eq9 fails to import: {type(exc).__name__}: {exc}"
+    if not callable(getattr(mod, "evaluate_eq9", None)):
+        return "leaderboard.eq9 has no evaluate_eq9(method, episode)"
+    return None
+
+
+def _episode_seconds(path: Path) -> dict[str, float]:
+    """Sum of the episodes' worker wall time per method label in one records file."""
+    out: dict[str, float] = defaultdict(float)
+    if path.exists():
+        for r in latest_records(read_records(path).records):
+            out[r["method"]["label"]] += float(r.get("wall_time") or 0.0)
+    return dict(sorted(out.items()))
+
+
+def reproduce(
+    out_dir: str | Path,
+    *,
+    quick: bool = False,
+    workers: int = 2,
+    progress: bool = True,
+) -> Path:
+    """Run the paper's experiments, then write the figures and ``summary.md``.
+
+    Parameters
+    ----------
+    out_dir : path-like
+        Records go to ``OUT_DIR/paper-v1-dev.jsonl`` and ``OUT_DIR/crlb-v1-dev.jsonl``
+        (``-quick`` in the names with ``quick``), the figures to ``OUT_DIR/figures/``, the
+        summary to ``OUT_DIR/summary.md`` and the timing split to ``OUT_DIR/timing.json``.
+        Records already there are reused (resume).
+    quick : bool
+        The suites' ``[quick]`` reductions (2 arrangements per cell; 10 Monte-Carlo runs).
+    workers : int
+        Worker processes of the runner.
+    progress : bool
+        Progress bars (stderr) and the timing split (stdout).
+
+    Returns
+    -------
+    Path
+        ``OUT_DIR/summary.md``.
+
+    Notes
+    -----
+    ``crlb-v1`` is skipped, with a message, when :func:`crlb_unavailable` says why; the
+    summary then marks the claims that need it as inconclusive (not measured).
+    """
+    from leaderboard.runner import run_suite
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    say: Callable[[str], None] = print if progress else (lambda s: None)
+    timing: dict[str, Any] = {"quick": bool(quick), "workers": int(workers), "suites": {}}
+    t_all = time.perf_counter()
+    plan: list[tuple[str, tuple[MethodSpec, ...]]] = [(_PAPER, PAPER_METHODS)]
+    reason = crlb_unavailable()
+    if reason is None:
+        plan.append((_CRLB, CRLB_METHODS))
+    else:
+        print(f"reproduce: skipping {_CRLB} (Figs 4-6): {reason}", file=sys.stderr)
+        timing["suites"][_CRLB] = {"skipped": reason}
+    for suite, methods in plan:
+        s = run_suite(
+            suite,
+            methods,
+            EPISODE_FN,
+            out_dir=out,
+            quick=quick,
+            workers=workers,
+            progress=progress,
+        )
+        timing["suites"][suite] = {
+            "wall_s": round(s.wall_time, 3),
+            "episodes": s.total,
+            "run": s.total - s.skipped,
+            "resumed": s.skipped,
+            "ok": s.ok,
+            "error": s.error,
+            "timeout": s.timeout,
+            "episode_seconds_by_method": {
+                k: round(v, 3) for k, v in _episode_seconds(s.path).items()
+            },
+        }
+        if s.error or s.timeout:
+            print(
+                f"reproduce: {suite}: {s.error} error and {s.timeout} timeout records "
+                f"in {s.path}; they are left out of the summary (a rerun keeps them; "
+                "`parts-bench run --retry-errors` retries them)",
+                file=sys.stderr,
+            )
+    t0 = time.perf_counter()
+    path = summarize(out, out, quick=quick)
+    timing["summary_s"] = round(time.perf_counter() - t0, 3)
+    timing["total_s"] = round(time.perf_counter() - t_all, 3)
+    (out / "timing.json").write_text(json.dumps(timing, indent=2) + "\n", encoding="utf-8")
+    say(_format_timing(timing))
+    say(f"wrote {path} and {out / 'figures'}/")
+    return path
+
+
+def _format_timing(timing: Mapping[str, Any]) -> str:
+    lines = [f"timing (wall, {timing['workers']} workers, quick={timing['quick']}):"]
+    for suite, t in timing["suites"].items():
+        if "skipped" in t:
+            lines.append(f"  {suite:<9} skipped ({t['skipped']})")
+            continue
+        lines.append(
+            f"  {suite:<9} {t['wall_s']:8.1f} s  ({t['run']} episodes run, {t['resumed']} "
+            f"resumed; {t['error']} error, {t['timeout']} timeout)"
+        )
+        for label, sec in t["episode_seconds_by_method"].items():
+            lines.append(f"      {label:<30} {sec:8.1f} episode-seconds (all workers)")
+    lines.append(f"  {'summary':<9} {timing['summary_s']:8.1f} s  (tables, claims, figures)")
+    lines.append(f"  {'total':<9} {timing['total_s']:8.1f} s")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------
+# record selection and sample extraction
+
+
+def _select(records: Sequence[Rec], base: str, quick: bool | None) -> tuple[str | None, list[Rec]]:
+    """The records of suite ``base`` (full or ``-quick``; ``quick=None``: full if present),
+    dev split preferred, sorted by (method label, episode index)."""
+    names = {r["suite"] for r in records}
+    if quick is None:
+        name = base if base in names else (f"{base}-quick" if f"{base}-quick" in names else None)
+    else:
+        name = f"{base}-quick" if quick else base
+        if name not in names:
+            name = None
+    if name is None:
+        return None, []
+    recs = [r for r in records if r["suite"] == name]
+    splits = sorted({r["split"] for r in recs})
+    split = "dev" if "dev" in splits else splits[0]
+    recs = [r for r in recs if r["split"] == split]
+    recs.sort(key=lambda r: (r["method"]["label"], int(r["episode"]["index"])))
+    return f"{name} ({split})", recs
+
+
+def _num(v: Any) -> float:
+    if isinstance(v, bool):
+        return float(v)
+    if isinstance(v, (int, float)) and math.isfinite(float(v)):
+        return float(v)
+    return math.nan
+
+
+def _ok(recs: Iterable[Rec], *, reference: bool | None = False) -> list[Rec]:
+    out = [r for r in recs if r["status"] == "ok"]
+    if reference is not None:
+        out = [r for r in out if bool(r["episode"].get("reference")) == reference]
+    return out
+
+
+def _by_label(recs: Iterable[Rec]) -> dict[str, dict[int, Rec]]:
+    out: dict[str, dict[int, Rec]] = defaultdict(dict)
+    for r in recs:
+        out[r["method"]["label"]][int(r["episode"]["index"])] = r
+    return dict(out)
+
+
+def _order_labels(labels: Iterable[str]) -> list[str]:
+    present = set(labels)
+    canon = [m.label for m in PAPER_METHODS]
+    return [c for c in canon if c in present] + sorted(present - set(canon))
+
+
+def _levels(recs: Iterable[Rec], axis: str, order: Sequence[str]) -> list[Any]:
+    present = {r["episode"]["cell"].get(axis) for r in recs}
+    known = [v for v in order if v in present]
+    return known + sorted((v for v in present if v not in set(order)), key=repr)
+
+
+def _kurtosis_values(m: Mapping[str, Any]) -> list[float]:
+    v = m.get("kurtosis_excess")
+    if isinstance(v, list):
+        a = step_array(v)
+        return [float(x) for x in a[np.isfinite(a)]]
+    x = _num(v)
+    return [] if math.isnan(x) else [x]
+
+
+@dataclass(frozen=True)
+class Paired:
+    """A paired comparison ``x − y`` of one metric on shared episodes."""
+
+    metric: str
+    diff: stats.CI
+    base_mean: float  # mean of y over the pairs
+    pi: stats.CI  # probability that x is better than y
+
+    @property
+    def rel(self) -> tuple[float, float, float]:
+        """``(estimate, low, high)`` of the difference relative to ``base_mean``."""
+        b = self.base_mean
+        if not (math.isfinite(b) and b != 0):
+            return (math.nan, math.nan, math.nan)
+        return (self.diff.estimate / b, self.diff.low / b, self.diff.high / b)
+
+    @property
+    def better(self) -> bool:
+        """x significantly better (direction of the metric)."""
+        low = stats.lower_is_better(self.metric)
+        return bool(self.diff.n and (self.diff.high < 0 if low else self.diff.low > 0))
+
+    @property
+    def worse(self) -> bool:
+        """x significantly worse."""
+        low = stats.lower_is_better(self.metric)
+        return bool(self.diff.n and (self.diff.low > 0 if low else self.diff.high < 0))
+
+    def fmt(self) -> str:
+        r = self.rel
+        rel = (
+            f"; relative {100 * r[0]:+.1f} % [{100 * r[1]:+.1f}, {100 * r[2]:+.1f}]"
+            if math.isfinite(r[0])
+            else ""
+        )
+        return (
+            f"`{self.metric}` Δ = {self.diff.fmt()} (n = {self.diff.n} pairs{rel}; "
+            f"P(better) = {self.pi.fmt(2)})"
+        )
+
+
+def _paired(
+    by_label: Mapping[str, Mapping[int, Rec]],
+    x: str,
+    y: str,
+    metric: str,
+    keep: Callable[[Rec], bool] = lambda r: True,
+) -> Paired | None:
+    if x not in by_label or y not in by_label:
+        return None
+    xs, ys = by_label[x], by_label[y]
+    idx = sorted(i for i in set(xs) & set(ys) if keep(xs[i]))
+    a = np.array([_num(xs[i]["metrics"].get(metric)) for i in idx], dtype=float)
+    b = np.array([_num(ys[i]["metrics"].get(metric)) for i in idx], dtype=float)
+    fin = np.isfinite(a) & np.isfinite(b)
+    if not fin.any():
+        return None
+    diff = stats.paired_difference(a, b)
+    pi = stats.probability_of_improvement(a, b, lower_is_better=stats.lower_is_better(metric))
+    return Paired(metric, diff, float(np.mean(b[fin])), pi)
+
+
+def _cell_is(**want: Any) -> Callable[[Rec], bool]:
+    return lambda r: all(r["episode"]["cell"].get(k) == v for k, v in want.items())
+
+
+# ---------------------------------------------------------------------------------------
+# verdicts
+
+
+@dataclass
+class Verdict:
+    """A claim's status with its evidence (markdown lines)."""
+
+    claim: str
+    status: str
+    reason: str
+    evidence: list[str] = field(default_factory=list)
+
+    def markdown(self) -> str:
+        out = [f"- **{self.status}**: {self.reason}"]
+        out += [f"  - {e}" for e in self.evidence]
+        return "\n".join(out)
+
+
+def _combine(statuses: Sequence[str]) -> str:
+    """All held → held; any not held → not held; otherwise (or none) inconclusive."""
+    if statuses and all(s == HELD for s in statuses):
+        return HELD
+    if any(s == NOT_HELD for s in statuses):
+        return NOT_HELD
+    return INCONCLUSIVE
+
+
+def _ratio_metrics(by_label: Mapping[str, Mapping[int, Rec]]) -> tuple[str, str]:
+    has = any("dry_ratio" in r["metrics"] for recs in by_label.values() for r in recs.values())
+    return ("dry_ratio", "kh_ratio") if has else ("dry", "kh")
+
+
+def _claim_pf_vs_raw(
+    by_label: Mapping[str, Mapping[int, Rec]], noises: Sequence[str]
+) -> tuple[Verdict, Verdict]:
+    """(a) low noise: the PF helps a little; (b) medium/high: dry and kh drop markedly."""
+    metrics = _ratio_metrics(by_label)
+    comps: dict[str, dict[str, Paired]] = {}
+    for noise in noises:
+        for metric in metrics:
+            p = _paired(by_label, PF.label, RAW.label, metric, _cell_is(noise=noise))
+            if p is not None:
+                comps.setdefault(noise, {})[metric] = p
+    head = f"`{PF.label}` − `{RAW.label}` (negative: the PF lower)"
+
+    def red(noise: str) -> float:  # mean relative reduction over the metrics (positive: PF better)
+        vals = [-p.rel[0] for p in comps.get(noise, {}).values() if math.isfinite(p.rel[0])]
+        return float(np.mean(vals)) if vals else math.nan
+
+    # (a)
+    ev_a = [f"{head} at low noise, over all difficulties:"]
+    low = comps.get("low", {})
+    ev_a += [f"{p.fmt()}" for p in low.values()]
+    if not low:
+        va = Verdict("a", INCONCLUSIVE, "no paired low-noise records of both methods", ev_a)
+    else:
+        better = [p.better for p in low.values()]
+        worse = [p.worse for p in low.values()]
+        r_low, r_mid, r_high = red("low"), red("medium"), red("high")
+        ev_a.append(
+            "mean relative reduction (over "
+            + ", ".join(f"`{m}`" for m in metrics)
+            + f"): low {100 * r_low:.1f} %, medium {100 * r_mid:.1f} %, high {100 * r_high:.1f} %"
+        )
+        little = all(-p.rel[0] < MARKED for p in low.values() if math.isfinite(p.rel[0]))
+        smaller = all(math.isfinite(r) and r_low < r for r in (r_mid, r_high))
+        if any(better) and not any(worse) and little and smaller:
+            va = Verdict(
+                "a",
+                HELD,
+                "the PF is significantly better on at least one metric and worse on none, by "
+                f"less than {100 * MARKED:.0f} % and less than at medium and high noise",
+                ev_a,
+            )
+        elif any(worse) and not any(better):
+            va = Verdict("a", NOT_HELD, "the PF is significantly worse at low noise", ev_a)
+        elif all(better) and all(-p.rel[0] >= MARKED for p in low.values()):
+            va = Verdict(
+                "a",
+                NOT_HELD,
+                f"the PF helps markedly (≥ {100 * MARKED:.0f} % on every metric), not a little",
+                ev_a,
+            )
+        else:
+            why = (
+                "no significant difference at low noise"
+                if not any(better) and not any(worse)
+                else "the differences do not fit 'a little better' (see the numbers)"
+            )
+            va = Verdict("a", INCONCLUSIVE, why, ev_a)
+    # (b)
+    ev_b = [head + f"; marked = a relative reduction ≥ {100 * MARKED:.0f} %:"]
+    parts: list[str] = []
+    for noise in ("medium", "high"):
+        for metric in metrics:
+            p = comps.get(noise, {}).get(metric)
+            if p is None:
+                parts.append(INCONCLUSIVE)
+                ev_b.append(f"{noise} `{metric}`: no paired records → inconclusive")
+                continue
+            if p.better and -p.rel[0] >= MARKED:
+                s = HELD
+            elif not math.isfinite(p.rel[1]) or -p.rel[1] < MARKED:
+                # even the PF-favourable end of the CI is a reduction under the threshold
+                s = NOT_HELD
+            else:
+                s = INCONCLUSIVE
+            parts.append(s)
+            ev_b.append(f"{noise}: {p.fmt()} → {s}")
+    sb = _combine(parts)
+    reason_b = {
+        HELD: "dry and kh drop markedly with the PF at both medium and high noise",
+        NOT_HELD: "at least one of dry/kh at medium or high noise does not drop markedly "
+        "(its whole 95 % CI is short of the threshold, or the PF is worse)",
+        INCONCLUSIVE: "the CIs are too wide to decide for at least one metric and level",
+    }[sb]
+    return va, Verdict("b", sb, reason_b, ev_b)
+
+
+def _gap_pairs(recs: Sequence[Rec], label: str) -> dict[str, dict[tuple[Any, ...], float]]:
+    out: dict[str, dict[tuple[Any, ...], float]] = defaultdict(dict)
+    for r in recs:
+        if r["method"]["label"] != label:
+            continue
+        g = _num(r["metrics"].get("crlb_gap"))
+        if math.isfinite(g):
+            cell = r["episode"]["cell"]
+            key = (cell.get("difficulty"), *r["episode"]["seed_key"])
+            out[cell.get("noise")][key] = g
+    return dict(out)
+
+
+def _gap_verdict(recs: Sequence[Rec], source: str) -> tuple[str | None, list[str]]:
+    gaps = _gap_pairs(recs, PF.label)
+    ev: list[str] = []
+    for noise in NOISE_LEVELS:
+        if noise in gaps:
+            ci = stats.bootstrap_ci(np.array(list(gaps[noise].values())))
+            ev.append(f"{source}, noise {noise}: mean `crlb_gap` {ci.fmt()} (n = {ci.n})")
+    if "low" not in gaps or "high" not in gaps:
+        return None, ev
+    keys = sorted(set(gaps["low"]) & set(gaps["high"]), key=repr)
+    if not keys:
+        return None, ev
+    hi = np.array([abs(gaps["high"][k] - 1.0) for k in keys])
+    lo = np.array([abs(gaps["low"][k] - 1.0) for k in keys])
+    d = stats.paired_difference(hi, lo)
+    s = HELD if d.high < 0 else NOT_HELD if d.low > 0 else INCONCLUSIVE
+    ev.append(
+        f"{source}: |gap − 1| at high − at low, paired on the arrangement and noise seeds: "
+        f"{d.fmt()} (n = {d.n}) → {s}"
+    )
+    return s, ev
+
+
+def _claim_gap(paper: Sequence[Rec], crlb: Sequence[Rec]) -> Verdict:
+    """(c) the PF comes closer to the bound at high noise than at low."""
+    s_c, ev_c = _gap_verdict(crlb, "crlb-v1 (eq. 9 truth, Figs 4–6)")
+    s_p, ev_p = _gap_verdict(paper, "paper-v1 (env truth, F̃ = I)")
+    ev = ev_c + ev_p
+    if s_c is not None:
+        status = s_c
+        src = "crlb-v1, the paper's setting (paper-v1 shown as a second check)"
+    elif s_p is not None:
+        status = s_p
+        src = "paper-v1 only (no crlb-v1 gaps in the records)"
+    else:
+        return Verdict("c", INCONCLUSIVE, "no crlb_gap at both low and high noise", ev)
+    word = {
+        HELD: "closer to 1 at high noise than at low",
+        NOT_HELD: "farther from 1 at high noise than at low",
+        INCONCLUSIVE: "not distinguishably closer or farther at high noise",
+    }[status]
+    return Verdict("c", status, f"the PF's crlb_gap is {word}; from {src}", ev)
+
+
+def _roughness(m: Mapping[str, Any], key: str = "bound_full_sq") -> dict[str, tuple[float, float]]:
+    """Per phase: (mean |ΔB_k|, mean |ΔB_k| / B_{k−1}) over consecutive steps in that phase,
+    ``B = sqrt(key)``; for the seed bound only where both steps are valid."""
+    b = np.sqrt(np.maximum(step_array(m.get(key)), 0.0))
+    phase = [str(p) for p in (m.get("phase") or [])]
+    n = min(b.size, len(phase))
+    if key == "bound_seed_sq":
+        valid = step_array(m.get("seed_valid")) > 0.5
+        n = min(n, valid.size)
+        b = np.where(valid[:n], b[:n], np.nan)
+    out: dict[str, tuple[float, float]] = {}
+    if n < 2:
+        return out
+    ph = np.array(phase[:n])
+    d = np.abs(np.diff(b[:n]))
+    prev = b[: n - 1]
+    for name in ("engage", "move"):
+        sel = (ph[1:] == name) & (ph[:-1] == name) & np.isfinite(d)
+        if sel.any():
+            with np.errstate(divide="ignore", invalid="ignore"):
+                rel = d[sel] / prev[sel]
+            rel = rel[np.isfinite(rel)]
+            out[name] = (float(d[sel].mean()), float(rel.mean()) if rel.size else math.nan)
+    return out
+
+
+def _claim_rough(crlb_by_noise: Mapping[str, Sequence[Rec]]) -> Verdict:
+    """(d) the bound is rougher in the move phase than in the engage phase."""
+    if not crlb_by_noise:
+        return Verdict(
+            "d",
+            INCONCLUSIVE,
+            "not measured: no crlb-v1 records with per-step bounds and phases",
+        )
+    parts: list[str] = []
+    ev = [
+        "roughness = mean |CRLB_k − CRLB_{k−1}| over consecutive steps within a phase "
+        "(full bound; per run, then paired move − engage over runs):"
+    ]
+    for noise, recs in crlb_by_noise.items():
+        rows = [_roughness(r["metrics"]) for r in recs]
+        both = [x for x in rows if "move" in x and "engage" in x]
+        if not both:
+            parts.append(INCONCLUSIVE)
+            ev.append(f"noise {noise}: no run with both phases → inconclusive")
+            continue
+        mv = np.array([x["move"][0] for x in both])
+        en = np.array([x["engage"][0] for x in both])
+        d = stats.paired_difference(mv, en)
+        rel_d = stats.paired_difference(
+            np.array([x["move"][1] for x in both]), np.array([x["engage"][1] for x in both])
+        )
+        s = HELD if d.low > 0 else NOT_HELD if d.high < 0 else INCONCLUSIVE
+        parts.append(s)
+        seed_rows = [_roughness(r["metrics"], "bound_seed_sq") for r in recs]
+        seed_both = [x for x in seed_rows if "move" in x and "engage" in x]
+        seed_txt = ""
+        if seed_both:
+            sd = stats.paired_difference(
+                np.array([x["move"][0] for x in seed_both]),
+                np.array([x["engage"][0] for x in seed_both]),
+            )
+            seed_txt = f"; seed eq. 10 bound (valid steps): move − engage {sd.fmt()}"
+        ev.append(
+            f"noise {noise}: move {stats.bootstrap_ci(mv).fmt()}, engage "
+            f"{stats.bootstrap_ci(en).fmt()}, move − engage {d.fmt()} (n = {d.n} runs) → {s}; "
+            f"relative (|ΔB|/B) move − engage {rel_d.fmt()}{seed_txt}"
+        )
+    status = _combine(parts)
+    reason = {
+        HELD: "the full bound changes more from step to step in move than in engage at every "
+        "noise level",
+        NOT_HELD: "at some noise level the full bound is not rougher in move (its move − engage "
+        "CI lies below 0)",
+        INCONCLUSIVE: "move − engage roughness CIs contain 0 for some noise level",
+    }[status]
+    return Verdict("d", status, reason, ev)
+
+
+def _claim_kurtosis(kurt: Mapping[str, Sequence[float]], where: str) -> Verdict:
+    """(e) posterior kurtosis 1.5–2 per step, read as excess kurtosis."""
+    lo_r, hi_r = KURTOSIS_RANGE
+    if not kurt:
+        return Verdict("e", INCONCLUSIVE, "no kurtosis_excess in the PF's records")
+    parts = []
+    ev = [
+        f"`kurtosis_excess` is the EXCESS kurtosis (Pearson − 3; 0 for a Gaussian) of the "
+        f"weighted particle positions, from {where}:"
+    ]
+    for noise, vals in kurt.items():
+        a = np.asarray(vals, dtype=float)
+        ci = stats.bootstrap_ci(a)
+        inside = int(np.sum((a >= lo_r) & (a <= hi_r)))
+        s = (
+            HELD
+            if lo_r <= ci.low and ci.high <= hi_r
+            else NOT_HELD
+            if ci.high < lo_r or ci.low > hi_r
+            else INCONCLUSIVE
+        )
+        parts.append(s)
+        ev.append(
+            f"noise {noise}: mean {ci.fmt()} (n = {ci.n}); {inside} of {a.size} values in "
+            f"[{lo_r:g}, {hi_r:g}] → {s}"
+        )
+    status = _combine(parts)
+    reason = {
+        HELD: f"the mean excess kurtosis lies within [{lo_r:g}, {hi_r:g}] at every noise level",
+        NOT_HELD: f"the mean excess kurtosis is outside [{lo_r:g}, {hi_r:g}] (its CI does not "
+        "reach the range) at some noise level",
+        INCONCLUSIVE: "the CIs straddle the range's edges",
+    }[status]
+    return Verdict("e", status, reason, ev)
+
+
+def _rel_txt(p: Paired) -> str:
+    r = p.rel
+    if not math.isfinite(r[0]):
+        return p.diff.fmt()
+    return f"{100 * r[0]:+.1f} % [{100 * r[1]:+.1f}, {100 * r[2]:+.1f}]"
+
+
+def _question(
+    by_label: Mapping[str, Mapping[int, Rec]], noises: Sequence[str]
+) -> tuple[str, list[str]]:
+    """Closed-loop PF vs Kalman (and vs the control-input PF) on rmse_robot, dry, kh.
+
+    Per noise level the estimate decides (``rmse_robot``: win = significantly lower, loss =
+    significantly higher, tie = CI contains 0); significant differences in ``dry`` and
+    ``kh`` are reported with it. "Yes" needs a win at every level and no task metric
+    significantly worse; "No" a loss at some level and a win at none.
+    """
+    metrics = ("rmse_robot", "dry", "kh")
+    lines: list[str] = []
+    outcomes: dict[str, dict[str, str]] = {}
+    task_notes: dict[str, list[str]] = {}
+    task_worse: dict[str, bool] = {}
+    for other in (KALMAN, PF_CI):
+        lines.append(f"`{PF.label}` − `{other.label}` (negative: closed-loop lower = better):")
+        for noise in [*noises, None]:
+            keep = _cell_is(noise=noise) if noise else (lambda r: True)
+            ps = [_paired(by_label, PF.label, other.label, m, keep) for m in metrics]
+            got = [p for p in ps if p is not None]
+            name = noise or "all noise levels"
+            if not got:
+                lines.append(f"  - {name}: no paired records")
+                continue
+            rm = next((p for p in got if p.metric == "rmse_robot"), None)
+            o = "tie" if rm is None else "win" if rm.better else "loss" if rm.worse else "tie"
+            if noise:
+                outcomes.setdefault(other.label, {})[noise] = o
+                for p in got:
+                    if p.metric != "rmse_robot" and (p.better or p.worse):
+                        word = "lower" if p.diff.estimate < 0 else "higher"
+                        task_notes.setdefault(other.label, []).append(
+                            f"`{p.metric}` {word} at {noise} ({_rel_txt(p)})"
+                        )
+                    if p.metric != "rmse_robot" and p.worse:
+                        task_worse[other.label] = True
+            lines.append(f"  - {name} (robot RMSE: {o}): " + "; ".join(p.fmt() for p in got))
+
+    def rmse_desc(label: str) -> str:
+        parts = []
+        for noise, o in outcomes.get(label, {}).items():
+            p = _paired(by_label, PF.label, label, "rmse_robot", _cell_is(noise=noise))
+            parts.append(f"{noise} {_rel_txt(p) if p is not None else '–'} ({o})")
+        return ", ".join(parts)
+
+    def notes(label: str) -> str:
+        got = task_notes.get(label, [])
+        return (
+            "task metrics, closed-loop significantly " + "; ".join(got)
+            if got
+            else "no significant difference in dry or kh at any noise level"
+        )
+
+    kf = outcomes.get(KALMAN.label, {})
+    if not kf:
+        return (
+            "**Inconclusive**: no paired records of the closed-loop PF and the Kalman filter.",
+            lines,
+        )
+    vals = list(kf.values())
+    if all(v == "win" for v in vals) and not task_worse.get(KALMAN.label):
+        head = (
+            "**Yes**: the closed-loop PF's robot RMSE is significantly lower than the Kalman "
+            "filter's with the control input at every noise level"
+        )
+    elif "loss" in vals and "win" not in vals:
+        head = (
+            "**No**: with the command known, the Kalman filter with the control input "
+            "estimates the robot at least as well at every noise level and significantly "
+            "better at " + ", ".join(n for n, v in kf.items() if v == "loss")
+        )
+    elif all(v == "tie" for v in vals):
+        head = (
+            "**Inconclusive**: no significant difference in robot RMSE at any noise level; "
+            "the closed-loop model shows no detectable advantage"
+        )
+    else:
+        head = "**Mixed**: the robot-RMSE comparison depends on the noise level"
+    answer = (
+        f"{head}. Closed-loop − Kalman robot RMSE, relative to the Kalman filter's: "
+        f"{rmse_desc(KALMAN.label)}; {notes(KALMAN.label)}."
+    )
+    if outcomes.get(PF_CI.label):
+        answer += (
+            f" Against the same PF with the control-input model (isolating the motion "
+            f"model): robot RMSE {rmse_desc(PF_CI.label)}; {notes(PF_CI.label)}."
+        )
+    return answer, lines
+
+
+# ---------------------------------------------------------------------------------------
+# tables
+
+
+def _md_table(head: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
+    def esc(s: str) -> str:
+        return s.replace("|", "\\|")
+
+    out = ["| " + " | ".join(esc(h) for h in head) + " |"]
+    out.append("|" + "|".join("---" for _ in head) + "|")
+    out += ["| " + " | ".join(esc(c) for c in row) + " |" for row in rows]
+    return out
+
+
+def _ci_of(recs: Iterable[Rec], metric: str) -> stats.CI:
+    return stats.bootstrap_ci(np.array([_num(r["metrics"].get(metric)) for r in recs], float))
+
+
+def _g(v: float, digits: int = 4) -> str:
+    return "–" if not math.isfinite(v) else f"{v:.{digits}g}"
+
+
+def _task_section(
+    recs: Sequence[Rec], name: str
+) -> tuple[list[str], dict[str, dict[str, dict[str, dict[Any, stats.CI]]]]]:
+    """Tables behind Figs 1–3 and the series the figures draw."""
+    ok = _ok(recs)
+    refs = _ok(recs, reference=True)
+    labels = _order_labels(r["method"]["label"] for r in ok)
+    noises = _levels(ok, "noise", NOISE_LEVELS)
+    diffs = _levels(ok, "difficulty", list(DIFFICULTY_X))
+    failed: dict[tuple[str, Any, Any], int] = defaultdict(int)
+    for r in recs:
+        if r["status"] != "ok":
+            c = r["episode"]["cell"]
+            failed[(r["method"]["label"], c.get("noise"), c.get("difficulty"))] += 1
+    series: dict[str, dict[str, dict[str, dict[Any, stats.CI]]]] = {}
+    out = [
+        f"Records: `{name}`. Ratios divide by the noise-free reference run of the same "
+        f"arrangement (`kh` by max(kh_ref, ε_g/ρ) = max(kh_ref, {DEFAULT_KH_FLOOR:g})); "
+        "cells: mean [95 % bootstrap CI] over arrangements; `fail` = error/timeout records "
+        "(left out).",
+        "",
+    ]
+    head = ["noise", "difficulty", "method", "n", "fail", *_TABLE_METRICS]
+    rows = []
+    for noise in noises:
+        for d in diffs:
+            for label in labels:
+                cell = [
+                    r
+                    for r in ok
+                    if r["method"]["label"] == label
+                    and r["episode"]["cell"].get("noise") == noise
+                    and r["episode"]["cell"].get("difficulty") == d
+                ]
+                nf = failed.get((label, noise, d), 0)
+                if not cell and not nf:
+                    continue
+                cis = {m: _ci_of(cell, m) for m in _TABLE_METRICS}
+                for m in ("dry_ratio", "kh_ratio"):
+                    series.setdefault(str(noise), {}).setdefault(label, {}).setdefault(m, {})[d] = (
+                        cis[m]
+                    )
+                xd = DIFFICULTY_X.get(str(d))
+                dname = f"{d} ({xd:g})" if xd is not None else str(d)
+                rows.append(
+                    [str(noise), dname, label, str(len(cell)), str(nf)]
+                    + [cis[m].fmt() for m in _TABLE_METRICS]
+                )
+    out += _md_table(head, rows)
+    if refs:
+        out += ["", "Noise-free reference runs (the denominators):", ""]
+        rrows = []
+        for d in _levels(refs, "difficulty", list(DIFFICULTY_X)):
+            sel = [r for r in refs if r["episode"]["cell"].get("difficulty") == d]
+            rrows.append(
+                [
+                    str(d),
+                    sel[0]["method"]["label"],
+                    str(len(sel)),
+                    _ci_of(sel, "dry").fmt(),
+                    _ci_of(sel, "kh").fmt(),
+                    _ci_of(sel, "success").fmt(),
+                    _ci_of(sel, "steps").fmt(),
+                ]
+            )
+        out += _md_table(["difficulty", "method", "n", "dry", "kh", "success", "steps"], rrows)
+    else:
+        out += ["", "No noise-free reference records: the ratios could not be formed."]
+    return out, series
+
+
+def _crlb_table(curves: Mapping[str, CrlbCurves], recs: Mapping[str, Sequence[Rec]]) -> list[str]:
+    out = [
+        "Per noise level (runs of `nav(opt-pf, closed-loop)`): per-run `rmse_robot` and "
+        "`crlb_gap` (mean [95 % CI] over runs); the curves' RMS over steps with at least the "
+        "plot's minimum number of runs; where the seed's eq. 10 bound is invalid (singular "
+        "or non-contracting F̃: `seed_valid` false), by phase.",
+        "",
+    ]
+    head = [
+        "noise",
+        "runs",
+        "with switch",
+        "rmse_robot",
+        "crlb_gap",
+        "RMS RMSE_k",
+        "RMS CRLB_k full",
+        "RMS CRLB_k seed (valid)",
+        "seed invalid: engage",
+        "seed invalid: move",
+        "first invalid step (median)",
+    ]
+    rows = []
+    for noise, c in curves.items():
+        rs = recs[noise]
+        keep = c.count >= c.min_runs
+
+        def rms(a: np.ndarray, keep: np.ndarray = keep) -> float:
+            v = a[keep]
+            v = v[np.isfinite(v)]
+            return float(np.sqrt(np.mean(v**2))) if v.size else math.nan
+
+        inval = {"engage": [0, 0], "move": [0, 0]}
+        firsts = []
+        for r in rs:
+            m = r["metrics"]
+            valid = step_array(m.get("seed_valid")) > 0.5
+            ph = [str(p) for p in (m.get("phase") or [])]
+            n = min(valid.size, len(ph))
+            for k in range(n):
+                if ph[k] in inval:
+                    inval[ph[k]][0] += int(not valid[k])
+                    inval[ph[k]][1] += 1
+            bad = np.flatnonzero(~valid[:n])
+            if bad.size:
+                firsts.append(int(bad[0]))
+
+        def frac(p: str, inval: dict[str, list[int]] = inval) -> str:
+            a, b = inval[p]
+            return f"{100 * a / b:.1f} % of {b}" if b else "–"
+
+        rows.append(
+            [
+                noise,
+                str(c.n_runs),
+                str(c.n_aligned),
+                _ci_of(rs, "rmse_robot").fmt(),
+                _ci_of(rs, "crlb_gap").fmt(),
+                _g(rms(c.rmse)),
+                _g(rms(c.full)),
+                _g(rms(c.seed)),
+                frac("engage"),
+                frac("move"),
+                f"{np.median(firsts):g} ({len(firsts)} runs)" if firsts else "never",
+            ]
+        )
+    out += _md_table(head, rows)
+    out += ["", "Sampled points of the curves (full series in `figures/fig4.csv` … `fig6.csv`):"]
+    for noise, c in curves.items():
+        alive = np.flatnonzero(c.count >= c.min_runs)
+        if not alive.size:
+            continue
+        pick = np.unique(np.linspace(alive[0], alive[-1], num=min(12, alive.size)).astype(int))
+        out += ["", f"noise {noise}, against step:", ""]
+        out += _md_table(
+            ["step", "runs", "in move", "RMSE", "CRLB full", "CRLB seed"],
+            [
+                [
+                    str(int(c.steps[k])),
+                    str(int(c.count[k])),
+                    f"{100 * c.move_frac[k]:.0f} %",
+                    _g(c.rmse[k]),
+                    _g(c.full[k]),
+                    _g(c.seed[k]),
+                ]
+                for k in pick
+            ],
+        )
+    return out
+
+
+def _write_curves_csv(path: Path, c: CrlbCurves) -> None:
+    cols = ("axis", "x", "runs", "move_frac", "rmse", "crlb_full", "crlb_seed", "seed_runs")
+    lines = [",".join(cols)]
+
+    def f(v: float) -> str:
+        return repr(float(v)) if math.isfinite(v) else ""
+
+    for k in range(c.steps.size):
+        lines.append(
+            ",".join(
+                [
+                    "step",
+                    str(int(c.steps[k])),
+                    str(int(c.count[k])),
+                    f(c.move_frac[k]),
+                    f(c.rmse[k]),
+                    f(c.full[k]),
+                    f(c.seed[k]),
+                    str(int(c.seed_count[k])),
+                ]
+            )
+        )
+    for k in range(c.aligned_t.size):
+        lines.append(
+            ",".join(
+                [
+                    "aligned",
+                    str(int(c.aligned_t[k])),
+                    str(int(c.aligned_count[k])),
+                    f(c.aligned_move_frac[k]),
+                    f(c.aligned_rmse[k]),
+                    f(c.aligned_full[k]),
+                    f(c.aligned_seed[k]),
+                    "",
+                ]
+            )
+        )
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+
+
+def _time_table(groups: Mapping[str, Sequence[Rec]]) -> list[str]:
+    rows = []
+    for name, recs in groups.items():
+        per: dict[str, list[Rec]] = defaultdict(list)
+        for r in recs:
+            ref = " [noise-free reference]" if r["episode"].get("reference") else ""
+            per[r["method"]["label"] + ref].append(r)
+        for label in _order_labels(per):
+            rs = per[label]
+            wt = np.array([float(r.get("wall_time") or 0.0) for r in rs])
+            steps = np.array([_num(r["metrics"].get("steps")) for r in rs])
+            ms = float(np.nanmean(steps)) if np.isfinite(steps).any() else math.nan
+            rows.append(
+                [name, label, str(len(rs)), f"{wt.mean():.3g}", f"{wt.sum():.4g}", _g(ms, 4)]
+            )
+    return _md_table(
+        ["records", "method", "episodes", "s / episode", "total episode-s", "mean steps"], rows
+    )
+
+
+# ---------------------------------------------------------------------------------------
+# summarize
+
+
+def summarize(
+    records_dir: str | Path,
+    out_dir: str | Path | None = None,
+    *,
+    quick: bool | None = None,
+    figures: bool = True,
+) -> Path:
+    """Write ``summary.md`` and the figures from the records in ``records_dir`` only.
+
+    Parameters
+    ----------
+    records_dir : path-like
+        A folder of ``*.jsonl`` record files (or one file): ``paper-v1`` and ``crlb-v1``
+        records, full or ``-quick``.
+    out_dir : path-like, optional
+        Where ``summary.md`` and ``figures/`` go (default ``records_dir``).
+    quick : bool, optional
+        Use the ``-quick`` records (True), the full ones (False), or the full ones when
+        present and else the quick ones (None, default).
+    figures : bool
+        Draw the PNGs (default); False writes only ``summary.md`` and the curve CSVs.
+
+    Returns
+    -------
+    Path
+        ``OUT_DIR/summary.md``. Deterministic: the same records give the same file.
+    """
+    src = Path(records_dir)
+    out = Path(out_dir) if out_dir is not None else (src if src.is_dir() else src.parent)
+    fig_dir = out / "figures"
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    res = read_records(src)
+    allrecs = latest_records(res.records)
+    paper_name, paper = _select(allrecs, _PAPER, quick)
+    crlb_name, crlb = _select(allrecs, _CRLB, quick)
+    paper = add_reference_ratios(paper)
+
+    md: list[str] = ["# Reproduction of the seed's experiments", ""]
+    md += [
+        "Derived from the records only by `leaderboard.reproduce.summarize` (rerun it on the "
+        "same records for the same file). Intervals are 95 % percentile-bootstrap CIs "
+        f"({stats.DEFAULT_N_BOOT} resamples, seed 0) over episodes; paired differences "
+        "resample episodes shared by both methods (the same arrangement and noise draws). A "
+        f"difference is significant when its CI excludes 0; 'markedly' means a reduction of "
+        f"at least {100 * MARKED:.0f} % of the baseline's mean on the same pairs.",
+        "",
+        f"- paper-v1 records: {f'`{paper_name}`, {len(paper)}' if paper_name else 'none'}",
+        f"- crlb-v1 records: {f'`{crlb_name}`, {len(crlb)}' if crlb_name else 'none'}",
+    ]
+    if res.truncated:
+        md.append(f"- skipped incomplete lines: {', '.join(res.truncated)}")
+    md.append("")
+
+    # ---- Figs 1-3 -------------------------------------------------------------------
+    md += ["## Figs 1–3: dry and kh against difficulty (paper-v1)", ""]
+    drawn: list[str] = []
+    by_label: dict[str, dict[int, Rec]] = {}
+    noises: list[str] = []
+    if paper:
+        table, series = _task_section(paper, paper_name or _PAPER)
+        md += table
+        by_label = _by_label(_ok(paper))
+        noises = [str(n) for n in _levels(_ok(paper), "noise", NOISE_LEVELS)]
+        for i, noise in enumerate(NOISE_LEVELS, start=1):
+            if noise in series:
+                if figures:
+                    plot_task_figure(fig_dir / f"fig{i}.png", noise, series[noise])
+                drawn.append(f"fig{i}.png (noise {noise})")
+    else:
+        md.append("No paper-v1 records: Figs 1–3 not drawn.")
+    md.append("")
+
+    # ---- Figs 4-6 -------------------------------------------------------------------
+    md += ["## Figs 4–6: CRLB and PF RMSE against time (crlb-v1)", ""]
+    crlb_ok = [r for r in _ok(crlb) if r["method"]["label"] == PF.label]
+    crlb_by_noise: dict[str, list[Rec]] = {}
+    for r in crlb_ok:
+        if all(k in r["metrics"] for k in CRLB_KEYS):
+            crlb_by_noise.setdefault(str(r["episode"]["cell"].get("noise")), []).append(r)
+    crlb_by_noise = {
+        n: crlb_by_noise[n] for n in [*NOISE_LEVELS, *sorted(crlb_by_noise)] if n in crlb_by_noise
+    }
+    curves: dict[str, CrlbCurves] = {}
+    for noise, rs in crlb_by_noise.items():
+        c = crlb_curves([r["metrics"] for r in rs], noise)
+        if c is not None:
+            curves[noise] = c
+    if curves:
+        for i, noise in enumerate(NOISE_LEVELS, start=4):
+            if noise in curves:
+                if figures:
+                    plot_crlb_figure(fig_dir / f"fig{i}.png", curves[noise])
+                _write_curves_csv(fig_dir / f"fig{i}.csv", curves[noise])
+                drawn.append(f"fig{i}.png (noise {noise})")
+        md += _crlb_table(curves, crlb_by_noise)
+    elif not crlb:
+        why = crlb_unavailable()
+        md.append(
+            "Not drawn: no crlb-v1 records in the records folder"
+            + (f" ({why})." if why else " (run `parts-bench reproduce` to produce them).")
+        )
+    else:
+        n_err = sum(r["status"] != "ok" for r in crlb)
+        md.append(
+            f"Not drawn: the crlb-v1 records ({len(crlb)}, {n_err} not ok) lack the per-step "
+            f"keys {', '.join(f'`{k}`' for k in CRLB_KEYS)} that Figs 4–6 need."
+        )
+    md.append("")
+    md += ["Figures: " + (", ".join(drawn) if drawn else "none") + " in `figures/`.", ""]
+
+    # ---- kurtosis -------------------------------------------------------------------
+    md += ["## Posterior kurtosis (excess)", ""]
+    kurt: dict[str, list[float]] = {}
+    where = []
+    for r in _ok(paper):
+        if r["method"]["label"] == PF.label:
+            kurt.setdefault(str(r["episode"]["cell"].get("noise")), []).extend(
+                _kurtosis_values(r["metrics"])
+            )
+    if kurt:
+        where.append("paper-v1 (one value per episode: the mean over its steps)")
+    ck: dict[str, list[float]] = {}
+    for r in crlb_ok:
+        ck.setdefault(str(r["episode"]["cell"].get("noise")), []).extend(
+            _kurtosis_values(r["metrics"])
+        )
+    ck = {k: v for k, v in ck.items() if v}
+    kurt = {k: v for k, v in kurt.items() if v}
+    v_e = _claim_kurtosis(kurt, ", ".join(where) or "paper-v1")
+    if ck:
+        extra = _claim_kurtosis(ck, "crlb-v1")
+        v_e.evidence += ["crlb-v1:", *extra.evidence[1:]]
+    kurt_rows = []
+    for src_name, kd in (("paper-v1", kurt), ("crlb-v1", ck)):
+        for noise, vals in kd.items():
+            a = np.asarray(vals)
+            ci = stats.bootstrap_ci(a)
+            pearson = a + 3.0
+            kurt_rows.append(
+                [
+                    src_name,
+                    noise,
+                    str(a.size),
+                    ci.fmt(),
+                    f"{np.min(a):.3g} … {np.max(a):.3g}",
+                    str(int(np.sum((a >= 1.5) & (a <= 2.0)))),
+                    str(int(np.sum((pearson >= 1.5) & (pearson <= 2.0)))),
+                ]
+            )
+    if kurt_rows:
+        md.append(
+            f"`kurtosis_excess` in the records of `{PF.label}` is the **excess** kurtosis "
+            "(Pearson kurtosis − 3; a Gaussian has 0), of the weighted particle cloud's "
+            "position, averaged over x and y; per-step values are averaged over each episode "
+            "before they are recorded, so the table is over episodes."
+        )
+        md.append("")
+        md += _md_table(
+            [
+                "records",
+                "noise",
+                "values",
+                "mean excess kurtosis",
+                "range",
+                "excess in [1.5, 2]",
+                "Pearson in [1.5, 2]",
+            ],
+            kurt_rows,
+        )
+        any_in = any(r[5] != "0" for r in kurt_rows)
+        md += [
+            "",
+            "Excess-kurtosis values of 1.5–2 "
+            + ("**appear** (see the counts)." if any_in else "**do not appear** in any record.")
+            + " The seed's 'super-Gaussian' reading requires excess kurtosis > 0.",
+        ]
+    else:
+        md.append("No `kurtosis_excess` in the particle filter's records.")
+    md.append("")
+
+    # ---- claims ---------------------------------------------------------------------
+    v_a, v_b = _claim_pf_vs_raw(by_label, noises)
+    v_c = _claim_gap(_ok(paper), crlb_ok)
+    v_d = _claim_rough(crlb_by_noise)
+    claims = [
+        ("(a) At low noise the PF helps a little", v_a),
+        ("(b) At medium and high noise dry and kh drop markedly with the PF", v_b),
+        ("(c) The PF comes closer to the bound at high noise", v_c),
+        ("(d) The bound is rougher in the move phase than in the engage phase", v_d),
+        ("(e) Posterior kurtosis 1.5–2 per step (excess kurtosis)", v_e),
+    ]
+    md += ["## The paper's claims (SPEC.md §7)", ""]
+    md += _md_table(["claim", "verdict"], [[text, f"**{v.status}**"] for text, v in claims])
+    md.append("")
+    for text, v in claims:
+        md += [f"### {text}", "", v.markdown(), ""]
+
+    # ---- question -------------------------------------------------------------------
+    md += [
+        "## With the commanded velocity known, does the seed's closed-loop motion model beat "
+        "a Kalman filter with the control input?",
+        "",
+    ]
+    answer, lines = _question(by_label, noises)
+    md += [answer, ""]
+    md += [ln if ln.startswith("  ") else f"- {ln}" for ln in lines]
+    md.append("")
+
+    # ---- failures and time ----------------------------------------------------------
+    bad = [r for r in [*paper, *crlb] if r["status"] != "ok"]
+    md += ["## Failures and episode time", ""]
+    if bad:
+        md.append(f"{len(bad)} error/timeout records (left out of every statistic):")
+        md.append("")
+        for r in bad[:20]:
+            md.append(
+                f"- {r['suite']} #{r['episode']['index']} `{r['method']['label']}` "
+                f"{r['status']}: {str(r['message'])[:200]}"
+            )
+        if len(bad) > 20:
+            md.append(f"- … and {len(bad) - 20} more")
+    else:
+        md.append("No error or timeout records.")
+    md += ["", "Worker wall time per episode, from the records:", ""]
+    groups = {n: rs for n, rs in ((paper_name, paper), (crlb_name, crlb)) if n}
+    md += _time_table(groups) if groups else ["(no records)"]
+    md.append("")
+
+    path = out / "summary.md"
+    path.write_text("\n".join(md), encoding="utf-8")
+    return path
+
+
+# ---------------------------------------------------------------------------------------
+# command line
+
+
+def add_reproduce_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Add ``parts-bench reproduce`` to an ``argparse`` subparsers object.
+
+    Usage: ``add_reproduce_parser(sub)`` in :func:`leaderboard.cli.build_parser`; the
+    parser's ``func`` returns the exit status.
+    """
+    p: argparse.ArgumentParser = subparsers.add_parser(
+        "reproduce",
+        help="run the paper's experiments (paper-v1, crlb-v1); write Figs 1-6 and summary.md",
+        description="Run paper-v1 for nav(raw), nav(opt-pf, closed-loop), nav(kalman), "
+        "nav(opt-pf, control-input) and the noise-free reference, and crlb-v1 for "
+        "nav(opt-pf, closed-loop); then write OUT/figures/fig1..6.png and OUT/summary.md "
+        "(each claim of the paper held / not held / inconclusive) from the records only. "
+        "Finished episodes in OUT are reused.",
+    )
+    p.add_argument("--quick", action="store_true", help="the suites' quick reductions")
+    p.add_argument(
+        "--out",
+        default=None,
+        help="output folder (default results/reproduce, or results/reproduce-quick)",
+    )
+    p.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars or timing")
+    p.add_argument(
+        "--summary-only",
+        action="store_true",
+        help="run nothing: rebuild summary.md and the figures from the records in --out",
+    )
+    p.set_defaults(func=_cmd_reproduce)
+    return p
+
+
+def _cmd_reproduce(args: argparse.Namespace) -> int:
+    out = args.out or ("results/reproduce-quick" if args.quick else "results/reproduce")
+    if args.summary_only:
+        if not Path(out).exists():
+            raise ValueError(f"no records folder {out!r}; run parts-bench reproduce first")
+        path = summarize(out, out, quick=True if args.quick else None)
+        print(f"wrote {path}")
+        return 0
+    try:
+        reproduce(out, quick=args.quick, workers=args.workers, progress=not args.no_progress)
+    except RuntimeError as exc:
+        print(f"parts-bench: {exc}; rerun the same command to resume", file=sys.stderr)
+        return 1
+    return 0
