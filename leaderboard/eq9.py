@@ -105,6 +105,19 @@ def _position_bound(j: FloatArray) -> tuple[FloatArray, NDArray[np.bool_]]:
     return out, ok
 
 
+def _fd(ctrl: NavigationController, x: FloatArray, h: float = 1e-6) -> FloatArray:
+    """Central-difference Jacobian of the controller's closed-loop map at ``x`` (3, 3)."""
+    out = np.empty((3, 3))
+    for a in range(3):
+        e = np.zeros(3)
+        e[a] = h
+        d = ctrl.closed_loop_map(np.stack([x + e, x - e]))
+        col = (d[0] - d[1]) / (2 * h)
+        col[2] = float(wrap_angle(d[0, 2] - d[1, 2])) / (2 * h)
+        out[:, a] = col
+    return out
+
+
 def simulate_eq9(
     task: Task,
     robot: FloatArray,
@@ -115,6 +128,7 @@ def simulate_eq9(
     act_rng: np.random.Generator,
     estimator_rng: np.random.Generator,
     max_steps: int | None = None,
+    jacobian: str = "analytic",
 ) -> dict[str, Any]:
     """Run one eq.-9 episode and return per-step errors, bounds and phases.
 
@@ -131,7 +145,14 @@ def simulate_eq9(
         with the filter's own parts estimate.
     meas_rng, act_rng, estimator_rng : numpy.random.Generator
         Measurement, process-noise and estimator streams.
+    max_steps : int, optional
+        Step limit (default ``task.max_episode_steps``).
+    jacobian : {"analytic", "fd"}
+        ``F̃`` from the law's analytic Jacobian, or by central differences of the
+        closed-loop map (``h = 1e-6``; a check of the former, SPEC.md §6).
     """
+    if jacobian not in ("analytic", "fd"):
+        raise ValueError(f"jacobian must be 'analytic' or 'fd', got {jacobian!r}")
     if task.noise_model != "gaussian":
         raise ValueError(
             f"the eq. 9 study has Gaussian bounds only; noise_model={task.noise_model!r}"
@@ -157,7 +178,9 @@ def simulate_eq9(
     for _ in range(steps_max):
         obs_true = _obs(task, x, b, closed, held, None)
         action = ctrl.act(_Truth(x.copy(), b.copy()), obs_true)
-        jac.append(ctrl.closed_loop_jacobian(x[None])[0])
+        jac.append(
+            ctrl.closed_loop_jacobian(x[None])[0] if jacobian == "analytic" else _fd(ctrl, x)
+        )
         grip = bool(action[3] > 0)
         if grip and not closed:
             closed = True

@@ -1,0 +1,61 @@
+"""crlb-v1's eq. 9 truth: bounds against a finite-difference Jacobian, PF near the bound."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from estimators import make_estimator
+from leaderboard.eq9 import evaluate_eq9, simulate_eq9
+from leaderboard.records import MethodSpec
+from leaderboard.suites import load_suite
+from parts_env.env import PartsRearrangeEnv
+
+
+def _episode(noise: str, jacobian: str, seed: int = 3) -> dict:
+    env = PartsRearrangeEnv(n_parts=3, difficulty="hard", noise=noise)
+    env.reset(seed=seed)
+    st, task = env.true_state(), env.task
+    env.close()
+    _, meas, act = np.random.SeedSequence(seed).spawn(3)
+    return simulate_eq9(
+        task,
+        st.robot,
+        st.parts,
+        make_estimator("opt-pf", n_particles=100, motion="closed-loop"),
+        meas_rng=np.random.default_rng(meas),
+        act_rng=np.random.default_rng(act),
+        estimator_rng=np.random.default_rng(seed),
+        jacobian=jacobian,
+    )
+
+
+@pytest.mark.parametrize("noise", ["low", "high"])
+def test_bound_matches_finite_difference_jacobian(noise: str) -> None:
+    a = _episode(noise, "analytic")
+    f = _episode(noise, "fd")
+    assert a["sq_err"] == f["sq_err"]  # same truth, same filter: F̃ enters only the bound
+    assert a["phase"] == f["phase"] and "move" in a["phase"]
+    np.testing.assert_allclose(a["bound_full_sq"], f["bound_full_sq"], rtol=1e-4, atol=1e-9)
+
+
+def test_truth_is_the_controllers_plan_and_pf_is_near_the_bound() -> None:
+    r = _episode("medium", "analytic")
+    assert r["success"] and r["steps"] == len(r["sq_err"]) - 1
+    assert len(r["bound_full_sq"]) == len(r["sq_err"]) == len(r["seed_valid"])
+    assert 0.8 < r["crlb_gap"] < 1.5
+    # the seed's eq. 10 drops the process noise: it lies below the full bound
+    full, seed = np.array(r["bound_full_sq"]), np.array(r["bound_seed_sq"])
+    ok = np.array(r["seed_valid"])
+    assert np.all(seed[ok] <= full[ok] + 1e-9)
+    assert not ok.all()  # it breaks where the saturated law is singular (SPEC.md §6)
+
+
+def test_suite_episode_and_bad_methods() -> None:
+    ep = load_suite("crlb-v1", quick=True).episodes()[0]
+    out = evaluate_eq9(MethodSpec("nav", "kalman"), ep)
+    assert out["steps"] > 10 and out["kurtosis_excess"] is None
+    with pytest.raises(ValueError, match="policy must be 'nav'"):
+        evaluate_eq9(MethodSpec("some.module:Policy", "kalman"), ep)
+    with pytest.raises(ValueError, match="oracle"):
+        evaluate_eq9(MethodSpec("nav", "oracle"), ep)
