@@ -11,9 +11,15 @@ run, including those that resample; the median of ``--repeats`` runs is reported
 kernels are compiled (or loaded from numba's on-disk cache) and warmed up before any timed
 region; that one-off time is printed separately.
 
+A last table times the closed-loop motion model (``f(x) = x + τu(x)``, the analytic
+controller's law with the potential's gradient at each particle, p = 6; engage and move
+subtasks bound through :func:`parts_env.control.closed_loop_map`) against the control-input
+model, opt-pf single at N = 100 (target: ≤ 3×), with and without the law's compiled path.
+
 Usage::
 
     .venv/bin/python benchmarks/bench_filters.py [--quick] [--repeats 5] [--backends numpy,numba]
+    .venv/bin/python benchmarks/bench_filters.py --closed-loop-only
 """
 
 from __future__ import annotations
@@ -22,13 +28,15 @@ import argparse
 import os
 import statistics
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
 from estimators import OptimalParticleEstimator, ParticleFilter, SIRParticleEstimator
 from estimators.noise import PoseNoise
 from estimators.particle import numba_available
+from parts_env import control
+from parts_env.control import Subtask
 from parts_env.task import make_task
 
 TASK = make_task(6, noise="medium")
@@ -55,15 +63,28 @@ def best_mean(fn: Callable[[], float], repeats: int) -> float:
 
 
 def time_filter(
-    proposal: str, n: int, b: int, steps: int, repeats: int, backend: str = "numpy"
+    proposal: str,
+    n: int,
+    b: int,
+    steps: int,
+    repeats: int,
+    backend: str = "numpy",
+    maps: Sequence[Callable[[np.ndarray], np.ndarray]] | None = None,
 ) -> tuple[float, float]:
-    """µs per filter-step of the robot filter alone; fraction of steps that resampled."""
+    """µs per filter-step of the robot filter alone; fraction of steps that resampled.
+
+    ``maps`` (one per filter): the closed-loop motion model with these maps bound, else the
+    control-input model.
+    """
     z, delta = _inputs(steps, b)
     pn = PoseNoise.from_task(TASK)
     frac = [0.0]
+    motion = "control-input" if maps is None else "closed-loop"
 
     def run() -> float:
-        pf = ParticleFilter(n, pn, proposal=proposal, backend=backend)
+        pf = ParticleFilter(n, pn, proposal=proposal, motion=motion, backend=backend)
+        if maps is not None:
+            pf.bind_closed_loop(list(maps))
         gens = [np.random.default_rng(s) for s in np.random.SeedSequence(1).spawn(b)]
         pf.reset(z[0], gens)
         for k in range(min(3, steps)):  # warm-up (first calls, buffer pool), not timed
@@ -77,6 +98,20 @@ def time_filter(
         return t / (steps * b) * 1e6
 
     return best_mean(run, repeats), frac[0]
+
+
+def closed_loop_maps(phase: str) -> Callable[[np.ndarray], np.ndarray]:
+    """The closed-loop motion model's map ``x + τu(x)`` for p = 6 parts around the benchmark's
+    trajectory (it starts at (15, 15)): engage part 0, or move part 0 (grasp distance = the
+    robot-part contact distance), with the parts' estimate fixed."""
+    task = TASK.replace(goals=((6, 24), (12, 24), (18, 24), (24, 24), (6, 6), (24, 6)))
+    rng = np.random.default_rng(5)
+    parts = rng.uniform(3, 27, size=(task.n_parts, 2))
+    if phase == "engage":
+        sub = Subtask("engage", 0)
+    else:
+        sub = Subtask("move", 0, grasp_distance=float(task.robot_part_contact[0]))
+    return lambda poses: control.closed_loop_map(poses, parts, task, sub)
 
 
 def _obs(robot: np.ndarray, parts: np.ndarray) -> dict[str, np.ndarray]:
@@ -181,6 +216,9 @@ def main(argv: list[str] | None = None) -> None:
         default="numpy,numba" if numba_available() else "numpy",
         help="comma-separated: numpy, numba",
     )
+    ap.add_argument(
+        "--closed-loop-only", action="store_true", help="only the closed-loop vs control-input rows"
+    )
     args = ap.parse_args(argv)
     rep = args.repeats
     backends = [b for b in args.backends.split(",") if b]
@@ -190,6 +228,9 @@ def main(argv: list[str] | None = None) -> None:
 
         secs = _kernels.compile_seconds()
         print(f"numba kernels: first call (compile, or load from numba's cache) {secs:.2f} s")
+    if args.closed_loop_only:
+        closed_loop_section(backends, args.quick, rep)
+        return
     configs = [(100, 1), (1000, 1), (100_000, 1), (100, 100)]
     rows: list[dict[str, float | str]] = []
     for n, b in configs:
@@ -234,8 +275,8 @@ def main(argv: list[str] | None = None) -> None:
     )
     print(f"{'config':<12}" + "".join(f"{c:>20}" for c in cols))
     for row in rows:
-        vals = "".join(f"{float(row.get(c, float('nan'))):>20.1f}" for c in cols)
-        print(f"{row['config']:<12}" + vals)
+        line = "".join(f"{float(row.get(c, float('nan'))):>20.1f}" for c in cols)
+        print(f"{row['config']:<12}" + line)
     print()
     print("ratios per backend (filter alone; medians of the per-repeat ratios)")
     print(
@@ -271,6 +312,57 @@ def main(argv: list[str] | None = None) -> None:
             checks.append((f"opt/sir {cfg} <= 1.1", ratio, ratio <= 1.1))
         for label, val, ok in checks:
             print(f"  [{be:>5}] {label:<28} {val:>9.2f}  {'met' if ok else 'MISSED'}")
+    closed_loop_section(backends, args.quick, rep)
+
+
+def closed_loop_section(backends: list[str], quick: bool, rep: int) -> None:
+    """Closed-loop motion model (p = 6, the law with the potential's gradient per particle)
+    vs the control-input model, opt-pf, single filter at N = 100, interleaved per repeat."""
+    n = 100
+    steps = _steps_for(n, quick)
+    runs: dict[str, list[float]] = {}
+    maps = {ph: closed_loop_maps(ph) for ph in ("engage", "move")}
+    for _ in range(rep):
+        for be in backends:
+            ci, _f = time_filter("optimal", n, 1, steps, 1, be)
+            runs.setdefault(f"{be} control-input", []).append(ci)
+            for ph, fn in maps.items():
+                cl, _f = time_filter("optimal", n, 1, steps, 1, be, maps=[fn])
+                runs.setdefault(f"{be} closed-loop {ph}", []).append(cl)
+                runs.setdefault(f"{be} ratio {ph}", []).append(cl / ci)
+                saved = getattr(control, "NUMBA_MAX_M", 0)
+                control.NUMBA_MAX_M = 0  # the numpy law
+                try:
+                    ref, _f = time_filter("optimal", n, 1, steps, 1, be, maps=[fn])
+                finally:
+                    control.NUMBA_MAX_M = saved
+                runs.setdefault(f"{be} numpy-law {ph}", []).append(ref)
+    med = {k: statistics.median(v) for k, v in runs.items()}
+    print()
+    print(
+        f"closed-loop motion model (opt-pf, N = {n}, single, p = 6; µs per filter-step, median "
+        f"of {rep} runs; ratio = median of per-repeat closed-loop / control-input)"
+    )
+    print(
+        "(backend = the filter's; the law (parts_env.control) runs compiled for M <= "
+        f"{getattr(control, 'NUMBA_MAX_M', 0)} when numba is installed; 'numpy law' columns "
+        "force its numpy path)"
+    )
+    print(f"{'backend':>8}{'control-input':>15}{'engage':>10}{'move':>10}{'ratio eng':>11}"
+          f"{'ratio move':>12}{'numpy law eng':>15}{'numpy law move':>16}")  # fmt: skip
+    for be in backends:
+        print(
+            f"{be:>8}{med[f'{be} control-input']:>15.1f}{med[f'{be} closed-loop engage']:>10.1f}"
+            f"{med[f'{be} closed-loop move']:>10.1f}{med[f'{be} ratio engage']:>11.2f}"
+            f"{med[f'{be} ratio move']:>12.2f}{med[f'{be} numpy-law engage']:>15.1f}"
+            f"{med[f'{be} numpy-law move']:>16.1f}"
+        )
+    print("targets (issue 3, acceptance 5; closed-loop <= 3 x control-input at N = 100)")
+    for be in backends:
+        for ph in ("engage", "move"):
+            r = med[f"{be} ratio {ph}"]
+            label = f"closed-loop {ph} <= 3 x control-input"
+            print(f"  [{be:>5}] {label:<40} {r:>9.2f}  {'met' if r <= 3.0 else 'MISSED'}")
 
 
 if __name__ == "__main__":

@@ -360,6 +360,7 @@ class ParticleFilter:
         self._lnn = -math.log(self.n)
         self._pool = _BufferPool()
         self._marks = np.empty(self.n + 1, np.int64)  # resampling scratch (numba)
+        self._one = False  # set by reset()
 
     @property
     def batch(self) -> int:
@@ -401,6 +402,22 @@ class ParticleFilter:
         self._scratch = (np.empty((b, self.n)), np.empty(b), np.empty(b, np.int64), np.empty(b))
         self._all_rows = np.ones(b, np.bool_)
         self._one_row = np.zeros(1, np.intp)
+        # one filter, small N, Gaussian noise, numba: the lean path of step() (_step_one)
+        self._one = (
+            b == 1
+            and self._k is not None
+            and self.noise.kind == "gaussian"
+            and self.n <= self.FUSED_MAX_N
+            and not self._pooled
+        )
+        if self._one:
+            prop = self.proposal
+            self._kc = (
+                self._eps, self._kopt, self._kdiag, self._kgain, prop.chol, self._kprec,
+                self._klog_norm, self._rec2,
+            )  # fmt: skip
+            self._zero_d = np.zeros((1, 3))
+            self._one_sys = self.resampler.name == "systematic"
         self.x = np.empty((b, 3, self.n))
         self._init_rows(np.arange(b), z, self.x)
         self.logw = np.full((b, self.n), self._lnn)
@@ -519,6 +536,52 @@ class ParticleFilter:
             self._resample_rows(x, w, lw, resampled, np.flatnonzero(resampled))
         return FilterStep(mean, cov, x, w, ess, resampled, lost)
 
+    def _step_one(self, zz: FloatArray, delta: NDArray[np.floating] | None) -> FilterStep:
+        """:meth:`_step_compiled` for ``B = 1``, ``N <= FUSED_MAX_N`` with fewer Python
+        operations: the same kernel call on the same arguments (bit-identical results)."""
+        n = self.n
+        if self.motion == "control-input":
+            d, f, use_f = self._delta(delta), self.x, False
+        else:
+            d, f, use_f = self._zero_d, self._predict(delta), True
+        self._eps_fill[0]()
+        x = np.empty((1, 3, n))
+        lw = np.empty((1, n))
+        w = np.empty((1, n))
+        q, mx, kmax, qmin = self._scratch
+        lost = np.empty(1, np.bool_)
+        mean = np.empty((1, 3))
+        cov = np.empty((1, 3, 3))
+        ess = np.empty(1)
+        eps, kopt, kdiag, kgain, chol, kprec, lnorm, rec2 = self._kc
+        n_lost = self._k.step(self.x, f, d, use_f, zz, eps, kopt, kdiag, kgain, chol, kprec,
+                              lnorm, rec2, self.logw, x, lw, q, w, mx, kmax, qmin, lost, mean,
+                              cov, ess)  # fmt: skip
+        if n_lost:
+            # recovery, as in _step_compiled
+            rows = self._one_row
+            self._init_rows(rows, zz, x)
+            lw[rows] = 0.0
+            mx[rows] = 0.0
+            kmax[rows] = 0
+            w[rows] = 1.0
+            self._k.moments(x, w, lw, mx, kmax, lost, mean, cov, ess)
+            resampled = np.zeros(1, np.bool_)
+        else:
+            resampled = ess < self._thr_n
+        self.x = x
+        self.logw = lw
+        if resampled[0]:
+            if self._one_sys:  # _resample_rows for one row, fewer operations, same result
+                u = np.empty(1)
+                u[0] = self.rngs[0].random()
+                self.x = np.empty((1, 3, n))
+                self._k.resample_systematic(x, w, u, resampled, self.x, self._marks)
+                lw.fill(self._lnn)
+            else:
+                self._resample_rows(x, w, lw, resampled, self._one_row)
+        return FilterStep(mean, cov, x, w, ess, resampled, lost)
+
     def _resample_rows(
         self,
         x: FloatArray,
@@ -556,6 +619,12 @@ class ParticleFilter:
         delta : (B, 3) array_like or None
             Command displacements ``τ·u_k`` (control-input model; ignored by closed-loop).
         """
+        if self._one:
+            zz = np.asarray(z, dtype=float)
+            if zz.shape == (1, 3):
+                a, b, c = zz.tolist()[0]
+                if math.isfinite(a + b + c):  # a finite sum proves each finite
+                    return self._step_one(zz, delta)
         if self.batch == 0:
             raise RuntimeError("call reset(z0, rngs) before step()")
         zz = self._check_z(z)

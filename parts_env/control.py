@@ -81,8 +81,9 @@ clip, the ``±π`` cut of ``wrap``) the Jacobian is one-sided.
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import dataclass
-from typing import Literal, NamedTuple
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -90,6 +91,7 @@ from numpy.typing import ArrayLike, NDArray
 from parts_env.geometry import wrap_angle
 from parts_env.potentials import (
     EPS_GAP,
+    GAMMA_FLOOR,
     WALL_NORMALS,
     _engage_eval,
     _in_chunks,
@@ -98,6 +100,7 @@ from parts_env.potentials import (
     _others,
     _parts,
     _points,
+    obstacle_floor,
     wall_gaps,
 )
 from parts_env.task import Task
@@ -352,6 +355,296 @@ def _law(poses: ArrayLike, parts: ArrayLike, task: Task, subtask: Subtask, jac: 
     return _Law(delta, jm)
 
 
+# --------------------------------------------------------------------------- compiled path
+#: Batches up to this many poses run the displacement (no Jacobian) in one compiled numba
+#: loop when numba is installed: the numpy path costs ~50–120 µs per call at M = 100, mostly
+#: per-call overhead of ~150 small array operations (the loop: ~5–15 µs), and the loop is
+#: still 2–3x faster than numpy's blocked evaluation at M = 1e5, so by default every batch
+#: size uses it (one path for all M also keeps a batch bit-identical to its slices). Set to
+#: 0 to always use numpy (the reference; the two agree to ~1e-15, tests/test_perf_control.py).
+NUMBA_MAX_M: int = sys.maxsize
+_NUMBA: Any = None  # None: not tried yet; False: numba unavailable; else the two kernels
+
+
+def _wrap1(a: float) -> float:
+    # wrap_angle for one float: π − mod(π − a, 2π), Python's (= numpy's) float modulo
+    return math.pi - ((math.pi - a) % (2.0 * math.pi))
+
+
+def _engage_rows(poses: Any, parts: Any, c: Any, prm: Any, add: bool, out: Any) -> None:
+    """:func:`_engage_law` (``jac=False``) one pose at a time; ``out = x + Δ`` if ``add``.
+
+    ``c``: (2, p) contact distances and obstacle floors; ``prm``: the scalars of
+    :func:`_engage_params`.
+    """
+    i = int(prm[0])
+    k, gain, speed, fc, hg, turn = prm[1], prm[2], prm[3], prm[4], prm[5], prm[6]
+    boundary = prm[7] != 0.0
+    wall = prm[8:12]
+    contact = c[0]
+    floor = c[1]
+    m = poses.shape[0]
+    p = parts.shape[0]
+    for r in range(m):
+        x = poses[r, 0]
+        y = poses[r, 1]
+        th = poses[r, 2]
+        sx = 0.0
+        sy = 0.0
+        gmin = math.inf
+        gam = 0.0
+        exi = 0.0
+        eyi = 0.0
+        for j in range(p):
+            ex = x - parts[j, 0]
+            ey = y - parts[j, 1]
+            n2 = ex * ex
+            n2 += ey * ey
+            c = contact[j]
+            beta = n2 - c * c
+            bc = max(beta, floor[j])
+            w = 1.0 / bc
+            sx += w * ex
+            sy += w * ey
+            gap = math.sqrt(n2) - c
+            if gap < gmin:
+                gmin = gap
+            if j == i:
+                gam = n2
+                exi = ex
+                eyi = ey
+        ox = -2.0 * sx
+        oy = -2.0 * sy
+        if boundary:
+            w0 = x - wall[0]
+            w1 = wall[1] - x
+            w2 = y - wall[2]
+            w3 = wall[3] - y
+            ox = ox + (1.0 / max(w1, EPS_GAP) - 1.0 / max(w0, EPS_GAP))
+            oy = oy + (1.0 / max(w3, EPS_GAP) - 1.0 / max(w2, EPS_GAP))
+            gmin = min(gmin, w0, w1, w2, w3)
+        gc = max(gam, GAMMA_FLOOR)
+        ig = (1.0 if gam > GAMMA_FLOOR else 0.0) / gc
+        a = 2.0 * k * ig
+        gx = a * exi + ox
+        gy = a * eyi + oy
+        ng = math.sqrt(gx * gx + gy * gy)
+        s = min(min(gain * ng, speed), fc * max(gmin, EPS_GAP))
+        alpha = s / max(ng, _TINY)
+        vx = parts[i, 0] - x
+        vy = parts[i, 1] - y
+        raw = hg * _wrap1(math.atan2(vy, vx) - th)
+        dth = min(max(raw, -turn), turn)
+        if add:
+            out[r, 0] = x + -alpha * gx
+            out[r, 1] = y + -alpha * gy
+            out[r, 2] = _wrap1(th + dth)
+        else:
+            out[r, 0] = -alpha * gx
+            out[r, 1] = -alpha * gy
+            out[r, 2] = dth
+
+
+def _move_rows(poses: Any, bo: Any, c: Any, prm: Any, offset: float, add: bool, out: Any) -> None:
+    """:func:`_move_law` (``jac=False``) one pose at a time; ``out = x + Δ`` if ``add``.
+
+    ``bo``: (p − 1, 2) the other parts; ``c``: (4, p − 1) robot contacts and floors, carried
+    part contacts and floors; ``prm``: the scalars of :func:`_move_params`.
+    """
+    goal_x, goal_y, d, k, gain, speed = prm[0], prm[1], prm[2], prm[3], prm[4], prm[5]
+    fc, fg, turn = prm[6], prm[7], prm[8]
+    boundary = prm[9] != 0.0
+    wall_r = prm[10:14]
+    wall_q = prm[14:18]
+    cr, fr, cq, fq = c[0], c[1], c[2], c[3]
+    m = poses.shape[0]
+    kk = bo.shape[0]
+    has_clear = kk > 0 or boundary
+    for r in range(m):
+        x = poses[r, 0]
+        y = poses[r, 1]
+        th = poses[r, 2]
+        ct = math.cos(th)
+        st = math.sin(th)
+        qx = x + d * ct
+        qy = y + d * st
+        egx = qx - goal_x
+        egy = qy - goal_y
+        gam = egx * egx + egy * egy + offset
+        srx = 0.0
+        sry = 0.0
+        sqx = 0.0
+        sqy = 0.0
+        gmin = math.inf
+        for j in range(kk):
+            ex = x - bo[j, 0]
+            ey = y - bo[j, 1]
+            n2 = ex * ex
+            n2 += ey * ey
+            c = cr[j]
+            w = 1.0 / max(n2 - c * c, fr[j])
+            srx += w * ex
+            sry += w * ey
+            gmin = min(gmin, math.sqrt(n2) - c)
+            ex = qx - bo[j, 0]
+            ey = qy - bo[j, 1]
+            n2 = ex * ex
+            n2 += ey * ey
+            c = cq[j]
+            w = 1.0 / max(n2 - c * c, fq[j])
+            sqx += w * ex
+            sqy += w * ey
+            gmin = min(gmin, math.sqrt(n2) - c)
+        rx = -2.0 * srx
+        ry = -2.0 * sry
+        qgx = -2.0 * sqx
+        qgy = -2.0 * sqy
+        if boundary:
+            w0 = x - wall_r[0]
+            w1 = wall_r[1] - x
+            w2 = y - wall_r[2]
+            w3 = wall_r[3] - y
+            rx = rx + (1.0 / max(w1, EPS_GAP) - 1.0 / max(w0, EPS_GAP))
+            ry = ry + (1.0 / max(w3, EPS_GAP) - 1.0 / max(w2, EPS_GAP))
+            gmin = min(gmin, w0, w1, w2, w3)
+            w0 = qx - wall_q[0]
+            w1 = wall_q[1] - qx
+            w2 = qy - wall_q[2]
+            w3 = wall_q[3] - qy
+            qgx = qgx + (1.0 / max(w1, EPS_GAP) - 1.0 / max(w0, EPS_GAP))
+            qgy = qgy + (1.0 / max(w3, EPS_GAP) - 1.0 / max(w2, EPS_GAP))
+            gmin = min(gmin, w0, w1, w2, w3)
+        gc = max(gam, GAMMA_FLOOR)
+        ig = (1.0 if gam > GAMMA_FLOOR else 0.0) / gc
+        a = 2.0 * k * ig
+        gqx = a * egx + qgx
+        gqy = a * egy + qgy
+        gx = gqx + rx
+        gy = gqy + ry
+        gs = d * (ct * gqy - st * gqx) / d
+        ng = math.sqrt(gx * gx + gy * gy + gs * gs)
+        dist = math.sqrt(egx * egx + egy * egy)
+        clear = fc * max(gmin, EPS_GAP) if has_clear else math.inf
+        s = min(min(gain * ng, speed), min(clear, fg * dist))
+        alpha = s / max(ng, _TINY)
+        dx = -alpha * gx
+        dy = -alpha * gy
+        dth = -alpha * gs / d
+        scale = turn / max(abs(dth), turn)
+        dx *= scale
+        dy *= scale
+        dth *= scale
+        if add:
+            out[r, 0] = x + dx
+            out[r, 1] = y + dy
+            out[r, 2] = _wrap1(th + dth)
+        else:
+            out[r, 0] = dx
+            out[r, 1] = dy
+            out[r, 2] = dth
+
+
+def _numba_kernels() -> Any:
+    """The compiled ``(_engage_rows, _move_rows)``, or None without numba (lazy: importing
+    this module never imports numba; the first call compiles or loads numba's disk cache)."""
+    global _NUMBA
+    if _NUMBA is None:
+        try:
+            import numba
+        except ImportError:
+            _NUMBA = False
+        else:
+            jit = numba.njit(cache=True)
+            global _wrap1
+            _wrap1 = numba.njit(cache=True, inline="always")(_wrap1)
+            _NUMBA = (jit(_engage_rows), jit(_move_rows))
+    return _NUMBA or None
+
+
+def _walls_bounds(task: Task, radius: float) -> list[float]:
+    xmin, ymin, xmax, ymax = task.workspace
+    return [xmin + radius, xmax - radius, ymin + radius, ymax - radius]
+
+
+def _engage_params(task: Task, i: int) -> tuple[FloatArray, FloatArray]:
+    c = task.robot_part_contact
+    consts = np.ascontiguousarray(np.stack([c, obstacle_floor(c)]), dtype=np.float64)
+    prm = np.array(
+        [
+            float(i), float(task.k2), task.gain, task.step_length,  # type: ignore[arg-type]
+            task.clearance_fraction, task.heading_gain, task.tau * task.max_turn_rate,
+            1.0 if task.workspace_boundary else 0.0,
+            *_walls_bounds(task, task.robot_radius),
+        ],
+        dtype=np.float64,
+    )  # fmt: skip
+    return consts, prm
+
+
+def _move_params(task: Task, i: int, d: float) -> tuple[FloatArray, FloatArray]:
+    others = _others(task, i)
+    cr = task.robot_part_contact[others]
+    cq = task.part_part_contact[i, others]
+    consts = np.ascontiguousarray(
+        np.stack([cr, obstacle_floor(cr), cq, obstacle_floor(cq)]), dtype=np.float64
+    )
+    goal = task.goals_array[i]
+    prm = np.array(
+        [
+            goal[0], goal[1], d, float(task.k3), task.gain,  # type: ignore[arg-type]
+            task.step_length, task.clearance_fraction, task.goal_fraction,
+            task.tau * task.max_turn_rate, 1.0 if task.workspace_boundary else 0.0,
+            *_walls_bounds(task, task.robot_radius),
+            *_walls_bounds(task, float(task.radii[i])),
+        ],
+        dtype=np.float64,
+    )  # fmt: skip
+    return consts, prm
+
+
+def _law_compiled(
+    x: FloatArray, parts: ArrayLike, task: Task, subtask: Subtask, add: bool
+) -> FloatArray | None:
+    """``Δ`` (or ``x + Δ`` wrapped, with ``add``) from the numba kernels; None when they do
+    not apply (numba missing, or a batch longer than :data:`NUMBA_MAX_M`). The task's
+    constants are packed once per (task, subtask) in ``task._cache``."""
+    if x.shape[0] > NUMBA_MAX_M:
+        return None
+    kern = _numba_kernels()
+    if kern is None:
+        return None
+    b = _parts(parts, task)
+    if not b.flags.c_contiguous:
+        b = np.ascontiguousarray(b)
+    if not x.flags.c_contiguous:
+        x = np.ascontiguousarray(x)
+    out = np.empty((x.shape[0], 3))
+    laws = task._cache.get("control.law")
+    if laws is None:
+        laws = task._cache["control.law"] = {}
+    packed = laws.get(subtask)
+    if packed is None:
+        if len(laws) >= 64:  # one entry per grasp distance: keep the cache bounded
+            laws.clear()
+        if subtask.phase == "engage":
+            packed = _engage_params(task, _index(subtask.part, task))
+        else:
+            assert subtask.grasp_distance is not None
+            packed = _move_params(task, _index(subtask.part, task), subtask.grasp_distance)
+        laws[subtask] = packed
+    if subtask.phase == "engage":
+        kern[0](x, b, packed[0], packed[1], add, out)
+        return out
+    i = subtask.part
+    others = _others(task, i)
+    bo = b[others]
+    offset = 0.0
+    if task.move_gamma_offset and others.size:
+        offset = float(np.sum((bo - task.goals_array[others]) ** 2))
+    kern[1](x, bo, packed[0], packed[1], offset, add, out)
+    return out
+
+
 def nav_displacement(
     poses: ArrayLike, parts: ArrayLike, task: Task, subtask: Subtask
 ) -> FloatArray:
@@ -372,7 +665,11 @@ def nav_displacement(
         ``(Δx, Δy, Δθ)`` with ``||(Δx, Δy)|| ≤ task.step_length`` and
         ``|Δθ| ≤ τ · max_turn_rate``.
     """
-    return _law(poses, parts, task, subtask, jac=False).delta
+    x = _points(poses, 3, "poses")
+    fast = _law_compiled(x, parts, task, subtask, add=False)
+    if fast is not None:
+        return fast
+    return _law(x, parts, task, subtask, jac=False).delta
 
 
 def nav_displacement_jacobian(
@@ -395,6 +692,9 @@ def nav_displacement_jacobian(
 def closed_loop_map(poses: ArrayLike, parts: ArrayLike, task: Task, subtask: Subtask) -> FloatArray:
     """``f(x) = x + Δ(x)`` with the heading wrapped to ``(−π, π]``; ``(M, 3)``."""
     x = _points(poses, 3, "poses")
+    fast = _law_compiled(x, parts, task, subtask, add=True)
+    if fast is not None:
+        return fast
     out = x + _law(x, parts, task, subtask, jac=False).delta
     out[:, 2] = wrap_angle(out[:, 2])
     return out
