@@ -10,6 +10,8 @@ board
     Build the leaderboard from records.
 reproduce
     Reproduce the paper's experiments (paper-v1 and crlb-v1): figures and summary.md.
+train
+    Train a Stable-Baselines3 policy (the ``rl`` extra).
 """
 
 from __future__ import annotations
@@ -274,6 +276,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True)
     _add_episode(sub)
+    from baselines.rl.train import add_train_parser
+
+    add_train_parser(sub)
     _add_run(sub)
     _add_board(sub)
     from leaderboard.reproduce import add_reproduce_parser

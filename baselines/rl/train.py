@@ -1,0 +1,727 @@
+"""``parts-bench train``: train a Stable-Baselines3 policy on ``PartsRearrange-v0``.
+
+The policy sees the *belief*: the env is wrapped in
+:class:`estimators.wrapper.EstimatorWrapper` (``--estimator raw`` gives the raw noisy
+readings), then :class:`baselines.rl.features.FeatureWrapper` (normalised features, the
+network input), optionally :class:`baselines.rl.features.ShapingWrapper` (potential-based
+shaping, on-policy algorithms only) and a ``TimeLimit`` (``--max-episode-steps``; the env's
+own limit, ``800 + 500 p`` steps, is long for RL).
+
+Algorithms: ``ppo`` (``MultiInputPolicy``), ``ppo --recurrent`` (sb3-contrib
+``RecurrentPPO``, ``MultiInputLstmPolicy``: the learned-memory side of the POMDP
+comparison), ``sac [--her]`` (``HerReplayBuffer``, future strategy). Hyperparameters come
+from ``baselines/hyperparams/parts_rearrange.yml`` (rl-zoo3 format; :data:`HYPERPARAMS` is the
+same table, used when PyYAML is missing).
+
+Outputs in ``--out DIR``: ``ALGO.zip`` (``ppo``, ``sac``, ``recurrentppo``) and its sidecar
+``ALGO.json`` (algorithm, estimator, env settings, seed, steps, CPU time: what
+:func:`baselines.rl.policy.load_policy` needs), ``best/best_model.zip`` (+ sidecar: the best
+periodic evaluation), ``eval/evaluations.npz``, ``progress.csv`` and TensorBoard event files
+when ``tensorboard`` is importable.
+
+Examples
+--------
+::
+
+    parts-bench train --algo ppo --parts 1 --noise medium --estimator opt-pf \\
+        --shaping potential --steps 1000000 --seed 0 --out runs/ppo-p1
+    python -m baselines.rl.train --algo sac --her --parts 1 --steps 200000 --out runs/sac-p1
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import json
+import resource
+import shutil
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+__all__ = [
+    "ALGOS",
+    "DEFAULT_HYPERPARAMS_FILE",
+    "HYPERPARAMS",
+    "SHAPING_DEFAULTS",
+    "add_train_parser",
+    "cmd_train",
+    "default_max_episode_steps",
+    "hyperparameters",
+    "main",
+    "make_env",
+    "model_label",
+    "train",
+]
+
+#: Algorithm names (also the saved model's file stem).
+ALGOS: tuple[str, ...] = ("ppo", "sac", "recurrentppo")
+#: The rl-zoo3 hyperparameter file shipped with the package.
+DEFAULT_HYPERPARAMS_FILE: Path = (
+    Path(__file__).resolve().parents[1] / "hyperparams" / ("parts_rearrange.yml")
+)
+#: Hyperparameters by algorithm key (``ppo``, ``sac``, ``sac_her``, ``recurrentppo``): the
+#: same values as the YAML file (a test checks), in rl-zoo3 form (kwargs as strings).
+HYPERPARAMS: dict[str, dict[str, Any]] = {
+    "ppo": {
+        "policy": "MultiInputPolicy",
+        "n_envs": 2,
+        "n_steps": 1024,
+        "batch_size": 256,
+        "n_epochs": 10,
+        "learning_rate": 3.0e-4,
+        "gamma": 0.99,
+        "gae_lambda": 0.95,
+        "clip_range": 0.2,
+        "ent_coef": 0.0,
+        "max_grad_norm": 0.5,
+        "policy_kwargs": "dict(net_arch=[128, 128], log_std_init=-0.5)",
+    },
+    "recurrentppo": {
+        "policy": "MultiInputLstmPolicy",
+        "n_envs": 2,
+        "n_steps": 1024,
+        "batch_size": 512,
+        "n_epochs": 5,
+        "learning_rate": 3.0e-4,
+        "gamma": 0.99,
+        "gae_lambda": 0.95,
+        "clip_range": 0.2,
+        "ent_coef": 0.0,
+        "max_grad_norm": 0.5,
+        "policy_kwargs": "dict(net_arch=[128], lstm_hidden_size=64, log_std_init=-0.5)",
+    },
+    "sac": {
+        "policy": "MultiInputPolicy",
+        "n_envs": 1,
+        "buffer_size": 300000,
+        "batch_size": 256,
+        "learning_rate": 1.0e-3,
+        "gamma": 0.98,
+        "tau": 0.05,
+        "learning_starts": 1000,
+        "train_freq": 1,
+        "gradient_steps": 1,
+        "policy_kwargs": "dict(net_arch=[256, 256])",
+    },
+    "sac_her": {
+        "policy": "MultiInputPolicy",
+        "n_envs": 1,
+        "buffer_size": 300000,
+        "batch_size": 256,
+        "learning_rate": 1.0e-3,
+        "gamma": 0.98,
+        "tau": 0.05,
+        "learning_starts": 1000,
+        "train_freq": 1,
+        "gradient_steps": 1,
+        "replay_buffer_class": "HerReplayBuffer",
+        "replay_buffer_kwargs": "dict(goal_selection_strategy='future', n_sampled_goal=4)",
+        "policy_kwargs": "dict(net_arch=[256, 256])",
+    },
+}
+#: ``--shaping potential`` defaults (:class:`~baselines.rl.features.ShapingWrapper` kwargs):
+#: the env's dense reward at weight 0.01, the potential at scale 1, 10 on success.
+SHAPING_DEFAULTS: dict[str, float] = {"scale": 1.0, "env_weight": 0.01, "success_bonus": 10.0}
+_ZOO_ONLY = {"n_timesteps", "env_wrapper", "normalize", "n_envs", "frame_stack", "callback"}
+
+
+def default_max_episode_steps(n_parts: int) -> int:
+    """The training ``TimeLimit`` when ``--max-episode-steps`` is not given: ``200 + 200 p``."""
+    return 200 + 200 * int(n_parts)
+
+
+def _hp_key(algo: str, her: bool) -> str:
+    return "sac_her" if (algo == "sac" and her) else algo
+
+
+def _literal_kwargs(text: str) -> dict[str, Any]:
+    """Parse rl-zoo3's ``"dict(a=1, b=[2, 3])"`` strings without ``eval``."""
+    node = ast.parse(text.strip(), mode="eval").body
+    if not (isinstance(node, ast.Call) and isinstance(node.func, ast.Name)):
+        raise ValueError(f"expected 'dict(key=value, ...)', got {text!r}")
+    if node.func.id != "dict" or node.args:
+        raise ValueError(f"expected 'dict(key=value, ...)', got {text!r}")
+    return {kw.arg: ast.literal_eval(kw.value) for kw in node.keywords if kw.arg}
+
+
+def hyperparameters(algo: str, her: bool = False, path: str | Path | None = None) -> dict[str, Any]:
+    """Hyperparameters of ``algo`` from the rl-zoo3 file (or :data:`HYPERPARAMS`).
+
+    The file maps ``ppo`` / ``sac`` / ``sac_her`` / ``recurrentppo`` to rl-zoo3 entries
+    keyed by env id (``PartsRearrange-v0``). Returns the constructor kwargs with
+    ``policy_kwargs`` / ``replay_buffer_kwargs`` parsed to dicts (``n_envs`` kept).
+    """
+    key = _hp_key(algo, her)
+    raw: dict[str, Any] | None = None
+    p = Path(path) if path is not None else DEFAULT_HYPERPARAMS_FILE
+    try:
+        import yaml
+    except ImportError:
+        if path is not None:
+            raise ImportError("reading a hyperparameter file needs PyYAML") from None
+    else:
+        if p.is_file():
+            with open(p) as fh:
+                table = yaml.safe_load(fh)
+            try:
+                raw = dict(table[key]["PartsRearrange-v0"])
+            except (KeyError, TypeError):
+                raise ValueError(
+                    f"{p} has no entry {key!r} -> 'PartsRearrange-v0' (keys: "
+                    f"{sorted(table) if isinstance(table, dict) else type(table).__name__})"
+                ) from None
+        elif path is not None:
+            raise ValueError(f"hyperparameter file {str(p)!r} does not exist")
+    if raw is None:
+        raw = dict(HYPERPARAMS[key])
+    out: dict[str, Any] = {}
+    for k, v in raw.items():
+        if k in _ZOO_ONLY and k != "n_envs":
+            continue
+        if k in ("policy_kwargs", "replay_buffer_kwargs") and isinstance(v, str):
+            v = _literal_kwargs(v)
+        out[k] = v
+    return out
+
+
+def model_label(algo: str, estimator: str, estimator_kwargs: dict[str, Any] | None) -> str:
+    """Board label, ``ppo(opt-pf, control-input)``: the harness's ``method_label``."""
+    from leaderboard.records import method_label
+
+    return method_label(algo, estimator, estimator_kwargs)
+
+
+def _explicit_estimator_kwargs(estimator: str, kwargs: dict[str, Any] | None) -> dict[str, Any]:
+    """Estimator kwargs with the particle filters' motion model made explicit (the label)."""
+    out = dict(kwargs or {})
+    if estimator in ("sir-pf", "opt-pf"):
+        out.setdefault("motion", "control-input")
+        if out["motion"] != "control-input":
+            raise ValueError(
+                "a learned policy cannot feed the closed-loop motion model (it needs the "
+                f"analytic controller's map); got motion={out['motion']!r}"
+            )
+    return out
+
+
+def make_env(
+    *,
+    n_parts: int,
+    difficulty: str | float | None = None,
+    noise: str | float = "medium",
+    noise_model: str = "gaussian",
+    estimator: str = "opt-pf",
+    estimator_kwargs: dict[str, Any] | None = None,
+    max_episode_steps: int | None = None,
+    reward_scale: float = 0.1,
+    shaping: str = "none",
+    shaping_kwargs: dict[str, Any] | None = None,
+    gamma: float = 0.99,
+    seed: int | None = None,
+    monitor: bool = True,
+) -> Any:
+    """One training env: ``gym.make`` → ``EstimatorWrapper`` → [``ShapingWrapper``] →
+    ``FeatureWrapper`` → ``Monitor``.
+
+    Parameters
+    ----------
+    max_episode_steps : int or None
+        ``TimeLimit`` added by ``gym.make`` (None: the env's own limit only).
+    shaping : {"none", "potential"}
+        ``potential`` adds :class:`~baselines.rl.features.ShapingWrapper` (discount ``gamma``).
+    seed : int, optional
+        Seed of the estimator wrapper's generator (used until the first seeded reset).
+    """
+    import gymnasium as gym
+
+    import parts_env  # noqa: F401  (registers the env)
+    from baselines.rl.features import FeatureWrapper, ShapingWrapper
+    from estimators.wrapper import EstimatorWrapper
+
+    kwargs: dict[str, Any] = dict(
+        n_parts=n_parts, difficulty=difficulty, noise=noise, noise_model=noise_model
+    )
+    if max_episode_steps:
+        kwargs["max_episode_steps"] = int(max_episode_steps)
+    env: Any = gym.make("PartsRearrange-v0", **kwargs)
+    env = EstimatorWrapper(env, estimator, estimator_kwargs or None, seed=seed)
+    if shaping == "potential":
+        env = ShapingWrapper(env, gamma=gamma, **{**SHAPING_DEFAULTS, **(shaping_kwargs or {})})
+    elif shaping != "none":
+        raise ValueError(f"shaping must be 'none' or 'potential', got {shaping!r}")
+    env = FeatureWrapper(env, reward_scale=reward_scale)
+    if monitor:
+        from stable_baselines3.common.monitor import Monitor
+
+        env = Monitor(env, info_keywords=("is_success",))
+    return env
+
+
+def _progress_callback(total: int) -> Any:
+    from stable_baselines3.common.callbacks import BaseCallback
+    from tqdm.auto import tqdm
+
+    class TqdmCallback(BaseCallback):
+        """A tqdm bar over environment steps (SB3's own bar needs ``rich``)."""
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.bar: Any = None
+
+        def _on_training_start(self) -> None:
+            self.bar = tqdm(total=total, unit="step", dynamic_ncols=True, file=sys.stderr)
+
+        def _on_step(self) -> bool:
+            self.bar.update(self.training_env.num_envs)
+            buf = getattr(self.model, "ep_success_buffer", None)
+            if buf:
+                self.bar.set_postfix(success=f"{sum(buf) / len(buf):.2f}", refresh=False)
+            return True
+
+        def _on_training_end(self) -> None:
+            if self.bar is not None:
+                self.bar.close()
+
+    return TqdmCallback()
+
+
+def _budget_callback(seconds: float, start: float) -> Any:
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class CPUBudgetCallback(BaseCallback):
+        """Stop training once this process (and its children) used ``seconds`` of CPU."""
+
+        def _on_step(self) -> bool:
+            if self.n_calls % 256:
+                return True
+            return _cpu_seconds() - start < seconds
+
+    return CPUBudgetCallback()
+
+
+def _log_formats(verbose: int) -> list[str]:
+    formats = ["csv"]
+    if verbose > 0:
+        formats.append("stdout")
+    try:
+        import tensorboard  # noqa: F401
+    except ImportError:
+        pass
+    else:
+        formats.append("tensorboard")
+    return formats
+
+
+def _cpu_seconds() -> float:
+    me = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return float(me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime)
+
+
+def train(
+    *,
+    algo: str = "ppo",
+    her: bool = False,
+    recurrent: bool = False,
+    n_parts: int = 1,
+    difficulty: str | float | None = None,
+    noise: str | float = "medium",
+    noise_model: str = "gaussian",
+    estimator: str = "opt-pf",
+    estimator_kwargs: dict[str, Any] | None = None,
+    steps: int = 100_000,
+    seed: int = 0,
+    out: str | Path = "runs/rl",
+    n_envs: int | None = None,
+    vec_env: str = "dummy",
+    eval_freq: int = 25_000,
+    eval_episodes: int = 10,
+    max_episode_steps: int | None = None,
+    reward_scale: float | None = None,
+    shaping: str = "none",
+    shaping_kwargs: dict[str, Any] | None = None,
+    hyperparams_file: str | Path | None = None,
+    overrides: dict[str, Any] | None = None,
+    torch_threads: int = 1,
+    cpu_budget_s: float | None = None,
+    progress: bool = True,
+    verbose: int = 0,
+) -> Path:
+    """Train one model and save it with its sidecar; returns the model's path.
+
+    Parameters mirror the command line (``parts-bench train --help``). ``recurrent`` turns
+    ``ppo`` into ``recurrentppo``; ``her`` needs ``sac``; ``max_episode_steps`` None means
+    :func:`default_max_episode_steps`, 0 the env's own limit only; ``overrides`` replace
+    hyperparameters of the file; ``cpu_budget_s`` stops training after that much CPU time of
+    this process (with ``vec_env="subproc"`` the env workers are not counted; the sidecar
+    records the steps actually taken).
+    """
+    import numpy as np
+    import torch
+    from stable_baselines3.common.callbacks import CallbackList, EvalCallback
+    from stable_baselines3.common.logger import configure
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+    if algo not in ("ppo", "sac"):
+        raise ValueError(f"algo must be 'ppo' or 'sac', got {algo!r}")
+    if her and algo != "sac":
+        raise ValueError("--her needs --algo sac (HER relabels an off-policy replay buffer)")
+    if recurrent and algo != "ppo":
+        raise ValueError("--recurrent needs --algo ppo (sb3-contrib RecurrentPPO)")
+    if her and shaping != "none":
+        raise ValueError(
+            "shaping is not a function of the goals alone, so HER's relabelled rewards would "
+            "drop it; use --shaping none with --her"
+        )
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
+    if vec_env not in ("dummy", "subproc"):
+        raise ValueError(f"vec_env must be 'dummy' or 'subproc', got {vec_env!r}")
+    name = "recurrentppo" if recurrent else algo
+    hp = hyperparameters(name, her, hyperparams_file)
+    hp.update(overrides or {})
+    n = int(n_envs if n_envs is not None else hp.pop("n_envs", 1))
+    hp.pop("n_envs", None)
+    if n < 1:
+        raise ValueError(f"n_envs must be >= 1, got {n}")
+    if max_episode_steps is None:
+        max_episode_steps = default_max_episode_steps(n_parts)
+    est_kwargs = _explicit_estimator_kwargs(estimator, estimator_kwargs)
+    if reward_scale is None:
+        reward_scale = 1.0 if shaping == "potential" else 0.1
+    if shaping == "potential":
+        shaping_kwargs = {**SHAPING_DEFAULTS, **(shaping_kwargs or {})}
+    gamma = float(hp.get("gamma", 0.99))
+    torch.set_num_threads(int(torch_threads))
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+
+    env_kwargs: dict[str, Any] = dict(
+        n_parts=n_parts,
+        difficulty=difficulty,
+        noise=noise,
+        noise_model=noise_model,
+        estimator=estimator,
+        estimator_kwargs=est_kwargs,
+        max_episode_steps=max_episode_steps or None,
+        reward_scale=reward_scale,
+        gamma=gamma,
+    )
+
+    def factory(rank: int, shaped: bool) -> Callable[[], Any]:
+        def _make() -> Any:
+            return make_env(
+                **env_kwargs,
+                shaping=shaping if shaped else "none",
+                shaping_kwargs=shaping_kwargs,
+                seed=seed + rank,
+            )
+
+        return _make
+
+    vec_cls: Any = SubprocVecEnv if vec_env == "subproc" else DummyVecEnv
+    venv = vec_cls([factory(i, True) for i in range(n)])
+    venv.seed(seed)
+    eval_env = DummyVecEnv([factory(10_000, False)])
+    eval_env.seed(seed + 1_000_000)
+
+    from sb3_contrib import RecurrentPPO
+    from stable_baselines3 import PPO, SAC, HerReplayBuffer
+
+    cls: Any = {"ppo": PPO, "sac": SAC, "recurrentppo": RecurrentPPO}[name]
+    if hp.get("replay_buffer_class") == "HerReplayBuffer":
+        hp["replay_buffer_class"] = HerReplayBuffer
+    policy = hp.pop("policy")
+    model = cls(policy, venv, seed=seed, device="cpu", verbose=verbose, **hp)
+    model.set_logger(configure(str(out_dir), _log_formats(verbose)))
+
+    callbacks: list[Any] = []
+    if eval_freq > 0:
+        callbacks.append(
+            EvalCallback(
+                eval_env,
+                n_eval_episodes=int(eval_episodes),
+                eval_freq=max(int(eval_freq) // n, 1),
+                best_model_save_path=str(out_dir / "best"),
+                log_path=str(out_dir / "eval"),
+                deterministic=True,
+                verbose=verbose,
+            )
+        )
+    if progress:
+        callbacks.append(_progress_callback(int(steps)))
+    cpu0, wall0 = _cpu_seconds(), time.perf_counter()
+    if cpu_budget_s:
+        callbacks.append(_budget_callback(float(cpu_budget_s), cpu0))
+    model.learn(total_timesteps=int(steps), callback=CallbackList(callbacks))
+    venv.close()
+    eval_env.close()
+    cpu, wall = _cpu_seconds() - cpu0, time.perf_counter() - wall0
+
+    from leaderboard.records import versions
+
+    meta: dict[str, Any] = {
+        "format": 1,
+        "algo": name,
+        "her": bool(her),
+        "label": model_label(name, estimator, est_kwargs),
+        "estimator": estimator,
+        "estimator_kwargs": est_kwargs,
+        "env_id": "PartsRearrange-v0",
+        "env_kwargs": dict(
+            n_parts=n_parts, difficulty=difficulty, noise=noise, noise_model=noise_model
+        ),
+        "max_episode_steps": max_episode_steps or None,
+        "features": "baselines.rl.features:features",
+        "reward_scale": reward_scale,
+        "shaping": shaping,
+        "shaping_kwargs": dict(shaping_kwargs or {}),
+        "seed": seed,
+        "steps": int(model.num_timesteps),
+        "steps_requested": int(steps),
+        "cpu_budget_s": cpu_budget_s,
+        "n_envs": n,
+        "vec_env": vec_env,
+        "hyperparams": {k: (v.__name__ if isinstance(v, type) else v) for k, v in hp.items()}
+        | {"policy": policy},
+        "cpu_time_s": round(cpu, 1),
+        # SubprocVecEnv workers are children of SB3's forkserver, not of this process
+        "cpu_time_scope": "this process" if vec_env == "dummy" else "learner process only",
+        "wall_time_s": round(wall, 1),
+        "torch_threads": int(torch_threads),
+        "versions": versions(),
+    }
+    try:
+        from importlib import metadata
+
+        meta["versions"]["stable_baselines3"] = metadata.version("stable-baselines3")
+        meta["versions"]["sb3_contrib"] = metadata.version("sb3-contrib")
+        meta["versions"]["torch"] = metadata.version("torch")
+    except Exception:  # pragma: no cover - metadata missing
+        pass
+    evals = out_dir / "eval" / "evaluations.npz"
+    if evals.is_file():
+        data = np.load(evals)
+        meta["evaluations"] = {
+            "timesteps": data["timesteps"].tolist(),
+            "mean_reward": data["results"].mean(axis=1).round(3).tolist(),
+            "success": (
+                data["successes"].mean(axis=1).round(3).tolist()
+                if "successes" in data and data["successes"].size
+                else None
+            ),
+        }
+    path = out_dir / f"{name}.zip"
+    model.save(path)
+    _write_json(path.with_suffix(".json"), meta)
+    best = out_dir / "best" / "best_model.zip"
+    if best.is_file():
+        _write_json(best.with_suffix(".json"), {**meta, "selected": "best periodic evaluation"})
+    return path
+
+
+def _write_json(path: Path, data: dict[str, Any]) -> None:
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=True, default=str) + "\n")
+    shutil.move(str(tmp), str(path))
+
+
+def _difficulty(value: str) -> str | float | None:
+    if value.lower() in ("none", "null"):
+        return None
+    try:
+        return float(value)
+    except ValueError:
+        return value
+
+
+def _noise(value: str) -> str | float:
+    try:
+        return float(value)
+    except ValueError:
+        return value
+
+
+def _json_dict(value: str) -> dict[str, Any]:
+    try:
+        out = json.loads(value)
+    except json.JSONDecodeError as exc:
+        raise argparse.ArgumentTypeError(f"not valid JSON ({exc}): {value!r}") from None
+    if not isinstance(out, dict):
+        raise argparse.ArgumentTypeError(f"expected a JSON object, got {value!r}")
+    return out
+
+
+def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Add the ``train`` subcommand to a ``parts-bench`` subparsers object.
+
+    The parser's default ``func`` is :func:`cmd_train` (``args.func(args) -> int``).
+    """
+    p: argparse.ArgumentParser = subparsers.add_parser(
+        "train",
+        help="train a Stable-Baselines3 policy (PPO, SAC+HER, RecurrentPPO) on the belief",
+        description="Train PPO, SAC (+HER) or RecurrentPPO on PartsRearrange-v0 through "
+        "EstimatorWrapper (the policy sees the estimator's belief; --estimator raw: the raw "
+        "noisy readings). Saves DIR/ALGO.zip and its JSON sidecar for --policy PATH. "
+        "Needs the rl extra: pip install 'parts-rearrange[rl]'.",
+    )
+    p.add_argument("--algo", choices=["ppo", "sac"], default="ppo")
+    p.add_argument("--her", action="store_true", help="SAC with HerReplayBuffer (future, k=4)")
+    p.add_argument(
+        "--recurrent", action="store_true", help="PPO with an LSTM (sb3-contrib RecurrentPPO)"
+    )
+    p.add_argument("--parts", type=int, default=1, help="number of parts p (default 1)")
+    p.add_argument(
+        "--difficulty",
+        type=_difficulty,
+        default=None,
+        help="easy | medium | hard | a float | none (default: medium for p >= 2)",
+    )
+    p.add_argument("--noise", type=_noise, default="medium", help="none|low|medium|high")
+    p.add_argument(
+        "--noise-model", default="gaussian", choices=["gaussian", "student_t", "outliers"]
+    )
+    p.add_argument(
+        "--estimator", default="opt-pf", help="raw | kalman | sir-pf | opt-pf | module:Class"
+    )
+    p.add_argument(
+        "--estimator-kwargs",
+        type=_json_dict,
+        default=None,
+        metavar="JSON",
+        help="estimator keyword arguments, e.g. '{\"n_particles\": 100}'",
+    )
+    p.add_argument("--steps", type=int, default=100_000, help="environment steps (total)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    p.add_argument("--n-envs", type=int, default=None, help="parallel envs (default from the yml)")
+    p.add_argument(
+        "--vec-env",
+        choices=["dummy", "subproc"],
+        default="dummy",
+        help="DummyVecEnv (default, one process) or SubprocVecEnv",
+    )
+    p.add_argument(
+        "--eval-freq", type=int, default=25_000, help="evaluate every F steps (0: never)"
+    )
+    p.add_argument("--eval-episodes", type=int, default=10, help="episodes per evaluation")
+    p.add_argument(
+        "--max-episode-steps",
+        type=int,
+        default=None,
+        help="training TimeLimit (default 200 + 200 p; 0: the env's own 800 + 500 p)",
+    )
+    p.add_argument(
+        "--reward-scale",
+        type=float,
+        default=None,
+        help="multiplier of the (shaped) reward (default 0.1, or 1 with --shaping potential)",
+    )
+    p.add_argument(
+        "--shaping",
+        choices=["none", "potential"],
+        default="none",
+        help="potential-based shaping on the belief (PPO only; default none)",
+    )
+    p.add_argument(
+        "--shaping-kwargs",
+        type=_json_dict,
+        default=None,
+        metavar="JSON",
+        help="ShapingWrapper/potential kwargs (default "
+        '{"scale": 1, "env_weight": 0.01, "success_bonus": 10}; also w_goal, w_bearing, '
+        "grasp_bonus)",
+    )
+    p.add_argument(
+        "--hyperparams", default=None, metavar="YML", help="rl-zoo3 file (default: shipped)"
+    )
+    p.add_argument(
+        "--hp",
+        type=_json_dict,
+        default=None,
+        metavar="JSON",
+        help="hyperparameter overrides, e.g. '{\"learning_rate\": 1e-4}'",
+    )
+    p.add_argument("--torch-threads", type=int, default=1, help="torch threads (default 1)")
+    p.add_argument(
+        "--cpu-budget",
+        type=float,
+        default=None,
+        metavar="SECONDS",
+        help="stop after this much CPU time (the sidecar records the steps taken)",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--verbose", type=int, default=0)
+    p.set_defaults(func=cmd_train)
+    return p
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    """Run :func:`train` from parsed arguments; prints the sidecar as JSON."""
+    try:
+        import stable_baselines3  # noqa: F401
+    except ImportError:
+        print(
+            "parts-bench train needs the rl extra: pip install 'parts-rearrange[rl]'",
+            file=sys.stderr,
+        )
+        return 2
+    path = train(
+        algo=args.algo,
+        her=args.her,
+        recurrent=args.recurrent,
+        n_parts=args.parts,
+        difficulty=args.difficulty,
+        noise=args.noise,
+        noise_model=args.noise_model,
+        estimator=args.estimator,
+        estimator_kwargs=args.estimator_kwargs,
+        steps=args.steps,
+        seed=args.seed,
+        out=args.out,
+        n_envs=args.n_envs,
+        vec_env=args.vec_env,
+        eval_freq=args.eval_freq,
+        eval_episodes=args.eval_episodes,
+        max_episode_steps=args.max_episode_steps,
+        reward_scale=args.reward_scale,
+        shaping=args.shaping,
+        shaping_kwargs=args.shaping_kwargs,
+        hyperparams_file=args.hyperparams,
+        overrides=args.hp,
+        torch_threads=args.torch_threads,
+        cpu_budget_s=args.cpu_budget,
+        progress=not args.no_progress,
+        verbose=args.verbose,
+    )
+    meta = json.loads(path.with_suffix(".json").read_text())
+    summary = {k: meta[k] for k in ("label", "steps", "cpu_time_s", "wall_time_s")}
+    summary["model"] = str(path)
+    if meta.get("evaluations"):
+        summary["last_eval_success"] = (meta["evaluations"]["success"] or [None])[-1]
+    print(json.dumps(summary))
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m baselines.rl.train ...`` (the same options as ``parts-bench train``)."""
+    parser = argparse.ArgumentParser(prog="python -m baselines.rl.train")
+    sub = parser.add_subparsers(dest="command")
+    tp = add_train_parser(sub)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] != "train":
+        argv = ["train", *argv]
+    args = parser.parse_args(argv)
+    del tp
+    try:
+        return int(args.func(args))
+    except (ValueError, TypeError) as exc:
+        print(f"train: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
