@@ -36,11 +36,50 @@ from numpy.typing import NDArray
 
 from estimators.base import Estimate, make_estimator, validate_estimate
 from parts_env.geometry import wrap_angle
+from parts_env.task import Task
 
-__all__ = ["ESTIMATOR_SPAWN_KEY", "EstimatorWrapper"]
+__all__ = ["ESTIMATOR_SPAWN_KEY", "EstimatorWrapper", "belief_observation"]
 
 #: Spawn key of the estimator stream under the reset seed (the env uses 0, 1, 2).
 ESTIMATOR_SPAWN_KEY = 3
+
+
+def belief_observation(
+    obs: dict[str, Any], estimate: Any, task: Task, space: gym.spaces.Dict
+) -> tuple[dict[str, NDArray[np.float32]], int]:
+    """The observation dict with the estimate written in (what ``EstimatorWrapper`` emits).
+
+    Parameters
+    ----------
+    obs : dict
+        The env's observation (noisy readings; gripper flag and held one-hot are exact).
+    estimate : Estimate
+        ``robot_mean`` ``(3,)`` and ``parts_mean`` ``(p, 2)``.
+    task : Task
+        The episode's task (``n_parts``).
+    space : gymnasium.spaces.Dict
+        The env's observation space (the estimate is clipped to its bounds).
+
+    Returns
+    -------
+    (dict, int)
+        The belief observation and the number of clipped entries.
+    """
+    p = task.n_parts
+    flat = np.asarray(obs["observation"], dtype=np.float64).copy()
+    flat[0:2] = np.asarray(estimate.robot_mean, dtype=float)[:2]
+    flat[2] = float(wrap_angle(float(estimate.robot_mean[2])))
+    flat[4 + p :] = np.asarray(estimate.parts_mean, dtype=float).reshape(-1)
+    box = space["observation"]
+    assert isinstance(box, gym.spaces.Box)
+    out = np.clip(flat, box.low, box.high)
+    saturated = int(np.count_nonzero(out != flat))
+    new_obs = {
+        "observation": out.astype(np.float32),
+        "achieved_goal": out[4 + p :].astype(np.float32),
+        "desired_goal": np.asarray(obs["desired_goal"], dtype=np.float32).copy(),
+    }
+    return new_obs, saturated
 
 
 class EstimatorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
@@ -98,10 +137,11 @@ class EstimatorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.estimator = estimator
         self._rng = np.random.default_rng(seed)
         self.estimate: Estimate | None = None
-        space = env.observation_space
-        assert isinstance(space, gym.spaces.Dict)
-        self._obs_space = space["observation"]
-        self._ag_space = space["achieved_goal"]
+        if not isinstance(env.observation_space, gym.spaces.Dict):
+            raise TypeError(
+                "EstimatorWrapper needs the env's goal-conditioned Dict observation space, got "
+                f"{type(env.observation_space).__name__}"
+            )
 
     # ------------------------------------------------------------------ gymnasium API
     def reset(
@@ -138,22 +178,9 @@ class EstimatorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self, obs: dict[str, NDArray[np.float32]], info: dict[str, Any], est: Estimate
     ) -> tuple[dict[str, NDArray[np.float32]], dict[str, Any]]:
         task = self.env.unwrapped.task  # type: ignore[attr-defined]
-        p = task.n_parts
-        est = validate_estimate(est, p)
+        est = validate_estimate(est, task.n_parts)
         self.estimate = est
-        flat = np.asarray(obs["observation"], dtype=np.float64).copy()
-        flat[0:2] = est.robot_mean[:2]
-        flat[2] = float(wrap_angle(est.robot_mean[2]))
-        flat[4 + p :] = np.asarray(est.parts_mean, dtype=float).reshape(-1)
-        lo, hi = self._obs_space.low, self._obs_space.high  # type: ignore[attr-defined]
-        out = np.clip(flat, lo, hi)
-        saturated = int(np.count_nonzero(out != flat))
-        ag = out[4 + p :].astype(np.float32)
-        new_obs = {
-            "observation": out.astype(np.float32),
-            "achieved_goal": ag,
-            "desired_goal": np.asarray(obs["desired_goal"], dtype=np.float32).copy(),
-        }
+        new_obs, saturated = belief_observation(obs, est, task, self.env.observation_space)  # type: ignore[arg-type]
         info = dict(info)
         info["estimate_ess"] = None if est.ess is None else float(est.ess)
         info["estimate_resampled"] = None if est.resampled is None else bool(est.resampled)

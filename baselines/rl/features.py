@@ -31,7 +31,7 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
-from parts_env.geometry import wrap_angle
+from estimators.wrapper import belief_observation
 from parts_env.task import Task
 
 __all__ = [
@@ -45,44 +45,6 @@ __all__ = [
 ]
 
 ObsDict = dict[str, NDArray[np.float32]]
-
-
-def belief_observation(
-    obs: dict[str, Any], estimate: Any, task: Task, space: spaces.Dict
-) -> tuple[ObsDict, int]:
-    """The observation dict with the estimate written in (what ``EstimatorWrapper`` emits).
-
-    Parameters
-    ----------
-    obs : dict
-        The env's observation (noisy readings; gripper flag and held one-hot are exact).
-    estimate : Estimate
-        ``robot_mean`` ``(3,)`` and ``parts_mean`` ``(p, 2)``.
-    task : Task
-        The episode's task (``n_parts``).
-    space : gymnasium.spaces.Dict
-        The env's observation space (the estimate is clipped to its bounds).
-
-    Returns
-    -------
-    (dict, int)
-        The belief observation and the number of clipped entries.
-    """
-    p = task.n_parts
-    flat = np.asarray(obs["observation"], dtype=np.float64).copy()
-    flat[0:2] = np.asarray(estimate.robot_mean, dtype=float)[:2]
-    flat[2] = float(wrap_angle(float(estimate.robot_mean[2])))
-    flat[4 + p :] = np.asarray(estimate.parts_mean, dtype=float).reshape(-1)
-    box = space["observation"]
-    assert isinstance(box, spaces.Box)
-    out = np.clip(flat, box.low, box.high)
-    saturated = int(np.count_nonzero(out != flat))
-    new_obs = {
-        "observation": out.astype(np.float32),
-        "achieved_goal": out[4 + p :].astype(np.float32),
-        "desired_goal": np.asarray(obs["desired_goal"], dtype=np.float32).copy(),
-    }
-    return new_obs, saturated
 
 
 def _frame(task: Task) -> tuple[NDArray[np.float64], float]:
