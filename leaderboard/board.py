@@ -404,6 +404,24 @@ def _fmt(v: Any) -> str:
     return "–" if v is None else str(v)
 
 
+def _failure_rows(fails: Sequence[Mapping[str, Any]]) -> tuple[list[str], list[list[str]]]:
+    """Header and rows of the per-method episodes-and-failures table (markdown and HTML)."""
+    head = ["method", "split", "episodes", "ok", "error", "timeout", "first failure"]
+    body = [
+        [
+            f["label"] + (" (noise-free reference)" if f["reference"] else ""),
+            f["split"],
+            str(f["episodes"]),
+            str(f["ok"]),
+            str(f["error"]),
+            str(f["timeout"]),
+            (f["example"] or "")[:160],
+        ]
+        for f in fails
+    ]
+    return head, body
+
+
 def _md_table(head: Sequence[str], body: Sequence[Sequence[str]]) -> str:
     def esc(s: str) -> str:
         return s.replace("|", "\\|")
@@ -469,19 +487,7 @@ def render_markdown(board: Board) -> str:
         fails = [f for f in board.failures if f["suite"] == suite]
         if fails:
             out += ["### Episodes and failures per method", ""]
-            head = ["method", "split", "episodes", "ok", "error", "timeout", "first failure"]
-            body = [
-                [
-                    f["label"] + (" (noise-free reference)" if f["reference"] else ""),
-                    f["split"],
-                    str(f["episodes"]),
-                    str(f["ok"]),
-                    str(f["error"]),
-                    str(f["timeout"]),
-                    (f["example"] or "")[:160],
-                ]
-                for f in fails
-            ]
+            head, body = _failure_rows(fails)
             out += [_md_table(head, body), ""]
     return "\n".join(out).rstrip() + "\n"
 
@@ -552,19 +558,7 @@ def render_html(board: Board, figures: Sequence[str | os.PathLike[str]] = ()) ->
         fails = [f for f in board.failures if f["suite"] == suite]
         if fails:
             parts.append("<h3>Episodes and failures per method</h3>")
-            head = ["method", "split", "episodes", "ok", "error", "timeout", "first failure"]
-            body = [
-                [
-                    f["label"] + (" (noise-free reference)" if f["reference"] else ""),
-                    f["split"],
-                    str(f["episodes"]),
-                    str(f["ok"]),
-                    str(f["error"]),
-                    str(f["timeout"]),
-                    (f["example"] or "")[:160],
-                ]
-                for f in fails
-            ]
+            head, body = _failure_rows(fails)
             parts.append(_html_table(head, body, set()))
     for fig in figures:
         p = Path(fig)
