@@ -5,8 +5,11 @@ filter) and batched (B = 100 filters at N = 100), for each backend (``numpy``, t
 and ``numba`` when installed): the robot filter alone and the whole estimator step (obs
 parsing, robot PF, the parts' Kalman filters with p = 6, the ``Estimate``; single filters
 only: the estimator is one filter), a minimal reference numpy bootstrap PF written here as the
-baseline, and the floor: drawing the same ``3N`` standard normals with a per-filter
-Generator. Control-input model, medium noise. Each figure is the mean over all steps of a
+baseline, and two floors: drawing the same ``3N`` standard normals per filter with numpy's
+``Generator.standard_normal`` (the issue's floor) and drawing the same values as the numba
+backend does (``_kernels.draw_normals``: numba's implementation of the same method on the
+same generators, one call for all ``B`` filters; ~3x faster than numpy's).
+Control-input model, medium noise. Each figure is the mean over all steps of a
 run, including those that resample; the median of ``--repeats`` runs is reported. The
 kernels are compiled (or loaded from numba's on-disk cache) and warmed up before any timed
 region; that one-off time is printed separately.
@@ -27,6 +30,7 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
+import sys
 import time
 from collections.abc import Callable, Sequence
 
@@ -192,6 +196,24 @@ def normals_floor(n: int, b: int, steps: int, repeats: int) -> float:
     return best_mean(run, repeats)
 
 
+def kernel_normals_floor(n: int, b: int, steps: int, repeats: int) -> float:
+    """:func:`normals_floor` drawn as the numba backend draws them: one
+    :func:`estimators._kernels.draw_normals` call per step for all ``B`` filters (the same
+    values as numpy's, from the same generators)."""
+    from estimators import _kernels
+
+    def run() -> float:
+        gens = _kernels.generator_list([np.random.default_rng(s) for s in range(b)])
+        buf = np.empty((b, 3, n))
+        _kernels.draw_normals(gens, buf)
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            _kernels.draw_normals(gens, buf)
+        return (time.perf_counter() - t0) / (steps * b) * 1e6
+
+    return best_mean(run, repeats)
+
+
 def _env_note() -> str:
     keys = ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE", "OMP_NUM_THREADS")
     env = ", ".join(f"{k}={os.environ.get(k, '(unset)')}" for k in keys)
@@ -244,6 +266,9 @@ def main(argv: list[str] | None = None) -> None:
         for _ in range(rep):
             fl = normals_floor(n, b, steps, 1)
             runs.setdefault("normals floor", []).append(fl)
+            if "numba" in backends:
+                kfl = kernel_normals_floor(n, b, steps, 1)
+                runs.setdefault("kernel floor", []).append(kfl)
             if b == 1:
                 runs.setdefault("reference PF", []).append(reference_pf(n, steps, 1))
             for be in backends:
@@ -254,6 +279,8 @@ def main(argv: list[str] | None = None) -> None:
                     t, frac = time_filter(prop, n, b, steps, 1, be)
                     runs.setdefault(f"{name}/{be} filter", []).append(t)
                     runs.setdefault(f"{name}/{be} filter/floor", []).append(t / fl)
+                    if be == "numba":
+                        runs.setdefault(f"{name}/{be} filter/kfloor", []).append(t / kfl)
                     row[f"{name}/{be} resampled"] = frac
                     if b == 1:
                         te = time_estimator(cls, n, steps, 1, be)
@@ -267,11 +294,16 @@ def main(argv: list[str] | None = None) -> None:
         rows.append(row)
     cols = [f"{p}/{be} {kind}" for be in backends for kind in ("filter", "estimator")
             for p in ("opt", "sir")]  # fmt: skip
-    cols += ["reference PF", "normals floor"]
+    cols += ["reference PF", "normals floor"] + (["kernel floor"] if "numba" in backends else [])
     print()
     print(
         "µs per filter-step (control-input model, medium noise, p = 6; mean over the steps "
         f"of a run, median of {rep} runs; estimator = whole step with the parts' KFs)"
+    )
+    print(
+        "normals floor = 3N standard normals per filter from numpy (Generator.standard_normal, "
+        "one call per filter); kernel floor = the same values drawn as the numba backend does "
+        "(_kernels.draw_normals, one call for all B)"
     )
     print(f"{'config':<12}" + "".join(f"{c:>20}" for c in cols))
     for row in rows:
@@ -281,17 +313,19 @@ def main(argv: list[str] | None = None) -> None:
     print("ratios per backend (filter alone; medians of the per-repeat ratios)")
     print(
         f"{'config':<12}{'backend':>8}{'opt/sir':>9}{'opt/floor':>11}{'sir/floor':>11}"
-        f"{'opt/ref':>9}{'resampled opt/sir':>19}"
+        f"{'opt/kfloor':>12}{'sir/kfloor':>12}{'opt/ref':>9}{'resampled opt/sir':>19}"
     )
     for row in rows:
         for be in backends:
             o, ref = float(row[f"opt/{be} filter"]), float(row["reference PF"])
             ratio = float(row[f"opt/sir {be}"])
             of, sf = float(row[f"opt/{be} filter/floor"]), float(row[f"sir/{be} filter/floor"])
+            okf = float(row.get(f"opt/{be} filter/kfloor", float("nan")))
+            skf = float(row.get(f"sir/{be} filter/kfloor", float("nan")))
             rs = f"{float(row[f'opt/{be} resampled']):.2f}/{float(row[f'sir/{be} resampled']):.2f}"
             print(
                 f"{row['config']:<12}{be:>8}{ratio:>9.2f}{of:>11.2f}{sf:>11.2f}"
-                f"{o / ref:>9.2f}{rs:>19}"
+                f"{okf:>12.2f}{skf:>12.2f}{o / ref:>9.2f}{rs:>19}"
             )
     print()
     print("targets (issue 3, acceptance 5; filter alone, control-input model)")
@@ -313,6 +347,11 @@ def main(argv: list[str] | None = None) -> None:
         for label, val, ok in checks:
             print(f"  [{be:>5}] {label:<28} {val:>9.2f}  {'met' if ok else 'MISSED'}")
     closed_loop_section(backends, args.quick, rep)
+
+
+def _max_m_note() -> str:
+    m = getattr(control, "NUMBA_MAX_M", 0)
+    return "" if m >= sys.maxsize else f", for batches of M <= {m} poses"
 
 
 def closed_loop_section(backends: list[str], quick: bool, rep: int) -> None:
@@ -344,9 +383,8 @@ def closed_loop_section(backends: list[str], quick: bool, rep: int) -> None:
         f"of {rep} runs; ratio = median of per-repeat closed-loop / control-input)"
     )
     print(
-        "(backend = the filter's; the law (parts_env.control) runs compiled for M <= "
-        f"{getattr(control, 'NUMBA_MAX_M', 0)} when numba is installed; 'numpy law' columns "
-        "force its numpy path)"
+        "(backend = the filter's; the law (parts_env.control) runs compiled when numba is "
+        f"installed{_max_m_note()}; 'numpy law' columns force its numpy path)"
     )
     print(f"{'backend':>8}{'control-input':>15}{'engage':>10}{'move':>10}{'ratio eng':>11}"
           f"{'ratio move':>12}{'numpy law eng':>15}{'numpy law move':>16}")  # fmt: skip

@@ -3,8 +3,11 @@
 Imported lazily, only when a ``backend="numba"`` (or ``"auto"`` with numba installed) object
 is built: ``import estimators`` never imports numba. The pure-numpy code in
 :mod:`estimators.particle` and :mod:`estimators.parts` stays the reference; the kernels do
-the same arithmetic on the same random draws (numpy's Generators draw every normal and
-uniform in both paths, so the randomness is identical) and agree with it to ~1e-12 (tests).
+the same arithmetic on the same random draws and agree with it to ~1e-12 (tests). The draws
+are the same because they come from the same ``Generator`` objects with the same algorithm:
+:func:`draw_normals` and :func:`draw_uniforms` call numba's implementation of
+``Generator.standard_normal`` / ``Generator.random`` (numpy's ziggurat, on the generator's
+own bit generator), bit-identical to numpy's calls and ~3× faster than them.
 
 Bit-for-bit batching still holds: each kernel runs the same code on each row ``b`` of a
 ``(B, 3, N)`` batch, with no dependence on ``B``.
@@ -45,6 +48,9 @@ except ImportError:  # importable without numba (doctest collection); never sele
 
 __all__ = [
     "compile_seconds",
+    "draw_normals",
+    "draw_uniforms",
+    "generator_list",
     "moments",
     "parts_kf_step",
     "propose",
@@ -500,6 +506,49 @@ def parts_kf_step(mean: Any, cov: Any, z: Any, q: Any, r: Any, skip: int) -> Non
 _COMPILE_SECONDS: float | None = None
 
 
+def generator_list(rngs: Any) -> Any:
+    """The generators as a ``numba.typed.List``, to pass to :func:`draw_normals`.
+
+    Build it once per filter reset: numba unboxes a ``Generator`` through ``ctypes`` (~8 µs
+    each), once when it is appended here instead of at every kernel call. The list holds
+    references to the same Python objects, so a draw in a kernel advances the generator's
+    state exactly as the same draw from numpy would.
+    """
+    from numba.typed import List
+
+    lst = List()
+    for g in rngs:
+        lst.append(g)
+    return lst
+
+
+@njit(cache=True)
+def draw_normals(gens: Any, out: Any) -> None:
+    """``out[b] = gens[b].standard_normal(out[b].shape)`` for each row ``b`` of ``out``
+    ``(B, 3, N)``, in C order.
+
+    numba's ``Generator.standard_normal`` is numpy's 256-step ziggurat on the same bit
+    generator, so the draws and the generators' states afterwards are bit-identical to
+    ``gens[b].standard_normal(out=out[b])`` (tested for every numpy bit generator), at ~3×
+    numpy's speed (no per-call dispatch and no per-value function-pointer indirection in the
+    fill loop). Not thread-safe with respect to the generator: numpy's per-generator lock is
+    not taken (a filter owns its generators).
+    """
+    for b in range(out.shape[0]):
+        g = gens[b]
+        for j in range(out.shape[1]):
+            for i in range(out.shape[2]):
+                out[b, j, i] = g.standard_normal()
+
+
+@njit(cache=True)
+def draw_uniforms(gens: Any, rows: Any, out: Any) -> None:
+    """``out[b] = gens[b].random()`` for ``b`` in ``rows`` (the systematic and stratified
+    resamplers' draw; bit-identical to numpy's)."""
+    for b in rows:
+        out[b] = gens[b].random()
+
+
 def compile_seconds() -> float:
     """Compile (or load from the on-disk cache) every kernel once; returns the seconds the
     first call took in this process (0 on later calls)."""
@@ -533,5 +582,8 @@ def compile_seconds() -> float:
         x, w, np.zeros(b), np.ones(b, np.bool_), np.empty_like(x), np.empty(n + 1, np.int64)
     )
     parts_kf_step(np.zeros((2, 2)), np.ones((2, 2, 2)), np.zeros((2, 2)), np.eye(2), np.eye(2), -1)
+    gens = generator_list([np.random.default_rng(0)])
+    draw_normals(gens, np.empty((1, 3, 1)))
+    draw_uniforms(gens, np.zeros(1, np.intp), np.empty(1))
     _COMPILE_SECONDS = time.perf_counter() - t0
     return _COMPILE_SECONDS

@@ -357,10 +357,34 @@ class ParticleFilter:
         self._thr_n = self.threshold * self.n
         self._eps = np.empty((0, 3, self.n))
         self._eps_fill: list[Callable[[], Any]] = []
+        self._gens: Any = None  # numba.typed.List of self.rngs (numba backend)
         self._lnn = -math.log(self.n)
         self._pool = _BufferPool()
         self._marks = np.empty(self.n + 1, np.int64)  # resampling scratch (numba)
         self._one = False  # set by reset()
+
+    def __getstate__(self) -> dict[str, Any]:
+        # copy / pickle: the kernels module and the per-generator handles (bound methods,
+        # numba's typed list) are rebuilt around the copied generators, never shared
+        return {**self.__dict__, "_k": None, "_gens": None, "_eps_fill": []}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        if self.backend == "numba":
+            self._k = _kernels()
+        if self.rngs:
+            self._bind_draws()
+
+    def _bind_draws(self) -> None:
+        """The proposal's normals for ``self._eps``: one bound ``standard_normal`` per
+        filter (numpy), or numba's typed list of the generators (one kernel call)."""
+        if self._k is None:
+            self._eps_fill = [
+                functools.partial(g.standard_normal, out=self._eps[i])
+                for i, g in enumerate(self.rngs)
+            ]
+        else:  # the same draws from the same generators, in one kernel call (_kernels)
+            self._gens = self._k.generator_list(self.rngs)
 
     @property
     def batch(self) -> int:
@@ -395,9 +419,7 @@ class ParticleFilter:
         b = z.shape[0]
         # reused buffer of the proposal's normals and one bound fill per filter
         self._eps = np.empty((b, 3, self.n))
-        self._eps_fill = [
-            functools.partial(g.standard_normal, out=self._eps[i]) for i, g in enumerate(self.rngs)
-        ]
+        self._bind_draws()
         self._pooled = 3 * b * self.n >= _BufferPool.MIN_SIZE
         self._scratch = (np.empty((b, self.n)), np.empty(b), np.empty(b, np.int64), np.empty(b))
         self._all_rows = np.ones(b, np.bool_)
@@ -483,8 +505,7 @@ class ParticleFilter:
             d, f, use_f = self._delta(delta), self.x, False
         else:
             d, f, use_f = np.zeros((bsz, 3)), self._predict(delta), True
-        for fill in self._eps_fill:
-            fill()
+        k.draw_normals(self._gens, self._eps)
         prop = self.proposal
         new = self._pool.empty if self._pooled else np.empty
         x = new((bsz, 3, n))
@@ -544,7 +565,7 @@ class ParticleFilter:
             d, f, use_f = self._delta(delta), self.x, False
         else:
             d, f, use_f = self._zero_d, self._predict(delta), True
-        self._eps_fill[0]()
+        self._k.draw_normals(self._gens, self._eps)
         x = np.empty((1, 3, n))
         lw = np.empty((1, n))
         w = np.empty((1, n))
@@ -595,8 +616,7 @@ class ParticleFilter:
         k = self._k
         if k is not None and self.resampler.name == "systematic":
             u = np.zeros(bsz)
-            for b in rows:
-                u[b] = self.rngs[b].random()  # = random(1)[0], the scheme's draw
+            k.draw_uniforms(self._gens, rows, u)  # u[b] = rngs[b].random(), the scheme's draw
             self.x = self._pool.empty((bsz, 3, n)) if self._pooled else np.empty_like(x)
             k.resample_systematic(x, w, u, which, self.x, self._marks)
         else:
@@ -635,8 +655,11 @@ class ParticleFilter:
         if k is not None and self.noise.kind == "gaussian":
             return self._step_compiled(zz, delta)
         f = self._predict(delta)
-        for fill in self._eps_fill:
-            fill()
+        if k is not None:
+            k.draw_normals(self._gens, self._eps)
+        else:
+            for fill in self._eps_fill:
+                fill()
         x, inc, mahal2 = self.proposal.propose(f, zz, self._eps)
         _wrap_inplace(x[:, 2])
         lw = self.logw

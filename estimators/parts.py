@@ -17,6 +17,8 @@ that covariance, then updated with the step's reading.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -133,6 +135,17 @@ class PartsTracker:
         self.held: int | None = None
         self.grasp_distance: float | None = None
         self.grasp_bearing = 0.0
+
+    def __getstate__(self) -> dict[str, Any]:
+        # copy / pickle: the kernels module is re-imported, not copied
+        return {**self.__dict__, "_k": None}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        if self.backend == "numba":
+            from estimators.particle import _kernels
+
+            self._k = _kernels()
 
     def reset(
         self, obs: ObservationParts, robot_mean: FloatArray, robot_cov: FloatArray

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -134,6 +135,12 @@ class Resampler:
     draw: Callable[[np.random.Generator, int], FloatArray]
     draw_block: Callable[[np.random.Generator, int, int], FloatArray]
     counts: Callable[[FloatArray, FloatArray], IntArray]
+
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        # a built-in scheme pickles by name (its draws are lambdas); others field by field
+        if RESAMPLERS.get(self.name) is self:
+            return (get_resampler, (self.name,))
+        return (Resampler, (self.name, self.draw, self.draw_block, self.counts))
 
     def draws(self, rng: RngLike, n: int, batch: int | None) -> FloatArray:
         """The draws for ``batch`` filters (None: one, unbatched), per the RNG contract."""

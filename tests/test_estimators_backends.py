@@ -118,6 +118,43 @@ def test_numba_agrees_with_numpy(proposal, n, kind, scheme, motion):
 
 
 @needs_numba
+@pytest.mark.parametrize(
+    "bitgen", [np.random.PCG64, np.random.PCG64DXSM, np.random.Philox, np.random.SFC64,
+               np.random.MT19937],
+)  # fmt: skip
+def test_kernel_draws_are_numpys_draws(bitgen):
+    """numba's Generator methods in the kernels draw numpy's values and leave each
+    generator in numpy's state (anchor: numpy's own ``standard_normal`` / ``random``);
+    200k normals per row reach the ziggurat's tail and wedge branches many times."""
+    from estimators import _kernels
+
+    b, n = 3, 70_000
+    mine = [np.random.Generator(bitgen(s)) for s in range(b)]
+    ref = [np.random.Generator(bitgen(s)) for s in range(b)]
+    out = np.empty((b, 3, n))
+    gl = _kernels.generator_list(mine)
+    _kernels.draw_normals(gl, out)
+    u = np.full(b, -1.0)
+    _kernels.draw_uniforms(gl, np.array([0, 2]), u)
+    for i in range(b):
+        assert np.array_equal(out[i], ref[i].standard_normal((3, n))), i
+    assert u[0] == ref[0].random() and u[2] == ref[2].random() and u[1] == -1.0
+    assert np.abs(out).max() > 4.0  # the tail branch was taken
+    for g, h in zip(mine, ref, strict=True):  # states, through numpy, after the kernels
+        assert np.array_equal(g.random(8), h.random(8))
+
+
+@needs_numba
+def test_backends_consume_the_generators_identically():
+    """After the same steps the filters' generators are in the same state on both backends
+    (same seed, same bytes downstream of the filter)."""
+    _, a = run_filter("numpy", n=64, b=3, steps=10, proposal="optimal")
+    _, c = run_filter("numba", n=64, b=3, steps=10, proposal="optimal")
+    for g, h in zip(a.rngs, c.rngs, strict=True):
+        assert np.array_equal(g.random(8), h.random(8))
+
+
+@needs_numba
 def test_numba_propose_is_bit_identical_to_numpy():
     """The proposal kernel runs numpy's operations in numpy's order, without fast-math."""
     a, _ = run_filter("numpy", n=50, b=2, steps=1, proposal="optimal", far=False)
