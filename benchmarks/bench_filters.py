@@ -23,6 +23,7 @@ Usage::
 
     .venv/bin/python benchmarks/bench_filters.py [--quick] [--repeats 5] [--backends numpy,numba]
     .venv/bin/python benchmarks/bench_filters.py --closed-loop-only
+    .venv/bin/python benchmarks/bench_filters.py --configs 100x100 --no-closed-loop
 """
 
 from __future__ import annotations
@@ -241,6 +242,14 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument(
         "--closed-loop-only", action="store_true", help="only the closed-loop vs control-input rows"
     )
+    ap.add_argument(
+        "--no-closed-loop", action="store_true", help="skip the closed-loop vs control-input rows"
+    )
+    ap.add_argument(
+        "--configs",
+        default="100,1000,100000,100x100",
+        help="comma-separated N or NxB (B filters of N particles); default: all four",
+    )
     args = ap.parse_args(argv)
     rep = args.repeats
     backends = [b for b in args.backends.split(",") if b]
@@ -253,12 +262,12 @@ def main(argv: list[str] | None = None) -> None:
     if args.closed_loop_only:
         closed_loop_section(backends, args.quick, rep)
         return
-    configs = [(100, 1), (1000, 1), (100_000, 1), (100, 100)]
+    configs = [_parse_config(c) for c in args.configs.split(",") if c]
     rows: list[dict[str, float | str]] = []
     for n, b in configs:
         steps = _steps_for(n, args.quick)
         if b > 1:
-            steps = max(10, steps // 20)
+            steps = max(10, steps // 10)
         row: dict[str, float | str] = {"config": f"N={n:g}" + (f" B={b}" if b > 1 else "")}
         # one run of everything per repeat, interleaved, so that the ratios (medians of the
         # per-repeat ratios) compare runs made under the same load on a noisy machine
@@ -330,23 +339,39 @@ def main(argv: list[str] | None = None) -> None:
     print()
     print("targets (issue 3, acceptance 5; filter alone, control-input model)")
     by = {str(r["config"]): r for r in rows}
+    targets = (
+        ("N=100", "N=100 single <= 15 µs", "filter", 15.0),
+        ("N=100 B=100", "B=100 N=100 <= 5 µs", "filter", 5.0),
+        ("N=100000", "N=1e5 <= 1.5 x floor", "filter/floor", 1.5),
+    )
     for be in backends:
         checks = []
         for p in ("opt", "sir"):
-            single = float(by["N=100"][f"{p}/{be} filter"])
-            batched = float(by["N=100 B=100"][f"{p}/{be} filter"])
-            big = float(by["N=100000"][f"{p}/{be} filter/floor"])
-            checks += [
-                (f"{p} N=100 single <= 15 µs", single, single <= 15.0),
-                (f"{p} B=100 N=100 <= 5 µs", batched, batched <= 5.0),
-                (f"{p} N=1e5 <= 1.5 x floor", big, big <= 1.5),
-            ]
+            for cfg, label, key, limit in targets:
+                if cfg in by:
+                    val = float(by[cfg][f"{p}/{be} {key}"])
+                    checks.append((f"{p} {label}", val, val <= limit))
         for cfg in ("N=100", "N=1000", "N=100000", "N=100 B=100"):
+            if cfg not in by:
+                continue
             ratio = float(by[cfg][f"opt/sir {be}"])
             checks.append((f"opt/sir {cfg} <= 1.1", ratio, ratio <= 1.1))
         for label, val, ok in checks:
             print(f"  [{be:>5}] {label:<28} {val:>9.2f}  {'met' if ok else 'MISSED'}")
-    closed_loop_section(backends, args.quick, rep)
+    if not args.no_closed_loop:
+        closed_loop_section(backends, args.quick, rep)
+
+
+def _parse_config(text: str) -> tuple[int, int]:
+    """``"100"`` -> (100, 1); ``"100x100"`` -> (N=100, B=100)."""
+    n, _, b = text.strip().partition("x")
+    try:
+        out = (int(float(n)), int(b) if b else 1)
+    except ValueError:
+        raise SystemExit(f"--configs: expected N or NxB (e.g. 100x100), got {text!r}") from None
+    if min(out) < 1:
+        raise SystemExit(f"--configs: N and B must be >= 1, got {text!r}")
+    return out
 
 
 def _max_m_note() -> str:
