@@ -404,32 +404,28 @@ class Suite:
         }
         out: list[EpisodeSpec] = []
 
-        def seeds(sc: int, a: int, r: int) -> tuple[tuple[int, ...], int, int]:
+        def add(cell: dict[str, Any], sc: int, a: int, r: int, reference: bool) -> None:
+            # the env stream varies with the replicate; the arrangement is shared by them
             key = (sc, a, r)
-            return (
-                key,
-                _child_seed(ent, (*key, ROLES["env"])),
-                _child_seed(ent, (sc, a, 0, ROLES["env"])),
+            out.append(
+                EpisodeSpec(
+                    index=len(out),
+                    cell=cell,
+                    arrangement=a,
+                    replicate=r,
+                    reference=reference,
+                    seed_key=key,
+                    env_seed=_child_seed(ent, (*key, ROLES["env"])),
+                    arrangement_seed=_child_seed(ent, (sc, a, 0, ROLES["env"])),
+                    **common,
+                )
             )
 
         for cell in self.cells():
             sc = seed_cells.index(tuple(cell[a] for a in seed_axes))
             for a in range(self.arrangements):
                 for r in range(self.replicates):
-                    key, env_seed, arr_seed = seeds(sc, a, r)
-                    out.append(
-                        EpisodeSpec(
-                            index=len(out),
-                            cell=dict(cell),
-                            arrangement=a,
-                            replicate=r,
-                            reference=False,
-                            seed_key=key,
-                            env_seed=env_seed,
-                            arrangement_seed=arr_seed,
-                            **common,
-                        )
-                    )
+                    add(dict(cell), sc, a, r, reference=False)
         if self.reference is not None:
             ref_noise = self.reference.get("noise", "none")
             for sc, values in enumerate(seed_cells):
@@ -438,20 +434,7 @@ class Suite:
                 cell.pop("noise_model", None)
                 cell["noise_model"] = "gaussian"
                 for a in range(self.arrangements):
-                    key, env_seed, arr_seed = seeds(sc, a, 0)
-                    out.append(
-                        EpisodeSpec(
-                            index=len(out),
-                            cell=cell,
-                            arrangement=a,
-                            replicate=0,
-                            reference=True,
-                            seed_key=key,
-                            env_seed=env_seed,
-                            arrangement_seed=arr_seed,
-                            **common,
-                        )
-                    )
+                    add(cell, sc, a, 0, reference=True)
         return out
 
     def tasks(

@@ -62,6 +62,21 @@ ALGOS: tuple[str, ...] = ("ppo", "sac", "recurrentppo")
 DEFAULT_HYPERPARAMS_FILE: Path = (
     Path(__file__).resolve().parents[1] / "hyperparams" / ("parts_rearrange.yml")
 )
+#: SAC and SAC+HER share these (HER adds its replay buffer)
+_SAC: dict[str, Any] = {
+    "policy": "MultiInputPolicy",
+    "n_envs": 1,
+    "buffer_size": 300000,
+    "batch_size": 256,
+    "learning_rate": 1.0e-3,
+    "gamma": 0.98,
+    "tau": 0.05,
+    "learning_starts": 1000,
+    "train_freq": 1,
+    "gradient_steps": 1,
+    "policy_kwargs": "dict(net_arch=[256, 256])",
+}
+
 #: Hyperparameters by algorithm key (``ppo``, ``sac``, ``sac_her``, ``recurrentppo``): the
 #: same values as the YAML file (a test checks), in rl-zoo3 form (kwargs as strings).
 HYPERPARAMS: dict[str, dict[str, Any]] = {
@@ -93,33 +108,11 @@ HYPERPARAMS: dict[str, dict[str, Any]] = {
         "max_grad_norm": 0.5,
         "policy_kwargs": "dict(net_arch=[128], lstm_hidden_size=64, log_std_init=-0.5)",
     },
-    "sac": {
-        "policy": "MultiInputPolicy",
-        "n_envs": 1,
-        "buffer_size": 300000,
-        "batch_size": 256,
-        "learning_rate": 1.0e-3,
-        "gamma": 0.98,
-        "tau": 0.05,
-        "learning_starts": 1000,
-        "train_freq": 1,
-        "gradient_steps": 1,
-        "policy_kwargs": "dict(net_arch=[256, 256])",
-    },
+    "sac": dict(_SAC),
     "sac_her": {
-        "policy": "MultiInputPolicy",
-        "n_envs": 1,
-        "buffer_size": 300000,
-        "batch_size": 256,
-        "learning_rate": 1.0e-3,
-        "gamma": 0.98,
-        "tau": 0.05,
-        "learning_starts": 1000,
-        "train_freq": 1,
-        "gradient_steps": 1,
+        **_SAC,
         "replay_buffer_class": "HerReplayBuffer",
         "replay_buffer_kwargs": "dict(goal_selection_strategy='future', n_sampled_goal=4)",
-        "policy_kwargs": "dict(net_arch=[256, 256])",
     },
 }
 #: ``--shaping potential`` defaults (:class:`~baselines.rl.features.ShapingWrapper` kwargs):
