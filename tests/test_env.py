@@ -13,6 +13,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import parts_env
+from estimators.model import command_displacement
 from parts_env.env import PartsRearrangeEnv
 from parts_env.spaces import split_observation
 from parts_env.task import NOISE_LEVELS, make_task
@@ -182,7 +183,12 @@ def test_free_space_matches_actuation_stream() -> None:
         eta = std * act.standard_normal(3)
         v = a[:2].astype(float)
         v = v / max(1.0, float(np.hypot(*v)))
-        expected = before + np.r_[task.tau * task.max_speed * v, task.tau * 3.0 * a[2]] + eta
+        turn = task.tau * task.max_turn_rate * float(a[2])
+        expected = before + np.r_[task.tau * task.max_speed * v, turn] + eta
+        # the filters' command model is the env's action decoding (two codes, one meaning)
+        np.testing.assert_allclose(
+            command_displacement(a, task), expected - before - eta, rtol=0, atol=1e-12
+        )
         got = env.true_state().robot
         dth = np.angle(np.exp(1j * (got[2] - expected[2])))
         assert np.max(np.abs(got[:2] - expected[:2])) < 0.01 * task.step_length, k
