@@ -6,8 +6,9 @@ every reduction runs along the contiguous particle axis and a row of a batch is 
 with exactly the operations it would see alone: **batched stepping equals one-by-one
 stepping bit for bit** given the same per-filter generators. RNG: filter ``b`` owns
 ``rngs[b]`` and draws, per step and in this order, ``(3, N)`` standard normals for the
-proposal, ``(3, N)`` more if it re-initialises (recovery), then its resampler's block
-(:mod:`estimators.resampling`) if it resamples.
+proposal, ``(N,)`` uniforms if the proposal picks mixture components (the optimal proposal
+under the outlier model), ``(3, N)`` more normals if it re-initialises (recovery), then its
+resampler's block (:mod:`estimators.resampling`) if it resamples.
 
 Per step (SPEC.md §4, seed Table 1; PAPER_NOTES.md §5):
 
@@ -17,9 +18,10 @@ Per step (SPEC.md §4, seed Table 1; PAPER_NOTES.md §5):
    ``Δlog w = log p(z | x)``. ``optimal`` (Doucet et al. 2000):
    ``Σ_k = (Σ_η⁻¹ + Σ_ν⁻¹)⁻¹``, ``m = Σ_k(Σ_η⁻¹ f + Σ_ν⁻¹ z) = f + Σ_k Σ_ν⁻¹ e`` with
    ``e = z − f`` (heading wrapped first), ``x ~ N(m, Σ_k)``,
-   ``Δlog w = log N(e; 0, Σ_η + Σ_ν)`` (seed eq. 4-5 with the ``Σ_k`` correction). Under a
-   non-Gaussian noise model the same Gaussian proposal is used with the exact weight
-   ``p(z|x) p(x|x') / q(x|x', z)``.
+   ``Δlog w = log N(e; 0, Σ_η + Σ_ν)`` (seed eq. 4-5 with the ``Σ_k`` correction). Under
+   the outlier model the optimal density is a two-component mixture, sampled exactly, with
+   ``Δlog w = log p(z | x')`` (:class:`OptimalGaussianProposal`); under Student-t noise the
+   Gaussian proposal is used with the exact weight ``p(z|x) p(x|x') / q(x|x', z)``.
 3. Normalise with log-sum-exp; ``ESS = 1/Σ w²`` (eq. 6).
 4. Estimate *before* resampling: weighted mean (heading: circular mean
    ``atan2(Σ w sin θ, Σ w cos θ)``), weighted covariance with wrapped heading residuals.
@@ -96,6 +98,8 @@ class BootstrapProposal:
     """``x ~ p(x | x') = N(f, Σ_η)``, weight ``p(z | x)`` (bootstrap SIR)."""
 
     name = "bootstrap"
+    #: uniforms per particle and step the proposal draws (besides its 3 normals)
+    n_uniforms = 0
 
     def __init__(self, noise: PoseNoise) -> None:
         self.noise = noise
@@ -105,7 +109,7 @@ class BootstrapProposal:
         self._chol_d = diag_or_none(self.chol)
 
     def propose(
-        self, f: FloatArray, z: FloatArray, eps: FloatArray
+        self, f: FloatArray, z: FloatArray, eps: FloatArray, u: FloatArray | None = None
     ) -> tuple[FloatArray, FloatArray, FloatArray | None]:
         """Sample and weight.
 
@@ -117,6 +121,8 @@ class BootstrapProposal:
             Observations.
         eps : (B, 3, N) ndarray
             Standard normals.
+        u : (B, N) ndarray or None
+            Uniforms on [0, 1), needed when :attr:`n_uniforms` is 1 (unused here).
 
         Returns
         -------
@@ -138,12 +144,33 @@ class BootstrapProposal:
 
 
 class OptimalGaussianProposal:
-    """The optimal importance density for ``z = x + ν`` (SPEC.md §4; module docstring)."""
+    """The optimal importance density for ``z = x + ν`` (SPEC.md §4; module docstring).
+
+    Gaussian noise: ``N(m, Σ_k)``, weight ``p(z | x') = N(z − f; 0, Σ_η + Σ_ν)``.
+
+    Outlier noise (``p(z | x) = (1 − ε) N(z; x, Σ_ν) + ε·u``, ``u`` the uniform density of
+    an outlier reading): the optimal density ``p(x | x', z) ∝ p(z | x) p(x | x')`` is itself
+    a two-component mixture, sampled exactly::
+
+        p(x | x', z) = π₁ N(x; m, Σ_k) + (1 − π₁) N(x; f, Σ_η),
+        p(z | x') = (1 − ε) N(z − f; 0, Σ_η + Σ_ν) + ε·u,   π₁ = (1 − ε) N(...) / p(z | x'),
+
+    with the weight ``p(z | x')`` (independent of the sample, as for Gaussian noise). One
+    uniform per particle picks the component (:attr:`n_uniforms`). A reading far from every
+    particle thus leaves the particles where the motion model put them, instead of pulling
+    them a fraction ``Σ_k Σ_ν⁻¹`` of the way towards an outlier.
+
+    Student-t noise (no closed form): the Gaussian ``N(m, Σ_k)`` with the exact weight
+    ``p(z | x) p(x | x') / q(x | x', z)``.
+    """
 
     name = "optimal"
 
     def __init__(self, noise: PoseNoise) -> None:
         self.noise = noise
+        self.mixture = noise.kind == "outliers" and noise.outlier_prob > 0
+        #: uniforms per particle and step (the mixture's component choice), besides 3 normals
+        self.n_uniforms = 1 if self.mixture else 0
         q, r = noise.proc_cov, noise.meas_cov
         qi, ri = np.linalg.inv(q), np.linalg.inv(r)
         self.post_cov = np.linalg.inv(qi + ri)  # Σ_k
@@ -158,11 +185,18 @@ class OptimalGaussianProposal:
         self.post_log_norm = -0.5 * (3 * _LOG2PI + np.linalg.slogdet(self.post_cov)[1])
         self._gain_d = diag_or_none(self.gain)
         self._chol_d = diag_or_none(self.chol)
+        self.proc_chol = np.linalg.cholesky(q)
+        self._proc_chol_d = diag_or_none(self.proc_chol)
+        if self.mixture:
+            eps_o = noise.outlier_prob
+            self._log_inlier = math.log1p(-eps_o) + self.log_norm
+            self._log_outlier = math.log(eps_o) + noise.outlier_log_density
 
     def propose(
-        self, f: FloatArray, z: FloatArray, eps: FloatArray
+        self, f: FloatArray, z: FloatArray, eps: FloatArray, u: FloatArray | None = None
     ) -> tuple[FloatArray, FloatArray, FloatArray | None]:
-        """Sample and weight; same contract as :meth:`BootstrapProposal.propose`."""
+        """Sample and weight; same contract as :meth:`BootstrapProposal.propose` (``u``:
+        ``(B, N)`` uniforms, required under the outlier model)."""
         e = z[:, :, None] - f
         _wrap_inplace(e[:, 2])
         x = mat_apply(self.gain, e, self._gain_d)
@@ -171,6 +205,21 @@ class OptimalGaussianProposal:
         if self.noise.kind == "gaussian":
             q = quad_form(e, self.pred_prec)
             return x, self.log_norm - 0.5 * q, q
+        if self.mixture:
+            if u is None or u.shape != x[:, 0].shape:
+                got = None if u is None else u.shape
+                raise ValueError(
+                    f"the outlier-mixture proposal needs uniforms u of shape {x[:, 0].shape}, "
+                    f"got {got}"
+                )
+            log_in = self._log_inlier - 0.5 * quad_form(e, self.pred_prec)
+            inc = np.logaddexp(log_in, self._log_outlier)  # log p(z | x')
+            outlier = u >= np.exp(log_in - inc)  # component 0 with probability 1 − π₁
+            if np.count_nonzero(outlier):
+                prior = mat_apply(self.proc_chol, eps, self._proc_chol_d)
+                prior += f
+                np.copyto(x, prior, where=outlier[:, None, :])
+            return x, inc, None
         # exact importance weight p(z|x) p(x|x') / q(x|x', z)
         r = z[:, :, None] - x
         _wrap_inplace(r[:, 2])
@@ -356,6 +405,7 @@ class ParticleFilter:
             self._klog_norm = float(prop.log_norm)
         self._thr_n = self.threshold * self.n
         self._eps = np.empty((0, 3, self.n))
+        self._u: FloatArray | None = None  # the proposal's uniforms (outlier mixture)
         self._eps_fill: list[Callable[[], Any]] = []
         self._gens: Any = None  # numba.typed.List of self.rngs (numba backend)
         self._lnn = -math.log(self.n)
@@ -419,6 +469,7 @@ class ParticleFilter:
         b = z.shape[0]
         # reused buffer of the proposal's normals and one bound fill per filter
         self._eps = np.empty((b, 3, self.n))
+        self._u = np.empty((b, self.n)) if self.proposal.n_uniforms else None
         self._bind_draws()
         self._pooled = 3 * b * self.n >= _BufferPool.MIN_SIZE
         self._scratch = (np.empty((b, self.n)), np.empty(b), np.empty(b, np.int64), np.empty(b))
@@ -660,7 +711,10 @@ class ParticleFilter:
         else:
             for fill in self._eps_fill:
                 fill()
-        x, inc, mahal2 = self.proposal.propose(f, zz, self._eps)
+        if self._u is not None:  # after the normals, per filter (the RNG contract)
+            for g, row in zip(self.rngs, self._u, strict=True):
+                g.random(out=row)
+        x, inc, mahal2 = self.proposal.propose(f, zz, self._eps, self._u)
         _wrap_inplace(x[:, 2])
         lw = self.logw
         lw += inc

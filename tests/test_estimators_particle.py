@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -130,18 +132,78 @@ def test_optimal_weight_equals_brute_force_evidence(seed):
 @pytest.mark.parametrize("proposal", [OptimalGaussianProposal, BootstrapProposal])
 @pytest.mark.parametrize("seed", range(3))
 def test_exact_importance_weight_under_heavy_tails(kind, proposal, seed):
-    """E_q[w] = p(z | x') for the exact weight p(z|x)p(x|x')/q(x|x',z)."""
+    """E_q[w] = p(z | x') for the exact weight p(z|x)p(x|x')/q(x|x',z) (and for the outlier
+    mixture's optimal weight, which is p(z | x') itself)."""
     rng = np.random.default_rng(100 + seed)
     pn, f, z = _case(rng, kind)
     m = 400_000
     prop = proposal(pn)
     _, inc, _ = prop.propose(
-        np.tile(f[None, :, None], (1, 1, m)), z[None], rng.normal(size=(1, 3, m))
-    )
+        np.tile(f[None, :, None], (1, 1, m)), z[None], rng.normal(size=(1, 3, m)),
+        rng.random((1, m)),
+    )  # fmt: skip
     w = np.exp(inc[0])
     ref, se_ref = brute_force_evidence(pn, f, z, rng, m)
     se = np.hypot(se_ref, w.std() / np.sqrt(m))
     assert abs(w.mean() - ref) <= 5 * se, (w.mean(), ref, se)
+
+
+def _brute_force_posterior(pn, f, z, rng, m=1_000_000):
+    """Mean and covariance of p(x | x', z) ∝ p(z | x) N(x; f, Σ_η) by self-normalised
+    importance sampling from the prior (independent of any proposal code)."""
+    x = f[:, None] + np.linalg.cholesky(pn.proc_cov) @ rng.normal(size=(3, m))
+    e = z[:, None] - x
+    e[2] = wrap_angle(e[2])
+    lw = pn.meas_log_lik(e[None])[0]
+    w = np.exp(lw - lw.max())
+    w /= w.sum()
+    mean = x @ w
+    d = x - mean[:, None]
+    return mean, (d * w) @ d.T, 1.0 / np.sum(w * w)
+
+
+@pytest.mark.parametrize("where", ["inlier", "between", "outlier"])
+def test_outlier_optimal_proposal_samples_the_exact_posterior(where):
+    """Under the outlier model the optimal proposal is the posterior p(x | x', z): its
+    samples' mean and covariance equal the brute-force posterior's, for a reading close to
+    the prediction, one where the two mixture components weigh about the same, and an
+    outlier (the samples stay at the prediction, not pulled towards the reading)."""
+    task = make_task(1, noise="high", noise_model="outliers")
+    pn = PoseNoise.from_task(task)
+    prop = OptimalGaussianProposal(pn)
+    assert prop.n_uniforms == 1
+    f = np.array([12.0, 15.0, 0.4])
+    s = np.sqrt(np.diag(pn.proc_cov + pn.meas_cov))
+    # "between": the inlier component's evidence equals the outlier's along x
+    log_in0 = math.log1p(-pn.outlier_prob) + prop.log_norm
+    log_out = math.log(pn.outlier_prob) + pn.outlier_log_density
+    q_eq = 2.0 * (log_in0 - log_out)  # Mahalanobis² at which π₁ = 1/2
+    shift = {"inlier": 0.5, "between": math.sqrt(q_eq), "outlier": 12.0}[where]
+    z = f + np.array([shift * s[0], 0.0, 0.0])
+    rng = np.random.default_rng(7)
+    m = 400_000
+    x, inc, _ = prop.propose(
+        np.tile(f[None, :, None], (1, 1, m)), z[None], rng.normal(size=(1, 3, m)),
+        rng.random((1, m)),
+    )  # fmt: skip
+    ref_mean, ref_cov, ess = _brute_force_posterior(pn, f, z, rng)
+    assert ess > 20_000
+    mean = x[0].mean(axis=1)
+    cov = np.cov(x[0])
+    se = np.sqrt(np.diag(ref_cov) / min(m, ess))
+    assert np.all(np.abs(mean - ref_mean) <= 6 * se + 1e-12), (mean, ref_mean, se)
+    np.testing.assert_allclose(cov, ref_cov, rtol=0.03, atol=0.02 * np.max(np.diag(ref_cov)))
+    assert np.ptp(inc) == 0.0  # the weight p(z | x') does not depend on the sample
+    if where == "outlier":
+        np.testing.assert_allclose(mean, f, atol=6 * np.max(se))
+
+
+def test_outlier_mixture_proposal_requires_uniforms():
+    pn = PoseNoise.from_task(make_task(1, noise="high", noise_model="outliers"))
+    prop = OptimalGaussianProposal(pn)
+    f = np.zeros((1, 3, 4))
+    with pytest.raises(ValueError, match=r"uniforms u of shape \(1, 4\)"):
+        prop.propose(f, np.zeros((1, 3)), np.zeros((1, 3, 4)))
 
 
 def test_optimal_proposal_moments_use_sigma_k():
@@ -159,7 +221,7 @@ def test_optimal_proposal_moments_use_sigma_k():
 # ------------------------------------------------------------------ batching
 @pytest.mark.parametrize("proposal", ["optimal", "bootstrap"])
 @pytest.mark.parametrize("scheme", ["systematic", "stratified", "residual", "multinomial"])
-@pytest.mark.parametrize("kind", ["gaussian", "student_t"])
+@pytest.mark.parametrize("kind", ["gaussian", "student_t", "outliers"])
 @pytest.mark.parametrize("backend", ["numpy", "auto"])
 def test_batched_equals_one_by_one_bit_for_bit(proposal, scheme, kind, backend):
     b, n, steps = 5, 64, 12
