@@ -25,7 +25,7 @@ A suite file (read with :mod:`tomllib`) has
     replicates = 1           # noise replicates per arrangement (Monte-Carlo runs)
     seed_axes = ["difficulty"]   # grid axes that change the seeds (see below)
 
-    [estimator_defaults]     # passed to the estimator unless the method sets them
+    [estimator_defaults]     # to the estimators that take them, unless the method sets them
     n_particles = 100
 
     [reference]              # optional: one noise-free run per arrangement

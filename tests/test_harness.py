@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from estimators import KalmanEstimator, OptimalParticleEstimator
 from leaderboard.board import write_board
 from leaderboard.cli import main
 from leaderboard.records import MethodSpec, read_records
@@ -226,3 +227,44 @@ def test_estimator_never_sees_the_truth(workspace: Path) -> None:
     _, _, task = seen[0]
     text = json.dumps(task.to_dict())
     assert "parts" not in json.loads(text) and "robot" not in json.loads(text)
+
+
+# ---------------------------------------------------------------- suite defaults
+class _KalmanVariant(KalmanEstimator):
+    """A user's subclass forwarding its keywords to a class without ``n_particles``."""
+
+    def __init__(self, inflate: float = 2.0, **kwargs: object) -> None:
+        super().__init__(**kwargs)  # type: ignore[arg-type]
+        self.inflate = inflate
+
+
+class _PFVariant(OptimalParticleEstimator):
+    def __init__(self, tag: str = "x", **kwargs: object) -> None:
+        super().__init__(**kwargs)  # type: ignore[arg-type]
+        self.tag = tag
+
+
+class _Opaque:
+    """Absorbs its keywords (no ``super().__init__(**kwargs)``)."""
+
+    def __init__(self, **kwargs: object) -> None:
+        self.opts = kwargs
+
+
+def test_suite_defaults_reach_only_the_constructors_that_take_them() -> None:
+    from leaderboard.evaluate import _accepted
+
+    defaults = {"n_particles": 100, "resampler": "systematic"}
+    # forwarded along the MRO to KalmanEstimator, which takes neither
+    assert _accepted(_KalmanVariant, defaults, {"inflate": 3.0}) == {"inflate": 3.0}
+    # forwarded to a particle filter, which takes both
+    assert _accepted(_PFVariant, defaults, {}) == defaults
+    assert _accepted(_Opaque, defaults, {}) == {}  # nothing it provably uses
+    # a method's own keywords always go through, so a typo fails at construction
+    assert _accepted(KalmanEstimator, defaults, {"n_partcles": 5}) == {"n_partcles": 5}
+    with pytest.raises(TypeError, match="n_partcles"):
+        KalmanEstimator(**_accepted(KalmanEstimator, defaults, {"n_partcles": 5}))
+    est = _KalmanVariant(**_accepted(_KalmanVariant, defaults, {"inflate": 3.0}))
+    assert est.inflate == 3.0
+    pf = _PFVariant(**_accepted(_PFVariant, defaults, {}))
+    assert pf.n_particles == 100
