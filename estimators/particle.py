@@ -30,7 +30,13 @@ Per step (SPEC.md §4, seed Table 1; PAPER_NOTES.md §5):
 Recovery: if every likelihood of a filter is zero or non-finite, or (Gaussian noise only)
 no particle explains the reading within ``recovery_sigma`` standard deviations
 (Mahalanobis), that filter re-initialises around the observation, ``N(z, Σ_ν)``, and flags
-``recovered``. A non-finite observation raises ``ValueError``.
+``recovered``. Under the outlier model one reading far from every particle is just an
+outlier, and a lost cloud (started from an outlier reading, or left behind by a robot that
+a wall stopped) would take every later reading for one too; so a filter re-initialises
+when ``lost_after`` consecutive readings each give every particle odds below 1:1000 of
+being an inlier *and* agree with one another (each within ``max_step`` plus 4σ of the
+previous one: uniform outliers almost never do). A non-finite observation raises
+``ValueError``.
 """
 
 from __future__ import annotations
@@ -350,6 +356,13 @@ class ParticleFilter:
     recovery_sigma : float or None
         Re-initialise when no particle explains a reading within this many standard
         deviations (Gaussian noise); ``None`` only recovers from all-zero likelihoods.
+    lost_after : int
+        Outlier noise model: re-initialise after this many consecutive readings that no
+        particle explains and that agree with one another (module docstring; default 3;
+        0 disables).
+    max_step : float or None
+        The most the robot's position can move in one step (``task.step_length``), for the
+        agreement test of ``lost_after``; ``None``: unbounded (any readings agree).
     backend : {"auto", "numpy", "numba"}
         ``numpy`` is the reference implementation; ``numba`` runs the same arithmetic on the
         same random draws in compiled kernels (:mod:`estimators._kernels`; agrees with numpy
@@ -368,9 +381,17 @@ class ParticleFilter:
         resampler: str = "systematic",
         threshold: float = 0.5,
         recovery_sigma: float | None = 100.0,
+        lost_after: int = 3,
+        max_step: float | None = None,
         backend: str = "auto",
     ) -> None:
         self.n = _check_positive_int("n_particles", n_particles)
+        if isinstance(lost_after, bool) or not isinstance(lost_after, int | np.integer):
+            raise TypeError(f"lost_after must be an int >= 0, got {lost_after!r}")
+        if lost_after < 0:
+            raise ValueError(f"lost_after must be >= 0 (0 disables), got {lost_after}")
+        if max_step is not None and not (max_step >= 0):
+            raise ValueError(f"max_step must be >= 0 or None, got {max_step!r}")
         if proposal not in PROPOSALS:
             raise ValueError(f"proposal must be one of {sorted(PROPOSALS)}, got {proposal!r}")
         if motion not in MOTION_MODELS:
@@ -388,6 +409,25 @@ class ParticleFilter:
         self.threshold = thr
         self.recovery_sigma = recovery_sigma
         self._rec2 = math.inf if recovery_sigma is None else float(recovery_sigma) ** 2
+        self.lost_after = int(lost_after)
+        self.max_step = max_step
+        self._track_loss = noise.kind == "outliers" and noise.outlier_prob > 0 and lost_after > 0
+        if self._track_loss:
+            s_cov = noise.proc_cov + noise.meas_cov
+            self._loss_prec = np.linalg.inv(s_cov)
+            log_in = math.log1p(-noise.outlier_prob) - 0.5 * (
+                3 * _LOG2PI + np.linalg.slogdet(s_cov)[1]
+            )
+            log_out = math.log(noise.outlier_prob) + noise.outlier_log_density
+            # q beyond which even the best particle's odds of an inlier are below 1:1000
+            self._q_lost = 2.0 * (log_in - log_out) + 2.0 * math.log(1000.0)
+            pair = 2.0 * noise.meas_cov[:2, :2] + noise.proc_cov[:2, :2]
+            reach = (math.inf if max_step is None else float(max_step)) + 4.0 * math.sqrt(
+                float(np.linalg.eigvalsh(pair)[-1])
+            )
+            self._jump2 = reach * reach
+        self._unexplained = np.zeros(0, np.int64)
+        self._z_last = np.zeros((0, 3))
         self._init_chol = np.linalg.cholesky(noise.meas_cov)
         self._init_chol_d = diag_or_none(self._init_chol)
         self._maps: list[ClosedLoopMap | None] = []
@@ -491,6 +531,8 @@ class ParticleFilter:
             )  # fmt: skip
             self._zero_d = np.zeros((1, 3))
             self._one_sys = self.resampler.name == "systematic"
+        self._unexplained = np.zeros(b, np.int64)
+        self._z_last = z.copy()
         self.x = np.empty((b, 3, self.n))
         self._init_rows(np.arange(b), z, self.x)
         self.logw = np.full((b, self.n), self._lnn)
@@ -508,6 +550,23 @@ class ParticleFilter:
         x += z[rows][:, :, None]
         _wrap_inplace(x[:, 2])
         target[rows] = x
+
+    def _lost_track(self, z: FloatArray, f: FloatArray) -> NDArray[np.bool_]:
+        """The outlier model's track-loss test (module docstring): update each filter's
+        count of consecutive unexplained, mutually agreeing readings; rows that reach
+        ``lost_after`` (their count restarts)."""
+        e = z[:, :, None] - f
+        _wrap_inplace(e[:, 2])
+        unexplained = _min(quad_form(e, self._loss_prec), axis=-1) > self._q_lost
+        d = z[:, :2] - self._z_last[:, :2]
+        agree = (d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]) <= self._jump2
+        c = np.where(unexplained, np.where(agree & (self._unexplained > 0),
+                                           self._unexplained + 1, 1), 0)  # fmt: skip
+        lost = c >= self.lost_after
+        c[lost] = 0
+        self._unexplained = c
+        self._z_last = z.copy()
+        return lost
 
     def _check_z(self, z: NDArray[np.floating]) -> FloatArray:
         zz = np.asarray(z, dtype=float)
@@ -726,6 +785,8 @@ class ParticleFilter:
         lost = ~np.isfinite(mx)
         if mahal2 is not None and self._rec2 < math.inf:
             lost |= _min(mahal2, axis=-1) > self._rec2
+        if self._track_loss:
+            lost |= self._lost_track(zz, f)
         any_lost = bool(np.count_nonzero(lost))
         if any_lost:
             # recovery: re-initialise around the reading with uniform weights (lw = mx = 0)
@@ -822,6 +883,9 @@ class ParticleEstimator:
         ``task.proc_var``).
     recovery_sigma : float or None
         See :class:`ParticleFilter`.
+    lost_after : int
+        See :class:`ParticleFilter` (outlier noise model; ``max_step`` is the task's
+        ``step_length``).
     backend : {"auto", "numpy", "numba"}
         Implementation of the robot filter and the parts' Kalman filters (see
         :class:`ParticleFilter`); ``auto`` (default) uses numba when it is installed.
@@ -844,6 +908,7 @@ class ParticleEstimator:
         threshold: float = 0.5,
         part_process_var: float | None = None,
         recovery_sigma: float | None = 100.0,
+        lost_after: int = 3,
         backend: str = "auto",
     ) -> None:
         self.n_particles = _check_positive_int("n_particles", n_particles)
@@ -855,6 +920,7 @@ class ParticleEstimator:
             resampler=resampler,
             threshold=threshold,
             recovery_sigma=recovery_sigma,
+            lost_after=lost_after,
             backend=self.backend,
         )
         # validate now (fail at construction, not at reset; numpy: no kernel load here)
@@ -884,7 +950,12 @@ class ParticleEstimator:
             raise TypeError(f"rng must be a numpy Generator, got {type(rng).__name__}")
         self._task = task
         o = parse_observation(obs, task.n_parts)
-        self._filter = ParticleFilter(self.n_particles, PoseNoise.from_task(task), **self.options)
+        self._filter = ParticleFilter(
+            self.n_particles,
+            PoseNoise.from_task(task),
+            max_step=task.step_length,
+            **self.options,
+        )
         if self._map is not None:
             self._filter.bind_closed_loop(self._map)
         res = self._filter.reset(o.robot[None, :], [rng])

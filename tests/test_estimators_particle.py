@@ -365,3 +365,68 @@ def test_estimate_is_mean_before_resampling():
     np.testing.assert_allclose(e.robot_mean[:2], m, atol=1e-12)
     th = np.arctan2(e.weights @ np.sin(e.particles[:, 2]), e.weights @ np.cos(e.particles[:, 2]))
     assert e.robot_mean[2] == pytest.approx(th, abs=1e-12)
+
+
+# ------------------------------------------------------------------ track loss (outliers)
+def _outlier_filter(**kw):
+    task = make_task(1, noise="high", noise_model="outliers")
+    pn = PoseNoise.from_task(task)
+    return ParticleFilter(200, pn, max_step=task.step_length, **kw), task
+
+
+@pytest.mark.parametrize("proposal", ["optimal", "bootstrap"])
+def test_outlier_model_recovers_from_an_outlier_first_reading(proposal):
+    """Started from an outlier, the cloud takes every later (correct) reading for an outlier
+    too; after ``lost_after`` agreeing readings it re-initialises around them."""
+    pf, task = _outlier_filter(proposal=proposal)
+    truth = np.array([6.0, 18.8, -0.1])
+    pf.reset(np.array([[22.0, 44.8, 0.26]]), gens(1, 1))  # the outlier (seed 3 of the env)
+    rng = np.random.default_rng(0)
+    sd = np.sqrt(np.diag(task.meas_cov))
+    flags = []
+    for _ in range(6):
+        z = truth + sd * rng.normal(size=3)
+        r = pf.step(z[None], np.zeros((1, 3)))
+        flags.append(bool(r.recovered[0]))
+    assert flags == [False, False, True, False, False, False]
+    assert np.hypot(*(r.mean[0, :2] - truth[:2])) < 3 * sd[0]
+
+
+def test_outlier_model_does_not_recover_on_outliers():
+    """Isolated and paired outliers, and three in a row that disagree with one another, never
+    re-initialise a filter that is on track; lost_after=0 disables the rule."""
+    pf, task = _outlier_filter()
+    off, _ = _outlier_filter(lost_after=0)
+    truth = np.array([15.0, 15.0, 0.0])
+    pf.reset(truth[None], gens(2, 1))
+    off.reset(truth[None], gens(2, 1))
+    rng = np.random.default_rng(1)
+    sd = np.sqrt(np.diag(task.meas_cov))
+    far = [np.array([2.0, 28.0, 1.0]), np.array([28.0, 3.0, -2.0]), np.array([3.0, 3.0, 2.5])]
+    seq = ["in", far[0], "in", far[0], far[1], "in", far[0], far[1], far[2], "in", "in"]
+    prev = truth
+    for item in seq:
+        z = truth + sd * rng.normal(size=3) if isinstance(item, str) else item
+        r = pf.step(z[None], np.zeros((1, 3)))
+        assert not r.recovered[0]
+        assert np.hypot(*(r.mean[0, :2] - truth[:2])) < sd[0]
+        if not isinstance(item, str):  # an outlier leaves the estimate where it was
+            assert np.hypot(*(r.mean[0, :2] - prev[:2])) < 0.1
+        prev = r.mean[0]
+    # an outlier start with lost_after=0: never recovers (the rule is what recovers)
+    off.reset(np.array([[22.0, 44.8, 0.26]]), gens(2, 1))
+    for _ in range(8):
+        r = off.step((truth + sd * rng.normal(size=3))[None], np.zeros((1, 3)))
+        assert not r.recovered[0]
+    assert np.hypot(*(r.mean[0, :2] - truth[:2])) > 10
+
+
+def test_lost_after_is_validated():
+    task = make_task(1, noise="high", noise_model="outliers")
+    pn = PoseNoise.from_task(task)
+    with pytest.raises(ValueError, match="lost_after must be >= 0"):
+        ParticleFilter(10, pn, lost_after=-1)
+    with pytest.raises(TypeError, match="lost_after must be an int"):
+        ParticleFilter(10, pn, lost_after=2.5)
+    with pytest.raises(ValueError, match="max_step"):
+        ParticleFilter(10, pn, max_step=-1.0)
