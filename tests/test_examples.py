@@ -1,0 +1,77 @@
+"""The documented third-party estimator (docs/examples/gated_kalman.py) loads by path, runs
+in the harness, and does what it says: the Kalman filter when nothing is gated, outliers
+skipped, a lost track re-initialised."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from estimators import KalmanEstimator, make_estimator
+from parts_env.task import make_task
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "docs" / "examples" / "gated_kalman.py"
+SPEC = f"{EXAMPLE}:GatedKalman"
+
+
+def obs(robot, parts):
+    parts = np.asarray(parts, dtype=float)
+    p = len(parts)
+    vec = np.concatenate([robot, [0.0], np.zeros(p), parts.ravel()]).astype(np.float32)
+    return {"observation": vec, "achieved_goal": vec[4 + p :], "desired_goal": vec[4 + p :]}
+
+
+def test_equals_the_kalman_filter_when_nothing_is_gated():
+    task = make_task(2, noise="high")
+    rng = np.random.default_rng(0)
+    parts = [[5.0, 5.0], [20.0, 22.0]]
+    truth = np.array([10.0, 12.0, 0.3])
+    sd = np.sqrt(np.diag(task.meas_cov))
+    mine = make_estimator(SPEC, gate=1e-4)
+    ref = KalmanEstimator(backend="numpy")
+    o = obs(truth + sd * rng.normal(size=3), parts)
+    mine.reset(o, task, rng=np.random.default_rng(1))
+    ref.reset(o, task, rng=np.random.default_rng(1))
+    action = np.array([0.4, 0.1, 0.2, 0.0])
+    for _ in range(30):
+        truth = truth + np.array([0.24, 0.06, 0.06])
+        o = obs(truth + sd * rng.normal(size=3), parts)
+        a, b = mine.step(action, o), ref.step(action, o)
+        np.testing.assert_allclose(a.robot_mean, b.robot_mean, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(a.robot_cov, b.robot_cov, rtol=0, atol=1e-12)
+
+
+def test_skips_outliers_and_recovers_a_lost_track():
+    task = make_task(1, noise="medium", noise_model="outliers")
+    sd = np.sqrt(np.diag(task.meas_cov))
+    rng = np.random.default_rng(2)
+    truth = np.array([15.0, 15.0, 0.0])
+    est = make_estimator(SPEC)
+    est.reset(obs(truth, [[3.0, 3.0]]), task, rng=np.random.default_rng(0))
+    still = np.zeros(4)
+    for _ in range(5):
+        before = est.step(still, obs(truth + sd * rng.normal(size=3), [[3.0, 3.0]])).robot_mean
+    after = est.step(still, obs(np.array([2.0, 28.0, 1.0]), [[3.0, 3.0]])).robot_mean
+    np.testing.assert_allclose(after, before)  # gated: predict only (zero command)
+    # started from an outlier: lost, then re-initialised on the third agreeing reading
+    est.reset(obs(np.array([22.0, 44.8, 0.3]), [[3.0, 3.0]]), task, rng=np.random.default_rng(0))
+    means = [est.step(still, obs(truth + sd * rng.normal(size=3), [[3.0, 3.0]])).robot_mean
+             for _ in range(3)]  # fmt: skip
+    assert np.hypot(*(means[1][:2] - truth[:2])) > 10
+    assert np.hypot(*(means[2][:2] - truth[:2])) < 4 * sd[0]
+
+
+def test_rejects_bad_settings():
+    with pytest.raises(ValueError, match="gate must be one of"):
+        make_estimator(SPEC, gate=0.05)
+    with pytest.raises(ValueError, match="lost_after"):
+        make_estimator(SPEC, lost_after=-1)
+
+
+def test_runs_an_episode_in_the_harness():
+    from leaderboard.cli import main
+
+    assert main(["episode", "--parts", "1", "--noise", "high", "--noise-model", "outliers",
+                 "--seed", "0", "--estimator", SPEC]) == 0  # fmt: skip
