@@ -215,6 +215,7 @@ def make_env(
     gamma: float = 0.99,
     seed: int | None = None,
     monitor: bool = True,
+    preplaced: float = 0.0,
 ) -> Any:
     """One training env: ``gym.make`` → ``EstimatorWrapper`` → [``ShapingWrapper``] →
     ``FeatureWrapper`` → ``Monitor``.
@@ -227,6 +228,10 @@ def make_env(
         ``potential`` adds :class:`~baselines.rl.features.ShapingWrapper` (discount ``gamma``).
     seed : int, optional
         Seed of the estimator wrapper's generator (used until the first seeded reset).
+    preplaced : float
+        Curriculum: the fraction of episodes that start with one part on its goal
+        (:class:`~baselines.rl.curriculum.PrePlacedCurriculum`, below the estimator wrapper;
+        0: none).
     """
     import gymnasium as gym
 
@@ -240,6 +245,10 @@ def make_env(
     if max_episode_steps:
         kwargs["max_episode_steps"] = int(max_episode_steps)
     env: Any = gym.make("PartsRearrange-v0", **kwargs)
+    if preplaced:
+        from baselines.rl.curriculum import PrePlacedCurriculum
+
+        env = PrePlacedCurriculum(env, preplaced)
     env = EstimatorWrapper(env, estimator, estimator_kwargs or None, seed=seed)
     if shaping == "potential":
         env = ShapingWrapper(env, gamma=gamma, **{**SHAPING_DEFAULTS, **(shaping_kwargs or {})})
@@ -336,6 +345,7 @@ def train(
     reward_scale: float | None = None,
     shaping: str = "none",
     shaping_kwargs: dict[str, Any] | None = None,
+    preplaced: float = 0.0,
     hyperparams_file: str | Path | None = None,
     overrides: dict[str, Any] | None = None,
     torch_threads: int = 1,
@@ -411,6 +421,7 @@ def train(
                 shaping=shaping if shaped else "none",
                 shaping_kwargs=shaping_kwargs,
                 seed=seed + rank,
+                preplaced=preplaced if shaped else 0.0,  # evaluation: the full task
             )
 
         return _make
@@ -472,6 +483,7 @@ def train(
         "reward_scale": reward_scale,
         "shaping": shaping,
         "shaping_kwargs": dict(shaping_kwargs or {}),
+        "preplaced": preplaced,
         "seed": seed,
         "steps": int(model.num_timesteps),
         "steps_requested": int(steps),
@@ -620,6 +632,14 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
         help="potential-based shaping on the belief (PPO only; default none)",
     )
     p.add_argument(
+        "--preplaced",
+        type=float,
+        default=0.0,
+        metavar="P",
+        help="curriculum: fraction of training episodes that start with one part on its goal "
+        "(default 0; evaluation always runs the full task)",
+    )
+    p.add_argument(
         "--shaping-kwargs",
         type=_json_dict,
         default=None,
@@ -683,6 +703,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         reward_scale=args.reward_scale,
         shaping=args.shaping,
         shaping_kwargs=args.shaping_kwargs,
+        preplaced=args.preplaced,
         hyperparams_file=args.hyperparams,
         overrides=args.hp,
         torch_threads=args.torch_threads,
