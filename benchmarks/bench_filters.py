@@ -356,8 +356,12 @@ def main(argv: list[str] | None = None) -> None:
                 continue
             ratio = float(by[cfg][f"opt/sir {be}"])
             checks.append((f"opt/sir {cfg} <= 1.1", ratio, ratio <= 1.1))
+        # the targets are the default backend's (auto: numba when installed); with numba
+        # present, the numpy rows are the reference the kernels are tested against
+        ref = be == "numpy" and "numba" in backends
         for label, val, ok in checks:
-            print(f"  [{be:>5}] {label:<28} {val:>9.2f}  {'met' if ok else 'MISSED'}")
+            verdict = "met" if ok else ("reference path, no target" if ref else "MISSED")
+            print(f"  [{be:>5}] {label:<28} {val:>9.2f}  {verdict}")
     if not args.no_closed_loop:
         closed_loop_section(backends, args.quick, rep)
 
