@@ -95,11 +95,12 @@ class PoseNoise:
             const = 3 * (
                 math.lgamma((nu + 1) / 2) - math.lgamma(nu / 2) - 0.5 * math.log(nu * math.pi)
             ) - 0.5 * float(np.sum(np.log(scale2)))
-            t = (
-                np.log1p(e[:, 0] ** 2 / (nu * scale2[0]))
-                + np.log1p(e[:, 1] ** 2 / (nu * scale2[1]))
-                + np.log1p(e[:, 2] ** 2 / (nu * scale2[2]))
-            )
+            with np.errstate(over="ignore"):  # a reading ~1e154 away: log-likelihood -inf
+                t = (
+                    np.log1p(e[:, 0] ** 2 / (nu * scale2[0]))
+                    + np.log1p(e[:, 1] ** 2 / (nu * scale2[1]))
+                    + np.log1p(e[:, 2] ** 2 / (nu * scale2[2]))
+                )
             return const - 0.5 * (nu + 1.0) * t
         g = gaussian_log_density(e, r)
         if self.kind == "outliers" and self.outlier_prob > 0:

@@ -559,7 +559,8 @@ class ParticleFilter:
         _wrap_inplace(e[:, 2])
         unexplained = _min(quad_form(e, self._loss_prec), axis=-1) > self._q_lost
         d = z[:, :2] - self._z_last[:, :2]
-        agree = (d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]) <= self._jump2
+        with np.errstate(over="ignore"):  # a reading ~1e154 away: inf, does not agree
+            agree = (d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]) <= self._jump2
         c = np.where(unexplained, np.where(agree & (self._unexplained > 0),
                                            self._unexplained + 1, 1), 0)  # fmt: skip
         lost = c >= self.lost_after

@@ -430,3 +430,21 @@ def test_lost_after_is_validated():
         ParticleFilter(10, pn, lost_after=2.5)
     with pytest.raises(ValueError, match="max_step"):
         ParticleFilter(10, pn, max_step=-1.0)
+
+
+@pytest.mark.parametrize("kind", ["gaussian", "student_t", "outliers"])
+@pytest.mark.parametrize("n", [1, 50])
+def test_absurd_readings_give_finite_estimates_without_warnings(kind, n):
+    """Readings 1e7 and 1e300 away under every noise model: finite estimates, no overflow
+    warnings (they are expected and handled: a zero likelihood, an outlier)."""
+    import warnings
+
+    task = make_task(1, noise="medium", noise_model=kind)
+    pf = ParticleFilter(n, PoseNoise.from_task(task), max_step=task.step_length)
+    pf.reset(np.array([[10.0, 10.0, 0.0]]), gens(0, 1))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for z in ([10, 10, 0], [1e7, 10, 0], [10, 10, 0], [1e300, 1e300, 0], [10.2, 10, 0]):
+            r = pf.step(np.array([z], float), np.zeros((1, 3)))
+            assert np.isfinite(r.mean).all() and np.isfinite(r.cov).all()
+    assert np.hypot(*(r.mean[0, :2] - [10.2, 10.0])) < 5.0
