@@ -9,6 +9,7 @@ An estimator is any object with ``reset(obs, task, *, rng) -> Estimate`` and
 from __future__ import annotations
 
 import difflib
+import inspect
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
@@ -24,6 +25,7 @@ __all__ = [
     "ESTIMATORS",
     "Estimate",
     "Estimator",
+    "accepted_keywords",
     "make_estimator",
     "resolve_estimator_class",
     "validate_estimate",
@@ -200,6 +202,46 @@ def resolve_estimator_class(spec: str) -> Any:
     return _load_target(spec)
 
 
+def accepted_keywords(cls: Any, *, strict: bool = False) -> set[str] | None:
+    """Keyword names ``cls(...)`` accepts; ``None`` when it cannot be told (any may be).
+
+    A constructor with ``**kwargs`` is taken to forward them to the next ``__init__`` in the
+    MRO (the usual subclassing idiom, ``super().__init__(**kwargs)``), whose names are added
+    in turn; the walk stops at the first constructor without ``**kwargs``. So a suite's
+    ``n_particles`` reaches a particle-filter subclass and not a Kalman-filter subclass.
+
+    With ``strict=True`` only a definite answer counts: ``None`` as soon as a constructor
+    takes ``**kwargs`` (it may keep them rather than forward them, so no keyword can be
+    called unknown); without, such a chain gives the names it provably uses.
+    """
+    names: set[str] = set()
+    keyword = (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
+    if not isinstance(cls, type):  # a factory function
+        try:
+            params = inspect.signature(cls).parameters
+        except (TypeError, ValueError):
+            return None
+        if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+            return None
+        return {n for n, p in params.items() if p.kind in keyword}
+    for klass in cls.__mro__:
+        init = vars(klass).get("__init__")
+        if init is None:
+            continue
+        if klass is object:
+            return names
+        try:
+            params = inspect.signature(init).parameters
+        except (TypeError, ValueError):
+            return None
+        names |= {n for i, (n, p) in enumerate(params.items()) if i > 0 and p.kind in keyword}
+        if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+            return names
+        if strict:
+            return None
+    return None
+
+
 def make_estimator(spec: str, **kwargs: Any) -> Estimator:
     """Build an estimator from its spec string and keyword arguments.
 
@@ -220,7 +262,8 @@ def make_estimator(spec: str, **kwargs: Any) -> Estimator:
     ValueError
         Unknown name (with a did-you-mean hint) or an unloadable spec.
     TypeError
-        If the object built lacks ``reset`` or ``step``.
+        A keyword the class does not take (the message lists those it does), or the object
+        built lacks ``reset`` or ``step``.
 
     Examples
     --------
@@ -228,6 +271,13 @@ def make_estimator(spec: str, **kwargs: Any) -> Estimator:
     'OptimalParticleEstimator'
     """
     cls = resolve_estimator_class(spec)
+    names = accepted_keywords(cls, strict=True)
+    unknown = sorted(set(kwargs) - names) if names is not None else []
+    if unknown:
+        raise TypeError(
+            f"{spec!r} ({getattr(cls, '__name__', cls)}) takes no keyword(s) {unknown}; it "
+            f"takes {sorted(names) if names else 'none'}"
+        )
     est = cls(**kwargs)
     if not isinstance(est, Estimator):
         raise TypeError(

@@ -12,13 +12,17 @@ Suites whose truth is the seed's eq. 9 (``crlb-v1``) are run by :mod:`leaderboar
 
 from __future__ import annotations
 
-import inspect
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from estimators.base import Estimate, make_estimator, resolve_estimator_class
+from estimators.base import (
+    Estimate,
+    accepted_keywords,
+    make_estimator,
+    resolve_estimator_class,
+)
 from leaderboard import crlb
 from leaderboard.episode import EpisodeResult, run_episode
 from leaderboard.records import MethodSpec
@@ -62,45 +66,11 @@ class OracleEstimator:
         return self._estimate()
 
 
-def _accepted_names(cls: Any) -> set[str] | None:
-    """Keyword names ``cls(...)`` accepts; ``None`` when it cannot be told (accept all).
-
-    A constructor with ``**kwargs`` is taken to forward them to the next ``__init__`` in the
-    MRO (the usual subclassing idiom, ``super().__init__(**kwargs)``), whose names are added
-    in turn; the walk stops at the first constructor without ``**kwargs``. So a suite's
-    ``n_particles`` reaches a particle-filter subclass and not a Kalman-filter subclass.
-    """
-    names: set[str] = set()
-    keyword = (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
-    if not isinstance(cls, type):  # a factory function
-        try:
-            params = inspect.signature(cls).parameters
-        except (TypeError, ValueError):
-            return None
-        if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
-            return None
-        return {n for n, p in params.items() if p.kind in keyword}
-    for klass in cls.__mro__:
-        init = vars(klass).get("__init__")
-        if init is None:
-            continue
-        if klass is object:
-            return names
-        try:
-            params = inspect.signature(init).parameters
-        except (TypeError, ValueError):
-            return None
-        names |= {n for i, (n, p) in enumerate(params.items()) if i > 0 and p.kind in keyword}
-        if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
-            return names
-    return None
-
-
 def _accepted(cls: Any, kwargs: dict[str, Any], explicit: dict[str, Any]) -> dict[str, Any]:
-    """Suite defaults the class accepts (:func:`_accepted_names`), plus every explicit
-    (method) keyword: a method's own typo fails loudly, a suite default never breaks an
-    estimator that has no use for it."""
-    names = _accepted_names(cls)
+    """Suite defaults the class accepts (:func:`estimators.base.accepted_keywords`), plus
+    every explicit (method) keyword: a method's own typo fails loudly, a suite default never
+    breaks an estimator that has no use for it."""
+    names = accepted_keywords(cls)
     kept = kwargs if names is None else {k: v for k, v in kwargs.items() if k in names}
     return {**kept, **explicit}
 

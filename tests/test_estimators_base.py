@@ -11,6 +11,7 @@ from estimators import (
     ESTIMATORS,
     Estimate,
     Estimator,
+    KalmanEstimator,
     RawEstimator,
     make_estimator,
     validate_estimate,
@@ -130,3 +131,29 @@ def test_raw_estimator_reports_the_reading():
     np.testing.assert_allclose(e.robot_cov, task.meas_cov)
     e = est.step(np.zeros(4), obs)
     np.testing.assert_allclose(e.parts_cov[1], task.part_meas_cov)
+
+
+class _Absorbing(KalmanEstimator):
+    """Keeps its keywords (no forwarding): any keyword is valid."""
+
+    def __init__(self, **options: object) -> None:
+        super().__init__()
+        self.options = options
+
+
+class _Forwarding(KalmanEstimator):
+    def __init__(self, inflate: float = 2.0, **kwargs: object) -> None:
+        super().__init__(**kwargs)  # type: ignore[arg-type]
+        self.inflate = inflate
+
+
+def test_unknown_keywords_name_what_the_class_takes():
+    with pytest.raises(TypeError, match=r"takes no keyword\(s\) \['n_particles'\]; it takes "
+                       r"\['backend', 'part_process_var'\]"):  # fmt: skip
+        make_estimator("kalman", n_particles=100)
+    # a constructor with **kwargs may keep them (no keyword can be called unknown) or
+    # forward them (then the base class's own TypeError names the keyword)
+    assert make_estimator(f"{__name__}:_Absorbing", anything=1).options == {"anything": 1}
+    assert make_estimator(f"{__name__}:_Forwarding", inflate=3.0).inflate == 3.0
+    with pytest.raises(TypeError, match="n_particles"):
+        make_estimator(f"{__name__}:_Forwarding", n_particles=100)
