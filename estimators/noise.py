@@ -72,6 +72,18 @@ class PoseNoise:
 
     # ------------------------------------------------------------------ derived
     @property
+    def outlier_log_terms(self) -> tuple[float, float]:
+        """The outlier model's two components of ``log p(z | x')``, ``N`` at zero innovation:
+        ``(log((1 − ε) N(0; 0, Σ_η + Σ_ν)), log(ε·u))``; the inlier one falls by ``q/2`` at
+        squared Mahalanobis distance ``q``. Defined for ``outlier_prob`` in ``(0, 1)``."""
+        s = self.proc_cov + self.meas_cov
+        log_norm = -0.5 * (3 * _LOG2PI + np.linalg.slogdet(s)[1])
+        return (
+            math.log1p(-self.outlier_prob) + log_norm,
+            math.log(self.outlier_prob) + self.outlier_log_density,
+        )
+
+    @property
     def diagonal(self) -> bool:
         """Both covariances diagonal (the fast path)."""
         return _is_diag(self.proc_cov) and _is_diag(self.meas_cov)

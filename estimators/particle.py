@@ -194,9 +194,7 @@ class OptimalGaussianProposal:
         self.proc_chol = np.linalg.cholesky(q)
         self._proc_chol_d = diag_or_none(self.proc_chol)
         if self.mixture:
-            eps_o = noise.outlier_prob
-            self._log_inlier = math.log1p(-eps_o) + self.log_norm
-            self._log_outlier = math.log(eps_o) + noise.outlier_log_density
+            self._log_inlier, self._log_outlier = noise.outlier_log_terms
 
     def propose(
         self, f: FloatArray, z: FloatArray, eps: FloatArray, u: FloatArray | None = None
@@ -413,12 +411,8 @@ class ParticleFilter:
         self.max_step = max_step
         self._track_loss = noise.kind == "outliers" and noise.outlier_prob > 0 and lost_after > 0
         if self._track_loss:
-            s_cov = noise.proc_cov + noise.meas_cov
-            self._loss_prec = np.linalg.inv(s_cov)
-            log_in = math.log1p(-noise.outlier_prob) - 0.5 * (
-                3 * _LOG2PI + np.linalg.slogdet(s_cov)[1]
-            )
-            log_out = math.log(noise.outlier_prob) + noise.outlier_log_density
+            self._loss_prec = np.linalg.inv(noise.proc_cov + noise.meas_cov)
+            log_in, log_out = noise.outlier_log_terms
             # q beyond which even the best particle's odds of an inlier are below 1:1000
             self._q_lost = 2.0 * (log_in - log_out) + 2.0 * math.log(1000.0)
             pair = 2.0 * noise.meas_cov[:2, :2] + noise.proc_cov[:2, :2]
@@ -464,6 +458,19 @@ class ParticleFilter:
             self._k = _kernels()
         if self.rngs:
             self._bind_draws()
+
+    def _draw_proposal(self) -> None:
+        """The proposal's draws of this step, in the RNG contract's order per filter:
+        ``(3, N)`` normals into ``self._eps``, then ``(N,)`` uniforms into ``self._u`` when
+        the proposal picks mixture components."""
+        if self._gens is not None:
+            self._k.draw_normals(self._gens, self._eps)
+        else:
+            for fill in self._eps_fill:
+                fill()
+        if self._u is not None:
+            for g, row in zip(self.rngs, self._u, strict=True):
+                g.random(out=row)
 
     def _bind_draws(self) -> None:
         """The proposal's normals for ``self._eps``: one bound ``standard_normal`` per
@@ -616,7 +623,7 @@ class ParticleFilter:
             d, f, use_f = self._delta(delta), self.x, False
         else:
             d, f, use_f = np.zeros((bsz, 3)), self._predict(delta), True
-        k.draw_normals(self._gens, self._eps)
+        self._draw_proposal()
         prop = self.proposal
         new = self._pool.empty if self._pooled else np.empty
         x = new((bsz, 3, n))
@@ -676,7 +683,7 @@ class ParticleFilter:
             d, f, use_f = self._delta(delta), self.x, False
         else:
             d, f, use_f = self._zero_d, self._predict(delta), True
-        self._k.draw_normals(self._gens, self._eps)
+        self._draw_proposal()
         x = np.empty((1, 3, n))
         lw = np.empty((1, n))
         w = np.empty((1, n))
@@ -766,14 +773,7 @@ class ParticleFilter:
         if k is not None and self.noise.kind == "gaussian":
             return self._step_compiled(zz, delta)
         f = self._predict(delta)
-        if k is not None:
-            k.draw_normals(self._gens, self._eps)
-        else:
-            for fill in self._eps_fill:
-                fill()
-        if self._u is not None:  # after the normals, per filter (the RNG contract)
-            for g, row in zip(self.rngs, self._u, strict=True):
-                g.random(out=row)
+        self._draw_proposal()
         x, inc, mahal2 = self.proposal.propose(f, zz, self._eps, self._u)
         _wrap_inplace(x[:, 2])
         lw = self.logw

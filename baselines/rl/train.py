@@ -414,14 +414,15 @@ def train(
         gamma=gamma,
     )
 
-    def factory(rank: int, shaped: bool) -> Callable[[], Any]:
+    def factory(rank: int, training: bool) -> Callable[[], Any]:
+        # evaluation envs run the task itself: no shaping, no curriculum
         def _make() -> Any:
             return make_env(
                 **env_kwargs,
-                shaping=shaping if shaped else "none",
+                shaping=shaping if training else "none",
                 shaping_kwargs=shaping_kwargs,
                 seed=seed + rank,
-                preplaced=preplaced if shaped else 0.0,  # evaluation: the full task
+                preplaced=preplaced if training else 0.0,
             )
 
         return _make
