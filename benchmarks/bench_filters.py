@@ -182,34 +182,28 @@ def reference_pf(n: int, steps: int, repeats: int) -> float:
     return best_mean(run, repeats)
 
 
-def normals_floor(n: int, b: int, steps: int, repeats: int) -> float:
-    """µs per filter-step to draw 3N standard normals (per-filter generator, into a buffer)."""
+def normals_floor(n: int, b: int, steps: int, repeats: int, kernel: bool = False) -> float:
+    """µs per filter-step to draw 3N standard normals per filter (its own generator, into a
+    buffer): numpy's ``standard_normal`` once per filter, or with ``kernel`` as the numba
+    backend draws them, one :func:`estimators._kernels.draw_normals` call for all ``B``
+    filters (the same values, from the same generators)."""
 
     def run() -> float:
         gens = [np.random.default_rng(s) for s in range(b)]
         buf = np.empty((b, 3, n))
-        t0 = time.perf_counter()
-        for _ in range(steps):
-            for i in range(b):
-                gens[i].standard_normal(out=buf[i])
-        return (time.perf_counter() - t0) / (steps * b) * 1e6
+        if kernel:
+            from estimators import _kernels
 
-    return best_mean(run, repeats)
-
-
-def kernel_normals_floor(n: int, b: int, steps: int, repeats: int) -> float:
-    """:func:`normals_floor` drawn as the numba backend draws them: one
-    :func:`estimators._kernels.draw_normals` call per step for all ``B`` filters (the same
-    values as numpy's, from the same generators)."""
-    from estimators import _kernels
-
-    def run() -> float:
-        gens = _kernels.generator_list([np.random.default_rng(s) for s in range(b)])
-        buf = np.empty((b, 3, n))
-        _kernels.draw_normals(gens, buf)
-        t0 = time.perf_counter()
-        for _ in range(steps):
-            _kernels.draw_normals(gens, buf)
+            typed = _kernels.generator_list(gens)
+            _kernels.draw_normals(typed, buf)  # compiled / loaded before the clock starts
+            t0 = time.perf_counter()
+            for _ in range(steps):
+                _kernels.draw_normals(typed, buf)
+        else:
+            t0 = time.perf_counter()
+            for _ in range(steps):
+                for i in range(b):
+                    gens[i].standard_normal(out=buf[i])
         return (time.perf_counter() - t0) / (steps * b) * 1e6
 
     return best_mean(run, repeats)
@@ -276,7 +270,7 @@ def main(argv: list[str] | None = None) -> None:
             fl = normals_floor(n, b, steps, 1)
             runs.setdefault("normals floor", []).append(fl)
             if "numba" in backends:
-                kfl = kernel_normals_floor(n, b, steps, 1)
+                kfl = normals_floor(n, b, steps, 1, kernel=True)
                 runs.setdefault("kernel floor", []).append(kfl)
             if b == 1:
                 runs.setdefault("reference PF", []).append(reference_pf(n, steps, 1))
