@@ -371,6 +371,22 @@ def _wrap1(a: float) -> float:
     return math.pi - ((math.pi - a) % (2.0 * math.pi))
 
 
+def _wall_push(x: float, y: float, wall: Any) -> tuple[float, float, float]:
+    """The workspace boundary term at ``(x, y)`` for the walls ``wall`` = ``[x_min, x_max,
+    y_min, y_max]`` (already moved in by the body's radius): what it adds to the gradient,
+    ``(1/w₁ − 1/w₀, 1/w₃ − 1/w₂)`` with each gap floored at ``EPS_GAP``, and the smallest
+    gap (for the clearance cap)."""
+    w0 = x - wall[0]
+    w1 = wall[1] - x
+    w2 = y - wall[2]
+    w3 = wall[3] - y
+    return (
+        1.0 / max(w1, EPS_GAP) - 1.0 / max(w0, EPS_GAP),
+        1.0 / max(w3, EPS_GAP) - 1.0 / max(w2, EPS_GAP),
+        min(w0, w1, w2, w3),
+    )
+
+
 def _engage_rows(poses: Any, parts: Any, c: Any, prm: Any, add: bool, out: Any) -> None:
     """:func:`_engage_law` (``jac=False``) one pose at a time; ``out = x + Δ`` if ``add``.
 
@@ -416,13 +432,10 @@ def _engage_rows(poses: Any, parts: Any, c: Any, prm: Any, add: bool, out: Any) 
         ox = -2.0 * sx
         oy = -2.0 * sy
         if boundary:
-            w0 = x - wall[0]
-            w1 = wall[1] - x
-            w2 = y - wall[2]
-            w3 = wall[3] - y
-            ox = ox + (1.0 / max(w1, EPS_GAP) - 1.0 / max(w0, EPS_GAP))
-            oy = oy + (1.0 / max(w3, EPS_GAP) - 1.0 / max(w2, EPS_GAP))
-            gmin = min(gmin, w0, w1, w2, w3)
+            px, py, m = _wall_push(x, y, wall)
+            ox = ox + px
+            oy = oy + py
+            gmin = min(gmin, m)
         gc = max(gam, GAMMA_FLOOR)
         ig = (1.0 if gam > GAMMA_FLOOR else 0.0) / gc
         a = 2.0 * k * ig
@@ -500,20 +513,14 @@ def _move_rows(poses: Any, bo: Any, c: Any, prm: Any, offset: float, add: bool, 
         qgx = -2.0 * sqx
         qgy = -2.0 * sqy
         if boundary:
-            w0 = x - wall_r[0]
-            w1 = wall_r[1] - x
-            w2 = y - wall_r[2]
-            w3 = wall_r[3] - y
-            rx = rx + (1.0 / max(w1, EPS_GAP) - 1.0 / max(w0, EPS_GAP))
-            ry = ry + (1.0 / max(w3, EPS_GAP) - 1.0 / max(w2, EPS_GAP))
-            gmin = min(gmin, w0, w1, w2, w3)
-            w0 = qx - wall_q[0]
-            w1 = wall_q[1] - qx
-            w2 = qy - wall_q[2]
-            w3 = wall_q[3] - qy
-            qgx = qgx + (1.0 / max(w1, EPS_GAP) - 1.0 / max(w0, EPS_GAP))
-            qgy = qgy + (1.0 / max(w3, EPS_GAP) - 1.0 / max(w2, EPS_GAP))
-            gmin = min(gmin, w0, w1, w2, w3)
+            px, py, m = _wall_push(x, y, wall_r)
+            rx = rx + px
+            ry = ry + py
+            gmin = min(gmin, m)
+            px, py, m = _wall_push(qx, qy, wall_q)
+            qgx = qgx + px
+            qgy = qgy + py
+            gmin = min(gmin, m)
         gc = max(gam, GAMMA_FLOOR)
         ig = (1.0 if gam > GAMMA_FLOOR else 0.0) / gc
         a = 2.0 * k * ig
@@ -555,8 +562,9 @@ def _numba_kernels() -> Any:
             _NUMBA = False
         else:
             jit = numba.njit(cache=True)
-            global _wrap1
+            global _wrap1, _wall_push
             _wrap1 = numba.njit(cache=True, inline="always")(_wrap1)
+            _wall_push = numba.njit(cache=True, inline="always")(_wall_push)
             _NUMBA = (jit(_engage_rows), jit(_move_rows))
     return _NUMBA or None
 
