@@ -725,12 +725,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     """``python -m baselines.rl.train ...`` (the same options as ``parts-bench train``)."""
     parser = argparse.ArgumentParser(prog="python -m baselines.rl.train")
     sub = parser.add_subparsers(dest="command")
-    tp = add_train_parser(sub)
+    add_train_parser(sub)
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] != "train":
         argv = ["train", *argv]
     args = parser.parse_args(argv)
-    del tp
     try:
         return int(args.func(args))
     except (ValueError, TypeError) as exc:
