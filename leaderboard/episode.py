@@ -10,6 +10,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from leaderboard import metrics
+from leaderboard.outcome import episode_outcome
 from parts_env.arrangement import difficulty
 from parts_env.metrics import episode_collisions
 
@@ -30,6 +31,10 @@ class EpisodeResult:
         Estimated robot poses (None without an estimator: the raw observation is used).
     infos : list of dict
         The env's per-step ``info``.
+    outcome : str
+        How the episode ended: ``success`` (the env terminated), ``policy_stop`` (the policy
+        reported ``done``), ``give_up`` (it did, with ``gave_up`` true) or ``truncated``
+        (the env's step limit); see :mod:`leaderboard.outcome`.
     """
 
     seed: int | None
@@ -42,6 +47,7 @@ class EpisodeResult:
     steps: int
     truncated: bool
     wall_time: float
+    outcome: str
     summary: dict[str, Any] = field(default_factory=dict)
 
 
@@ -63,6 +69,12 @@ def run_episode(
     The episode ends when the env terminates (true success) or truncates, or when the policy
     reports ``done`` (the analytic controller does once every part looks placed on its
     estimate: the seed's ``t_f``; ``summary["policy_done"]`` then says so).
+
+    ``summary["outcome"]`` (and ``EpisodeResult.outcome``) says which: ``success`` when the
+    env terminated; ``give_up`` when the policy reported ``done`` with a true ``gave_up``
+    attribute (bounded retries on some part exhausted; a policy without the attribute never
+    gives up), ``policy_stop`` when it reported ``done`` otherwise (``policy_done`` is true
+    for both); ``truncated`` when the env truncated (:mod:`leaderboard.outcome`).
 
     Parameters
     ----------
@@ -113,12 +125,14 @@ def run_episode(
     k = 0
     if frames is not None:
         frames.append(env.render())
-    policy_done = False
+    policy_done = gave_up = False
     while not (terminated or truncated):
         action = policy.act(est, obs)
         if getattr(policy, "done", False):
-            # the policy believes the task is finished (the seed's t_f): stop here
+            # the policy stops: it believes the task is finished (the seed's t_f) or, with
+            # gave_up, it has given up on some part
             policy_done = True
+            gave_up = bool(getattr(policy, "gave_up", False))
             break
         obs, _, terminated, truncated, info = env.step(action)
         k += 1
@@ -147,6 +161,12 @@ def run_episode(
         steps=k,
         truncated=bool(truncated),
         wall_time=time.perf_counter() - t0,
+        outcome=episode_outcome(
+            terminated=bool(terminated),
+            truncated=bool(truncated),
+            policy_done=policy_done,
+            gave_up=gave_up,
+        ),
     )
     n_coll, by_kind = episode_collisions(infos)
     result.summary = {
@@ -155,6 +175,7 @@ def run_episode(
         "dry": metrics.dry(robot[:, :2], parts[0], task),
         "kh": metrics.kh(parts[-1], task),
         "policy_done": policy_done,
+        "outcome": result.outcome,
         "collisions": int(n_coll),
         "collisions_by_kind": {key: int(v) for key, v in by_kind.items()},
         "difficulty": difficulty(task.goals_array, task.radii),

@@ -16,6 +16,11 @@ the true state (eq. 11), and both bounds run along the true trajectory:
 Each episode returns per-step lists (``sq_err``, ``bound_full_sq``, ``bound_seed_sq``,
 ``seed_valid``, ``phase``) so that the Monte-Carlo RMSE and the bounds combine across runs in
 the squared domain (SPEC.md §6).
+
+Each episode also returns its ``outcome`` (:mod:`leaderboard.outcome`) by the rule of
+:func:`leaderboard.episode.run_episode`: the loop has no policy stop (the controller only
+plans the truth's schedule here), so a run is ``success`` when every part reached its goal
+and ``truncated`` when it used up its ``max_steps``.
 """
 
 from __future__ import annotations
@@ -30,6 +35,7 @@ from estimators.base import Estimate
 from estimators.model import command_displacement
 from leaderboard import crlb
 from leaderboard.evaluate import build_estimator, excess_kurtosis
+from leaderboard.outcome import episode_outcome
 from leaderboard.records import MethodSpec
 from leaderboard.suites import EpisodeSpec
 from parts_env.env import PartsRearrangeEnv
@@ -211,9 +217,11 @@ def simulate_eq9(
     bound_seed, seed_ok = _position_bound(seed.J)
     seed_valid = np.asarray(seed.valid, dtype=bool) & seed_ok
     err = np.sqrt(np.asarray(sq_err))
+    outcome = episode_outcome(terminated=success, truncated=not success, policy_done=False)
     return {
         "steps": len(phase) - 1,
         "success": success,
+        "outcome": outcome,
         "rmse_robot": float(np.sqrt(np.mean(sq_err))),
         "crlb_gap": crlb.crlb_gap(err, bound_full),
         "kurtosis_excess": float(np.nanmean(kurt)) if kurt else None,

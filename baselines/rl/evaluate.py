@@ -95,13 +95,16 @@ def evaluate(
     -------
     dict
         ``n``, ``success`` (rate), means of ``dry``, ``kh``, ``collisions``, ``steps``,
-        ``cpu_s``, and ``episodes`` (per-episode summaries).
+        ``cpu_s``, ``outcomes`` (the share of episodes per outcome: ``success``,
+        ``policy_stop``, ``give_up``, ``truncated``; :mod:`leaderboard.outcome`), and
+        ``episodes`` (per-episode summaries, each with its ``outcome``).
     """
     import gymnasium as gym
 
     import parts_env  # noqa: F401
     from estimators import make_estimator
     from leaderboard.episode import run_episode
+    from leaderboard.outcome import OUTCOMES, record_outcome
 
     pol, est_name, est_kwargs = _make_policy(policy, done_tol)
     if estimator is not None:
@@ -143,6 +146,9 @@ def evaluate(
     def mean(k: str) -> float:
         return float(np.mean([float(r[k]) for r in out])) if out else float("nan")
 
+    ends = [record_outcome(r) for r in out]
+    outcomes = {o: (ends.count(o) / len(out) if out else float("nan")) for o in OUTCOMES}
+
     return {
         "policy": policy,
         "label": getattr(pol, "label", "nav"),
@@ -157,6 +163,7 @@ def evaluate(
         "collisions": mean("collisions"),
         "steps": mean("steps"),
         "policy_done": mean("policy_done") if out and "policy_done" in out[0] else None,
+        "outcomes": outcomes,
         "done_tol": done_tol,
         "cpu_s": round(cpu, 1),
         "episodes": out,
