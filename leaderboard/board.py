@@ -19,6 +19,11 @@ Rules
   (the record's ``metrics["kh_floor"]`` if the episode function reports one, else
   :data:`DEFAULT_KH_FLOOR` = ``ε_g/ρ`` with the default task).
 * The oracle (true state as the estimate) is shown as a reference row and not ranked.
+* How episodes ended (:mod:`leaderboard.outcome`: ``success``, ``policy_stop``,
+  ``give_up``, ``truncated``) is tabulated per suite, cell and method as shares of the ok
+  episodes; records without an ``outcome`` (written before it existed) get one derived
+  from ``success`` and ``policy_done``. Error and timeout records are not in the shares;
+  the table counts them in a column of their own, as the failure table does.
 """
 
 from __future__ import annotations
@@ -36,6 +41,13 @@ from typing import Any
 import numpy as np
 
 from leaderboard import stats
+from leaderboard.outcome import (
+    OUTCOME_NAMES,
+    OUTCOMES,
+    fmt_share,
+    outcome_counts,
+    truncation_dominated,
+)
 from leaderboard.records import latest_records, read_records
 
 __all__ = [
@@ -150,6 +162,8 @@ class Board:
     truncated: list[str]
     sources: list[str]
     n_boot: int = stats.DEFAULT_N_BOOT
+    #: outcome counts per suite x split x cell x method (:func:`_outcome_entry`)
+    outcomes: list[dict[str, Any]] = field(default_factory=list)
 
 
 def _suite_metrics(suite: str, present: set[str]) -> list[str]:
@@ -176,6 +190,24 @@ def _pick_baselines(
         cands = sorted(lbl for lbl, spec in methods.items() if spec.get("estimator") == name)
         out[name] = cands[0] if cands else None
     return out
+
+
+def _outcome_entry(
+    suite: str, split: str, cell: str, group: Sequence[Mapping[str, Any]]
+) -> dict[str, Any]:
+    """Outcome counts of one method's records in one cell (ok ones; the rest as ``failed``)."""
+    first = group[0]
+    counts = outcome_counts(group)
+    return {
+        "suite": suite,
+        "split": split,
+        "cell": cell,
+        "label": first["method"]["label"],
+        "reference": bool(first["episode"].get("reference")),
+        "oracle": first["method"].get("estimator") == "oracle",
+        "failed": sum(r["status"] != "ok" for r in group),
+        **counts,
+    }
 
 
 def build_board(
@@ -212,6 +244,7 @@ def build_board(
         by_suite[r["suite"]].append(r)
     rows: list[Row] = []
     failures: list[dict[str, Any]] = []
+    outcomes: list[dict[str, Any]] = []
     references: list[dict[str, Any]] = []
     chosen: dict[str, dict[str, str | None]] = {}
     suite_metrics: dict[str, list[str]] = {}
@@ -272,6 +305,13 @@ def build_board(
                 v = np.array([_value(g["metrics"].get(m)) for g in ok], dtype=float)
                 entry[m] = float(np.nanmean(v)) if np.isfinite(v).any() else float("nan")
             references.append(entry)
+        # how episodes ended, per cell and method (reference runs after the main ones)
+        for sel, oaxes in ((main, axes), (refs, ref_axes)):
+            per: dict[tuple[str, str, str], list[dict[str, Any]]] = defaultdict(list)
+            for r in sel:
+                cell = _cell_key(r["episode"]["cell"], oaxes)
+                per[(r["split"], cell, r["method"]["label"])].append(r)
+            outcomes.extend(_outcome_entry(suite, *k[:2], g) for k, g in per.items())
         # statistics per split x cell
         groups: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
         for r in main:
@@ -348,6 +388,7 @@ def build_board(
         truncated=list(truncated),
         sources=list(sources),
         n_boot=int(n_boot),
+        outcomes=outcomes,
     )
 
 
@@ -422,6 +463,41 @@ def _failure_rows(fails: Sequence[Mapping[str, Any]]) -> tuple[list[str], list[l
     return head, body
 
 
+#: Explanation printed above every outcome-share table.
+OUTCOME_NOTE = (
+    "How the episodes ended, as shares of each method's ok episodes in the cell: `success` "
+    "(the env terminated: every part at its goal), `policy stop` (the policy reported done), "
+    "`give up` (it reported done after giving up on a part), `truncated` (the step limit "
+    "came first). Records without an `outcome` field are read from `success` and "
+    "`policy_done`. `failed` counts error/timeout records, which are not in the shares. "
+    "† marks cells where truncated episodes are more than half."
+)
+
+
+def _outcome_rows(entries: Sequence[Mapping[str, Any]]) -> tuple[list[str], list[list[str]]]:
+    """Header and rows of the outcome-share table (markdown and HTML)."""
+    unknown = any(e["unknown"] for e in entries)
+    head = ["cell", "method", "split", "n", *(OUTCOME_NAMES[o] for o in OUTCOMES)]
+    head += ["unknown"] if unknown else []
+    head.append("failed")
+    body = []
+    for e in entries:
+        n = int(e["n"])
+        label = e["label"]
+        if e["reference"]:
+            label += " (noise-free reference)"
+        elif e["oracle"]:
+            label += " (reference: true state)"
+        shares = [fmt_share(int(e[o]), n) for o in OUTCOMES]
+        if truncation_dominated(e):
+            shares[OUTCOMES.index("truncated")] += " †"
+        row = [e["cell"], label, e["split"], str(n), *shares]
+        row += [fmt_share(int(e["unknown"]), n)] if unknown else []
+        row.append(str(e["failed"]))
+        body.append(row)
+    return head, body
+
+
 def _md_table(head: Sequence[str], body: Sequence[Sequence[str]]) -> str:
     def esc(s: str) -> str:
         return s.replace("|", "\\|")
@@ -483,6 +559,11 @@ def render_markdown(board: Board) -> str:
                 ]
                 for r in refs
             ]
+            out += [_md_table(head, body), ""]
+        ends = [e for e in board.outcomes if e["suite"] == suite]
+        if ends:
+            out += ["### How episodes ended (outcome shares per cell)", "", OUTCOME_NOTE, ""]
+            head, body = _outcome_rows(ends)
             out += [_md_table(head, body), ""]
         fails = [f for f in board.failures if f["suite"] == suite]
         if fails:
@@ -555,6 +636,13 @@ def render_html(board: Board, figures: Sequence[str | os.PathLike[str]] = ()) ->
             refs = {i for i, row in enumerate(body) if row[1] == "ref"}
             parts.append(f"<h3>{html.escape(metric)} ({direction} is better)</h3>")
             parts.append(_html_table(head, body, refs))
+        ends = [e for e in board.outcomes if e["suite"] == suite]
+        if ends:
+            parts.append("<h3>How episodes ended (outcome shares per cell)</h3>")
+            parts.append(f"<p>{html.escape(OUTCOME_NOTE)}</p>")
+            head, body = _outcome_rows(ends)
+            ref_rows = {i for i, e in enumerate(ends) if e["reference"] or e["oracle"]}
+            parts.append(_html_table(head, body, ref_rows))
         fails = [f for f in board.failures if f["suite"] == suite]
         if fails:
             parts.append("<h3>Episodes and failures per method</h3>")

@@ -3,7 +3,10 @@
 * Figs 1–3 (:func:`plot_task_figure`), one per noise level (low, medium, high): ``dry`` and
   ``kh``, each divided by the noise-free run of the same arrangement (``dry_ratio``,
   ``kh_ratio``; 1 = as good as without noise), against the task difficulty (easy 23,
-  medium 26, hard 30), one line per method with 95 % bootstrap CIs as error bars.
+  medium 26, hard 30), one line per method with 95 % bootstrap CIs as error bars. A point
+  whose cell has more than half of its episodes truncated (the step limit came first,
+  :mod:`leaderboard.outcome`) is drawn with an open marker and a '†', explained in a
+  caption line.
 * Figs 4–6 (:func:`plot_crlb_figure`), one per noise level of ``crlb-v1``: the position
   CRLB (the full posterior bound and the seed's eq. 10) and the particle filter's
   Monte-Carlo RMSE per step, against the step index (the move phase shaded where most runs
@@ -21,7 +24,7 @@ module never changes pyplot's global backend.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -35,6 +38,8 @@ __all__ = [
     "CRLB_KEYS",
     "DIFFICULTY_X",
     "NOISE_LEVELS",
+    "TRUNCATED_CAPTION",
+    "TRUNCATED_MARK",
     "CrlbCurves",
     "crlb_curves",
     "first_switch",
@@ -55,6 +60,11 @@ CRLB_KEYS: tuple[str, ...] = ("sq_err", "bound_full_sq", "bound_seed_sq", "seed_
 _TASK_PANELS: tuple[tuple[str, str], ...] = (
     ("dry_ratio", "dry / dry (noise-free)"),
     ("kh_ratio", "kh / max(kh (noise-free), ε_g/ρ)"),
+)
+#: The mark of a Figs 1–3 point whose cell is dominated by truncated episodes, and its caption.
+TRUNCATED_MARK: str = "†"
+TRUNCATED_CAPTION: str = (
+    "† open marker: more than half of the cell's episodes were truncated (step limit reached)"
 )
 
 
@@ -263,6 +273,7 @@ def plot_task_figure(
     series: Mapping[str, Mapping[str, Mapping[Any, CI]]],
     *,
     title: str | None = None,
+    truncated: Mapping[str, Collection[Any]] | None = None,
 ) -> Path:
     """One of Figs 1–3: ``dry_ratio`` and ``kh_ratio`` against difficulty at one noise level.
 
@@ -278,11 +289,17 @@ def plot_task_figure(
         value.
     title : str, optional
         Figure title (default names the noise level).
+    truncated : mapping method label -> difficulties, optional
+        The points whose cell has more than half of its episodes truncated: drawn with an
+        open marker and :data:`TRUNCATED_MARK`, with :data:`TRUNCATED_CAPTION` below the
+        axes (text artists with ``gid="truncated-mark"`` / ``"truncated-caption"``).
 
     Returns
     -------
     Path
     """
+    marks = {lbl: set(ds) for lbl, ds in (truncated or {}).items() if ds}
+    any_mark = False
     fig = _new_figure(10.0, 4.2)
     axes = fig.subplots(1, 2)
     labels = list(series)
@@ -292,6 +309,7 @@ def plot_task_figure(
         for i, label in enumerate(labels):
             pts = series[label].get(metric, {})
             xs, ys, lo, hi = [], [], [], []
+            flagged: list[tuple[float, float, float]] = []  # x, mean, top of the CI
             for d, ci in sorted(pts.items(), key=lambda kv: _x_of(kv[0])):
                 if not math.isfinite(ci.estimate):
                     continue
@@ -300,10 +318,31 @@ def plot_task_figure(
                 ys.append(ci.estimate)
                 lo.append(ci.estimate - ci.low)
                 hi.append(ci.high - ci.estimate)
+                if d in marks.get(label, ()):
+                    top = ci.high if math.isfinite(ci.high) else ci.estimate
+                    flagged.append((xs[-1], ci.estimate, top))
             if not xs:
                 continue
             drawn = True
-            ax.errorbar(xs, ys, yerr=[lo, hi], marker="o", capsize=3, label=label)
+            bar = ax.errorbar(xs, ys, yerr=[lo, hi], marker="o", capsize=3, label=label)
+            color = bar.lines[0].get_color()
+            if flagged:
+                any_mark = True
+                ax.margins(y=0.1)  # room for the marks above the CIs
+            for fx, fy, top in flagged:
+                # an open (white-filled) marker over the filled one, and the mark above the CI
+                ax.plot([fx], [fy], marker="o", ls="none", mfc="white", mec=color, zorder=3)
+                ax.annotate(
+                    TRUNCATED_MARK,
+                    (fx, top),
+                    xytext=(0, 3),
+                    textcoords="offset points",
+                    ha="center",
+                    va="bottom",
+                    color=color,
+                    fontsize=11,
+                    gid="truncated-mark",
+                )
         ax.axhline(1.0, color="0.5", lw=0.8, ls=":")
         ax.set_xticks(sorted(DIFFICULTY_X.values()))
         ax.set_xticklabels([f"{v:g}\n{k}" for k, v in DIFFICULTY_X.items()])
@@ -315,6 +354,17 @@ def plot_task_figure(
         elif metric == _TASK_PANELS[0][0]:
             ax.legend(fontsize=8)
     fig.suptitle(title or f"noise {noise}: mean and 95 % bootstrap CI over arrangements")
+    if any_mark:
+        fig.subplots_adjust(bottom=0.21)
+        fig.text(
+            0.5,
+            0.01,
+            TRUNCATED_CAPTION,
+            ha="center",
+            va="bottom",
+            fontsize=8,
+            gid="truncated-caption",
+        )
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out)

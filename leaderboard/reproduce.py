@@ -12,7 +12,10 @@ particle filter; then :func:`summarize` derives, from the records only,
   claim of SPEC.md §7 marked **held**, **not held** or **inconclusive** with paired
   bootstrap evidence (:mod:`leaderboard.stats`), and the answer to "with the commanded
   velocity known, does the seed's closed-loop motion model beat a Kalman filter with the
-  control input?".
+  control input?";
+* how the episodes ended (:mod:`leaderboard.outcome`): outcome shares per cell and method
+  of both suites, and a caveat on every claim resting on ``dry``/``kh`` of paper-v1 cells
+  in which truncated episodes are more than half (marked † in Figs 1–3 too).
 
 :func:`summarize` is deterministic (fixed bootstrap seeds, records sorted by episode), so
 running it again on the same records writes the same ``summary.md``. Records already
@@ -52,6 +55,13 @@ from leaderboard.figures import (
     plot_crlb_figure,
     plot_task_figure,
     step_array,
+)
+from leaderboard.outcome import (
+    OUTCOME_NAMES,
+    OUTCOMES,
+    fmt_share,
+    outcome_counts,
+    truncation_dominated,
 )
 from leaderboard.records import MethodSpec, latest_records, read_records
 
@@ -274,9 +284,14 @@ def _order_labels(labels: Iterable[str]) -> list[str]:
 
 
 def _levels(recs: Iterable[Rec], axis: str, order: Sequence[str]) -> list[Any]:
-    present = {r["episode"]["cell"].get(axis) for r in recs}
-    known = [v for v in order if v in present]
-    return known + sorted((v for v in present if v not in set(order)), key=repr)
+    return _ordered({r["episode"]["cell"].get(axis) for r in recs}, order)
+
+
+def _ordered(present: Iterable[Any], order: Sequence[Any]) -> list[Any]:
+    """The values of ``present`` in ``order`` first, then the others sorted by ``repr``."""
+    have = set(present)
+    known = [v for v in order if v in have]
+    return known + sorted((v for v in have if v not in set(order)), key=repr)
 
 
 def _kurtosis_values(m: Mapping[str, Any]) -> list[float]:
@@ -367,10 +382,14 @@ class Verdict:
     status: str
     reason: str
     evidence: list[str] = field(default_factory=list)
+    #: a note on the episodes the verdict rests on (e.g. mostly truncated ones), or None
+    caveat: str | None = None
 
     def markdown(self) -> str:
         out = [f"- **{self.status}**: {self.reason}"]
         out += [f"  - {e}" for e in self.evidence]
+        if self.caveat:
+            out.append(f"  - **caveat**: {self.caveat}")
         return "\n".join(out)
 
 
@@ -968,6 +987,130 @@ def _write_curves_csv(path: Path, c: CrlbCurves) -> None:
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
 
 
+# ---------------------------------------------------------------------------------------
+# how the episodes ended
+
+#: (method label, noise, difficulty, reference) -> outcome counts (:func:`outcome_counts`)
+CellKey = tuple[str, Any, Any, bool]
+
+
+def _outcome_cells(recs: Iterable[Rec]) -> dict[CellKey, dict[str, int]]:
+    """Outcome counts per method and (noise, difficulty) cell; non-ok records as ``failed``."""
+    groups: dict[CellKey, list[Rec]] = defaultdict(list)
+    for r in recs:
+        c = r["episode"]["cell"]
+        key = (
+            r["method"]["label"],
+            c.get("noise"),
+            c.get("difficulty"),
+            bool(r["episode"].get("reference")),
+        )
+        groups[key].append(r)
+    out: dict[CellKey, dict[str, int]] = {}
+    for key, g in groups.items():
+        counts = outcome_counts(g)
+        counts["failed"] = sum(r["status"] != "ok" for r in g)
+        out[key] = counts
+    return out
+
+
+def _cell_name(key: CellKey) -> str:
+    label, noise, d, ref = key
+    where = f"noise-free reference, {d}" if ref else f"noise {noise}, {d}"
+    return f"`{label}` {where}"
+
+
+def _cell_order(keys: Iterable[CellKey]) -> Callable[[CellKey], tuple[int, int, int, int]]:
+    """Sort key of cells: main before reference, then noise, difficulty, method order."""
+    keys = list(keys)
+    noise_order = _ordered((k[1] for k in keys), NOISE_LEVELS)
+    diff_order = _ordered((k[2] for k in keys), list(DIFFICULTY_X))
+    label_order = _order_labels(k[0] for k in keys)
+
+    def order(k: CellKey) -> tuple[int, int, int, int]:
+        return (int(k[3]), noise_order.index(k[1]), diff_order.index(k[2]), label_order.index(k[0]))
+
+    return order
+
+
+def _outcome_table(cells: Mapping[CellKey, Mapping[str, int]], name: str) -> list[str]:
+    """The outcome-share table of one suite's records (rows: noise, difficulty, method)."""
+    if not cells:
+        return []
+    order = _cell_order(cells)
+    unknown = any(c["unknown"] for c in cells.values())
+    head = ["noise", "difficulty", "method", "n", *(OUTCOME_NAMES[o] for o in OUTCOMES)]
+    head += ["unknown"] if unknown else []
+    head.append("fail")
+    rows = []
+    for k in sorted(cells, key=order):
+        c = cells[k]
+        n = int(c["n"])
+        shares = [fmt_share(int(c[o]), n) for o in OUTCOMES]
+        if truncation_dominated(c):
+            shares[OUTCOMES.index("truncated")] += " †"
+        label = k[0] + (" [noise-free reference]" if k[3] else "")
+        row = [str(k[1]), str(k[2]), label, str(n), *shares]
+        row += [fmt_share(int(c["unknown"]), n)] if unknown else []
+        row.append(str(c["failed"]))
+        rows.append(row)
+    return [
+        f"How the episodes of `{name}` ended (`leaderboard.outcome`), as shares of the "
+        "ok episodes of each method and cell: `success` (every part at its goal), `policy "
+        "stop` (the controller reported done: every part looks placed on its estimate), "
+        "`give up` (it stopped after giving up on a part), `truncated` (the step limit came "
+        "first). Records without an `outcome` field are read from `success` and "
+        "`policy_done`; `fail` = error/timeout records (not in the shares). † = truncated "
+        "episodes are more than half of the cell.",
+        "",
+        *_md_table(head, rows),
+    ]
+
+
+def _truncation_caveat(
+    cells: Mapping[CellKey, Mapping[str, int]],
+    labels: Iterable[str],
+    noises: Iterable[Any] | None,
+    *,
+    references: bool,
+) -> str | None:
+    """A note naming the cells of ``labels`` at ``noises`` (None: all) in which truncated
+    episodes are more than half (and, with ``references``, such noise-free reference cells:
+    the ratios' denominators); None when there are none."""
+    want = set(labels)
+    levels = None if noises is None else set(noises)
+    hits = [
+        k
+        for k, c in cells.items()
+        if truncation_dominated(c)
+        and (
+            (not k[3] and k[0] in want and (levels is None or k[1] in levels))
+            or (k[3] and references)
+        )
+    ]
+    if not hits:
+        return None
+    hits.sort(key=_cell_order(cells))
+    x = sum(int(cells[k]["truncated"]) for k in hits)
+    y = sum(int(cells[k]["n"]) for k in hits)
+    where = ", ".join(f"{_cell_name(k)} ({cells[k]['truncated']}/{cells[k]['n']})" for k in hits)
+    return (
+        f"rests on truncated episodes: {x} of {y} in cells {where} (in each, more than half "
+        "of the episodes ran to the step limit without finishing)"
+    )
+
+
+def _truncated_marks(
+    cells: Mapping[CellKey, Mapping[str, int]],
+) -> dict[str, dict[str, set[Any]]]:
+    """noise -> method label -> difficulties whose cell is dominated by truncation."""
+    out: dict[str, dict[str, set[Any]]] = {}
+    for (label, noise, d, ref), c in cells.items():
+        if not ref and truncation_dominated(c):
+            out.setdefault(str(noise), {}).setdefault(label, set()).add(d)
+    return out
+
+
 def _time_table(groups: Mapping[str, Sequence[Rec]]) -> list[str]:
     rows = []
     for name, recs in groups.items():
@@ -1050,16 +1193,32 @@ def summarize(
     drawn: list[str] = []
     by_label: dict[str, dict[int, Rec]] = {}
     noises: list[str] = []
+    paper_cells = _outcome_cells(paper)
     if paper:
         table, series = _task_section(paper, paper_name or _PAPER)
         md += table
+        md += ["", *_outcome_table(paper_cells, paper_name or _PAPER)]
         by_label = _by_label(_ok(paper))
         noises = [str(n) for n in _levels(_ok(paper), "noise", NOISE_LEVELS)]
+        marks = _truncated_marks(paper_cells)
+        marked: list[str] = []
         for i, noise in enumerate(NOISE_LEVELS, start=1):
             if noise in series:
+                here = marks.get(noise, {})
+                fig_marks = {lbl: here[lbl] for lbl in series[noise] if lbl in here}
                 if figures:
-                    plot_task_figure(fig_dir / f"fig{i}.png", noise, series[noise])
+                    plot_task_figure(
+                        fig_dir / f"fig{i}.png", noise, series[noise], truncated=fig_marks
+                    )
                 drawn.append(f"fig{i}.png (noise {noise})")
+                for lbl, ds in fig_marks.items():
+                    at = ", ".join(str(d) for d in _ordered(ds, list(DIFFICULTY_X)))
+                    marked.append(f"fig{i} `{lbl}` at {at}")
+        md += [
+            "",
+            "Figs 1–3 mark with † (and an open marker) the points whose cell has more than "
+            "half of its episodes truncated: " + ("; ".join(marked) if marked else "none") + ".",
+        ]
     else:
         md.append("No paper-v1 records: Figs 1–3 not drawn.")
     md.append("")
@@ -1099,6 +1258,8 @@ def summarize(
             f"Not drawn: the crlb-v1 records ({len(crlb)}, {n_err} not ok) lack the per-step "
             f"keys {', '.join(f'`{k}`' for k in CRLB_KEYS)} that Figs 4–6 need."
         )
+    if crlb:
+        md += ["", *_outcome_table(_outcome_cells(crlb), crlb_name or _CRLB)]
     md.append("")
     md += ["Figures: " + (", ".join(drawn) if drawn else "none") + " in `figures/`.", ""]
 
@@ -1174,6 +1335,11 @@ def summarize(
 
     # ---- claims ---------------------------------------------------------------------
     v_a, v_b = _claim_pf_vs_raw(by_label, noises)
+    # (a), (b) rest on dry and kh (or their ratios: the reference runs too) of paper-v1 cells
+    with_refs = _ratio_metrics(by_label)[0] == "dry_ratio"
+    pair = (PF.label, RAW.label)
+    v_a.caveat = _truncation_caveat(paper_cells, pair, ("low",), references=with_refs)
+    v_b.caveat = _truncation_caveat(paper_cells, pair, ("medium", "high"), references=with_refs)
     v_c = _claim_gap(_ok(paper), crlb_ok)
     v_d = _claim_rough(crlb_by_noise)
     claims = [
@@ -1184,7 +1350,13 @@ def summarize(
         ("(e) Posterior kurtosis 1.5–2 per step (excess kurtosis)", v_e),
     ]
     md += ["## The paper's claims (SPEC.md §7)", ""]
-    md += _md_table(["claim", "verdict"], [[text, f"**{v.status}**"] for text, v in claims])
+    md += _md_table(
+        ["claim", "verdict", "caveat"],
+        [
+            [text, f"**{v.status}**", "rests on truncated episodes (below)" if v.caveat else "–"]
+            for text, v in claims
+        ],
+    )
     md.append("")
     for text, v in claims:
         md += [f"### {text}", "", v.markdown(), ""]
@@ -1197,6 +1369,11 @@ def summarize(
     ]
     answer, lines = _question(by_label, noises)
     md += [answer, ""]
+    q_caveat = _truncation_caveat(
+        paper_cells, (PF.label, KALMAN.label, PF_CI.label), None, references=False
+    )
+    if q_caveat:
+        md += [f"**Caveat** (the dry and kh comparisons of this answer): {q_caveat}.", ""]
     md += [ln if ln.startswith("  ") else f"- {ln}" for ln in lines]
     md.append("")
 

@@ -386,3 +386,62 @@ def test_reproduce_orchestrates_both_suites_and_skips_crlb_when_missing(
     md = path.read_text()
     assert "Not drawn" in md and verdicts(md)["d"] == "inconclusive"
     assert "`paper-v1-quick (dev)`" in md and verdicts(md)["b"] == "held"
+
+
+def test_truncation_dominated_cells_are_marked_in_summary_and_figures(tmp_path: Path) -> None:
+    """nav(raw) at low noise and easy difficulty ran to the step limit in all 6 episodes:
+    the outcome table, claim (a)'s caveat and Fig 1 say so; nothing else is marked."""
+    recs = paper_records(CLEAR)
+    for r in recs:
+        if r["episode"].get("reference"):
+            continue  # old-style records: outcome derived from success (True) -> success
+        c = r["episode"]["cell"]
+        trunc = r["method"]["label"] == RAW.label and c == {"difficulty": "easy", "noise": "low"}
+        r["metrics"]["outcome"] = "truncated" if trunc else "policy_stop"
+        r["metrics"]["policy_done"] = not trunc
+    write(tmp_path / "paper-v1-dev.jsonl", recs)
+    md = summarize(tmp_path, figures=False).read_text()
+    assert "| low | easy (23) | nav(raw) | 6 |" in md  # the Figs 1-3 table, unchanged
+    assert (
+        "| low | easy | nav(raw) | 6 | 0 % (0/6) | 0 % (0/6) | 0 % (0/6) | 100 % (6/6) † | 0 |"
+        in md
+    )
+    assert (
+        "| low | medium | nav(raw) | 6 | 0 % (0/6) | 100 % (6/6) | 0 % (0/6) | 0 % (0/6) | 0 |"
+        in md
+    )
+    assert "| none | easy | nav(raw) [noise-free reference] | 6 | 100 % (6/6) |" in md
+    a = md.split("### (a)")[1].split("### (b)")[0]
+    assert (
+        "**caveat**: rests on truncated episodes: 6 of 6 in cells `nav(raw)` noise low, "
+        "easy (6/6) (in each" in a
+    )
+    b = md.split("### (b)")[1].split("### (c)")[0]
+    assert "caveat" not in b
+    assert re.search(r"\| \(a\) [^|]*\| \*\*[a-z ]+\*\* \| rests on truncated episodes", md)
+    assert re.search(r"\| \(b\) [^|]*\| \*\*[a-z ]+\*\* \| – \|", md)
+    assert "Caveat** (the dry and kh" not in md  # the question's methods are not truncated
+    assert "episodes truncated: fig1 `nav(raw)` at easy." in md
+    assert verdicts(md)["b"] == "held"  # the caveat changes no verdict
+
+
+def test_task_figure_marks_truncated_points(tmp_path: Path) -> None:
+    from matplotlib import rc_context
+
+    from leaderboard.figures import TRUNCATED_CAPTION, TRUNCATED_MARK, plot_task_figure
+    from leaderboard.stats import CI
+
+    ci = CI(1.5, 1.2, 1.8, 6)
+    series = {
+        lbl: {m: {d: ci for d in DIFFS} for m in ("dry_ratio", "kh_ratio")}
+        for lbl in (RAW.label, PF.label)
+    }
+    with rc_context({"svg.fonttype": "none"}):  # text stays text in the SVG
+        marked = plot_task_figure(
+            tmp_path / "marked.svg", "low", series, truncated={RAW.label: {"easy", "hard"}}
+        ).read_text()
+        plain = plot_task_figure(tmp_path / "plain.svg", "low", series).read_text()
+    assert marked.count('id="truncated-mark') == 4  # two points on each of the two panels
+    assert TRUNCATED_MARK in marked and TRUNCATED_CAPTION.split(":")[1].strip()[:20] in marked
+    assert 'id="truncated-caption"' in marked
+    assert "truncated-mark" not in plain and "truncated-caption" not in plain
