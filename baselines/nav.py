@@ -19,10 +19,23 @@ Events (not in any source; SPEC.md §2, PAPER_NOTES.md §3; all tolerances live 
   ``[c_ri, c_ri + grasp_reach]`` and bearing ``δ̂ = atan2(b̂_i − r̂) − θ̂``; in move it runs
   the move law on the gripper-frame pose ``(x, y, θ + δ̂)``, so the carried part is
   predicted at ``q̂ = r̂ + d̂ u(θ̂ + δ̂)``.
-* **release**: in move, when ``||q̂ − g_i|| <= release_fraction · goal_tol``; the part then
-  counts as placed until its estimate leaves the goal by more than ``unplace_tol``
-  (hysteresis: the estimate of a placed part jitters by the noise, and without it ``h``
-  would re-select placed parts for ever).
+* **release**: in move, when the carried part's estimate ``b̂_i`` (the estimator's, which
+  tracks it rigidly with the gripper) is within ``release_fraction · goal_tol`` of the goal.
+  Within one full step of the goal the move law hands over to a straight final step onto the
+  goal (each control step adds actuation noise, so fewer steps place more precisely).
+* **placement** (``placement="belief"``, the default): a part is *placed* when its belief
+  puts it within ``goal_tol`` of its goal with probability at least ``place_prob``
+  (:func:`estimators.belief.prob_within_disk`; exact for a point-mass belief, i.e. when fed
+  the truth). It is *doubted*, and taken (again), when that probability is at most
+  ``doubt_prob``, or when the belief is sharp enough to confirm a placement
+  (sd ≤ ``resolve_fraction ·`` :func:`~estimators.belief.resolution_sd`) and still does not.
+  Otherwise it is *pending*: its readings are still coming in (a static part's belief
+  sharpens every step, so pending always resolves). Placements are verified while other parts
+  are moved; when only pending parts are left the robot holds still at a distance from the
+  parts. A part released ``max_attempts`` times that is doubted again is given up. The
+  controller is *done* when every part is placed or given up (``gave_up`` says which).
+  ``placement="literal"`` is the seed's rule: placed when the estimate's mean is within
+  ``goal_tol``, with the hysteresis ``task.unplace_tol`` for released parts.
 * **stall**: progress (the gap in engage, ``||q̂ − g_i||`` in move) is averaged over windows
   of ``stall_window`` steps; if a window's mean is not below the previous window's mean by
   ``stall_progress``, the subtask is abandoned (in move the part is released where it is) and
@@ -46,6 +59,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from estimators.belief import prob_within_disk, resolution_sd
 from parts_env import control
 from parts_env.control import Subtask
 from parts_env.geometry import heading_vector, wrap_angle
@@ -53,14 +67,17 @@ from parts_env.potentials import next_part
 from parts_env.spaces import split_observation
 from parts_env.task import Task
 
-__all__ = ["GRASP_COOLDOWN", "MAX_BOOST", "NavigationController"]
+__all__ = ["GRASP_COOLDOWN", "MAX_BOOST", "PLACEMENT_RULES", "NavigationController"]
 
 #: Steps to wait after a failed grasp before closing the gripper again.
 GRASP_COOLDOWN = 3
 #: Most doublings of the exponents of a part's subtasks by the escape rule.
 MAX_BOOST = 4
 
-Phase = Literal["select", "engage", "move", "done"]
+Phase = Literal["select", "engage", "move", "wait", "done"]
+Placement = Literal["belief", "literal"]
+#: Placement rules of :class:`NavigationController`.
+PLACEMENT_RULES: tuple[str, ...] = ("belief", "literal")
 
 
 class NavigationController:
@@ -68,8 +85,12 @@ class NavigationController:
 
     Attributes
     ----------
-    phase : {"select", "engage", "move", "done"}
-        Current phase ("done": every part looks placed on the estimate).
+    phase : {"select", "engage", "move", "wait", "done"}
+        Current phase ("wait": only parts whose placement is still being verified are left;
+        "done": every part is placed, or given up, by the placement rule).
+    place_probs : (p,) ndarray or None
+        ``P(part within goal_tol of its goal)`` under the belief at the last decision
+        (belief rule only).
     target : int or None
         The part of the current subtask.
     subtask : Subtask or None
@@ -90,7 +111,44 @@ class NavigationController:
     ((4,), 'float32', 'engage')
     """
 
-    def __init__(self) -> None:
+    def __init__(
+        self,
+        *,
+        placement: Placement = "belief",
+        place_prob: float = 0.95,
+        doubt_prob: float = 0.05,
+        keep_prob: float = 0.5,
+        resolve_fraction: float = 1.0,
+        max_attempts: int = 15,
+        hold_gap: float = 1.5,
+    ) -> None:
+        if placement not in PLACEMENT_RULES:
+            raise ValueError(f"placement must be one of {PLACEMENT_RULES}, got {placement!r}")
+        if not (0.0 < doubt_prob <= keep_prob <= place_prob < 1.0):
+            raise ValueError(
+                "need 0 < doubt_prob <= keep_prob <= place_prob < 1, got "
+                f"doubt_prob={doubt_prob!r}, keep_prob={keep_prob!r}, place_prob={place_prob!r}"
+            )
+        if not (0.0 < resolve_fraction <= 1.0):
+            raise ValueError(f"resolve_fraction must be in (0, 1], got {resolve_fraction!r}")
+        if int(max_attempts) != max_attempts or max_attempts < 1:
+            raise ValueError(f"max_attempts must be an int >= 1, got {max_attempts!r}")
+        if not (math.isfinite(hold_gap) and hold_gap >= 0):
+            raise ValueError(f"hold_gap must be a finite float >= 0, got {hold_gap!r}")
+        self.placement: Placement = placement
+        self.place_prob = float(place_prob)
+        self.doubt_prob = float(doubt_prob)
+        self.keep_prob = float(keep_prob)
+        self.resolve_fraction = float(resolve_fraction)
+        self.max_attempts = int(max_attempts)
+        self.hold_gap = float(hold_gap)
+        self._attempts: dict[int, int] = {}
+        self._given_up: set[int] = set()
+        self._todo: set[int] = set()
+        self._pending: set[int] = set()
+        self._hold: NDArray[np.float64] | None = None
+        self._on_goal = False
+        self.place_probs: NDArray[np.float64] | None = None
         self._task: Task | None = None
         self.phase: Phase = "select"
         self.target: int | None = None
@@ -128,7 +186,25 @@ class NavigationController:
         self._cooldown = 0
         self._step = 0
         self._skip.clear()
+        self._attempts = {}
+        self._given_up = set()
+        self._todo = set(range(task.n_parts))
+        self._pending = set()
+        self._hold = None
+        self._on_goal = False
+        self.place_probs = None
         self._start_subtask()
+
+    @property
+    def gave_up(self) -> bool:
+        """True once the controller has given up on a part (it then stops when the rest are
+        placed; the harness records the outcome ``give_up``)."""
+        return bool(self._given_up)
+
+    @property
+    def given_up(self) -> frozenset[int]:
+        """The parts given up on."""
+        return frozenset(self._given_up)
 
     @property
     def done(self) -> bool:
@@ -166,9 +242,11 @@ class NavigationController:
         o = split_observation(obs["observation"], task.n_parts)
         if estimate is None:
             pose, parts = o.robot, o.parts
+            cov = np.zeros((task.n_parts, 2, 2))
         else:
             pose = np.asarray(estimate.robot_mean, dtype=float)
             parts = np.asarray(estimate.parts_mean, dtype=float)
+            cov = np.asarray(estimate.parts_cov, dtype=float)
         self._step += 1
         while self._skip and self._skip[0][0] <= self._step:
             self._skip.popleft()
@@ -178,12 +256,14 @@ class NavigationController:
         if o.gripper_closed:
             # closed with nothing held: the grasp failed; reopen and re-approach
             self._event("grasp_failed", -1 if self.target is None else self.target)
+            self._on_goal = False
             self._cooldown = GRASP_COOLDOWN
             self.subtask = None
             return self._action(np.zeros(3), grip=False)
         if self.phase == "move":
             # the part was released (by us or by a stall): pick the next one
             self.phase = "select"
+        self._update_status(parts, cov)
         return self._act_engage(pose, parts)
 
     # ------------------------------------------------------------------ closed loop
@@ -238,15 +318,18 @@ class NavigationController:
     def _act_engage(self, pose: NDArray[np.float64], parts: NDArray[np.float64]) -> Any:
         task = self.task
         if (
-            self.phase in ("select", "done")
+            self.phase in ("select", "done", "wait")
             or self.target is None
-            or self._is_placed(parts, self.target)
+            or self.target not in self._todo
         ):
             self._select(parts)
         if self.target is None:
-            self.phase = "done"
             self.subtask = None
+            if self._pending:
+                return self._act_wait(pose, parts)
+            self.phase = "done"
             return self._action(np.zeros(3), grip=False)
+        self._hold = None
         i = self.target
         self.phase = "engage"
         self.subtask = Subtask("engage", i)
@@ -258,6 +341,11 @@ class NavigationController:
         if self._stalled(gap):
             self._abandon(i, "stall_engage")
             return self._action(np.zeros(3), grip=False)
+        if gap <= task.engage_tol:
+            # in reach: turn only (pressing on towards a part whose gap the estimate
+            # overstates pushes it away; a failed grasp is mostly a heading error)
+            delta = np.array([0.0, 0.0, delta[2]])
+            self.subtask = None
         if self._cooldown > 0:
             self._cooldown -= 1
             return self._action(delta, grip=False)
@@ -265,6 +353,12 @@ class NavigationController:
             self._event("grasp", i)
             self._estimate_grasp(pose, parts, i)
             self.subtask = None
+            # the gripper closes at the start of the step: a part within one step of its
+            # goal is carried onto it in the same step (one step of actuation noise, not two)
+            to_goal = task.goals_array[i] - parts[i]
+            if float(np.hypot(*to_goal)) <= task.step_length:
+                self._on_goal = True
+                return self._action(np.array([*to_goal, 0.0]), grip=True)
             return self._action(np.zeros(3), grip=True)
         return self._action(delta, grip=False)
 
@@ -279,18 +373,36 @@ class NavigationController:
             self._event("move", held)
         assert self._grasp_distance is not None
         d = self._grasp_distance
-        gripper_pose = pose + np.array([0.0, 0.0, self._grasp_offset])
-        q = pose[:2] + d * heading_vector(gripper_pose[2])
-        dist = float(np.hypot(*(q - task.goals_array[held])))
-        if dist <= task.release_fraction * task.goal_tol:
+        heading = pose[2] + self._grasp_offset
+        # the carried part where the estimate puts it; the law runs on the gripper pose
+        # consistent with it (the robot's estimate shifted by the discrepancy)
+        q = parts[held]
+        gripper_pose = np.array([*(q - d * heading_vector(heading)), heading])
+        goal = task.goals_array[held]
+        dist = float(np.hypot(*(q - goal)))
+        if dist <= task.release_fraction * task.goal_tol or self._on_goal:
+            # released within the margin, or right after a step commanded onto the goal:
+            # the belief of a carried part is no sharper than one step's actuation noise, so
+            # hovering only adds noise; the static part's readings then verify the placement
+            self._on_goal = False
             self._event("release", held)
             self._placed.add(held)
+            self._attempts[held] = self._attempts.get(held, 0) + 1
             self._boost.pop(held, None)
             self._release()
-            return self._action(np.zeros(3), grip=False)
+            # open and back straight away from the part in the same step: the actuation
+            # noise of a robot left at grasp distance would bump the part it just placed
+            away = -task.step_length * heading_vector(heading)
+            return self._action(np.array([*away, 0.0]), grip=False)
         if self._stalled(dist):
+            self._attempts[held] = self._attempts.get(held, 0) + 1
             self._abandon(held, "stall_move")
             return self._action(np.zeros(3), grip=False)
+        if dist <= task.step_length:
+            # final step: straight onto the goal (a pure translation of robot and part)
+            self.subtask = None
+            self._on_goal = True
+            return self._action(np.array([*(goal - q), 0.0]), grip=True)
         self.subtask = Subtask("move", held, d)
         self._law_task = self._boosted(held)
         delta = control.nav_displacement(
@@ -320,13 +432,58 @@ class NavigationController:
             self._placed.discard(i)
         return dist <= self.task.goal_tol
 
+    def _update_status(self, parts: NDArray[np.float64], cov: NDArray[np.float64]) -> None:
+        """Sort the parts into placed / to do / pending by the placement rule."""
+        task = self.task
+        p = task.n_parts
+        if self.placement == "literal":
+            placed = np.array([self._is_placed(parts, i) for i in range(p)])
+            doubted = ~placed
+        else:
+            prob = prob_within_disk(parts, cov, task.goals_array, task.goal_tol)
+            self.place_probs = prob
+            sd = np.sqrt(np.max(np.linalg.eigvalsh(0.5 * (cov + np.swapaxes(cov, 1, 2))), 1))
+            sharp = sd <= self.resolve_fraction * resolution_sd(task.goal_tol, self.place_prob)
+            placed = prob >= self.place_prob
+            doubted = ~placed & ((prob <= self.doubt_prob) | (sharp & (prob < self.keep_prob)))
+        for i in np.flatnonzero(doubted):
+            if self._attempts.get(int(i), 0) >= self.max_attempts and i not in self._given_up:
+                self._given_up.add(int(i))
+                self._event("give_up", int(i))
+        self._todo = {int(i) for i in np.flatnonzero(doubted)} - self._given_up
+        self._pending = {int(i) for i in np.flatnonzero(~placed & ~doubted)} - self._given_up
+
+    def _act_wait(self, pose: NDArray[np.float64], parts: NDArray[np.float64]) -> Any:
+        """Hold still, ``hold_gap`` clear of the nearest part, while placements verify."""
+        task = self.task
+        if self.phase != "wait" or self._hold is None:
+            self._event("wait", -1)
+            hold = pose[:2].copy()
+            off = pose[:2] - parts
+            dist = np.hypot(off[:, 0], off[:, 1])
+            j = int(np.argmin(dist - task.robot_part_contact))
+            want = float(task.robot_part_contact[j]) + self.hold_gap
+            if dist[j] < want:
+                unit = off[j] / dist[j] if dist[j] > 1e-9 else np.array([1.0, 0.0])
+                hold = parts[j] + want * unit
+            lo = np.array(task.workspace[:2]) + task.robot_radius
+            hi = np.array(task.workspace[2:]) - task.robot_radius
+            self._hold = np.clip(hold, lo, hi)
+        self.phase = "wait"
+        step = self._hold - pose[:2]
+        n = float(np.hypot(*step))
+        cap = 0.5 * task.step_length
+        if n > cap:
+            step = step * (cap / n)
+        return self._action(np.array([*step, 0.0]), grip=False)
+
     def _select(self, parts: NDArray[np.float64]) -> None:
-        placed = [i for i in range(self.task.n_parts) if self._is_placed(parts, i)]
-        skip = tuple(i for _, i in self._skip) + tuple(placed)
-        i = next_part(parts, self.task, exclude=skip)
-        if i is None and self._skip:
+        todo = sorted(self._todo)
+        skipped = {i for _, i in self._skip}
+        i = next_part(parts, self.task, exclude=skipped, candidates=todo)
+        if i is None and self._skip and todo:
             self._skip.clear()
-            i = next_part(parts, self.task, exclude=placed)
+            i = next_part(parts, self.task, candidates=todo)
         if i != self.target:
             self._start_subtask()
         self.target = i

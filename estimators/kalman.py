@@ -116,6 +116,11 @@ def kf_update(
     return m_new, p_new
 
 
+def _probe_task() -> Task:
+    """A small task to validate constructor arguments against."""
+    return Task(n_parts=1)
+
+
 class KalmanEstimator:
     """``kalman``: Kalman filters for the robot pose and for each part.
 
@@ -128,21 +133,20 @@ class KalmanEstimator:
 
     Parameters
     ----------
+    part_model : {"static", "random-walk"}
+        Model of a free part (:class:`estimators.parts.PartsTracker`): static between
+        contacts with the push model (default), or the seed's random walk.
     part_process_var : float, optional
-        Process variance per axis of the parts' static model; default ``task.proc_var``
-        (0.06 as the seed); ``0`` for truly static parts.
-    backend : {"auto", "numpy", "numba"}
-        Implementation of the parts' filters (:class:`estimators.parts.PartsTracker`).
+        Process variance per axis per step of a free part (default 0 for ``static``,
+        ``task.proc_var`` for ``random-walk``).
     """
 
-    def __init__(self, *, part_process_var: float | None = None, backend: str = "auto") -> None:
-        from estimators.particle import resolve_backend
-
-        self.backend = resolve_backend(backend)
-        if part_process_var is not None and not (
-            np.isfinite(part_process_var) and part_process_var >= 0
-        ):
-            raise ValueError(f"part_process_var must be a float >= 0, got {part_process_var!r}")
+    def __init__(
+        self, *, part_model: str = "static", part_process_var: float | None = None
+    ) -> None:
+        # validate now (fail at construction, not at reset)
+        PartsTracker(_probe_task(), model=part_model, part_process_var=part_process_var)
+        self.part_model = part_model
         self.part_process_var = part_process_var
         self._task: Task | None = None
         self._mean = np.zeros(3)
@@ -160,7 +164,7 @@ class KalmanEstimator:
         self._mean[2] = float(wrap_angle(self._mean[2]))
         self._cov = self._r.copy()
         self._parts = PartsTracker(
-            task, part_process_var=self.part_process_var, backend=self.backend
+            task, model=self.part_model, part_process_var=self.part_process_var
         )
         parts_mean, parts_cov = self._parts.reset(o, self._mean, self._cov)
         return Estimate(self._mean.copy(), self._cov.copy(), parts_mean, parts_cov)
@@ -175,5 +179,5 @@ class KalmanEstimator:
         m, p = kf_predict(self._mean, self._cov, self._q, control=delta)
         m, p = kf_update(m, p, o.robot, self._r, angle_index=2)
         self._mean, self._cov = m, p
-        parts_mean, parts_cov = self._parts.step(o, m, p)
+        parts_mean, parts_cov = self._parts.step(o, m, p, delta)
         return Estimate(m.copy(), p.copy(), parts_mean, parts_cov)

@@ -879,9 +879,12 @@ class ParticleEstimator:
         ``systematic`` (default), ``stratified``, ``residual``, ``multinomial``.
     threshold : float
         Resample when ``ESS < threshold · N`` (default 0.5).
+    part_model : {"static", "random-walk"}
+        Model of a free part (:class:`estimators.parts.PartsTracker`; default static with
+        the push model).
     part_process_var : float, optional
-        Static-model process variance of the parts' Kalman filters (default
-        ``task.proc_var``).
+        Process variance per axis per step of a free part (default 0 for ``static``,
+        ``task.proc_var`` for ``random-walk``).
     recovery_sigma : float or None
         See :class:`ParticleFilter`.
     lost_after : int
@@ -907,6 +910,7 @@ class ParticleEstimator:
         motion: str = "control-input",
         resampler: str = "systematic",
         threshold: float = 0.5,
+        part_model: str = "static",
         part_process_var: float | None = None,
         recovery_sigma: float | None = 100.0,
         lost_after: int = 3,
@@ -930,6 +934,8 @@ class ParticleEstimator:
             PoseNoise(np.eye(3), np.eye(3)),
             **{**self.options, "backend": "numpy"},
         )
+        PartsTracker(Task(n_parts=1), model=part_model, part_process_var=part_process_var)
+        self.part_model = part_model
         self.part_process_var = part_process_var
         self.motion = motion
         self._map: ClosedLoopMap | None = None
@@ -961,7 +967,7 @@ class ParticleEstimator:
             self._filter.bind_closed_loop(self._map)
         res = self._filter.reset(o.robot[None, :], [rng])
         self._parts = PartsTracker(
-            task, part_process_var=self.part_process_var, backend=self.backend
+            task, model=self.part_model, part_process_var=self.part_process_var
         )
         cov = self._floor(res.cov[0])
         pm, pc = self._parts.reset(o, res.mean[0], cov)
@@ -976,7 +982,7 @@ class ParticleEstimator:
         delta = command_displacement(action, task)[None, :]
         res = self._filter.step(o.robot[None, :], delta)
         cov = self._floor(res.cov[0])
-        pm, pc = self._parts.step(o, res.mean[0], cov)
+        pm, pc = self._parts.step(o, res.mean[0], cov, delta[0])
         return self._estimate(res, cov, pm, pc)
 
     def _floor(self, cov: FloatArray) -> FloatArray:

@@ -1,198 +1,407 @@
 """Part tracking shared by the ``kalman``, ``sir-pf`` and ``opt-pf`` estimators.
 
-Each part that is not carried has its own 2-D Kalman filter under the static model
-(seed §3.2, PAPER_NOTES.md §6): predict ``P⁻ = P + Q_b``, update with the part's reading.
-The filters for all parts run as one batched computation over the leading ``(p,)`` axis.
+Each part has a 2-D Gaussian belief ``N(b̂_i, P_i)``, filtered every step in three stages,
+batched over the parts (docs/DESIGN.md, "The parts model"):
 
-A carried part is not filtered: the gripper holds it rigidly at its relative pose at the
-grasp (SPEC.md §2), so its estimate is ``b̂_i = r̂ + d̂·u(θ̂ + δ̂)``. The grasp distance
-``d̂`` is ``||b̂_i − r̂||`` on the step the held flag appears, clipped to
-``[c_ri, c_ri + task.grasp_reach]`` (the part must be in reach to be taken), and the grasp
-bearing ``δ̂ = atan2(b̂_i − r̂) − θ̂`` clipped to ``±task.grasp_half_angle`` (the gripper
-takes parts within that cone). Its covariance is the robot's pushed through the Jacobian
-``J = [I₂, d̂·u'(θ̂ + δ̂)]`` (``J Σ_r Jᵀ``, plus the variance floor). On release the part's Kalman
-filter is re-initialised with the last carried estimate (where the gripper left it) and
-that covariance, then updated with the step's reading.
+1. **Predict** by what the world does to a part this step.
+
+   * A *free* part is static (``model="static"``, the default): no process noise. The seed's
+     random walk (``model="random-walk"``, variance ``task.proc_var`` per axis per step, no
+     push model) stays available; its measured cost is estimates that never converge.
+   * The *carried* part (the held flag of the observation is exact) moves rigidly with the
+     gripper: ``b ← r̂_{k−1} + Δ_xy + R(Δθ)(b − r̂_{k−1})`` with ``Δ`` the commanded pose
+     displacement ``τ·u`` (:func:`estimators.model.command_displacement`), and takes the
+     actuation noise through the Jacobian of that map, ``P ← P + J Σ_η Jᵀ``,
+     ``J = [I₂, ∂R(Δθ)o/∂θ]``. The grasp and the release act at the start of a control step
+     (the environment's order), so a part taken this step already moves with the gripper and
+     a part released this step is already static.
+   * A free part the robot (or the carried part) may have **pushed** this step: along the
+     contact normal ``n`` the push leaves the part at ``max(y, y_p + c)`` (``y`` its
+     coordinate along ``n``, ``y_p`` the pusher's, ``c`` the sum of radii; the physics
+     resolves the overlap by moving the part). With Gaussian beliefs of the pusher and the
+     part this is the maximum of two Gaussians, whose first two moments are Clark's (1961)
+     closed form: the mean moves by the expected overlap and the variance along ``n`` becomes
+     the maximum's. A part far from every pusher is untouched by this stage (the push
+     probability ``Φ(−gap/s)`` is below 1e-9); with exact beliefs the stage is exact (the
+     part moves by the overlap). One chain hop: a part that may have been pushed pushes the
+     parts next to it.
+
+2. **Update** with the part's reading ``z_i = b_i + ν``, with the same likelihood as the robot
+   filter (``task.noise_model``):
+
+   * ``gaussian``: the Kalman update (Joseph form).
+   * ``outliers``: the exact posterior of a Gaussian prior under the mixture likelihood
+     ``(1 − ε) N(z; b, R) + ε u`` is a two-component mixture (updated / not updated); it is
+     collapsed to its mean and covariance. An outlier reading does not drag the part.
+   * ``student_t``: the Student-t as a Gaussian scale mixture; the latent precision ``w`` is
+     the fixed point of ``E[w] = (ν + 2)/(ν + E[(z − b)ᵀ Λ⁻¹ (z − b)])`` (variational Bayes,
+     :data:`T_ITERATIONS` iterations), then the Kalman update with ``R = Λ / E[w]``. A reading
+     1e4 off has weight ~1e-7.
+
+3. **Lost track**: a reading that the belief does not explain (squared Mahalanobis distance of
+   the innovation above :data:`LOST_NIS`, the 0.999 quantile of χ²₂) for ``lost_after``
+   consecutive steps, with those readings agreeing with one another, re-initialises the part
+   at their mean (a push the geometry did not predict, or an outlier first reading).
+
+Initialisation: ``N(z_{i,0}, R)``.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from estimators.model import floored_cov
-from parts_env.geometry import heading_normal, heading_vector, wrap_angle
+from parts_env.geometry import wrap_angle
 from parts_env.spaces import ObservationParts
 from parts_env.task import Task
 
-__all__ = ["PartsTracker", "carried_part", "static_kf_step"]
+__all__ = [
+    "LOST_NIS",
+    "PART_MODELS",
+    "T_ITERATIONS",
+    "PartsTracker",
+    "clark_max_moments",
+    "kf_update_2d",
+]
 
 FloatArray = NDArray[np.float64]
 
+#: Models of a free part: static between contacts, or the seed's random walk.
+PART_MODELS: tuple[str, ...] = ("static", "random-walk")
+#: 0.999 quantile of χ² with 2 degrees of freedom (a reading the belief does not explain).
+LOST_NIS = -2.0 * math.log(1e-3)
+#: Fixed-point iterations of the Student-t update's latent precision.
+T_ITERATIONS = 5
+#: Below this push probability a part is left alone by the push stage.
+PUSH_PROB_MIN = 1e-9
 
-def carried_part(
-    robot_mean: NDArray[np.floating],
-    robot_cov: NDArray[np.floating],
-    distance: float,
-    bearing: float = 0.0,
-) -> tuple[FloatArray, FloatArray]:
-    """Mean ``r̂ + d̂·u(θ̂ + δ̂)`` (2,) and covariance ``J Σ_r Jᵀ`` (2, 2) of a carried part."""
-    m = np.asarray(robot_mean, dtype=float)
-    jac = np.zeros((2, 3))
-    jac[0, 0] = jac[1, 1] = 1.0
-    jac[:, 2] = distance * heading_normal(m[2] + bearing)
-    mean = m[:2] + distance * heading_vector(m[2] + bearing)
-    cov = jac @ np.asarray(robot_cov, dtype=float) @ jac.T
-    return mean, 0.5 * (cov + cov.T)
+_SQRT2 = math.sqrt(2.0)
+_INV_SQRT2PI = 1.0 / math.sqrt(2.0 * math.pi)
 
 
-def static_kf_step(
-    mean: NDArray[np.floating],
-    cov: NDArray[np.floating],
-    z: NDArray[np.floating],
-    q: NDArray[np.floating],
-    r: NDArray[np.floating],
-) -> tuple[FloatArray, FloatArray]:
-    """Static-model Kalman predict ``P⁻ = P + Q`` and update with ``z = x + ν`` (Joseph form),
-    all ``p`` 2-D filters at once in closed form (no ``solve``, no matmul).
+def _norm_cdf(x: FloatArray) -> FloatArray:
+    flat = np.asarray(x, dtype=float).reshape(-1)
+    out = np.array([0.5 * math.erfc(-v / _SQRT2) for v in flat.tolist()])
+    return out.reshape(np.shape(x))
 
-    Equal to ``kf_update(*kf_predict(mean, cov, q), z, r)`` up to round-off; the numba
-    kernel :func:`estimators._kernels.parts_kf_step` runs the same formulas.
+
+def _norm_pdf(x: FloatArray) -> FloatArray:
+    return np.asarray(_INV_SQRT2PI * np.exp(-0.5 * np.asarray(x) ** 2), dtype=float)
+
+
+def clark_max_moments(
+    mu_a: FloatArray, var_a: FloatArray, mu_b: FloatArray, var_b: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Mean and variance of ``max(A, B)`` for independent ``A ~ N(μ_a, σ_a²)``,
+    ``B ~ N(μ_b, σ_b²)`` (Clark 1961), and ``P(B > A)``, elementwise.
 
     Parameters
     ----------
-    mean : (p, 2) array_like
-    cov : (p, 2, 2) array_like
-    z : (p, 2) array_like
-    q, r : (2, 2) array_like
+    mu_a, var_a, mu_b, var_b : (n,) array_like
+        ``var_a + var_b`` must be ``> 0``.
 
     Returns
     -------
-    mean : (p, 2) ndarray
-    cov : (p, 2, 2) ndarray
+    mean, var, prob_b : (n,) ndarray
     """
-    m = np.asarray(mean, dtype=float)
-    c = np.asarray(cov, dtype=float)
-    a = c[:, 0, 0] + q[0, 0]
-    b = 0.5 * (c[:, 0, 1] + c[:, 1, 0]) + q[0, 1]
-    d = c[:, 1, 1] + q[1, 1]
-    s00, s01, s11 = a + r[0, 0], b + r[0, 1], d + r[1, 1]
-    det = s00 * s11 - s01 * s01
-    i00, i01, i11 = s11 / det, -s01 / det, s00 / det
-    k00, k01 = a * i00 + b * i01, a * i01 + b * i11
-    k10, k11 = b * i00 + d * i01, b * i01 + d * i11
-    v = np.asarray(z, dtype=float) - m
-    out_m = np.empty_like(m)
-    out_m[:, 0] = m[:, 0] + (k00 * v[:, 0] + k01 * v[:, 1])
-    out_m[:, 1] = m[:, 1] + (k10 * v[:, 0] + k11 * v[:, 1])
-    # Joseph: (I − K) P⁻ (I − K)ᵀ + K R Kᵀ
-    a00, a01, a10, a11 = 1.0 - k00, -k01, -k10, 1.0 - k11
-    t00, t01 = a00 * a + a01 * b, a00 * b + a01 * d
-    t10, t11 = a10 * a + a11 * b, a10 * b + a11 * d
-    u00, u01 = k00 * r[0, 0] + k01 * r[0, 1], k00 * r[0, 1] + k01 * r[1, 1]
-    u10, u11 = k10 * r[0, 0] + k11 * r[0, 1], k10 * r[0, 1] + k11 * r[1, 1]
-    out_c = np.empty_like(c)
-    out_c[:, 0, 0] = t00 * a00 + t01 * a01 + u00 * k00 + u01 * k01
-    off = 0.5 * (
-        (t00 * a10 + t01 * a11 + u00 * k10 + u01 * k11)
-        + (t10 * a00 + t11 * a01 + u10 * k00 + u11 * k01)
-    )
-    out_c[:, 0, 1] = off
-    out_c[:, 1, 0] = off
-    out_c[:, 1, 1] = t10 * a10 + t11 * a11 + u10 * k10 + u11 * k11
-    return out_m, out_c
+    mu_a, var_a = np.asarray(mu_a, dtype=float), np.asarray(var_a, dtype=float)
+    mu_b, var_b = np.asarray(mu_b, dtype=float), np.asarray(var_b, dtype=float)
+    theta = np.sqrt(var_a + var_b)
+    alpha = (mu_a - mu_b) / theta
+    pa, pb, ph = _norm_cdf(alpha), _norm_cdf(-alpha), _norm_pdf(alpha)
+    mean = mu_a * pa + mu_b * pb + theta * ph
+    second = (mu_a**2 + var_a) * pa + (mu_b**2 + var_b) * pb + (mu_a + mu_b) * theta * ph
+    return mean, np.maximum(second - mean**2, 0.0), pb
+
+
+def kf_update_2d(
+    mean: FloatArray, cov: FloatArray, z: FloatArray, r: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """Kalman update of ``n`` 2-D beliefs with ``z = b + ν``, ``ν ~ N(0, r)`` (Joseph form).
+
+    Parameters
+    ----------
+    mean : (n, 2) ndarray
+    cov : (n, 2, 2) ndarray
+    z : (n, 2) ndarray
+    r : (n, 2, 2) or (2, 2) ndarray
+
+    Returns
+    -------
+    mean : (n, 2) ndarray
+    cov : (n, 2, 2) ndarray
+    """
+    s = cov + r
+    gain = np.swapaxes(np.linalg.solve(s, cov), -1, -2)  # K = P S⁻¹ (P, S symmetric)
+    m = mean + np.einsum("nij,nj->ni", gain, z - mean)
+    a = np.eye(2) - gain
+    p = a @ cov @ np.swapaxes(a, -1, -2) + gain @ r @ np.swapaxes(gain, -1, -2)
+    return m, 0.5 * (p + np.swapaxes(p, -1, -2))
+
+
+def _mahalanobis2(v: FloatArray, cov: FloatArray) -> FloatArray:
+    """``vᵀ C⁻¹ v`` for ``v (n, 2)``, ``C (n, 2, 2)`` or ``(2, 2)``."""
+    c = np.broadcast_to(cov, (len(v), 2, 2))
+    return np.asarray(np.einsum("ni,ni->n", v, np.linalg.solve(c, v[..., None])[..., 0]))
 
 
 class PartsTracker:
-    """Kalman filters for the parts plus the carried-part rule (module docstring).
+    """Gaussian beliefs of the parts under the world's model (module docstring).
 
     Parameters
     ----------
     task : Task
+    model : {"static", "random-walk"}
+        Model of a free part between contacts (default static, with the push model).
     part_process_var : float, optional
-        Static-model process variance per axis (default ``task.proc_var``; 0 allowed).
-    backend : {"auto", "numpy", "numba"}
-        ``numba``: the 2×2 updates run in one compiled call (same formulas as
-        :func:`static_kf_step`); ``auto`` picks it when numba is installed.
+        Process variance per axis per step of a free part; default 0 for ``static`` and
+        ``task.proc_var`` for ``random-walk``.
+    lost_after : int
+        Consecutive unexplained, mutually consistent readings that re-initialise a part
+        (``0`` disables the rule).
+
+    Attributes
+    ----------
+    mean : (p, 2) ndarray
+    cov : (p, 2, 2) ndarray
+    push_prob : (p,) ndarray
+        Probability that each part was pushed in the last step (diagnostics).
     """
 
     def __init__(
-        self, task: Task, *, part_process_var: float | None = None, backend: str = "numpy"
+        self,
+        task: Task,
+        *,
+        model: str = "static",
+        part_process_var: float | None = None,
+        lost_after: int = 3,
     ) -> None:
-        from estimators.particle import _kernels, resolve_backend
-
-        self.backend = resolve_backend(backend)
-        self._k = _kernels() if self.backend == "numba" else None
+        if model not in PART_MODELS:
+            raise ValueError(f"model must be one of {PART_MODELS}, got {model!r}")
+        if part_process_var is not None and not (
+            math.isfinite(part_process_var) and part_process_var >= 0
+        ):
+            raise ValueError(f"part_process_var must be a float >= 0, got {part_process_var!r}")
+        if int(lost_after) != lost_after or lost_after < 0:
+            raise ValueError(f"lost_after must be an int >= 0, got {lost_after!r}")
         self.task = task
-        q = task.proc_var if part_process_var is None else float(part_process_var)
-        self.q = q * np.eye(2)
+        self.model = model
+        default_q = 0.0 if model == "static" else task.proc_var
+        q = default_q if part_process_var is None else float(part_process_var)
+        self.q_free = q * np.eye(2)
+        self.push = model == "static"
+        self.lost_after = int(lost_after)
         self.r = floored_cov(task.part_meas_cov, task.variance_floor)
+        self.q_pose = floored_cov(task.proc_cov, task.variance_floor)
+        self.radii = np.asarray(task.radii, dtype=float)
+        self.kind = task.noise_model
+        lo, hi = task.sensor_low, task.sensor_high
+        self._log_u = -math.log(float(np.prod(hi - lo)))
+        self._eps = float(task.outlier_prob) if self.kind == "outliers" else 0.0
+        self._dof = float(task.student_t_dof)
         p = task.n_parts
         self.mean = np.zeros((p, 2))
         self.cov = np.zeros((p, 2, 2))
+        self.push_prob = np.zeros(p)
         self.held: int | None = None
-        self.grasp_distance: float | None = None
-        self.grasp_bearing = 0.0
+        self._robot_prev = np.zeros(3)
+        self._lost_count = np.zeros(p, dtype=int)
+        self._lost_readings: list[list[FloatArray]] = [[] for _ in range(p)]
 
     def __getstate__(self) -> dict[str, Any]:
-        # copy / pickle: the kernels module is re-imported, not copied
-        return {**self.__dict__, "_k": None}
-
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        self.__dict__.update(state)
-        if self.backend == "numba":
-            from estimators.particle import _kernels
-
-            self._k = _kernels()
+        return dict(self.__dict__)
 
     def reset(
         self, obs: ObservationParts, robot_mean: FloatArray, robot_cov: FloatArray
     ) -> tuple[FloatArray, FloatArray]:
-        """Initialise every part at ``N(z_{j,0}, Σ_ν)``; returns (p, 2) means, (p, 2, 2) covs."""
-        self.mean = obs.parts.copy()
+        """Initialise every part at ``N(z_{j,0}, R)``; returns (p, 2) means, (p, 2, 2) covs."""
+        del robot_cov
+        self.mean = np.array(obs.parts, dtype=float)
         self.cov = np.broadcast_to(self.r, (*self.mean.shape, 2)).copy()
-        self.held = None
-        self.grasp_distance = None
-        self._apply_held(obs.held, robot_mean, robot_cov)
+        self.push_prob = np.zeros(len(self.mean))
+        self.held = obs.held
+        self._robot_prev = np.array(robot_mean, dtype=float)
+        self._lost_count[:] = 0
+        self._lost_readings = [[] for _ in range(len(self.mean))]
         return self.mean.copy(), self.cov.copy()
 
     def step(
-        self, obs: ObservationParts, robot_mean: FloatArray, robot_cov: FloatArray
+        self,
+        obs: ObservationParts,
+        robot_mean: FloatArray,
+        robot_cov: FloatArray,
+        delta: FloatArray | None = None,
     ) -> tuple[FloatArray, FloatArray]:
-        """One predict/update of the free parts, then the carried-part rule."""
-        prev_held = self.held
-        if prev_held is not None and obs.held != prev_held:
-            # released (or swapped): re-initialise at the last carried estimate
-            self.held = None
-            self.grasp_distance = None
-        keep = prev_held if prev_held is not None and obs.held == prev_held else -1
-        if self._k is not None:
-            m, c = self.mean.copy(), self.cov.copy()
-            self._k.parts_kf_step(m, c, obs.parts, self.q, self.r, keep)
+        """One step: predict (free, carried, pushed), update with the readings, lost track.
+
+        Parameters
+        ----------
+        obs : ObservationParts
+            This step's observation (the held flag and the parts' readings are used).
+        robot_mean : (3,) ndarray
+            The robot filter's posterior mean after this step's update.
+        robot_cov : (3, 3) ndarray
+        delta : (3,) ndarray, optional
+            The commanded pose displacement ``τ·u`` of this step; default the change of the
+            robot's mean (for estimators that are not given the command).
+
+        Returns
+        -------
+        mean : (p, 2) ndarray
+        cov : (p, 2, 2) ndarray
+        """
+        robot_mean = np.asarray(robot_mean, dtype=float)
+        robot_cov = np.asarray(robot_cov, dtype=float)
+        if delta is None:
+            d = robot_mean - self._robot_prev
+            d[2] = float(wrap_angle(d[2]))
         else:
-            m, c = static_kf_step(self.mean, self.cov, obs.parts, self.q, self.r)
-            if keep >= 0:
-                m[keep] = self.mean[keep]
-                c[keep] = self.cov[keep]
-        self.mean, self.cov = m, c
-        self._apply_held(obs.held, robot_mean, robot_cov)
+            d = np.asarray(delta, dtype=float)
+        held = obs.held
+        self.held = held
+        self.cov = self.cov + self.q_free
+        if held is not None:
+            self._predict_carried(held, d, robot_cov)
+        self.push_prob = np.zeros(len(self.mean))
+        if self.push:
+            self._predict_pushes(held, robot_mean, robot_cov)
+        self._update(np.asarray(obs.parts, dtype=float))
+        self._robot_prev = robot_mean.copy()
         return self.mean.copy(), self.cov.copy()
 
-    def _apply_held(self, held: int | None, robot_mean: FloatArray, robot_cov: FloatArray) -> None:
-        if held is None:
+    # ------------------------------------------------------------------ predict
+    def _predict_carried(self, i: int, d: FloatArray, robot_cov: FloatArray) -> None:
+        """Rigid motion of the carried part ``i`` with the gripper (module docstring)."""
+        o = self.mean[i] - self._robot_prev[:2]
+        c, s = math.cos(d[2]), math.sin(d[2])
+        o_new = np.array([c * o[0] - s * o[1], s * o[0] + c * o[1]])
+        self.mean[i] = self._robot_prev[:2] + d[:2] + o_new
+        jac = np.array([[1.0, 0.0, -o_new[1]], [0.0, 1.0, o_new[0]]])
+        extra = jac @ self.q_pose @ jac.T
+        # the offset is itself an estimate: its error turns with the rotation
+        turn = (2.0 * math.sin(0.5 * d[2])) ** 2
+        extra = extra + turn * (self.cov[i] + robot_cov[:2, :2])
+        self.cov[i] = self.cov[i] + 0.5 * (extra + extra.T)
+
+    def _predict_pushes(self, held: int | None, robot_mean: FloatArray, robot_cov: FloatArray) -> None:
+        """The push stage: the robot and the carried part, then one chain hop."""
+        free = np.ones(len(self.mean), dtype=bool)
+        if held is not None:
+            free[held] = False
+        pushers = [(robot_mean[:2], robot_cov[:2, :2], float(self.task.robot_radius))]
+        if held is not None:
+            pushers.append((self.mean[held].copy(), self.cov[held].copy(), float(self.radii[held])))
+        for x, cov, radius in pushers:
+            self._push_from(x, cov, radius, free)
+        first = np.flatnonzero(free & (self.push_prob > 1e-3))
+        for j in first:
+            others = free.copy()
+            others[j] = False
+            self._push_from(self.mean[j].copy(), self.cov[j].copy(), float(self.radii[j]), others)
+
+    def _push_from(self, x: FloatArray, cov_x: FloatArray, radius: float, which: NDArray[np.bool_]) -> None:
+        """Apply the push of a disk at ``x`` (belief ``N(x, cov_x)``) to the parts ``which``."""
+        idx = np.flatnonzero(which)
+        if idx.size == 0:
             return
-        if self.held != held:
-            c_ri = float(self.task.robot_part_contact[held])
-            off = self.mean[held] - robot_mean[:2]
-            dist = float(np.hypot(*off))
-            self.grasp_distance = float(np.clip(dist, c_ri, c_ri + self.task.grasp_reach))
-            half = self.task.grasp_half_angle
-            bearing = float(wrap_angle(np.arctan2(off[1], off[0]) - robot_mean[2]))
-            self.grasp_bearing = float(np.clip(bearing, -half, half))
-            self.held = held
-        assert self.grasp_distance is not None
-        mean, cov = carried_part(robot_mean, robot_cov, self.grasp_distance, self.grasp_bearing)
-        self.mean[held] = mean
-        self.cov[held] = floored_cov(cov, self.task.variance_floor)
+        off = self.mean[idx] - x
+        dist = np.hypot(off[:, 0], off[:, 1])
+        contact = radius + self.radii[idx]
+        n = np.where(dist[:, None] > 1e-12, off / np.maximum(dist, 1e-12)[:, None], [1.0, 0.0])
+        var_b = np.einsum("ni,nij,nj->n", n, self.cov[idx], n)
+        var_p = np.einsum("ni,ij,nj->n", n, cov_x, n) + self.task.variance_floor
+        s = np.sqrt(var_b + var_p)
+        near = (dist - contact) < 6.0 * s  # Φ(−6) ≈ 1e-9
+        if not np.any(near):
+            return
+        idx, n, dist, contact = idx[near], n[near], dist[near], contact[near]
+        var_b, var_p = var_b[near], var_p[near]
+        # coordinates along n from the pusher: the part at y = dist, the pushing face at contact
+        mean_n, var_n, prob = clark_max_moments(dist, var_b, contact, var_p)
+        keep = prob > PUSH_PROB_MIN
+        for k, j in enumerate(idx):
+            if not keep[k]:
+                continue
+            nk = n[k]
+            t = np.array([-nk[1], nk[0]])
+            basis = np.stack([nk, t])  # rows n, t
+            c_nt = basis @ self.cov[j] @ basis.T
+            pnt = c_nt[0, 1] * (1.0 - prob[k])
+            bound = math.sqrt(max(var_n[k] * c_nt[1, 1], 0.0))
+            pnt = max(-bound, min(bound, pnt))
+            slip = prob[k] * self.task.proc_var
+            new = np.array([[var_n[k] + slip, pnt], [pnt, c_nt[1, 1] + slip]])
+            self.mean[j] = self.mean[j] + (mean_n[k] - dist[k]) * nk
+            c = basis.T @ new @ basis
+            self.cov[j] = 0.5 * (c + c.T)
+            self.push_prob[j] = max(self.push_prob[j], float(prob[k]))
+
+    # ------------------------------------------------------------------ update
+    def _update(self, z: FloatArray) -> None:
+        m, c, r = self.mean, self.cov, self.r
+        nis = _mahalanobis2(z - m, c + r)
+        if self.kind == "student_t":
+            new_m, new_c = self._update_student_t(z)
+        elif self.kind == "outliers" and self._eps > 0:
+            new_m, new_c = self._update_outliers(z, nis)
+        else:
+            new_m, new_c = kf_update_2d(m, c, z, r)
+        self.mean, self.cov = new_m, new_c
+        if self.lost_after:
+            self._lost_track(z, nis)
+
+    def _update_outliers(self, z: FloatArray, nis: FloatArray) -> tuple[FloatArray, FloatArray]:
+        m, c, r = self.mean, self.cov, self.r
+        s = c + r
+        log_in = math.log1p(-self._eps) - math.log(2.0 * math.pi) - 0.5 * np.log(
+            np.linalg.det(s)
+        ) - 0.5 * nis
+        log_out = math.log(self._eps) + self._log_u
+        pi_in = 1.0 / (1.0 + np.exp(np.clip(log_out - log_in, -700.0, 700.0)))
+        um, uc = kf_update_2d(m, c, z, r)
+        w = pi_in[:, None]
+        mean = w * um + (1.0 - w) * m
+        du, dm = um - mean, m - mean
+        cov = (
+            w[..., None] * (uc + np.einsum("ni,nj->nij", du, du))
+            + (1.0 - w)[..., None] * (c + np.einsum("ni,nj->nij", dm, dm))
+        )
+        return mean, 0.5 * (cov + np.swapaxes(cov, -1, -2))
+
+    def _update_student_t(self, z: FloatArray) -> tuple[FloatArray, FloatArray]:
+        nu = self._dof
+        scale = self.r * (nu - 2.0) / nu  # Λ: the t's scale matrix for variance R
+        inv_scale = np.linalg.inv(scale)
+        w = np.ones(len(z))
+        m, c = self.mean, self.cov
+        for _ in range(T_ITERATIONS):
+            r_eff = scale[None] / w[:, None, None]
+            um, uc = kf_update_2d(m, c, z, r_eff)
+            e = z - um
+            d2 = np.einsum("ni,ij,nj->n", e, inv_scale, e) + np.einsum("ij,nji->n", inv_scale, uc)
+            w = (nu + 2.0) / (nu + d2)
+        return um, uc
+
+    def _lost_track(self, z: FloatArray, nis: FloatArray) -> None:
+        for j in range(len(z)):
+            if nis[j] <= LOST_NIS:
+                self._lost_count[j] = 0
+                self._lost_readings[j] = []
+                continue
+            self._lost_count[j] += 1
+            self._lost_readings[j].append(z[j].copy())
+            if self._lost_count[j] < self.lost_after:
+                continue
+            recent = np.array(self._lost_readings[j][-self.lost_after :])
+            diffs = recent[:, None, :] - recent[None, :, :]
+            d2 = _mahalanobis2(diffs.reshape(-1, 2), 2.0 * self.r)
+            if np.all(d2 <= LOST_NIS):
+                n = len(recent)
+                self.mean[j] = recent.mean(axis=0)
+                self.cov[j] = self.r / n
+                self._lost_count[j] = 0
+                self._lost_readings[j] = []

@@ -1,7 +1,8 @@
 """parts-rearrange: a Gymnasium environment for a disk robot rearranging disk parts.
 
-``import parts_env`` registers ``PartsRearrange-v0``; ``gym.make("parts_env:PartsRearrange-v0")``
-works without the import (Gymnasium imports the module before the colon).
+``import parts_env`` registers ``PartsRearrange-v1`` (and round one's ``PartsRearrange-v0``);
+``gym.make("parts_env:PartsRearrange-v1")`` works without the import (Gymnasium imports the
+module before the colon).
 """
 
 from __future__ import annotations
@@ -24,13 +25,26 @@ __all__ = [
 
 __version__ = "0.1.0"
 
-ENV_ID = "PartsRearrange-v0"
+#: The current environment id (grasp releases set the part down at rest).
+ENV_ID = "PartsRearrange-v1"
+#: Round one's dynamics (a released part kept the carry's velocity and slid), kept so that
+#: its results stay reproducible; see CHANGELOG.md.
+ENV_ID_V0 = "PartsRearrange-v0"
 
+# the env owns truncation (task.max_episode_steps scales with p): no TimeLimit here
 if ENV_ID not in gymnasium.registry:
-    # the env owns truncation (task.max_episode_steps scales with p): no TimeLimit here
     gymnasium.register(
         id=ENV_ID,
         entry_point="parts_env.env:PartsRearrangeEnv",
         kwargs={},
+        max_episode_steps=None,
+    )
+if ENV_ID_V0 not in gymnasium.registry:
+    from parts_env.physics import PhysicsParams
+
+    gymnasium.register(
+        id=ENV_ID_V0,
+        entry_point="parts_env.env:PartsRearrangeEnv",
+        kwargs={"physics": PhysicsParams(release_at_rest=False)},
         max_episode_steps=None,
     )

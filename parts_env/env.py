@@ -171,6 +171,8 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
 
     ## Version History
 
+    * v1: opening the gripper sets the part down at rest (``PhysicsParams.release_at_rest``);
+      in v0 a released part kept the carry's velocity and slid up to 0.3 units.
     * v0: initial version (pymunk 7 physics, 100 substeps per 0.1 s control step).
     """
 

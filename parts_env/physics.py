@@ -148,6 +148,11 @@ class PhysicsParams:
         Coulomb friction coefficient between bodies (robot, parts, walls).
     wall_thickness : float
         Radius of the wall segments (outside the workspace).
+    release_at_rest : bool
+        Opening the gripper sets the part down where it is (its velocity zeroed; SPEC of
+        the grasp: "opening releases the part where it is"). ``False`` is the round-one
+        dynamics of ``PartsRearrange-v0``, where a released part kept the carry's velocity
+        and slid up to ``v²/(2 μ g)`` = 0.3 units after a full-speed step.
     """
 
     substeps: int = 100
@@ -159,6 +164,7 @@ class PhysicsParams:
     drive_torque: float = 2000.0
     contact_friction: float = 0.2
     wall_thickness: float = 2.0
+    release_at_rest: bool = True
 
     def __post_init__(self) -> None:
         if not (isinstance(self.substeps, int) and self.substeps >= 1):
@@ -371,6 +377,10 @@ class World:
         self.part_shapes[j].filter = pymunk.ShapeFilter()
         pivot, gear = self._floor[j]
         self.space.add(pivot, gear)
+        if self.params.release_at_rest:
+            body = self.part_bodies[j]
+            body.velocity = (0.0, 0.0)
+            body.angular_velocity = 0.0
         self.held = None
         # a part released while touching the robot continues the grasped contact
         dist = (self.part_bodies[j].position - self.robot.position).length

@@ -496,7 +496,12 @@ def unfinished_mask(parts: ArrayLike, task: Task) -> NDArray[np.bool_]:
     return np.asarray(np.hypot(e[:, 0], e[:, 1]) > task.goal_tol)
 
 
-def next_part(parts: ArrayLike, task: Task, exclude: Iterable[int] = ()) -> int | None:
+def next_part(
+    parts: ArrayLike,
+    task: Task,
+    exclude: Iterable[int] = (),
+    candidates: Iterable[int] | None = None,
+) -> int | None:
     """Next part to work on: ``h(b) = argmax_i ||∂ log ϕ / ∂b_i||`` (seed §2.3).
 
     Candidates are the parts not in ``exclude`` and, with ``task.h_skip_finished`` (the
@@ -510,6 +515,10 @@ def next_part(parts: ArrayLike, task: Task, exclude: Iterable[int] = ()) -> int 
     task : Task
     exclude : iterable of int
         Parts never to select (e.g. one that just stalled).
+    candidates : iterable of int, optional
+        The parts to choose among (then ``task.h_skip_finished`` is not applied: the caller
+        has decided which parts are unfinished, e.g. from its belief); ``exclude`` still
+        applies.
 
     Returns
     -------
@@ -519,7 +528,14 @@ def next_part(parts: ArrayLike, task: Task, exclude: Iterable[int] = ()) -> int 
     b = _parts(parts, task)
     _, blocks = global_log_potential(b, task)
     norms = np.hypot(blocks[:, 0], blocks[:, 1])
-    cand = unfinished_mask(b, task) if task.h_skip_finished else np.ones(task.n_parts, bool)
+    if candidates is not None:
+        cand = np.zeros(task.n_parts, bool)
+        for j in candidates:
+            cand[_index(j, task)] = True
+    elif task.h_skip_finished:
+        cand = unfinished_mask(b, task)
+    else:
+        cand = np.ones(task.n_parts, bool)
     for j in exclude:
         cand[_index(j, task)] = False
     if not cand.any():
