@@ -73,6 +73,12 @@ __all__ = ["GRASP_COOLDOWN", "MAX_BOOST", "PLACEMENT_RULES", "NavigationControll
 GRASP_COOLDOWN = 3
 #: Most doublings of the exponents of a part's subtasks by the escape rule.
 MAX_BOOST = 4
+#: Gap to keep from other parts and walls in the straight steps (final step onto a goal,
+#: backing off after a release) that do not follow the potentials' law.
+STRAIGHT_CLEARANCE = 0.3
+#: Steps of the straight escape after a stall, and the gap within which an obstacle repels.
+UNWEDGE_STEPS = 6
+UNWEDGE_REACH = 1.0
 
 Phase = Literal["select", "engage", "move", "wait", "done"]
 Placement = Literal["belief", "literal"]
@@ -119,8 +125,9 @@ class NavigationController:
         doubt_prob: float = 0.05,
         keep_prob: float = 0.5,
         resolve_fraction: float = 1.0,
-        max_attempts: int = 15,
+        max_attempts: int = 30,
         hold_gap: float = 1.5,
+        grasp_gap: float | None = None,
     ) -> None:
         if placement not in PLACEMENT_RULES:
             raise ValueError(f"placement must be one of {PLACEMENT_RULES}, got {placement!r}")
@@ -142,12 +149,17 @@ class NavigationController:
         self.resolve_fraction = float(resolve_fraction)
         self.max_attempts = int(max_attempts)
         self.hold_gap = float(hold_gap)
+        if grasp_gap is not None and not (math.isfinite(grasp_gap) and grasp_gap >= 0):
+            raise ValueError(f"grasp_gap must be a finite float >= 0 or None, got {grasp_gap!r}")
+        self._grasp_gap = grasp_gap
         self._attempts: dict[int, int] = {}
         self._given_up: set[int] = set()
         self._todo: set[int] = set()
         self._pending: set[int] = set()
         self._hold: NDArray[np.float64] | None = None
         self._on_goal = False
+        self._unwedge = 0
+        self._escapes = 0
         self.place_probs: NDArray[np.float64] | None = None
         self._task: Task | None = None
         self.phase: Phase = "select"
@@ -192,8 +204,16 @@ class NavigationController:
         self._pending = set()
         self._hold = None
         self._on_goal = False
+        self._unwedge = 0
+        self._escapes = 0
         self.place_probs = None
         self._start_subtask()
+
+    @property
+    def grasp_gap(self) -> float:
+        """Estimated gap at which the controller closes the gripper (default the task's
+        ``engage_tol``)."""
+        return self.task.engage_tol if self._grasp_gap is None else float(self._grasp_gap)
 
     @property
     def gave_up(self) -> bool:
@@ -251,6 +271,8 @@ class NavigationController:
         while self._skip and self._skip[0][0] <= self._step:
             self._skip.popleft()
         self._parts = parts.copy()
+        if self._unwedge > 0 and (o.held is not None or not o.gripper_closed):
+            return self._act_unwedge(pose, parts, o.held)
         if o.held is not None:
             return self._act_move(pose, parts, o.held)
         if o.gripper_closed:
@@ -322,7 +344,7 @@ class NavigationController:
             or self.target is None
             or self.target not in self._todo
         ):
-            self._select(parts)
+            self._select(parts, pose)
         if self.target is None:
             self.subtask = None
             if self._pending:
@@ -340,8 +362,10 @@ class NavigationController:
         bearing_err = float(wrap_angle(math.atan2(offset[1], offset[0]) - pose[2]))
         if self._stalled(gap):
             self._abandon(i, "stall_engage")
-            return self._action(np.zeros(3), grip=False)
-        if gap <= task.engage_tol:
+            self._unwedge = UNWEDGE_STEPS
+            self._escapes += 1
+            return self._act_unwedge(pose, parts, None)
+        if gap <= self.grasp_gap:
             # in reach: turn only (pressing on towards a part whose gap the estimate
             # overstates pushes it away; a failed grasp is mostly a heading error)
             delta = np.array([0.0, 0.0, delta[2]])
@@ -349,14 +373,16 @@ class NavigationController:
         if self._cooldown > 0:
             self._cooldown -= 1
             return self._action(delta, grip=False)
-        if gap <= task.engage_tol and abs(bearing_err) <= 0.5 * task.grasp_half_angle:
+        if gap <= self.grasp_gap and abs(bearing_err) <= 0.5 * task.grasp_half_angle:
             self._event("grasp", i)
             self._estimate_grasp(pose, parts, i)
             self.subtask = None
             # the gripper closes at the start of the step: a part within one step of its
             # goal is carried onto it in the same step (one step of actuation noise, not two)
             to_goal = task.goals_array[i] - parts[i]
-            if float(np.hypot(*to_goal)) <= task.step_length:
+            if float(np.hypot(*to_goal)) <= task.step_length and self._clear(
+                pose[:2] + to_goal, parts, skip=i, carried=(task.goals_array[i], i)
+            ):
                 self._on_goal = True
                 return self._action(np.array([*to_goal, 0.0]), grip=True)
             return self._action(np.zeros(3), grip=True)
@@ -392,13 +418,27 @@ class NavigationController:
             self._release()
             # open and back straight away from the part in the same step: the actuation
             # noise of a robot left at grasp distance would bump the part it just placed
-            away = -task.step_length * heading_vector(heading)
+            robot = q - d * heading_vector(heading)
+            for frac in (1.0, 0.5, 0.0):
+                away = -frac * task.step_length * heading_vector(heading)
+                if frac == 0.0 or self._clear(robot + away, parts, skip=held):
+                    break
             return self._action(np.array([*away, 0.0]), grip=False)
         if self._stalled(dist):
+            if self._boost.get(held, 0) < MAX_BOOST:
+                # escape first, holding on: straight out of the pocket, exponents doubled
+                self._event("unwedge", held)
+                self._boost[held] = self._boost.get(held, 0) + 1
+                self._unwedge = UNWEDGE_STEPS
+                self._escapes += 1
+                return self._act_unwedge(pose, parts, held)
             self._attempts[held] = self._attempts.get(held, 0) + 1
             self._abandon(held, "stall_move")
             return self._action(np.zeros(3), grip=False)
-        if dist <= task.step_length:
+        robot = q - d * heading_vector(heading)
+        if dist <= task.step_length and self._clear(
+            robot + (goal - q), parts, skip=held, carried=(goal, held)
+        ):
             # final step: straight onto the goal (a pure translation of robot and part)
             self.subtask = None
             self._on_goal = True
@@ -422,6 +462,96 @@ class NavigationController:
         bearing = float(wrap_angle(math.atan2(offset[1], offset[0]) - pose[2]))
         half = task.grasp_half_angle
         self._grasp_offset = float(np.clip(bearing, -half, half))
+
+    def _act_unwedge(
+        self, pose: NDArray[np.float64], parts: NDArray[np.float64], held: int | None
+    ) -> Any:
+        """One straight step away from the obstacles near the robot (and the carried part):
+        the escape from a pocket where the clearance cap leaves the law no room to move."""
+        task = self.task
+        self._unwedge = max(self._unwedge - 1, 0)
+        self.subtask = None
+        push = np.zeros(2)
+        centres = [(pose[:2], task.robot_radius)]
+        if held is not None:
+            centres.append((parts[held], float(task.radii[held])))
+        lo, hi = np.array(task.workspace[:2]), np.array(task.workspace[2:])
+        for centre, radius in centres:
+            for j in range(task.n_parts):
+                if j == held:
+                    continue
+                off = centre - parts[j]
+                dist = float(np.hypot(*off))
+                gap = dist - radius - float(task.radii[j])
+                if gap < UNWEDGE_REACH and dist > 1e-9:
+                    push += off / dist / (max(gap, 0.0) + 0.1)
+            for axis in range(2):
+                if centre[axis] - lo[axis] - radius < UNWEDGE_REACH:
+                    push[axis] += 1.0 / (max(centre[axis] - lo[axis] - radius, 0.0) + 0.1)
+                if hi[axis] - centre[axis] - radius < UNWEDGE_REACH:
+                    push[axis] -= 1.0 / (max(hi[axis] - centre[axis] - radius, 0.0) + 0.1)
+        # and sideways to the target, alternating sides with each stall (a pocket the
+        # potentials hold the robot in is left round its edge)
+        i = held if held is not None else self.target
+        if i is not None:
+            here = parts[held] if held is not None else pose[:2]
+            there = task.goals_array[i] if held is not None else parts[i]
+            to = there - here
+            dist = float(np.hypot(*to))
+            if dist > 1e-9:
+                side = 1.0 if self._escapes % 2 == 0 else -1.0
+                push += 0.5 * side * np.array([-to[1], to[0]]) / dist + 0.5 * to / dist
+        n = float(np.hypot(*push))
+        step = np.zeros(3)
+        if n > 1e-12:
+            step[:2] = 0.5 * task.step_length * push / n
+            skip = -1 if held is None else held
+
+            def gap(shift: NDArray[np.float64]) -> float:
+                carried = None if held is None else (parts[held] + shift, held)
+                return self._min_gap(pose[:2] + shift, parts, skip=skip, carried=carried)
+
+            # never closer than 0.05 to anything, unless the step opens the tightest gap
+            if gap(step[:2]) < min(0.05, gap(np.zeros(2))):
+                step[:2] = 0.0
+        return self._action(step, grip=held is not None)
+
+    def _min_gap(
+        self,
+        robot: NDArray[np.float64],
+        parts: NDArray[np.float64],
+        *,
+        skip: int,
+        carried: tuple[NDArray[np.float64], int] | None = None,
+    ) -> float:
+        """Smallest gap from a robot at ``robot`` (and the carried part ``carried =
+        (position, index)``) to every other part and to the walls, on the estimate."""
+        task = self.task
+        others = np.array([j for j in range(task.n_parts) if j != skip], dtype=int)
+        lo, hi = np.array(task.workspace[:2]), np.array(task.workspace[2:])
+        disks = [(robot, task.robot_radius)]
+        if carried is not None:
+            disks.append((carried[0], float(task.radii[carried[1]])))
+        out = math.inf
+        for centre, radius in disks:
+            if others.size:
+                gap = np.hypot(*(parts[others] - centre).T) - (radius + task.radii[others])
+                out = min(out, float(np.min(gap)))
+            out = min(out, float(np.min(centre - lo)) - radius, float(np.min(hi - centre)) - radius)
+        return out
+
+    def _clear(
+        self,
+        robot: NDArray[np.float64],
+        parts: NDArray[np.float64],
+        *,
+        skip: int,
+        carried: tuple[NDArray[np.float64], int] | None = None,
+    ) -> bool:
+        """Whether the straight steps that bypass the potentials' law (the final step onto a
+        goal, backing off after a release) keep :data:`STRAIGHT_CLEARANCE` from the other
+        parts and the walls."""
+        return self._min_gap(robot, parts, skip=skip, carried=carried) >= STRAIGHT_CLEARANCE
 
     def _is_placed(self, parts: NDArray[np.float64], i: int) -> bool:
         """Placed judgement on the estimate, with hysteresis for parts we released."""
@@ -477,10 +607,16 @@ class NavigationController:
             step = step * (cap / n)
         return self._action(np.array([*step, 0.0]), grip=False)
 
-    def _select(self, parts: NDArray[np.float64]) -> None:
+    def _select(self, parts: NDArray[np.float64], pose: NDArray[np.float64] | None = None) -> None:
         todo = sorted(self._todo)
         skipped = {i for _, i in self._skip}
-        i = next_part(parts, self.task, exclude=skipped, candidates=todo)
+        # corrections (parts released before) go to the nearest; first moves follow h(b)
+        again = [j for j in todo if self._attempts.get(j, 0) > 0 and j not in skipped]
+        if again and pose is not None:
+            dist = [float(np.hypot(*(parts[j] - pose[:2]))) for j in again]
+            i: int | None = again[int(np.argmin(dist))]
+        else:
+            i = next_part(parts, self.task, exclude=skipped, candidates=todo)
         if i is None and self._skip and todo:
             self._skip.clear()
             i = next_part(parts, self.task, candidates=todo)

@@ -287,7 +287,9 @@ class PartsTracker:
         extra = extra + turn * (self.cov[i] + robot_cov[:2, :2])
         self.cov[i] = self.cov[i] + 0.5 * (extra + extra.T)
 
-    def _predict_pushes(self, held: int | None, robot_mean: FloatArray, robot_cov: FloatArray) -> None:
+    def _predict_pushes(
+        self, held: int | None, robot_mean: FloatArray, robot_cov: FloatArray
+    ) -> None:
         """The push stage: the robot and the carried part, then one chain hop."""
         free = np.ones(len(self.mean), dtype=bool)
         if held is not None:
@@ -303,7 +305,9 @@ class PartsTracker:
             others[j] = False
             self._push_from(self.mean[j].copy(), self.cov[j].copy(), float(self.radii[j]), others)
 
-    def _push_from(self, x: FloatArray, cov_x: FloatArray, radius: float, which: NDArray[np.bool_]) -> None:
+    def _push_from(
+        self, x: FloatArray, cov_x: FloatArray, radius: float, which: NDArray[np.bool_]
+    ) -> None:
         """Apply the push of a disk at ``x`` (belief ``N(x, cov_x)``) to the parts ``which``."""
         idx = np.flatnonzero(which)
         if idx.size == 0:
@@ -357,18 +361,20 @@ class PartsTracker:
     def _update_outliers(self, z: FloatArray, nis: FloatArray) -> tuple[FloatArray, FloatArray]:
         m, c, r = self.mean, self.cov, self.r
         s = c + r
-        log_in = math.log1p(-self._eps) - math.log(2.0 * math.pi) - 0.5 * np.log(
-            np.linalg.det(s)
-        ) - 0.5 * nis
+        log_in = (
+            math.log1p(-self._eps)
+            - math.log(2.0 * math.pi)
+            - 0.5 * np.log(np.linalg.det(s))
+            - 0.5 * nis
+        )
         log_out = math.log(self._eps) + self._log_u
         pi_in = 1.0 / (1.0 + np.exp(np.clip(log_out - log_in, -700.0, 700.0)))
         um, uc = kf_update_2d(m, c, z, r)
         w = pi_in[:, None]
         mean = w * um + (1.0 - w) * m
         du, dm = um - mean, m - mean
-        cov = (
-            w[..., None] * (uc + np.einsum("ni,nj->nij", du, du))
-            + (1.0 - w)[..., None] * (c + np.einsum("ni,nj->nij", dm, dm))
+        cov = w[..., None] * (uc + np.einsum("ni,nj->nij", du, du)) + (1.0 - w)[..., None] * (
+            c + np.einsum("ni,nj->nij", dm, dm)
         )
         return mean, 0.5 * (cov + np.swapaxes(cov, -1, -2))
 
