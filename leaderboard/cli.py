@@ -9,7 +9,7 @@ run
 board
     Build the leaderboard from records.
 reproduce
-    Reproduce the paper's experiments (paper-v1 and crlb-v1): figures and summary.md.
+    Reproduce the paper's experiments (paper-v2 and crlb-v2): figures and summary.md.
 train
     Train a Stable-Baselines3 policy (the ``rl`` extra).
 """
@@ -183,7 +183,7 @@ def _add_run(sub: Any) -> None:
     p = sub.add_parser(
         "run",
         help="run a method on a benchmark suite, appending one JSON record per episode",
-        description="Run one method on every episode of a suite (paper-v1, crlb-v1, robust-v1, "
+        description="Run one method on every episode of a suite (paper-v2, crlb-v2, robust-v2, "
         "rl-v1 or a TOML path). Records are appended atomically to OUT/SUITE-SPLIT.jsonl; a "
         "killed run resumes where it stopped.",
     )

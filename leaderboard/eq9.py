@@ -1,4 +1,4 @@
-"""The seed's CRLB study (suite ``crlb-v1``): truth by eq. 9 and both Cramér-Rao bounds.
+"""The seed's CRLB study (suite ``crlb-v2``): truth by eq. 9 and both Cramér-Rao bounds.
 
 Truth (SPEC.md §3, "Truth in the seed's CRLB study"): ``r_{k+1} = f(r_k) + η_k`` with
 ``f(x) = x + τ·u(x)``, the control law of the analytic controller evaluated at the *true*
@@ -92,6 +92,8 @@ class _Truth:
     def __init__(self, pose: FloatArray, parts: FloatArray) -> None:
         self.robot_mean = pose
         self.parts_mean = parts
+        # a point-mass belief: the placement rule is exact on the truth
+        self.parts_cov = np.zeros((len(parts), 2, 2))
 
 
 def _position_bound(j: FloatArray) -> tuple[FloatArray, NDArray[np.bool_]]:

@@ -7,7 +7,7 @@ estimator (a built-in name, a third-party spec, or the harness-internal ``oracle
 episode, and returns JSON metrics. The method only ever sees observations and the task; the
 truth is read here, from the unwrapped env.
 
-Suites whose truth is the seed's eq. 9 (``crlb-v1``) are run by :mod:`leaderboard.eq9`.
+Suites whose truth is the seed's eq. 9 (``crlb-v2``) are run by :mod:`leaderboard.eq9`.
 """
 
 from __future__ import annotations
@@ -36,6 +36,7 @@ __all__ = [
     "build_estimator",
     "build_policy",
     "env_bound",
+    "parts_bound_gap",
     "evaluate_episode",
     "excess_kurtosis",
 ]
@@ -89,19 +90,29 @@ def build_estimator(
     return make_estimator(spec, **_accepted(cls, dict(defaults or {}), dict(kwargs)))
 
 
-def build_policy(spec: str, kwargs: dict[str, Any] | None = None) -> Any:
-    """The policy of a method: ``nav``, ``module:Class``, ``path.py:Class`` or an SB3 model."""
+def build_policy(
+    spec: str, kwargs: dict[str, Any] | None = None, defaults: dict[str, Any] | None = None
+) -> Any:
+    """The policy of a method: ``nav``, ``module:Class``, ``path.py:Class`` or an SB3 model.
+
+    ``defaults`` (a suite's ``[policy_defaults]``, e.g. the controller's ``placement`` rule)
+    go to a policy class that accepts them; ``kwargs`` (the method's own) always do.
+    """
     kwargs = dict(kwargs or {})
     if spec == "nav":
         from baselines.nav import NavigationController
 
-        return NavigationController(**kwargs)
+        return NavigationController(
+            **_accepted(NavigationController, dict(defaults or {}), kwargs)
+        )
     if spec.endswith(".zip") or (":" not in spec):
         from baselines.rl.policy import load_policy  # optional extra
 
         return load_policy(spec, **kwargs)
     obj = load_object(spec)
-    return obj(**kwargs) if isinstance(obj, type) else obj
+    if isinstance(obj, type):
+        return obj(**_accepted(obj, dict(defaults or {}), kwargs))
+    return obj
 
 
 def env_bound(task: Task, steps: int) -> NDArray[np.float64]:
@@ -155,6 +166,41 @@ def _layout_options(env: PartsRearrangeEnv, episode: EpisodeSpec) -> dict[str, A
     return {"layout": {"robot": st.robot.tolist(), "parts": st.parts.tolist(), "goals": goals}}
 
 
+def parts_bound_gap(result: EpisodeResult, task: Task) -> float | None:
+    """``crlb_gap`` of the parts on their contact-free stretches from the start.
+
+    A part that nothing has touched, grasped or held since the episode began is a static
+    2-D position read every step with ``N(0, σ² I)`` noise: after ``k + 1`` readings its
+    bound is ``J⁻¹ = σ²/(k + 1) I`` (the same prior as the filters' ``N(z₀, σ² I)``), so
+    ``CRLB_k² = 2σ²/(k + 1)``. Each part's stretch ends at the step of its first contact
+    (``info["touched"]``) or grasp; the gap is the RMS ratio over every (part, step) of the
+    stretches (1 = efficient). None without part estimates, under noise ``none`` or a
+    non-Gaussian noise model (no Gaussian bound).
+    """
+    if result.parts_estimates is None or task.noise_free or task.noise_model != "gaussian":
+        return None
+    k_all, p = result.parts_estimates.shape[:2]
+    end = np.full(p, k_all)
+    for k, info in enumerate(result.infos, start=1):
+        for j in info["touched"]:
+            end[j] = min(end[j], k)
+        if info.get("grasped") is not None:
+            end[int(info["grasped"])] = min(end[int(info["grasped"])], k)
+    var = max(float(task.meas_var), float(task.variance_floor))
+    err2: list[float] = []
+    bound2: list[float] = []
+    for j in range(p):
+        n = int(end[j])
+        if n == 0:
+            continue
+        e = result.parts_estimates[:n, j] - result.parts[:n, j]
+        err2.extend(np.sum(e * e, axis=1).tolist())
+        bound2.extend((2.0 * var / np.arange(1, n + 1)).tolist())
+    if not err2:
+        return None
+    return float(np.sqrt(np.mean(err2)) / np.sqrt(np.mean(bound2)))
+
+
 def score(result: EpisodeResult, task: Task, extra: dict[str, Any]) -> dict[str, Any]:
     """JSON metrics of an episode on the environment's truth."""
     metrics: dict[str, Any] = dict(result.summary)
@@ -172,6 +218,9 @@ def score(result: EpisodeResult, task: Task, extra: dict[str, Any]) -> dict[str,
         free = ~(contact | np.roll(contact, 1))
         free[0] = True
         metrics["crlb_gap_free"] = crlb.crlb_gap(err, bound, mask=free)
+        gap_parts = parts_bound_gap(result, task)
+        if gap_parts is not None:
+            metrics["crlb_gap_parts"] = gap_parts
     metrics.update(extra)
     return metrics
 
@@ -187,7 +236,9 @@ def evaluate_episode(method: MethodSpec, episode: EpisodeSpec) -> dict[str, Any]
     env = _make_env(episode)
     try:
         options = _layout_options(env, episode)
-        policy = build_policy(method.policy, dict(method.policy_kwargs))
+        policy = build_policy(
+            method.policy, dict(method.policy_kwargs), defaults=episode.policy_defaults
+        )
         estimator = build_estimator(
             method.estimator,
             dict(method.estimator_kwargs),

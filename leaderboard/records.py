@@ -4,7 +4,7 @@ Schema version 1 (:data:`SCHEMA_VERSION`); every line is one JSON object with th
 
 ===============  ========================================================================
 ``schema``       ``1``
-``suite``        suite name, e.g. ``"paper-v1"``
+``suite``        suite name, e.g. ``"paper-v2"``
 ``suite_version`` int, the suite file's ``version``
 ``split``        ``"dev"`` or ``"test"``
 ``method``       ``{"policy", "estimator", "estimator_kwargs", "policy_kwargs", "label"}``

@@ -1,8 +1,8 @@
 """``parts-bench reproduce``: the paper's experiments, figures and claims from records.
 
-:func:`reproduce` runs ``paper-v1`` (seed Figs 1–3) for the paper's methods and the two
+:func:`reproduce` runs ``paper-v2`` (seed Figs 1–3) for the paper's methods and the two
 that answer the motion-model question, with the suite's noise-free reference runs, and
-``crlb-v1`` (seed Figs 4–6, the eq. 9 truth of :mod:`leaderboard.eq9`) for the seed's
+``crlb-v2`` (seed Figs 4–6, the eq. 9 truth of :mod:`leaderboard.eq9`) for the seed's
 particle filter; then :func:`summarize` derives, from the records only,
 
 * ``figures/fig1.png`` … ``fig3.png`` (``dry`` and ``kh`` ratios against difficulty per
@@ -14,7 +14,7 @@ particle filter; then :func:`summarize` derives, from the records only,
   velocity known, does the seed's closed-loop motion model beat a Kalman filter with the
   control input?";
 * how the episodes ended (:mod:`leaderboard.outcome`): outcome shares per cell and method
-  of both suites, and a caveat on every claim resting on ``dry``/``kh`` of paper-v1 cells
+  of both suites, and a caveat on every claim resting on ``dry``/``kh`` of paper-v2 cells
   in which truncated episodes are more than half (marked † in Figs 1–3 too).
 
 :func:`summarize` is deterministic (fixed bootstrap seeds, records sorted by episode), so
@@ -86,9 +86,9 @@ PF = MethodSpec(policy="nav", estimator="opt-pf", estimator_kwargs={"motion": "c
 KALMAN = MethodSpec(policy="nav", estimator="kalman")
 PF_CI = MethodSpec(policy="nav", estimator="opt-pf", estimator_kwargs={"motion": "control-input"})
 
-#: ``paper-v1`` methods: the paper's two, and the two that answer the motion-model question.
+#: ``paper-v2`` methods: the paper's two, and the two that answer the motion-model question.
 PAPER_METHODS: tuple[MethodSpec, ...] = (RAW, PF, KALMAN, PF_CI)
-#: ``crlb-v1`` methods: the seed's particle filter.
+#: ``crlb-v2`` methods: the seed's particle filter.
 CRLB_METHODS: tuple[MethodSpec, ...] = (PF,)
 #: A relative reduction at least this large (of the baseline's mean) counts as "marked".
 MARKED: float = 0.20
@@ -96,7 +96,7 @@ MARKED: float = 0.20
 KURTOSIS_RANGE: tuple[float, float] = (1.5, 2.0)
 
 HELD, NOT_HELD, INCONCLUSIVE = "held", "not held", "inconclusive"
-_PAPER, _CRLB = "paper-v1", "crlb-v1"
+_PAPER, _CRLB = "paper-v2", "crlb-v2"
 _TABLE_METRICS = ("dry_ratio", "kh_ratio", "collisions", "rmse_robot", "crlb_gap", "success")
 
 Rec = dict[str, Any]
@@ -107,12 +107,12 @@ Rec = dict[str, Any]
 
 
 def crlb_unavailable() -> str | None:
-    """Why ``crlb-v1`` cannot run here (``leaderboard.eq9`` missing or incomplete), or None."""
+    """Why ``crlb-v2`` cannot run here (``leaderboard.eq9`` missing or incomplete), or None."""
     if importlib.util.find_spec("leaderboard.eq9") is None:
         return "leaderboard.eq9 (the eq. 9 truth process) is not installed in this checkout"
     try:
         mod = importlib.import_module("leaderboard.eq9")
-    except Exception as exc:  # a half-written module must not stop the paper-v1 part
+    except Exception as exc:  # a half-written module must not stop the paper-v2 part
         return f"leaderboard.eq9 fails to import: {type(exc).__name__}: {exc}"
     if not callable(getattr(mod, "evaluate_eq9", None)):
         return "leaderboard.eq9 has no evaluate_eq9(method, episode)"
@@ -140,7 +140,7 @@ def reproduce(
     Parameters
     ----------
     out_dir : path-like
-        Records go to ``OUT_DIR/paper-v1-dev.jsonl`` and ``OUT_DIR/crlb-v1-dev.jsonl``
+        Records go to ``OUT_DIR/paper-v2-dev.jsonl`` and ``OUT_DIR/crlb-v2-dev.jsonl``
         (``-quick`` in the names with ``quick``), the figures to ``OUT_DIR/figures/``, the
         summary to ``OUT_DIR/summary.md`` and the timing split to ``OUT_DIR/timing.json``.
         Records already there are reused (resume).
@@ -158,7 +158,7 @@ def reproduce(
 
     Notes
     -----
-    ``crlb-v1`` is skipped, with a message, when :func:`crlb_unavailable` says why; the
+    ``crlb-v2`` is skipped, with a message, when :func:`crlb_unavailable` says why; the
     summary then marks the claims that need it as inconclusive (not measured).
     """
     from leaderboard.runner import run_suite
@@ -532,15 +532,15 @@ def _gap_verdict(recs: Sequence[Rec], source: str) -> tuple[str | None, list[str
 
 def _claim_gap(paper: Sequence[Rec], crlb: Sequence[Rec]) -> Verdict:
     """(c) the PF comes closer to the bound at high noise than at low."""
-    s_c, ev_c = _gap_verdict(crlb, "crlb-v1 (eq. 9 truth, Figs 4–6)")
-    s_p, ev_p = _gap_verdict(paper, "paper-v1 (env truth, F̃ = I)")
+    s_c, ev_c = _gap_verdict(crlb, "crlb-v2 (eq. 9 truth, Figs 4–6)")
+    s_p, ev_p = _gap_verdict(paper, "paper-v2 (env truth, F̃ = I)")
     ev = ev_c + ev_p
     if s_c is not None:
         status = s_c
-        src = "crlb-v1, the paper's setting (paper-v1 shown as a second check)"
+        src = "crlb-v2, the paper's setting (paper-v2 shown as a second check)"
     elif s_p is not None:
         status = s_p
-        src = "paper-v1 only (no crlb-v1 gaps in the records)"
+        src = "paper-v2 only (no crlb-v2 gaps in the records)"
     else:
         return Verdict("c", INCONCLUSIVE, "no crlb_gap at both low and high noise", ev)
     word = {
@@ -583,7 +583,7 @@ def _claim_rough(crlb_by_noise: Mapping[str, Sequence[Rec]]) -> Verdict:
         return Verdict(
             "d",
             INCONCLUSIVE,
-            "not measured: no crlb-v1 records with per-step bounds and phases",
+            "not measured: no crlb-v2 records with per-step bounds and phases",
         )
     parts: list[str] = []
     ev = [
@@ -1147,7 +1147,7 @@ def summarize(
     Parameters
     ----------
     records_dir : path-like
-        A folder of ``*.jsonl`` record files (or one file): ``paper-v1`` and ``crlb-v1``
+        A folder of ``*.jsonl`` record files (or one file): ``paper-v2`` and ``crlb-v2``
         records, full or ``-quick``.
     out_dir : path-like, optional
         Where ``summary.md`` and ``figures/`` go (default ``records_dir``).
@@ -1181,15 +1181,15 @@ def summarize(
         f"difference is significant when its CI excludes 0; 'markedly' means a reduction of "
         f"at least {100 * MARKED:.0f} % of the baseline's mean on the same pairs.",
         "",
-        f"- paper-v1 records: {f'`{paper_name}`, {len(paper)}' if paper_name else 'none'}",
-        f"- crlb-v1 records: {f'`{crlb_name}`, {len(crlb)}' if crlb_name else 'none'}",
+        f"- paper-v2 records: {f'`{paper_name}`, {len(paper)}' if paper_name else 'none'}",
+        f"- crlb-v2 records: {f'`{crlb_name}`, {len(crlb)}' if crlb_name else 'none'}",
     ]
     if res.truncated:
         md.append(f"- skipped incomplete lines: {', '.join(res.truncated)}")
     md.append("")
 
     # ---- Figs 1-3 -------------------------------------------------------------------
-    md += ["## Figs 1–3: dry and kh against difficulty (paper-v1)", ""]
+    md += ["## Figs 1–3: dry and kh against difficulty (paper-v2)", ""]
     drawn: list[str] = []
     by_label: dict[str, dict[int, Rec]] = {}
     noises: list[str] = []
@@ -1220,11 +1220,11 @@ def summarize(
             "half of its episodes truncated: " + ("; ".join(marked) if marked else "none") + ".",
         ]
     else:
-        md.append("No paper-v1 records: Figs 1–3 not drawn.")
+        md.append("No paper-v2 records: Figs 1–3 not drawn.")
     md.append("")
 
     # ---- Figs 4-6 -------------------------------------------------------------------
-    md += ["## Figs 4–6: CRLB and PF RMSE against time (crlb-v1)", ""]
+    md += ["## Figs 4–6: CRLB and PF RMSE against time (crlb-v2)", ""]
     crlb_ok = [r for r in _ok(crlb) if r["method"]["label"] == PF.label]
     crlb_by_noise: dict[str, list[Rec]] = {}
     for r in crlb_ok:
@@ -1249,13 +1249,13 @@ def summarize(
     elif not crlb:
         why = crlb_unavailable()
         md.append(
-            "Not drawn: no crlb-v1 records in the records folder"
+            "Not drawn: no crlb-v2 records in the records folder"
             + (f" ({why})." if why else " (run `parts-bench reproduce` to produce them).")
         )
     else:
         n_err = sum(r["status"] != "ok" for r in crlb)
         md.append(
-            f"Not drawn: the crlb-v1 records ({len(crlb)}, {n_err} not ok) lack the per-step "
+            f"Not drawn: the crlb-v2 records ({len(crlb)}, {n_err} not ok) lack the per-step "
             f"keys {', '.join(f'`{k}`' for k in CRLB_KEYS)} that Figs 4–6 need."
         )
     if crlb:
@@ -1273,7 +1273,7 @@ def summarize(
                 _kurtosis_values(r["metrics"])
             )
     if kurt:
-        where.append("paper-v1 (one value per episode: the mean over its steps)")
+        where.append("paper-v2 (one value per episode: the mean over its steps)")
     ck: dict[str, list[float]] = {}
     for r in crlb_ok:
         ck.setdefault(str(r["episode"]["cell"].get("noise")), []).extend(
@@ -1281,12 +1281,12 @@ def summarize(
         )
     ck = {k: v for k, v in ck.items() if v}
     kurt = {k: v for k, v in kurt.items() if v}
-    v_e = _claim_kurtosis(kurt, ", ".join(where) or "paper-v1")
+    v_e = _claim_kurtosis(kurt, ", ".join(where) or "paper-v2")
     if ck:
-        extra = _claim_kurtosis(ck, "crlb-v1")
-        v_e.evidence += ["crlb-v1:", *extra.evidence[1:]]
+        extra = _claim_kurtosis(ck, "crlb-v2")
+        v_e.evidence += ["crlb-v2:", *extra.evidence[1:]]
     kurt_rows = []
-    for src_name, kd in (("paper-v1", kurt), ("crlb-v1", ck)):
+    for src_name, kd in (("paper-v2", kurt), ("crlb-v2", ck)):
         for noise, vals in kd.items():
             a = np.asarray(vals)
             ci = stats.bootstrap_ci(a)
@@ -1335,7 +1335,7 @@ def summarize(
 
     # ---- claims ---------------------------------------------------------------------
     v_a, v_b = _claim_pf_vs_raw(by_label, noises)
-    # (a), (b) rest on dry and kh (or their ratios: the reference runs too) of paper-v1 cells
+    # (a), (b) rest on dry and kh (or their ratios: the reference runs too) of paper-v2 cells
     with_refs = _ratio_metrics(by_label)[0] == "dry_ratio"
     pair = (PF.label, RAW.label)
     v_a.caveat = _truncation_caveat(paper_cells, pair, ("low",), references=with_refs)
@@ -1414,9 +1414,9 @@ def add_reproduce_parser(subparsers: Any) -> argparse.ArgumentParser:
     """
     p: argparse.ArgumentParser = subparsers.add_parser(
         "reproduce",
-        help="run the paper's experiments (paper-v1, crlb-v1); write Figs 1-6 and summary.md",
-        description="Run paper-v1 for nav(raw), nav(opt-pf, closed-loop), nav(kalman), "
-        "nav(opt-pf, control-input) and the noise-free reference, and crlb-v1 for "
+        help="run the paper's experiments (paper-v2, crlb-v2); write Figs 1-6 and summary.md",
+        description="Run paper-v2 for nav(raw), nav(opt-pf, closed-loop), nav(kalman), "
+        "nav(opt-pf, control-input) and the noise-free reference, and crlb-v2 for "
         "nav(opt-pf, closed-loop); then write OUT/figures/fig1..6.png and OUT/summary.md "
         "(each claim of the paper held / not held / inconclusive) from the records only. "
         "Finished episodes in OUT are reused.",

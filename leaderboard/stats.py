@@ -49,6 +49,7 @@ METRIC_DIRECTIONS: dict[str, Literal["lower", "higher"]] = {
     "rmse_robot": "lower",
     "rmse_parts": "lower",
     "crlb_gap": "lower",
+    "crlb_gap_parts": "lower",
     "success": "higher",
 }
 

@@ -4,7 +4,7 @@ A suite file (read with :mod:`tomllib`) has
 
 .. code-block:: toml
 
-    name = "paper-v1"
+    name = "paper-v2"
     version = 1
     description = "..."
     truth = "env"            # "env" (pymunk environment) | "eq9" (the seed's CRLB truth)
@@ -28,6 +28,9 @@ A suite file (read with :mod:`tomllib`) has
     [estimator_defaults]     # to the estimators that take them, unless the method sets them
     n_particles = 100
 
+    [policy_defaults]        # to the policies that take them, unless the method sets them
+    placement = "belief"     # the analytic controller's placement rule ("belief" | "literal")
+
     [reference]              # optional: one noise-free run per arrangement
     noise = "none"
     policy = "nav"
@@ -47,7 +50,7 @@ across methods). Its children ``spawn_key + (0,)``, ``(1,)``, ``(2,)`` give the 
 ``SeedSequence(env_seed)``, children 0, 1, 2), the estimator's and the policy's
 generators. ``arrangement_seed`` is the env seed of replicate 0: the layout comes from its
 layout stream, the noise from ``env_seed`` (they differ only for ``replicates > 1``, the
-``crlb-v1`` Monte-Carlo runs from one arrangement).
+``crlb-v2`` Monte-Carlo runs from one arrangement).
 
 ``entropy`` is derived from ``sha256("parts-rearrange/<name>/v<version>/dev")`` on the
 ``dev`` split; the ``test`` split needs entropy given at run time (never stored in the
@@ -110,6 +113,7 @@ _TOP_KEYS = {
     "grid",
     "episodes",
     "estimator_defaults",
+    "policy_defaults",
     "reference",
     "quick",
 }
@@ -193,6 +197,9 @@ class EpisodeSpec:
         (``env`` | ``closed-loop`` | ``none``).
     estimator_defaults : dict
         Suite defaults for the estimator (e.g. ``n_particles``), overridden by the method.
+    policy_defaults : dict
+        Suite defaults for the policy (e.g. the analytic controller's ``placement`` rule),
+        passed to a policy class that takes them, overridden by the method.
     time_budget_s : float
         Wall-clock budget of this episode.
     deadline : float or None
@@ -215,6 +222,7 @@ class EpisodeSpec:
     truth: str = "env"
     bound: str = "env"
     estimator_defaults: dict[str, Any] = field(default_factory=dict)
+    policy_defaults: dict[str, Any] = field(default_factory=dict)
     time_budget_s: float = DEFAULT_TIME_BUDGET_S
     deadline: float | None = None
 
@@ -290,6 +298,7 @@ class Suite:
     reference: dict[str, Any] | None
     quick_overrides: dict[str, Any]
     is_quick: bool = False
+    policy_defaults: dict[str, Any] = field(default_factory=dict)
     source: str | None = None
 
     @property
@@ -349,6 +358,7 @@ class Suite:
                 "seed_axes": list(self.seed_axes),
             },
             "estimator_defaults": copy.deepcopy(self.estimator_defaults),
+            "policy_defaults": copy.deepcopy(self.policy_defaults),
             "quick": copy.deepcopy(self.quick_overrides),
         }
         if self.reference is not None:
@@ -400,6 +410,7 @@ class Suite:
             "truth": self.truth,
             "bound": self.bound,
             "estimator_defaults": dict(self.estimator_defaults),
+            "policy_defaults": dict(self.policy_defaults),
             "time_budget_s": self.time_budget_s,
         }
         out: list[EpisodeSpec] = []
@@ -535,6 +546,7 @@ def _build(raw: Mapping[str, Any], *, source: str | None, is_quick: bool = False
         replicates=replicates,
         seed_axes=seed_axes,
         estimator_defaults=dict(raw.get("estimator_defaults", {})),
+        policy_defaults=dict(raw.get("policy_defaults", {})),
         reference=reference,
         quick_overrides=quick,
         is_quick=is_quick,
@@ -548,7 +560,7 @@ def list_suites() -> list[str]:
 
 
 def load_suite(name_or_path: str | os.PathLike[str], *, quick: bool = False) -> Suite:
-    """Load a shipped suite by name (``"paper-v1"``) or a TOML file by path.
+    """Load a shipped suite by name (``"paper-v2"``) or a TOML file by path.
 
     Parameters
     ----------
@@ -563,7 +575,7 @@ def load_suite(name_or_path: str | os.PathLike[str], *, quick: bool = False) -> 
 
     Examples
     --------
-    >>> s = load_suite("paper-v1")
+    >>> s = load_suite("paper-v2")
     >>> s.n_episodes("dev")
     120
     """

@@ -1,4 +1,4 @@
-"""crlb-v1's eq. 9 truth: bounds against a finite-difference Jacobian, PF near the bound."""
+"""crlb-v2's eq. 9 truth: bounds against a finite-difference Jacobian, PF near the bound."""
 
 from __future__ import annotations
 
@@ -52,7 +52,7 @@ def test_truth_is_the_controllers_plan_and_pf_is_near_the_bound() -> None:
 
 
 def test_suite_episode_and_bad_methods() -> None:
-    ep = load_suite("crlb-v1", quick=True).episodes()[0]
+    ep = load_suite("crlb-v2", quick=True).episodes()[0]
     out = evaluate_eq9(MethodSpec("nav", "kalman"), ep)
     assert out["steps"] > 10 and out["kurtosis_excess"] is None
     with pytest.raises(ValueError, match="policy must be 'nav'"):

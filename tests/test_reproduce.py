@@ -68,7 +68,7 @@ def _rec(
 def paper_records(
     effect: dict[str, tuple[float, float]], n_arr: int = 6, seed: int = 1
 ) -> list[dict[str, Any]]:
-    """paper-v1 records: ``effect[noise] = (raw factor, pf factor)`` on dry and kh (the
+    """paper-v2 records: ``effect[noise] = (raw factor, pf factor)`` on dry and kh (the
     reference has dry 1 and kh 0.1, below the 0.25 floor, so kh_ratio = kh / 0.25)."""
     rng = np.random.default_rng(seed)
     out: list[dict[str, Any]] = []
@@ -100,7 +100,7 @@ def paper_records(
                     metrics["kurtosis_excess"] = 1.75 + 0.05 * jit[j]
                 out.append(
                     _rec(
-                        "paper-v1", m, index, {"difficulty": d, "noise": noise}, [sc, a, 0], metrics
+                        "paper-v2", m, index, {"difficulty": d, "noise": noise}, [sc, a, 0], metrics
                     )
                 )
             index += 1
@@ -108,7 +108,7 @@ def paper_records(
         for a in range(n_arr):
             out.append(
                 _rec(
-                    "paper-v1",
+                    "paper-v2",
                     RAW,
                     index,
                     {"difficulty": d, "noise": "none"},
@@ -126,7 +126,7 @@ def math_gap(noise: str) -> float:
 
 
 def crlb_records(n_runs: int = 12, length: int = 60, seed: int = 2) -> list[dict[str, Any]]:
-    """crlb-v1 records: a smooth bound in engage, a jagged one in move; gap 1.5 at low
+    """crlb-v2 records: a smooth bound in engage, a jagged one in move; gap 1.5 at low
     noise, 1.1 at high."""
     rng = np.random.default_rng(seed)
     out = []
@@ -153,7 +153,7 @@ def crlb_records(n_runs: int = 12, length: int = 60, seed: int = 2) -> list[dict
             }
             out.append(
                 _rec(
-                    "crlb-v1", PF, index, {"difficulty": "hard", "noise": noise}, [0, 0, r], metrics
+                    "crlb-v2", PF, index, {"difficulty": "hard", "noise": noise}, [0, 0, r], metrics
                 )
             )
             index += 1
@@ -174,8 +174,8 @@ CLEAR = {"low": (1.10, 1.02), "medium": (3.0, 1.2), "high": (6.0, 2.0)}
 
 
 def test_clear_pf_win_marks_claims_held_and_draws_figures(tmp_path: Path) -> None:
-    write(tmp_path / "paper-v1-dev.jsonl", paper_records(CLEAR))
-    write(tmp_path / "crlb-v1-dev.jsonl", crlb_records())
+    write(tmp_path / "paper-v2-dev.jsonl", paper_records(CLEAR))
+    write(tmp_path / "crlb-v2-dev.jsonl", crlb_records())
     path = summarize(tmp_path, tmp_path / "out")
     md = path.read_text()
     v = verdicts(md)
@@ -197,13 +197,13 @@ def test_no_pf_effect_marks_claims_not_held(tmp_path: Path) -> None:
         if r["method"]["label"] == PF.label:
             r["metrics"]["kurtosis_excess"] = 0.0 + 0.01 * (r["episode"]["index"] % 3)
             r["metrics"]["rmse_robot"] *= 2.0
-    write(tmp_path / "paper-v1-dev.jsonl", recs)
+    write(tmp_path / "paper-v2-dev.jsonl", recs)
     md = summarize(tmp_path).read_text()
     v = verdicts(md)
     assert v["b"] == "not held"
     assert v["a"] in ("inconclusive", "not held")
     assert v["e"] == "not held"
-    assert v["d"] == "inconclusive"  # no crlb-v1 records: not measured
+    assert v["d"] == "inconclusive"  # no crlb-v2 records: not measured
     assert "**No**" in md
     assert "Figs 4–6" in md and "Not drawn" in md
     assert (tmp_path / "figures" / "fig1.png").is_file()
@@ -214,7 +214,7 @@ def test_summary_is_deterministic_and_order_free(tmp_path: Path) -> None:
     recs = paper_records(CLEAR, n_arr=3) + crlb_records(n_runs=4)
     recs.append(
         _rec(
-            "paper-v1",
+            "paper-v2",
             MethodSpec("nav", "sir-pf"),
             0,
             {"difficulty": "easy", "noise": "low"},
@@ -265,9 +265,9 @@ def test_crlb_curves_align_and_combine_in_squared_domain() -> None:
 
 TINY = textwrap.dedent(
     """
-    name = "paper-v1"
+    name = "paper-v2"
     version = 1
-    description = "tiny stand-in for paper-v1: p = 2, one cell, one arrangement"
+    description = "tiny stand-in for paper-v2: p = 2, one cell, one arrangement"
     truth = "env"
     bound = "env"
     time_budget_s = 60.0
@@ -343,8 +343,8 @@ def test_crlb_records_without_per_step_keys_are_reported(tmp_path: Path) -> None
     recs = crlb_records(n_runs=3)
     for r in recs:
         r["metrics"] = {"rmse_robot": 1.0, "crlb_gap": 1.0}
-    write(tmp_path / "paper-v1-dev.jsonl", paper_records(CLEAR, n_arr=2))
-    write(tmp_path / "crlb-v1-dev.jsonl", recs)
+    write(tmp_path / "paper-v2-dev.jsonl", paper_records(CLEAR, n_arr=2))
+    write(tmp_path / "crlb-v2-dev.jsonl", recs)
     md = summarize(tmp_path, figures=False).read_text()
     assert "lack the per-step keys" in md and "`sq_err`" in md
     assert verdicts(md)["d"] == "inconclusive"
@@ -357,7 +357,7 @@ def test_reproduce_orchestrates_both_suites_and_skips_crlb_when_missing(
     import leaderboard.runner as runner
 
     calls: list[tuple[str, list[str], bool]] = []
-    data = {"paper-v1": paper_records(CLEAR, n_arr=2), "crlb-v1": crlb_records(n_runs=3)}
+    data = {"paper-v2": paper_records(CLEAR, n_arr=2), "crlb-v2": crlb_records(n_runs=3)}
 
     def fake_run_suite(suite: str, methods: Any, fn: str, **kw: Any) -> runner.RunSummary:
         assert fn == rp.EPISODE_FN and kw["workers"] == 2
@@ -370,22 +370,22 @@ def test_reproduce_orchestrates_both_suites_and_skips_crlb_when_missing(
     monkeypatch.setattr(runner, "run_suite", fake_run_suite)
     monkeypatch.setattr(rp, "crlb_unavailable", lambda: None)
     path = rp.reproduce(tmp_path / "a", workers=2)
-    assert [c[0] for c in calls] == ["paper-v1", "crlb-v1"]
+    assert [c[0] for c in calls] == ["paper-v2", "crlb-v2"]
     assert calls[0][1] == [RAW.label, PF.label, KALMAN.label, PF_CI.label]
     assert calls[1][1] == [PF.label]
     timing = json.loads((tmp_path / "a" / "timing.json").read_text())
-    assert set(timing["suites"]) == {"paper-v1", "crlb-v1"}
+    assert set(timing["suites"]) == {"paper-v2", "crlb-v2"}
     assert verdicts(path.read_text())["d"] == "held"
     assert "timing (wall" in capsys.readouterr().out
 
     calls.clear()
     monkeypatch.setattr(rp, "crlb_unavailable", lambda: "leaderboard.eq9 is not installed")
     path = rp.reproduce(tmp_path / "b", quick=True, progress=False)
-    assert [c[0] for c in calls] == ["paper-v1"] and calls[0][2] is True
-    assert "skipping crlb-v1" in capsys.readouterr().err
+    assert [c[0] for c in calls] == ["paper-v2"] and calls[0][2] is True
+    assert "skipping crlb-v2" in capsys.readouterr().err
     md = path.read_text()
     assert "Not drawn" in md and verdicts(md)["d"] == "inconclusive"
-    assert "`paper-v1-quick (dev)`" in md and verdicts(md)["b"] == "held"
+    assert "`paper-v2-quick (dev)`" in md and verdicts(md)["b"] == "held"
 
 
 def test_truncation_dominated_cells_are_marked_in_summary_and_figures(tmp_path: Path) -> None:
@@ -399,7 +399,7 @@ def test_truncation_dominated_cells_are_marked_in_summary_and_figures(tmp_path: 
         trunc = r["method"]["label"] == RAW.label and c == {"difficulty": "easy", "noise": "low"}
         r["metrics"]["outcome"] = "truncated" if trunc else "policy_stop"
         r["metrics"]["policy_done"] = not trunc
-    write(tmp_path / "paper-v1-dev.jsonl", recs)
+    write(tmp_path / "paper-v2-dev.jsonl", recs)
     md = summarize(tmp_path, figures=False).read_text()
     assert "| low | easy (23) | nav(raw) | 6 |" in md  # the Figs 1-3 table, unchanged
     assert (

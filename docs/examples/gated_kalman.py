@@ -9,9 +9,9 @@ track them (:class:`estimators.parts.PartsTracker`).
 
 Run it on a suite and compare it with the committed baselines::
 
-    parts-bench run --suite robust-v1 --estimator docs/examples/gated_kalman.py:GatedKalman \\
+    parts-bench run --suite robust-v2 --estimator docs/examples/gated_kalman.py:GatedKalman \\
         --workers 2 --out my-results
-    parts-bench board leaderboard/results/robust-v1-dev.jsonl my-results/robust-v1-dev.jsonl \\
+    parts-bench board leaderboard/results/robust-v2-dev.jsonl my-results/robust-v2-dev.jsonl \\
         --out-md my-board.md --out-html my-board.html
 """
 
