@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 
 from estimators import (
-    KalmanEstimator,
     OptimalParticleEstimator,
     ParticleFilter,
     kf_predict,
@@ -20,7 +19,7 @@ from estimators import (
 from estimators.model import command_displacement
 from estimators.noise import PoseNoise
 from estimators.particle import BACKENDS, numba_available, resolve_backend
-from estimators.parts import static_kf_step
+from estimators.parts import kf_update_2d
 from parts_env.geometry import wrap_angle
 from parts_env.task import make_task
 
@@ -222,23 +221,19 @@ def test_estimators_agree_across_backends():
         return {"observation": vec, "achieved_goal": z.ravel(), "desired_goal": z.ravel()}
 
     obs_list = [obs(r, held=0 if 8 <= k < 14 else None) for k, r in enumerate(readings)]
-    for cls in (OptimalParticleEstimator, KalmanEstimator):
-        outs = []
-        for backend in ("numpy", "numba"):
-            est = (
-                cls(100, backend=backend)
-                if cls is OptimalParticleEstimator
-                else cls(backend=backend)
-            )
-            o = [est.reset(obs_list[0], task, rng=np.random.default_rng(5))]
-            a = np.array([0.3, -0.2, 0.1, 0.0])
-            o += [est.step(a, ob) for ob in obs_list[1:]]
-            outs.append(o)
-        for a, c in zip(*outs, strict=True):
-            assert circ_close(a.robot_mean, c.robot_mean, 1e-11)
-            np.testing.assert_allclose(c.robot_cov, a.robot_cov, rtol=1e-9, atol=1e-12)
-            np.testing.assert_allclose(c.parts_mean, a.parts_mean, rtol=0, atol=1e-10)
-            np.testing.assert_allclose(c.parts_cov, a.parts_cov, rtol=1e-9, atol=1e-12)
+    # (the Kalman estimator has no backend: its parts tracker is numpy only)
+    outs = []
+    for backend in ("numpy", "numba"):
+        est = OptimalParticleEstimator(100, backend=backend)
+        o = [est.reset(obs_list[0], task, rng=np.random.default_rng(5))]
+        a = np.array([0.3, -0.2, 0.1, 0.0])
+        o += [est.step(a, ob) for ob in obs_list[1:]]
+        outs.append(o)
+    for a, c in zip(*outs, strict=True):
+        assert circ_close(a.robot_mean, c.robot_mean, 1e-11)
+        np.testing.assert_allclose(c.robot_cov, a.robot_cov, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(c.parts_mean, a.parts_mean, rtol=0, atol=1e-10)
+        np.testing.assert_allclose(c.parts_cov, a.parts_cov, rtol=1e-9, atol=1e-12)
 
 
 # ------------------------------------------------------------------ numerics used
@@ -285,8 +280,9 @@ def test_circular_mean_about_a_reference_is_an_identity(spread):
         assert abs(wrap_angle(resid_mean - circ)) > 1e-4  # a different estimator
 
 
-@pytest.mark.parametrize("backend", ["numpy", pytest.param("numba", marks=needs_numba)])
-def test_closed_form_part_filters_equal_the_general_kalman_update(backend):
+def test_batched_part_update_equals_the_general_kalman_update():
+    """The parts tracker's batched 2-D update (numpy; the tracker no longer uses the numba
+    kernel ``parts_kf_step``) against the general Kalman functions."""
     rng = np.random.default_rng(3)
     p = 7
     a = rng.normal(size=(p, 2, 2))
@@ -295,15 +291,12 @@ def test_closed_form_part_filters_equal_the_general_kalman_update(backend):
     b = rng.normal(size=(2, 2))
     q, r = 0.06 * np.eye(2), b @ b.T + 0.2 * np.eye(2)
     ref_m, ref_c = kf_update(*kf_predict(mean, cov, q), z, r)
-    if backend == "numpy":
-        m, c = static_kf_step(mean, cov, z, q, r)
-    else:
-        from estimators import _kernels
-
-        m, c = mean.copy(), cov.copy()
-        _kernels.parts_kf_step(m, c, z, q, r, 2)
-        assert np.array_equal(m[2], mean[2]) and np.array_equal(c[2], cov[2])  # skipped
-        m[2], c[2] = ref_m[2], ref_c[2]
+    m, c = kf_update_2d(mean, cov + q, z, r)
+    np.testing.assert_allclose(m, ref_m, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(c, ref_c, rtol=0, atol=1e-12)
+    rs = np.stack([r * (1 + i) for i in range(p)])  # a per-part reading covariance
+    ref_m, ref_c = kf_update(mean, cov, z, rs)
+    m, c = kf_update_2d(mean, cov, z, rs)
     np.testing.assert_allclose(m, ref_m, rtol=0, atol=1e-12)
     np.testing.assert_allclose(c, ref_c, rtol=0, atol=1e-12)
 

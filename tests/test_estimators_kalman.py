@@ -7,7 +7,6 @@ import pytest
 
 from estimators import KalmanEstimator, kf_predict, kf_update
 from estimators.model import command_displacement, floored_cov
-from parts_env.geometry import heading_normal, heading_vector
 from parts_env.task import make_task
 
 
@@ -106,20 +105,26 @@ def test_kf_functions_are_batched_over_leading_axis():
         np.testing.assert_allclose(bc[i], c1, atol=1e-12)
 
 
+@pytest.mark.parametrize("part_model", ["static", "random-walk"])
 @pytest.mark.parametrize("noise", ["low", "high"])
-def test_kalman_estimator_equals_dense_posterior(noise):
-    """Robot (control input, heading far from the wrap) and parts (static model), flat prior."""
+def test_kalman_estimator_equals_dense_posterior(noise, part_model):
+    """Robot (control input, heading far from the wrap) and parts, flat prior. The parts are
+    far from the robot's path (no push): a static part is one constant position observed
+    k + 1 times, a random-walk part (the seed's model) a chain with ``task.proc_var``."""
     rng = np.random.default_rng(3)
     task = make_task(3, noise=noise)
-    est = KalmanEstimator()
+    est = KalmanEstimator(part_model=part_model)
     steps = 7
-    parts = rng.uniform(5, 25, size=(3, 2))
+    # beyond the workspace (the sensor reads 25 units past it): at noise high the beliefs are
+    # so wide that a part anywhere in the workspace has a push probability above the
+    # tracker's cut-off (1e-9) and moves by ~1e-9
+    parts = np.array([[45.0, 45.0], [45.0, -20.0], [-20.0, 45.0]])
     actions = [np.r_[rng.uniform(-1, 1, 3) * [1, 1, 0.2], 0.0] for _ in range(steps)]
     robot = np.array([10.0, 12.0, 0.3])
     obs_list = []
     for k in range(steps + 1):
         z = robot + rng.normal(size=3) * np.sqrt(np.diag(task.meas_cov)) * [1, 1, 0.2]
-        zp = parts + rng.normal(size=(3, 2))
+        zp = parts + rng.normal(size=(3, 2)) * np.sqrt(task.meas_var)
         obs_list.append(make_obs(z, zp))
         if k < steps:
             robot = robot + command_displacement(actions[k], task)
@@ -144,18 +149,26 @@ def test_kalman_estimator_equals_dense_posterior(noise):
         np.testing.assert_allclose(e.robot_mean, ref_m, atol=1e-9, rtol=0)
         np.testing.assert_allclose(e.robot_cov, ref_c, atol=1e-9, rtol=0)
         for j in range(3):
-            pm, pc = dense_filter_marginal(
-                None,
-                None,
-                [np.eye(2)] * k,
-                [np.zeros(2)] * k,
-                [task.part_proc_cov] * k,
-                [np.eye(2)] * (k + 1),
-                [zp_[j] for zp_ in zparts[: k + 1]],
-                [task.part_meas_cov] * (k + 1),
-            )
+            readings = [zp_[j] for zp_ in zparts[: k + 1]]
+            if part_model == "static":
+                pm, pc = dense_filter_marginal(
+                    None, None, [], [], [], [np.tile(np.eye(2), (k + 1, 1))],
+                    [np.concatenate(readings)], [np.kron(np.eye(k + 1), task.part_meas_cov)],
+                )  # fmt: skip
+            else:
+                pm, pc = dense_filter_marginal(
+                    None,
+                    None,
+                    [np.eye(2)] * k,
+                    [np.zeros(2)] * k,
+                    [task.proc_var * np.eye(2)] * k,
+                    [np.eye(2)] * (k + 1),
+                    readings,
+                    [task.part_meas_cov] * (k + 1),
+                )
             np.testing.assert_allclose(e.parts_mean[j], pm, atol=1e-9, rtol=0)
             np.testing.assert_allclose(e.parts_cov[j], pc, atol=1e-9, rtol=0)
+        assert np.all(est._parts.push_prob == 0.0)
 
 
 def test_kalman_heading_innovation_is_wrapped():
@@ -168,43 +181,42 @@ def test_kalman_heading_innovation_is_wrapped():
     assert -np.pi < e.robot_mean[2] <= np.pi
 
 
-def test_carried_part_rides_with_robot_and_is_reinitialised_on_release():
+def test_carried_part_moves_rigidly_with_the_command_and_is_static_after_release():
+    """Each step against the model equations from the previous estimate: carried,
+    ``b⁻ = r̂ + Δ_xy + R(Δθ)(b̂ − r̂)``, ``P⁻ = P + J Σ_η Jᵀ + (2 sin(Δθ/2))² (P + Σ_r)``,
+    ``J = [I, (R(Δθ)(b̂ − r̂))⊥]``; released, ``b⁻ = b̂``, ``P⁻ = P``; then the Kalman update
+    with the part's reading (the carried part's reading is used too). The part is held 6
+    units ahead, so that no push applies after the release (pushes: tests/test_parts_model)."""
     task = make_task(2, noise="low")
-    est = KalmanEstimator(part_process_var=0.0)
-    parts = np.array([[12.0, 10.0], [20.0, 20.0]])
-    est.reset(make_obs([10.0, 10.0, 0.0], parts), task, rng=np.random.default_rng(0))
-    e = est.step(np.zeros(4), make_obs([10.0, 10.0, 0.0], parts, held=0))
-    # part 0 is 2.0 from the robot: d̂ = clip(2.0-ish, c_r0 = 2, 2 + reach)
-    c = task.robot_part_contact[0]
-    d_hat = est._parts.grasp_distance
-    assert c <= d_hat <= c + task.grasp_reach
-    expected = e.robot_mean[:2] + d_hat * heading_vector(e.robot_mean[2])
-    np.testing.assert_allclose(e.parts_mean[0], expected, atol=1e-12)
-    jac = np.c_[np.eye(2), d_hat * heading_normal(e.robot_mean[2])]
-    np.testing.assert_allclose(
-        e.parts_cov[0], floored_cov(jac @ e.robot_cov @ jac.T, task.variance_floor), atol=1e-12
-    )
-    # carry: move forward; the part follows the robot estimate, not its reading
-    e = est.step(
-        np.array([1.0, 0.0, 0.0, 1.0]), make_obs([10.6, 10.0, 0.0], [[99, 99], [20, 20]], 0)
-    )
-    carried_mean, carried_cov = e.parts_mean[0].copy(), e.parts_cov[0].copy()
-    np.testing.assert_allclose(
-        carried_mean, e.robot_mean[:2] + d_hat * heading_vector(e.robot_mean[2]), atol=1e-12
-    )
-    # release: KF re-initialised at the last carried estimate, then updated with the reading
-    z = np.array([12.7, 10.1], dtype=np.float32).astype(float)
-    e = est.step(np.zeros(4), make_obs([10.6, 10.0, 0.0], [z, [20, 20]]))
-    r = task.part_meas_cov
-    gain = carried_cov @ np.linalg.inv(carried_cov + r)
-    np.testing.assert_allclose(e.parts_mean[0], carried_mean + gain @ (z - carried_mean), atol=1e-9)
-    np.testing.assert_allclose(e.parts_cov[0], (np.eye(2) - gain) @ carried_cov, atol=1e-9)
-    assert est._parts.held is None
-
-
-def test_grasp_distance_is_clipped_to_reach():
-    task = make_task(1, noise="low")
     est = KalmanEstimator()
-    est.reset(make_obs([10.0, 10.0, 0.0], [[19.0, 10.0]]), task, rng=np.random.default_rng(0))
-    est.step(np.zeros(4), make_obs([10.0, 10.0, 0.0], [[19.0, 10.0]], held=0))
-    assert est._parts.grasp_distance == pytest.approx(task.robot_part_contact[0] + task.grasp_reach)
+    parts = np.array([[16.0, 10.0], [25.0, 25.0]])
+    e = est.reset(make_obs([10.0, 10.0, 0.0], parts), task, rng=np.random.default_rng(0))
+    q = floored_cov(task.proc_cov, task.variance_floor)
+    plan = [  # (action, robot reading, part 0 reading, held)
+        (np.array([0.0, 0.0, 0.0, 1.0]), [10.0, 10.0, 0.0], [16.1, 9.9], 0),  # grasp, still
+        (np.array([1.0, 0.0, 0.0, 1.0]), [10.6, 10.0, 0.0], [16.5, 10.1], 0),  # carry forward
+        (np.array([0.5, 0.5, 0.8, 1.0]), [10.9, 10.3, 0.24], [16.4, 11.8], 0),  # carry, turn
+        (np.array([0.0, 0.0, 0.0, 0.0]), [10.9, 10.3, 0.24], [16.5, 11.7], None),  # release
+        (np.array([0.0, 0.0, 0.0, 0.0]), [10.9, 10.3, 0.24], [16.3, 11.6], None),
+    ]
+    for action, robot_z, part_z, held in plan:
+        r_prev, b_prev, p_prev = e.robot_mean.copy(), e.parts_mean[0], e.parts_cov[0]
+        obs = make_obs(robot_z, [part_z, [25.0, 25.0]], held=held)
+        e = est.step(action, obs)
+        z = np.asarray(obs["observation"][6:8], dtype=float)
+        if held == 0:
+            d = command_displacement(action, task)
+            o = np.array([[np.cos(d[2]), -np.sin(d[2])], [np.sin(d[2]), np.cos(d[2])]]) @ (
+                b_prev - r_prev[:2]
+            )
+            m_pred = r_prev[:2] + d[:2] + o
+            jac = np.c_[np.eye(2), [-o[1], o[0]]]
+            turn = (2 * np.sin(d[2] / 2)) ** 2
+            c_pred = p_prev + jac @ q @ jac.T + turn * (p_prev + e.robot_cov[:2, :2])
+        else:
+            m_pred, c_pred = b_prev, p_prev
+        ref_m, ref_c = kf_update(m_pred, c_pred, z, task.part_meas_cov)
+        np.testing.assert_allclose(e.parts_mean[0], ref_m, atol=1e-9, rtol=0)
+        np.testing.assert_allclose(e.parts_cov[0], ref_c, atol=1e-9, rtol=0)
+        assert est._parts.held == held
+        assert np.all(est._parts.push_prob == 0.0)
