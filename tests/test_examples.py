@@ -16,31 +16,40 @@ EXAMPLE = Path(__file__).resolve().parents[1] / "docs" / "examples" / "gated_kal
 SPEC = f"{EXAMPLE}:GatedKalman"
 
 
-def obs(robot, parts):
+def obs(robot, parts, held=None):
     parts = np.asarray(parts, dtype=float)
     p = len(parts)
-    vec = np.concatenate([robot, [0.0], np.zeros(p), parts.ravel()]).astype(np.float32)
+    onehot = np.zeros(p)
+    if held is not None:
+        onehot[held] = 1.0
+    closed = float(held is not None)
+    vec = np.concatenate([robot, [closed], onehot, parts.ravel()]).astype(np.float32)
     return {"observation": vec, "achieved_goal": vec[4 + p :], "desired_goal": vec[4 + p :]}
 
 
 def test_equals_the_kalman_filter_when_nothing_is_gated():
     task = make_task(2, noise="high")
     rng = np.random.default_rng(0)
-    parts = [[5.0, 5.0], [20.0, 22.0]]
+    parts = np.array([[5.0, 5.0], [20.0, 22.0]])
     truth = np.array([10.0, 12.0, 0.3])
     sd = np.sqrt(np.diag(task.meas_cov))
     mine = make_estimator(SPEC, gate=1e-4)
-    ref = KalmanEstimator(backend="numpy")
+    ref = KalmanEstimator()
     o = obs(truth + sd * rng.normal(size=3), parts)
     mine.reset(o, task, rng=np.random.default_rng(1))
     ref.reset(o, task, rng=np.random.default_rng(1))
     action = np.array([0.4, 0.1, 0.2, 0.0])
-    for _ in range(30):
+    for k in range(30):
         truth = truth + np.array([0.24, 0.06, 0.06])
-        o = obs(truth + sd * rng.normal(size=3), parts)
+        held = 1 if 10 <= k < 20 else None  # part 1 carried for 10 steps (moves by the command)
+        if held is not None:
+            parts[1] += [0.24, 0.06]
+        o = obs(truth + sd * rng.normal(size=3), parts + rng.normal(size=(2, 2)), held)
         a, b = mine.step(action, o), ref.step(action, o)
         np.testing.assert_allclose(a.robot_mean, b.robot_mean, rtol=0, atol=1e-12)
         np.testing.assert_allclose(a.robot_cov, b.robot_cov, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(a.parts_mean, b.parts_mean, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(a.parts_cov, b.parts_cov, rtol=0, atol=1e-12)
 
 
 def test_skips_outliers_and_recovers_a_lost_track():

@@ -5,7 +5,8 @@ innovation is implausible under its own prediction (``νᵀ S⁻¹ ν`` above th
 ``1 − gate``), and that re-initialises on the latest reading when ``lost_after``
 consecutive readings are gated out yet agree with one another (the filter itself has lost
 track; uniform outliers almost never agree). The parts are tracked as the built-in filters
-track them (:class:`estimators.parts.PartsTracker`).
+track them (:class:`estimators.parts.PartsTracker`, given the commanded displacement of each
+step, by which the carried part moves).
 
 Run it on a suite and compare it with the committed baselines::
 
@@ -103,5 +104,5 @@ class GatedKalman:
                 self._gated = 0
         self._z_last = z.copy()
         self._mean, self._cov = m, p
-        pm, pc = self._parts.step(o, m, p)
+        pm, pc = self._parts.step(o, m, p, delta)  # the carried part moves by the command
         return Estimate(m.copy(), p.copy(), pm, pc)
