@@ -507,12 +507,12 @@ class NavigationController:
             step[:2] = 0.5 * task.step_length * push / n
             skip = -1 if held is None else held
 
-            def gap(shift: NDArray[np.float64]) -> float:
+            def gap_after(shift: NDArray[np.float64]) -> float:
                 carried = None if held is None else (parts[held] + shift, held)
                 return self._min_gap(pose[:2] + shift, parts, skip=skip, carried=carried)
 
             # never closer than 0.05 to anything, unless the step opens the tightest gap
-            if gap(step[:2]) < min(0.05, gap(np.zeros(2))):
+            if gap_after(step[:2]) < min(0.05, gap_after(np.zeros(2))):
                 step[:2] = 0.0
         return self._action(step, grip=held is not None)
 

@@ -10,11 +10,12 @@ batched over the parts (docs/DESIGN.md, "The parts model"):
      push model) stays available; its measured cost is estimates that never converge.
    * The *carried* part (the held flag of the observation is exact) moves rigidly with the
      gripper: ``b ← r̂_{k−1} + Δ_xy + R(Δθ)(b − r̂_{k−1})`` with ``Δ`` the commanded pose
-     displacement ``τ·u`` (:func:`estimators.model.command_displacement`), and takes the
-     actuation noise through the Jacobian of that map, ``P ← P + J Σ_η Jᵀ``,
-     ``J = [I₂, ∂R(Δθ)o/∂θ]``. The grasp and the release act at the start of a control step
-     (the environment's order), so a part taken this step already moves with the gripper and
-     a part released this step is already static.
+     displacement ``τ·u`` (:func:`estimators.model.command_displacement`); linearised,
+     ``P ← R P Rᵀ + (I − R) P_r (I − R)ᵀ + J Σ_η Jᵀ`` with ``P_r`` the robot's previous
+     position covariance and ``J = [I₂, ∂R(Δθ)o/∂θ]`` (``o`` the grasp offset). The grasp
+     and the release act at the start of a control step (the environment's order), so a part
+     taken this step already moves with the gripper and a part released this step is already
+     static.
    * A free part the robot (or the carried part) may have **pushed** this step: along the
      contact normal ``n`` the push leaves the part at ``max(y, y_p + c)`` (``y`` its
      coordinate along ``n``, ``y_p`` the pusher's, ``c`` the sum of radii; the physics
@@ -38,10 +39,14 @@ batched over the parts (docs/DESIGN.md, "The parts model"):
      :data:`T_ITERATIONS` iterations), then the Kalman update with ``R = Λ / E[w]``. A reading
      1e4 off has weight ~1e-7.
 
-3. **Lost track**: a reading that the belief does not explain (squared Mahalanobis distance of
-   the innovation above :data:`LOST_NIS`, the 0.999 quantile of χ²₂) for ``lost_after``
-   consecutive steps, with those readings agreeing with one another, re-initialises the part
-   at their mean (a push the geometry did not predict, or an outlier first reading).
+3. **Lost track**: when the median of the part's last ``lost_after + 2`` readings is farther
+   from the belief than the belief and the median's spread (``π/2 · R/n``) explain (squared
+   Mahalanobis distance above :data:`LOST_NIS_WINDOW`, the 1 − 10⁻⁶ quantile of χ²₂), and at
+   least ``lost_after`` of those readings agree with the median (within :data:`LOST_NIS`
+   under ``R``), the part is re-initialised at the median, ``N(z̃, π/2 · R/lost_after)`` (a
+   push the geometry did not predict, or an outlier first reading). The median ignores up to
+   two outliers of the window, and outliers, uniform over the sensor range, do not agree with
+   one another; a reading that falls back near the old belief by chance does not hide a jump.
 
 Initialisation: ``N(z_{i,0}, R)``.
 """
@@ -74,6 +79,11 @@ FloatArray = NDArray[np.float64]
 PART_MODELS: tuple[str, ...] = ("static", "random-walk")
 #: 0.999 quantile of χ² with 2 degrees of freedom (a reading the belief does not explain).
 LOST_NIS = -2.0 * math.log(1e-3)
+#: 1 − 1e-6 quantile of χ²₂: the lost-track test on the window median (about one false
+#: re-initialisation in 10⁶ part-steps under Gaussian noise).
+LOST_NIS_WINDOW = -2.0 * math.log(1e-6)
+#: Variance of a sample median relative to the mean's, for Gaussian samples (π/2).
+MEDIAN_EFFICIENCY = math.pi / 2.0
 #: Fixed-point iterations of the Student-t update's latent precision.
 T_ITERATIONS = 5
 #: Below this push probability a part is left alone by the push stage.
@@ -161,8 +171,7 @@ class PartsTracker:
         Process variance per axis per step of a free part; default 0 for ``static`` and
         ``task.proc_var`` for ``random-walk``.
     lost_after : int
-        Consecutive unexplained, mutually consistent readings that re-initialise a part
-        (``0`` disables the rule).
+        The lost-track window is ``lost_after + 2`` readings (``0`` disables the rule).
 
     Attributes
     ----------
@@ -209,8 +218,8 @@ class PartsTracker:
         self.push_prob = np.zeros(p)
         self.held: int | None = None
         self._robot_prev = np.zeros(3)
-        self._lost_count = np.zeros(p, dtype=int)
-        self._lost_readings: list[list[FloatArray]] = [[] for _ in range(p)]
+        self._robot_cov_prev = np.zeros((3, 3))
+        self._lost_readings: list[list[FloatArray | None]] = [[] for _ in range(p)]
 
     def __getstate__(self) -> dict[str, Any]:
         return dict(self.__dict__)
@@ -219,13 +228,12 @@ class PartsTracker:
         self, obs: ObservationParts, robot_mean: FloatArray, robot_cov: FloatArray
     ) -> tuple[FloatArray, FloatArray]:
         """Initialise every part at ``N(z_{j,0}, R)``; returns (p, 2) means, (p, 2, 2) covs."""
-        del robot_cov
         self.mean = np.array(obs.parts, dtype=float)
         self.cov = np.broadcast_to(self.r, (*self.mean.shape, 2)).copy()
         self.push_prob = np.zeros(len(self.mean))
         self.held = obs.held
         self._robot_prev = np.array(robot_mean, dtype=float)
-        self._lost_count[:] = 0
+        self._robot_cov_prev = np.array(robot_cov, dtype=float)
         self._lost_readings = [[] for _ in range(len(self.mean))]
         return self.mean.copy(), self.cov.copy()
 
@@ -271,6 +279,7 @@ class PartsTracker:
             self._predict_pushes(held, robot_mean, robot_cov)
         self._update(np.asarray(obs.parts, dtype=float))
         self._robot_prev = robot_mean.copy()
+        self._robot_cov_prev = robot_cov.copy()
         return self.mean.copy(), self.cov.copy()
 
     # ------------------------------------------------------------------ predict
@@ -281,11 +290,16 @@ class PartsTracker:
         o_new = np.array([c * o[0] - s * o[1], s * o[0] + c * o[1]])
         self.mean[i] = self._robot_prev[:2] + d[:2] + o_new
         jac = np.array([[1.0, 0.0, -o_new[1]], [0.0, 1.0, o_new[0]]])
-        extra = jac @ self.q_pose @ jac.T
-        # the offset is itself an estimate: its error turns with the rotation
-        turn = (2.0 * math.sin(0.5 * d[2])) ** 2
-        extra = extra + turn * (self.cov[i] + robot_cov[:2, :2])
-        self.cov[i] = self.cov[i] + 0.5 * (extra + extra.T)
+        rot = np.array([[c, -s], [s, c]])
+        # b' = r + Δ + R (b − r): the part's uncertainty turns with the gripper; the robot's
+        # (previous) position error enters through (I − R), the actuation noise through J
+        keep = np.eye(2) - rot
+        cov = (
+            rot @ self.cov[i] @ rot.T
+            + keep @ self._robot_cov_prev[:2, :2] @ keep.T
+            + jac @ self.q_pose @ jac.T
+        )
+        self.cov[i] = 0.5 * (cov + cov.T)
 
     def _predict_pushes(
         self, held: int | None, robot_mean: FloatArray, robot_cov: FloatArray
@@ -393,21 +407,32 @@ class PartsTracker:
         return um, uc
 
     def _lost_track(self, z: FloatArray, nis: FloatArray) -> None:
+        """Re-initialise a part whose last ``lost_after + 2`` readings have a median that the
+        belief does not explain (module docstring)."""
+        del nis
+        window = self.lost_after + 2
         for j in range(len(z)):
-            if nis[j] <= LOST_NIS:
-                self._lost_count[j] = 0
-                self._lost_readings[j] = []
+            hist = self._lost_readings[j]
+            hist.append(z[j].copy())
+            if len(hist) > window:
+                hist.pop(0)
+            if len(hist) < window:
                 continue
-            self._lost_count[j] += 1
-            self._lost_readings[j].append(z[j].copy())
-            if self._lost_count[j] < self.lost_after:
+            readings = np.array(hist)
+            med = np.median(readings, axis=0)
+            cov = MEDIAN_EFFICIENCY * self.r / window + self.cov[j]
+            d = med - self.mean[j]
+            if float(d @ np.linalg.solve(cov, d)) <= LOST_NIS_WINDOW:
                 continue
-            recent = np.array(self._lost_readings[j][-self.lost_after :])
-            diffs = recent[:, None, :] - recent[None, :, :]
-            d2 = _mahalanobis2(diffs.reshape(-1, 2), 2.0 * self.r)
-            if np.all(d2 <= LOST_NIS):
-                n = len(recent)
-                self.mean[j] = recent.mean(axis=0)
-                self.cov[j] = self.r / n
-                self._lost_count[j] = 0
-                self._lost_readings[j] = []
+            # the readings that agree with the median (outliers, uniform over the sensor
+            # range, do not cluster): at least lost_after of them, else no decision
+            near = readings[_mahalanobis2(readings - med, self.r) <= LOST_NIS]
+            if len(near) < self.lost_after:
+                continue
+            # and their mean too is unexplained (two outliers can shift a median of inliers)
+            d = near.mean(axis=0) - self.mean[j]
+            if float(d @ np.linalg.solve(self.r / len(near) + self.cov[j], d)) <= LOST_NIS_WINDOW:
+                continue
+            self.mean[j] = med
+            self.cov[j] = MEDIAN_EFFICIENCY * self.r / self.lost_after
+            self._lost_readings[j] = []

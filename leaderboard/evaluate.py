@@ -36,9 +36,9 @@ __all__ = [
     "build_estimator",
     "build_policy",
     "env_bound",
-    "parts_bound_gap",
     "evaluate_episode",
     "excess_kurtosis",
+    "parts_bound_gap",
 ]
 
 
@@ -102,9 +102,7 @@ def build_policy(
     if spec == "nav":
         from baselines.nav import NavigationController
 
-        return NavigationController(
-            **_accepted(NavigationController, dict(defaults or {}), kwargs)
-        )
+        return NavigationController(**_accepted(NavigationController, dict(defaults or {}), kwargs))
     if spec.endswith(".zip") or (":" not in spec):
         from baselines.rl.policy import load_policy  # optional extra
 

@@ -1,0 +1,114 @@
+"""Regenerate every committed record, figure, ``summary.md`` and the board at HEAD.
+
+One command for all of ``leaderboard/results/`` (run it whenever a change moves a number)::
+
+    python benchmarks/regenerate.py              # resumes: delete a records file to rerun it
+    python benchmarks/regenerate.py --fresh      # moves the old records aside first
+
+It runs, with the runner's resume (a killed run continues where it stopped):
+
+* ``parts-bench reproduce`` (``paper-v2`` and ``crlb-v2``: Figs 1–6, ``summary.md``);
+* ``filters-v2``, ``robust-v2`` and ``loop-v1`` for the built-in estimators and the
+  third-party example ``docs/examples/gated_kalman.py``;
+* ``rl-v1``: the controller's row and the committed RL models (``baselines/models/``; skipped
+  with a message when the ``rl`` extra is missing);
+* ``parts-bench board`` over the records: ``leaderboard/LEADERBOARD.md`` and
+  ``leaderboard/site/index.html``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from leaderboard.records import MethodSpec  # noqa: E402
+
+RESULTS = ROOT / "leaderboard" / "results"
+GATED = "docs/examples/gated_kalman.py:GatedKalman"
+CI = {"motion": "control-input"}
+CL = {"motion": "closed-loop"}
+
+FILTERS = (
+    MethodSpec(estimator="raw"),
+    MethodSpec(estimator="kalman"),
+    MethodSpec(estimator="opt-pf", estimator_kwargs=CI),
+    MethodSpec(estimator="opt-pf", estimator_kwargs=CL),
+    MethodSpec(estimator=GATED),
+)
+ROBUST = (*FILTERS[:2], MethodSpec(estimator="sir-pf"), *FILTERS[2:])
+LOOP = (
+    MethodSpec(estimator="oracle"),
+    MethodSpec(estimator="kalman"),
+    MethodSpec(estimator="sir-pf"),
+    MethodSpec(estimator="opt-pf", estimator_kwargs=CI),
+)
+RL_MODELS = (
+    ("baselines/models/ppo-p1/ppo.zip", "opt-pf", CI, None),
+    ("baselines/models/rppo-p1/recurrentppo.zip", "raw", {}, None),
+    ("baselines/models/ppo-p2/ppo.zip", "opt-pf", CI, "ppo-p2(opt-pf, control-input)"),
+)
+
+
+def _rl_methods() -> tuple[MethodSpec, ...]:
+    out = [MethodSpec(estimator="opt-pf", estimator_kwargs=CI)]
+    if importlib.util.find_spec("stable_baselines3") is None:
+        print("regenerate: rl-v1 without its RL rows (install the rl extra)", file=sys.stderr)
+        return tuple(out)
+    for policy, est, kw, name in RL_MODELS:
+        out.append(MethodSpec(policy=policy, estimator=est, estimator_kwargs=kw, name=name))
+    return tuple(out)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--fresh", action="store_true", help="move the old records aside first")
+    ap.add_argument("--only", nargs="+", help="a subset: reproduce filters robust loop rl board")
+    args = ap.parse_args(argv)
+    from leaderboard.board import write_board
+    from leaderboard.reproduce import reproduce
+    from leaderboard.runner import run_suite
+
+    os.chdir(ROOT)  # the example's path spec is relative to the repository
+    if args.fresh and RESULTS.exists():
+        old = RESULTS.with_name(f"results.old-{int(time.time())}")
+        shutil.move(str(RESULTS), str(old))
+        print(f"regenerate: old records moved to {old}")
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    want = set(args.only or ("reproduce", "filters", "robust", "loop", "rl", "board"))
+    fn = "leaderboard.evaluate:evaluate_episode"
+    if "reproduce" in want:
+        reproduce(RESULTS, workers=args.workers)
+    runs = {
+        "filters": ("filters-v2", FILTERS),
+        "robust": ("robust-v2", ROBUST),
+        "loop": ("loop-v1", LOOP),
+        "rl": ("rl-v1", None),
+    }
+    for key, (suite, methods) in runs.items():
+        if key not in want:
+            continue
+        ms = _rl_methods() if methods is None else methods
+        s = run_suite(suite, ms, fn, out_dir=RESULTS, workers=args.workers)
+        print(f"regenerate: {suite}: {s.ok} ok, {s.error} error, {s.timeout} timeout")
+    if "board" in want:
+        figures = sorted((RESULTS / "figures").glob("fig*.png"))
+        write_board(
+            [RESULTS],
+            out_md=ROOT / "leaderboard" / "LEADERBOARD.md",
+            out_html=ROOT / "leaderboard" / "site" / "index.html",
+            figures=figures,
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
