@@ -291,3 +291,37 @@ def test_fuzz_random_configurations() -> None:
                 break
     for env in envs.values():
         env.close()
+
+
+@pytest.mark.parametrize("at_rest", [True, False])
+def test_release_sets_the_part_down_where_it_is(at_rest: bool) -> None:
+    """v1 (``release_at_rest``): a part released after a full-speed carry step stays where
+    the gripper opened; v0's part kept the carry's velocity and slid ``v²/(2 μ g)`` (0.3)."""
+    layout = {"robot": [10.0, 15.0, 0.0], "parts": [[12.3, 15.0]], "goals": [[20.0, 20.0]]}
+    env = PartsRearrangeEnv(
+        n_parts=1, noise="none", physics=PhysicsParams(release_at_rest=at_rest)
+    )
+    env.reset(seed=0, options={"layout": layout})
+    env.step(np.array([0, 0, 0, 1], dtype=np.float32))
+    env.step(np.array([1.0, 0.0, 0.0, 1.0], dtype=np.float32))  # 6 units/s along +x
+    at_open = env.true_state().parts[0].copy()
+    # open and back away at full speed in the same step, then wait
+    for _ in range(4):
+        env.step(np.array([-1.0, 0.0, 0.0, -1.0], dtype=np.float32))
+    slid = env.true_state().parts[0] - at_open
+    if at_rest:
+        assert float(np.hypot(*slid)) < 1e-6
+    else:
+        assert slid[0] == pytest.approx(6.0**2 / (2 * 60.0), abs=0.02)  # v²/(2 μ g)
+        assert abs(slid[1]) < 1e-6
+
+
+def test_v0_id_keeps_round_one_dynamics() -> None:
+    import gymnasium as gym
+
+    import parts_env  # noqa: F401
+
+    v0 = gym.make("PartsRearrange-v0", n_parts=1).unwrapped
+    v1 = gym.make("PartsRearrange-v1", n_parts=1).unwrapped
+    assert not v0.physics_params.release_at_rest
+    assert v1.physics_params.release_at_rest
