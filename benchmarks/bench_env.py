@@ -1,4 +1,4 @@
-"""Throughput of ``PartsRearrange-v0`` against a bare pymunk world, and the substep study.
+"""Throughput of ``PartsRearrange-v1`` against a bare pymunk world, and the substep study.
 
 Usage::
 

@@ -50,7 +50,7 @@ def prob_within_disk(
     Examples
     --------
     >>> p = prob_within_disk([[0.0, 0.0]], [np.eye(2)], [0.0, 0.0], 1.0)
-    >>> round(float(p[0]), 6), round(1 - np.exp(-0.5), 6)
+    >>> round(float(p[0]), 6), round(float(1 - np.exp(-0.5)), 6)
     (0.393469, 0.393469)
     """
     m = np.atleast_2d(np.asarray(mean, dtype=float))

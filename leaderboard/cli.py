@@ -143,7 +143,7 @@ def _cmd_episode(args: argparse.Namespace) -> int:
     if render_mode:
         os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
     env = gym.make(
-        "PartsRearrange-v0",
+        "PartsRearrange-v1",
         n_parts=args.parts,
         difficulty=args.difficulty,
         noise=noise,

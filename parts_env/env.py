@@ -148,7 +148,7 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
 
     ## Arguments
 
-    ``gym.make("PartsRearrange-v0", n_parts=6, difficulty=None, noise="medium",
+    ``gym.make("PartsRearrange-v1", n_parts=6, difficulty=None, noise="medium",
     noise_model="gaussian", reward_type="dense", render_mode=None, task=None, physics=None,
     **task_overrides)``
 

@@ -183,8 +183,8 @@ def test_kalman_heading_innovation_is_wrapped():
 
 def test_carried_part_moves_rigidly_with_the_command_and_is_static_after_release():
     """Each step against the model equations from the previous estimate: carried,
-    ``b⁻ = r̂ + Δ_xy + R(Δθ)(b̂ − r̂)``, ``P⁻ = P + J Σ_η Jᵀ + (2 sin(Δθ/2))² (P + Σ_r)``,
-    ``J = [I, (R(Δθ)(b̂ − r̂))⊥]``; released, ``b⁻ = b̂``, ``P⁻ = P``; then the Kalman update
+    ``b⁻ = r̂ + Δ_xy + R(Δθ)(b̂ − r̂)``, ``P⁻ = R P Rᵀ + (I − R) Σ_r (I − R)ᵀ + J Σ_η Jᵀ``
+    (``Σ_r`` the robot's previous position covariance), ``J = [I, (R(Δθ)(b̂ − r̂))⊥]``; released, ``b⁻ = b̂``, ``P⁻ = P``; then the Kalman update
     with the part's reading (the carried part's reading is used too). The part is held 6
     units ahead, so that no push applies after the release (pushes: tests/test_parts_model)."""
     task = make_task(2, noise="low")
@@ -201,6 +201,7 @@ def test_carried_part_moves_rigidly_with_the_command_and_is_static_after_release
     ]
     for action, robot_z, part_z, held in plan:
         r_prev, b_prev, p_prev = e.robot_mean.copy(), e.parts_mean[0], e.parts_cov[0]
+        sr_prev = e.robot_cov[:2, :2].copy()
         obs = make_obs(robot_z, [part_z, [25.0, 25.0]], held=held)
         e = est.step(action, obs)
         z = np.asarray(obs["observation"][6:8], dtype=float)
@@ -211,8 +212,9 @@ def test_carried_part_moves_rigidly_with_the_command_and_is_static_after_release
             )
             m_pred = r_prev[:2] + d[:2] + o
             jac = np.c_[np.eye(2), [-o[1], o[0]]]
-            turn = (2 * np.sin(d[2] / 2)) ** 2
-            c_pred = p_prev + jac @ q @ jac.T + turn * (p_prev + e.robot_cov[:2, :2])
+            rot = np.array([[np.cos(d[2]), -np.sin(d[2])], [np.sin(d[2]), np.cos(d[2])]])
+            keep = np.eye(2) - rot
+            c_pred = rot @ p_prev @ rot.T + keep @ sr_prev @ keep.T + jac @ q @ jac.T
         else:
             m_pred, c_pred = b_prev, p_prev
         ref_m, ref_c = kf_update(m_pred, c_pred, z, task.part_meas_cov)

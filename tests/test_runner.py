@@ -216,7 +216,7 @@ def test_seeds_are_deterministic_and_the_test_split_hides_its_entropy() -> None:
     paper = load_suite("paper-v2")
     a, b = paper.episodes()[5], load_suite("paper-v2").episodes()[5]
     assert a == b
-    assert a.entropy == dev_entropy("paper-v2", 1)
+    assert a.entropy == dev_entropy("paper-v2", 2)
     seeds = a.record_seeds()
     assert seeds["entropy"] == str(a.entropy) and seeds["spawn_key"] == list(a.seed_key)
     assert seeds["env_streams"] == {"layout": [0], "sensor": [1], "actuation": [2]}
@@ -248,7 +248,7 @@ def test_suite_validation(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="did you mean"):
         load_suite(bad)
     with pytest.raises(ValueError, match="did you mean 'paper-v2'"):
-        load_suite("paper-v2")
+        load_suite("paper-v3")
 
 
 # ----------------------------------------------------------------------------- runner

@@ -1,0 +1,72 @@
+"""Paired comparison of two records files of the same suite (e.g. before and after a change).
+
+For every method label and cell present in both files, prints the mean of each metric in
+both, and the paired difference ``after − before`` over the episodes both ran, with its
+bootstrap 95 % CI (:func:`leaderboard.stats.paired_difference`), plus the outcome shares.
+Used for the closed-loop work's "no more collisions than before" check::
+
+    git worktree add /tmp/base <base-commit>
+    (cd /tmp/base && python -c "..." )   # run the suite's methods with the old code
+    python benchmarks/compare_records.py /tmp/base-results/loop-v1-dev.jsonl \\
+        leaderboard/results/loop-v1-dev.jsonl --metrics collisions dry success
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from collections import Counter, defaultdict
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+
+def _load(path: str) -> dict[tuple[str, str], dict[int, dict]]:
+    from leaderboard.outcome import record_outcome
+    from leaderboard.records import latest_records, read_records
+
+    out: dict[tuple[str, str], dict[int, dict]] = defaultdict(dict)
+    for r in latest_records(read_records(path).records):
+        if r.get("status") != "ok" or r["episode"].get("reference"):
+            continue
+        cell = json.dumps(
+            {k: v for k, v in sorted(r["episode"]["cell"].items()) if k == "noise"}
+        )
+        m = dict(r["metrics"])
+        m["outcome"] = record_outcome(r["metrics"])
+        out[(r["method"]["label"], cell)][int(r["episode"]["arrangement"])] = m
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("before")
+    ap.add_argument("after")
+    ap.add_argument("--metrics", nargs="+", default=["collisions", "dry", "success"])
+    args = ap.parse_args(argv)
+    from leaderboard.stats import paired_difference
+
+    a, b = _load(args.before), _load(args.after)
+    for key in sorted(set(a) & set(b)):
+        ids = sorted(set(a[key]) & set(b[key]))
+        label, cell = key
+        print(f"\n{label}  {cell}  ({len(ids)} paired episodes)")
+        for which, recs in (("before", a[key]), ("after", b[key])):
+            c = Counter(recs[i]["outcome"] for i in ids)
+            print(f"  outcomes {which}: " + ", ".join(f"{k} {v}" for k, v in sorted(c.items())))
+        for metric in args.metrics:
+            x = np.array([float(b[key][i].get(metric) or np.nan) for i in ids])
+            y = np.array([float(a[key][i].get(metric) or np.nan) for i in ids])
+            ci = paired_difference(x, y)
+            print(
+                f"  {metric:12s} before {np.nanmean(y):9.3f}  after {np.nanmean(x):9.3f}  "
+                f"Δ {ci.estimate:+9.3f} [{ci.low:+.3f}, {ci.high:+.3f}]"
+            )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
