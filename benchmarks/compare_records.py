@@ -41,6 +41,11 @@ def _load(path: str) -> dict[tuple[str, str], dict[int, dict]]:
     return out
 
 
+def _num(v: object) -> float:
+    """A metric value as a float (booleans as 0/1; missing as nan)."""
+    return float("nan") if v is None else float(v)  # type: ignore[arg-type]
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("before")
@@ -58,8 +63,8 @@ def main(argv: list[str] | None = None) -> int:
             c = Counter(recs[i]["outcome"] for i in ids)
             print(f"  outcomes {which}: " + ", ".join(f"{k} {v}" for k, v in sorted(c.items())))
         for metric in args.metrics:
-            x = np.array([float(b[key][i].get(metric) or np.nan) for i in ids])
-            y = np.array([float(a[key][i].get(metric) or np.nan) for i in ids])
+            x = np.array([_num(b[key][i].get(metric)) for i in ids])
+            y = np.array([_num(a[key][i].get(metric)) for i in ids])
             ci = paired_difference(x, y)
             print(
                 f"  {metric:12s} before {np.nanmean(y):9.3f}  after {np.nanmean(x):9.3f}  "

@@ -199,8 +199,14 @@ def parts_bound_gap(result: EpisodeResult, task: Task) -> float | None:
     return float(np.sqrt(np.mean(err2)) / np.sqrt(np.mean(bound2)))
 
 
-def score(result: EpisodeResult, task: Task, extra: dict[str, Any]) -> dict[str, Any]:
-    """JSON metrics of an episode on the environment's truth."""
+def score(
+    result: EpisodeResult, task: Task, extra: dict[str, Any], *, bound: str = "env"
+) -> dict[str, Any]:
+    """JSON metrics of an episode on the environment's truth.
+
+    ``bound`` is the suite's: ``"none"`` (e.g. heavy-tailed noise, where no Gaussian bound
+    applies) records no ``crlb_gap``, ``crlb_gap_free`` or ``crlb_gap_parts``.
+    """
     metrics: dict[str, Any] = dict(result.summary)
     metrics.pop("seed", None)
     contact = np.zeros(result.steps + 1, dtype=bool)
@@ -208,7 +214,7 @@ def score(result: EpisodeResult, task: Task, extra: dict[str, Any]) -> dict[str,
         c = info["contacts"]
         contact[k] = bool(c["robot_part"] or c["held_part"] or c["wall"]) or bool(info["touched"])
     metrics["contact_steps"] = int(contact.sum())
-    if result.estimates is not None and not task.noise_free:
+    if result.estimates is not None and not task.noise_free and bound != "none":
         err = result.estimates[:, :2] - result.robot[:, :2]
         bound = env_bound(task, result.steps)
         metrics["crlb_gap"] = crlb.crlb_gap(err, bound)
@@ -262,6 +268,6 @@ def evaluate_episode(method: MethodSpec, episode: EpisodeSpec) -> dict[str, Any]
         extra: dict[str, Any] = {}
         if kurt:
             extra["kurtosis_excess"] = float(np.nanmean(kurt))
-        return score(result, env.task, extra)
+        return score(result, env.task, extra, bound=episode.bound)
     finally:
         env.close()

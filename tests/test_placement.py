@@ -174,3 +174,22 @@ def test_every_shipped_suite_states_its_placement_rule():
     for name in list_suites():
         suite = load_suite(name)
         assert suite.policy_defaults.get("placement") in ("belief", "literal"), name
+
+
+def test_a_suite_without_a_bound_records_no_crlb_gap(tmp_path):
+    """``bound = "none"`` (robust-v2, rl-v1) is honoured: no crlb_gap of any kind; the same
+    episode under ``bound = "env"`` has one (so the test fails if the key stops mattering)."""
+    import dataclasses
+
+    from leaderboard.evaluate import evaluate_episode
+    from leaderboard.records import MethodSpec
+    from leaderboard.suites import load_suite
+
+    suite = load_suite("filters-v2", quick=True)
+    episode = suite.episodes()[0]
+    method = MethodSpec(estimator="kalman")
+    with_bound = evaluate_episode(method, dataclasses.replace(episode, bound="env"))
+    without = evaluate_episode(method, dataclasses.replace(episode, bound="none"))
+    assert "crlb_gap" in with_bound and "crlb_gap_parts" in with_bound
+    assert not {"crlb_gap", "crlb_gap_free", "crlb_gap_parts"} & set(without)
+    assert with_bound["rmse_robot"] == without["rmse_robot"]
