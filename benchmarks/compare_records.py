@@ -32,9 +32,7 @@ def _load(path: str) -> dict[tuple[str, str], dict[int, dict]]:
     for r in latest_records(read_records(path).records):
         if r.get("status") != "ok" or r["episode"].get("reference"):
             continue
-        cell = json.dumps(
-            {k: v for k, v in sorted(r["episode"]["cell"].items()) if k == "noise"}
-        )
+        cell = json.dumps({k: v for k, v in sorted(r["episode"]["cell"].items()) if k == "noise"})
         m = dict(r["metrics"])
         m["outcome"] = record_outcome(r["metrics"])
         out[(r["method"]["label"], cell)][int(r["episode"]["arrangement"])] = m

@@ -216,12 +216,12 @@ def score(
     metrics["contact_steps"] = int(contact.sum())
     if result.estimates is not None and not task.noise_free and bound != "none":
         err = result.estimates[:, :2] - result.robot[:, :2]
-        bound = env_bound(task, result.steps)
-        metrics["crlb_gap"] = crlb.crlb_gap(err, bound)
+        per_step = env_bound(task, result.steps)
+        metrics["crlb_gap"] = crlb.crlb_gap(err, per_step)
         # contact-free stretches: a contact step and the one after it are left out
         free = ~(contact | np.roll(contact, 1))
         free[0] = True
-        metrics["crlb_gap_free"] = crlb.crlb_gap(err, bound, mask=free)
+        metrics["crlb_gap_free"] = crlb.crlb_gap(err, per_step, mask=free)
         gap_parts = parts_bound_gap(result, task)
         if gap_parts is not None:
             metrics["crlb_gap_parts"] = gap_parts

@@ -184,7 +184,8 @@ def test_kalman_heading_innovation_is_wrapped():
 def test_carried_part_moves_rigidly_with_the_command_and_is_static_after_release():
     """Each step against the model equations from the previous estimate: carried,
     ``b⁻ = r̂ + Δ_xy + R(Δθ)(b̂ − r̂)``, ``P⁻ = R P Rᵀ + (I − R) Σ_r (I − R)ᵀ + J Σ_η Jᵀ``
-    (``Σ_r`` the robot's previous position covariance), ``J = [I, (R(Δθ)(b̂ − r̂))⊥]``; released, ``b⁻ = b̂``, ``P⁻ = P``; then the Kalman update
+    (``Σ_r`` the robot's previous position covariance), ``J = [I, (R(Δθ)(b̂ − r̂))⊥]``;
+    released, ``b⁻ = b̂``, ``P⁻ = P``; then the Kalman update
     with the part's reading (the carried part's reading is used too). The part is held 6
     units ahead, so that no push applies after the release (pushes: tests/test_parts_model)."""
     task = make_task(2, noise="low")

@@ -298,9 +298,7 @@ def test_release_sets_the_part_down_where_it_is(at_rest: bool) -> None:
     """v1 (``release_at_rest``): a part released after a full-speed carry step stays where
     the gripper opened; v0's part kept the carry's velocity and slid ``v²/(2 μ g)`` (0.3)."""
     layout = {"robot": [10.0, 15.0, 0.0], "parts": [[12.3, 15.0]], "goals": [[20.0, 20.0]]}
-    env = PartsRearrangeEnv(
-        n_parts=1, noise="none", physics=PhysicsParams(release_at_rest=at_rest)
-    )
+    env = PartsRearrangeEnv(n_parts=1, noise="none", physics=PhysicsParams(release_at_rest=at_rest))
     env.reset(seed=0, options={"layout": layout})
     env.step(np.array([0, 0, 0, 1], dtype=np.float32))
     env.step(np.array([1.0, 0.0, 0.0, 1.0], dtype=np.float32))  # 6 units/s along +x

@@ -41,7 +41,7 @@ def _obs_holding(obs, task, held):
 @pytest.mark.parametrize("eps", [1e-6, 1e-3])
 def test_rule_is_exact_on_a_point_mass_belief(eps):
     """Fed the truth (zero covariance) a part is placed iff it is within goal_tol."""
-    env, obs, task = _setup(2)
+    _env, obs, task = _setup(2)
     goals = task.goals_array
     unit = np.array([0.6, 0.8])
     inside = goals + (task.goal_tol - eps) * unit
@@ -61,7 +61,7 @@ def test_rule_is_exact_on_a_point_mass_belief(eps):
 def test_uncertain_parts_are_pending_and_the_controller_waits():
     """A belief centred on the goal but too wide to confirm is pending: with nothing else
     to do the controller holds still (phase "wait"), and is done once the belief sharpens."""
-    env, obs, task = _setup(2)
+    _env, obs, task = _setup(2)
     goals = task.goals_array
     sd = 0.2
     wide = np.broadcast_to(sd**2 * np.eye(2), (2, 2, 2)).copy()
@@ -79,37 +79,37 @@ def test_uncertain_parts_are_pending_and_the_controller_waits():
 def test_a_sharp_belief_off_the_goal_is_doubted_and_taken():
     """Sharp enough to confirm a placement (sd below resolution_sd) and still P < keep_prob:
     the part is taken again even though P is above doubt_prob."""
-    env, obs, task = _setup(1)
+    _env, obs, task = _setup(1)
     goal = task.goals_array[0]
     ctrl = NavigationController()
     ctrl.reset(obs, task)
     cov = (0.08**2 * np.eye(2))[None]
-    ctrl.act(_estimate(task, [goal + [0.27, 0.0]], cov), obs)
+    ctrl.act(_estimate(task, [goal + np.array([0.27, 0.0])], cov), obs)
     assert 0.05 < ctrl.place_probs[0] < 0.5
     assert ctrl.target == 0 and ctrl.phase == "engage"
     # the same mean with a wide belief is pending instead (P above doubt_prob, not sharp)
     ctrl.reset(obs, task)
-    ctrl.act(_estimate(task, [goal + [0.27, 0.0]], (0.3**2 * np.eye(2))[None]), obs)
+    ctrl.act(_estimate(task, [goal + np.array([0.27, 0.0])], (0.3**2 * np.eye(2))[None]), obs)
     assert ctrl.place_probs[0] > 0.05 and ctrl.phase == "wait"
 
 
 def test_literal_rule_uses_the_mean_with_hysteresis():
-    env, obs, task = _setup(1)
+    _env, obs, task = _setup(1)
     goal = task.goals_array[0]
     wide = (1.0 * np.eye(2))[None]  # ignored by the literal rule
     ctrl = NavigationController(placement="literal")
     ctrl.reset(obs, task)
-    ctrl.act(_estimate(task, [goal + [0.2, 0.0]], wide), obs)
+    ctrl.act(_estimate(task, [goal + np.array([0.2, 0.0])], wide), obs)
     assert ctrl.done
     ctrl.reset(obs, task)
-    ctrl.act(_estimate(task, [goal + [0.3, 0.0]], wide), obs)
+    ctrl.act(_estimate(task, [goal + np.array([0.3, 0.0])], wide), obs)
     assert not ctrl.done and ctrl.target == 0
 
 
 def test_give_up_after_max_attempts():
     """A part released max_attempts times and then doubted is given up; the controller stops
     and says so (the harness records the outcome give_up)."""
-    env, obs, task = _setup(1)
+    _env, obs, task = _setup(1)
     goal = task.goals_array[0]
     ctrl = NavigationController(max_attempts=1)
     ctrl.reset(obs, task)
@@ -117,7 +117,7 @@ def test_give_up_after_max_attempts():
     robot = np.r_[goal - [2.2, 0.0], 0.0]
     ctrl.act(_estimate(task, [goal], robot=robot), held)  # carried part on its goal: release
     assert ("release" in [e[1] for e in ctrl.events]) and not ctrl.done
-    far = goal + [1.5, 0.0]
+    far = goal + np.array([1.5, 0.0])
     ctrl.act(_estimate(task, [far], robot=robot), obs)  # doubted after one attempt
     assert ctrl.gave_up and ctrl.given_up == {0} and ctrl.done
     split = split_observation(obs["observation"], 1)
@@ -152,9 +152,7 @@ def test_suite_policy_defaults_reach_the_controller():
     assert ctrl.placement == "literal"
     ctrl = build_policy("nav", {"placement": "belief"}, defaults={"placement": "literal"})
     assert ctrl.placement == "belief"
-    obj = build_policy(
-        "tests.test_placement:NoKeywords", {}, defaults={"placement": "literal"}
-    )
+    obj = build_policy("tests.test_placement:NoKeywords", {}, defaults={"placement": "literal"})
     assert type(obj).__name__ == "NoKeywords"  # built without the suite's default
 
 
