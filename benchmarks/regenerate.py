@@ -7,7 +7,8 @@ One command for all of ``leaderboard/results/`` (run it whenever a change moves 
 
 It runs, with the runner's resume (a killed run continues where it stopped):
 
-* ``parts-bench reproduce`` (``paper-v2`` and ``crlb-v2``: Figs 1–6, ``summary.md``);
+* ``paper-v2``'s extra rows (the truth-fed ``oracle`` reference and ``sir-pf``), then
+  ``parts-bench reproduce`` (``paper-v2`` and ``crlb-v2``: Figs 1–6, ``summary.md``);
 * ``filters-v2``, ``robust-v2`` and ``loop-v1`` for the built-in estimators and the
   third-party example ``docs/examples/gated_kalman.py``;
 * ``rl-v1``: the controller's row and the committed RL models (``baselines/models/``; skipped
@@ -44,6 +45,8 @@ FILTERS = (
     MethodSpec(estimator=GATED),
 )
 ROBUST = (*FILTERS[:2], MethodSpec(estimator="sir-pf"), *FILTERS[2:])
+# paper-v2's rows beyond the reproduction's own methods (the truth-fed reference, sir-pf)
+PAPER_EXTRA = (MethodSpec(estimator="oracle"), MethodSpec(estimator="sir-pf"))
 LOOP = (
     MethodSpec(estimator="oracle"),
     MethodSpec(estimator="kalman"),
@@ -83,9 +86,13 @@ def main(argv: list[str] | None = None) -> int:
         shutil.move(str(RESULTS), str(old))
         print(f"regenerate: old records moved to {old}")
     RESULTS.mkdir(parents=True, exist_ok=True)
-    want = set(args.only or ("reproduce", "filters", "robust", "loop", "rl", "board"))
+    steps = ("paper-extra", "reproduce", "filters", "robust", "loop", "rl", "board")
+    want = set(args.only or steps)
     fn = "leaderboard.evaluate:evaluate_episode"
-    if "reproduce" in want:
+    if "paper-extra" in want:
+        s = run_suite("paper-v2", PAPER_EXTRA, fn, out_dir=RESULTS, workers=args.workers)
+        print(f"regenerate: paper-v2 (extra rows): {s.ok} ok, {s.error} error")
+    if "reproduce" in want:  # runs its own methods (resumed when present), then summarises
         reproduce(RESULTS, workers=args.workers)
     runs = {
         "filters": ("filters-v2", FILTERS),
