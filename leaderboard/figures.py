@@ -267,6 +267,14 @@ def _x_of(difficulty: Any) -> float:
     return float(difficulty)
 
 
+def _color(i: int) -> tuple[float, float, float, float]:
+    """The ``i``-th of ten distinct colours (matplotlib's ``tab10``)."""
+    from matplotlib import colormaps
+
+    r, g, b, a = colormaps["tab10"](i % 10)
+    return (float(r), float(g), float(b), float(a))
+
+
 def plot_task_figure(
     path: str | Path,
     noise: str,
@@ -324,7 +332,10 @@ def plot_task_figure(
             if not xs:
                 continue
             drawn = True
-            bar = ax.errorbar(xs, ys, yerr=[lo, hi], marker="o", capsize=3, label=label)
+            # one distinct colour per method (tab10), whatever the style's cycle holds
+            bar = ax.errorbar(
+                xs, ys, yerr=[lo, hi], marker="o", capsize=3, label=label, color=_color(i)
+            )
             color = bar.lines[0].get_color()
             if flagged:
                 any_mark = True
