@@ -379,13 +379,8 @@ class NavigationController:
             self.subtask = None
             # the gripper closes at the start of the step: a part within one step of its
             # goal is carried onto it in the same step (one step of actuation noise, not two)
-            to_goal = task.goals_array[i] - parts[i]
-            if float(np.hypot(*to_goal)) <= task.step_length and self._clear(
-                pose[:2] + to_goal, parts, skip=i, carried=(task.goals_array[i], i)
-            ):
-                self._on_goal = True
-                return self._action(np.array([*to_goal, 0.0]), grip=True)
-            return self._action(np.zeros(3), grip=True)
+            onto = self._onto_goal(pose[:2], parts, i)
+            return onto if onto is not None else self._action(np.zeros(3), grip=True)
         return self._action(delta, grip=False)
 
     def _act_move(self, pose: NDArray[np.float64], parts: NDArray[np.float64], held: int) -> Any:
@@ -418,10 +413,9 @@ class NavigationController:
             self._release()
             # open and back straight away from the part in the same step: the actuation
             # noise of a robot left at grasp distance would bump the part it just placed
-            robot = q - d * heading_vector(heading)
             for frac in (1.0, 0.5, 0.0):
                 away = -frac * task.step_length * heading_vector(heading)
-                if frac == 0.0 or self._clear(robot + away, parts, skip=held):
+                if frac == 0.0 or self._clear(gripper_pose[:2] + away, parts, skip=held):
                     break
             return self._action(np.array([*away, 0.0]), grip=False)
         if self._stalled(dist):
@@ -435,14 +429,9 @@ class NavigationController:
             self._attempts[held] = self._attempts.get(held, 0) + 1
             self._abandon(held, "stall_move")
             return self._action(np.zeros(3), grip=False)
-        robot = q - d * heading_vector(heading)
-        if dist <= task.step_length and self._clear(
-            robot + (goal - q), parts, skip=held, carried=(goal, held)
-        ):
-            # final step: straight onto the goal (a pure translation of robot and part)
-            self.subtask = None
-            self._on_goal = True
-            return self._action(np.array([*(goal - q), 0.0]), grip=True)
+        onto = self._onto_goal(gripper_pose[:2], parts, held)
+        if onto is not None:
+            return onto
         self.subtask = Subtask("move", held, d)
         self._law_task = self._boosted(held)
         delta = control.nav_displacement(
@@ -462,6 +451,24 @@ class NavigationController:
         bearing = float(wrap_angle(math.atan2(offset[1], offset[0]) - pose[2]))
         half = task.grasp_half_angle
         self._grasp_offset = float(np.clip(bearing, -half, half))
+
+    def _onto_goal(
+        self, robot: NDArray[np.float64], parts: NDArray[np.float64], i: int
+    ) -> NDArray[np.float32] | None:
+        """The straight step that carries part ``i`` onto its goal (a pure translation of
+        robot and part), if the goal is within one full step and the step keeps
+        :data:`STRAIGHT_CLEARANCE`; else None. Used on the grasp step (the gripper closes at
+        the start of the step, so the part moves with it) and as the move's final step."""
+        task = self.task
+        goal = task.goals_array[i]
+        to_goal = goal - parts[i]
+        if float(np.hypot(*to_goal)) > task.step_length or not self._clear(
+            robot + to_goal, parts, skip=i, carried=(goal, i)
+        ):
+            return None
+        self.subtask = None
+        self._on_goal = True
+        return self._action(np.array([*to_goal, 0.0]), grip=True)
 
     def _act_unwedge(
         self, pose: NDArray[np.float64], parts: NDArray[np.float64], held: int | None
