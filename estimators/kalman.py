@@ -116,11 +116,6 @@ def kf_update(
     return m_new, p_new
 
 
-def _probe_task() -> Task:
-    """A small task to validate constructor arguments against."""
-    return Task(n_parts=1)
-
-
 class KalmanEstimator:
     """``kalman``: Kalman filters for the robot pose and for each part.
 
@@ -145,7 +140,7 @@ class KalmanEstimator:
         self, *, part_model: str = "static", part_process_var: float | None = None
     ) -> None:
         # validate now (fail at construction, not at reset)
-        PartsTracker(_probe_task(), model=part_model, part_process_var=part_process_var)
+        PartsTracker.check_arguments(part_model, part_process_var)
         self.part_model = part_model
         self.part_process_var = part_process_var
         self._task: Task | None = None

@@ -891,8 +891,8 @@ class ParticleEstimator:
         See :class:`ParticleFilter` (outlier noise model; ``max_step`` is the task's
         ``step_length``).
     backend : {"auto", "numpy", "numba"}
-        Implementation of the robot filter and the parts' Kalman filters (see
-        :class:`ParticleFilter`); ``auto`` (default) uses numba when it is installed.
+        Implementation of the robot filter (see :class:`ParticleFilter`; the parts' filters
+        are numpy); ``auto`` (default) uses numba when it is installed.
 
     Notes
     -----
@@ -934,7 +934,7 @@ class ParticleEstimator:
             PoseNoise(np.eye(3), np.eye(3)),
             **{**self.options, "backend": "numpy"},
         )
-        PartsTracker(Task(n_parts=1), model=part_model, part_process_var=part_process_var)
+        PartsTracker.check_arguments(part_model, part_process_var)
         self.part_model = part_model
         self.part_process_var = part_process_var
         self.motion = motion

@@ -54,7 +54,6 @@ Initialisation: ``N(z_{i,0}, R)``.
 from __future__ import annotations
 
 import math
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -189,14 +188,7 @@ class PartsTracker:
         part_process_var: float | None = None,
         lost_after: int = 3,
     ) -> None:
-        if model not in PART_MODELS:
-            raise ValueError(f"model must be one of {PART_MODELS}, got {model!r}")
-        if part_process_var is not None and not (
-            math.isfinite(part_process_var) and part_process_var >= 0
-        ):
-            raise ValueError(f"part_process_var must be a float >= 0, got {part_process_var!r}")
-        if int(lost_after) != lost_after or lost_after < 0:
-            raise ValueError(f"lost_after must be an int >= 0, got {lost_after!r}")
+        self.check_arguments(model, part_process_var, lost_after)
         self.task = task
         self.model = model
         default_q = 0.0 if model == "static" else task.proc_var
@@ -219,10 +211,20 @@ class PartsTracker:
         self.held: int | None = None
         self._robot_prev = np.zeros(3)
         self._robot_cov_prev = np.zeros((3, 3))
-        self._lost_readings: list[list[FloatArray | None]] = [[] for _ in range(p)]
+        self._lost_readings: list[list[FloatArray]] = [[] for _ in range(p)]
 
-    def __getstate__(self) -> dict[str, Any]:
-        return dict(self.__dict__)
+    @staticmethod
+    def check_arguments(model: str, part_process_var: float | None, lost_after: int = 3) -> None:
+        """Raise ``ValueError`` on arguments the tracker would refuse (estimators check their
+        keywords at construction with it, before any task exists)."""
+        if model not in PART_MODELS:
+            raise ValueError(f"model must be one of {PART_MODELS}, got {model!r}")
+        if part_process_var is not None and not (
+            math.isfinite(part_process_var) and part_process_var >= 0
+        ):
+            raise ValueError(f"part_process_var must be a float >= 0, got {part_process_var!r}")
+        if int(lost_after) != lost_after or lost_after < 0:
+            raise ValueError(f"lost_after must be an int >= 0, got {lost_after!r}")
 
     def reset(
         self, obs: ObservationParts, robot_mean: FloatArray, robot_cov: FloatArray
@@ -361,19 +363,19 @@ class PartsTracker:
     # ------------------------------------------------------------------ update
     def _update(self, z: FloatArray) -> None:
         m, c, r = self.mean, self.cov, self.r
-        nis = _mahalanobis2(z - m, c + r)
         if self.kind == "student_t":
             new_m, new_c = self._update_student_t(z)
         elif self.kind == "outliers" and self._eps > 0:
-            new_m, new_c = self._update_outliers(z, nis)
+            new_m, new_c = self._update_outliers(z)
         else:
             new_m, new_c = kf_update_2d(m, c, z, r)
         self.mean, self.cov = new_m, new_c
         if self.lost_after:
-            self._lost_track(z, nis)
+            self._lost_track(z)
 
-    def _update_outliers(self, z: FloatArray, nis: FloatArray) -> tuple[FloatArray, FloatArray]:
+    def _update_outliers(self, z: FloatArray) -> tuple[FloatArray, FloatArray]:
         m, c, r = self.mean, self.cov, self.r
+        nis = _mahalanobis2(z - m, c + r)
         s = c + r
         log_in = (
             math.log1p(-self._eps)
@@ -406,18 +408,30 @@ class PartsTracker:
             w = (nu + 2.0) / (nu + d2)
         return um, uc
 
-    def _lost_track(self, z: FloatArray, nis: FloatArray) -> None:
+    def _lost_track(self, z: FloatArray) -> None:
         """Re-initialise a part whose last ``lost_after + 2`` readings have a median that the
-        belief does not explain (module docstring)."""
-        del nis
+        belief does not explain (module docstring).
+
+        The median test runs batched over the parts with a full window; only a part that
+        passes it (or lies within round-off of the threshold) goes through the exact
+        per-part decision below, so the decisions are those of the per-part test."""
         window = self.lost_after + 2
+        full = []
         for j in range(len(z)):
             hist = self._lost_readings[j]
             hist.append(z[j].copy())
             if len(hist) > window:
                 hist.pop(0)
-            if len(hist) < window:
-                continue
+            if len(hist) == window:
+                full.append(j)
+        if not full:
+            return
+        idx = np.array(full)
+        med_all = np.median(np.array([self._lost_readings[j] for j in full]), axis=1)
+        cov_all = MEDIAN_EFFICIENCY * self.r / window + self.cov[idx]
+        d2_all = _mahalanobis2(med_all - self.mean[idx], cov_all)
+        for j in idx[d2_all > LOST_NIS_WINDOW * (1.0 - 1e-9)]:
+            hist = self._lost_readings[j]
             readings = np.array(hist)
             med = np.median(readings, axis=0)
             cov = MEDIAN_EFFICIENCY * self.r / window + self.cov[j]
