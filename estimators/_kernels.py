@@ -1,8 +1,8 @@
-"""Compiled (numba) kernels of the particle filter and the parts' Kalman filters.
+"""Compiled (numba) kernels of the particle filter.
 
 Imported lazily, only when a ``backend="numba"`` (or ``"auto"`` with numba installed) object
 is built: ``import estimators`` never imports numba. The pure-numpy code in
-:mod:`estimators.particle` and :mod:`estimators.parts` stays the reference; the kernels do
+:mod:`estimators.particle` stays the reference; the kernels do
 the same arithmetic on the same random draws and agree with it to ~1e-12 (tests). The draws
 are the same because they come from the same ``Generator`` objects with the same algorithm:
 :func:`draw_normals` and :func:`draw_uniforms` call numba's implementation of
@@ -52,7 +52,6 @@ __all__ = [
     "draw_uniforms",
     "generator_list",
     "moments",
-    "parts_kf_step",
     "propose",
     "resample_systematic",
     "step",
@@ -452,57 +451,6 @@ def resample_systematic(x: Any, w: Any, u: Any, which: Any, out: Any, marks: Any
             out[b, 2, m] = x[b, 2, s]
 
 
-@njit(cache=True)
-def parts_kf_step(mean: Any, cov: Any, z: Any, q: Any, r: Any, skip: int) -> None:
-    """Static-model Kalman predict (``P + Q``) and update (Joseph form) of every part but
-    ``skip`` (-1: none), in place, closed-form 2×2 (same formulas as the numpy path)."""
-    q00, q01, q11 = q[0, 0], q[0, 1], q[1, 1]
-    r00, r01, r11 = r[0, 0], r[0, 1], r[1, 1]
-    for j in range(mean.shape[0]):
-        if j == skip:
-            continue
-        a = cov[j, 0, 0] + q00
-        bb = 0.5 * (cov[j, 0, 1] + cov[j, 1, 0]) + q01
-        c = cov[j, 1, 1] + q11
-        s00 = a + r00
-        s01 = bb + r01
-        s11 = c + r11
-        det = s00 * s11 - s01 * s01
-        i00 = s11 / det
-        i01 = -s01 / det
-        i11 = s00 / det
-        k00 = a * i00 + bb * i01
-        k01 = a * i01 + bb * i11
-        k10 = bb * i00 + c * i01
-        k11 = bb * i01 + c * i11
-        v0 = z[j, 0] - mean[j, 0]
-        v1 = z[j, 1] - mean[j, 1]
-        mean[j, 0] += k00 * v0 + k01 * v1
-        mean[j, 1] += k10 * v0 + k11 * v1
-        # Joseph: (I − K) P (I − K)ᵀ + K R Kᵀ
-        a00 = 1.0 - k00
-        a01 = -k01
-        a10 = -k10
-        a11 = 1.0 - k11
-        t00 = a00 * a + a01 * bb
-        t01 = a00 * bb + a01 * c
-        t10 = a10 * a + a11 * bb
-        t11 = a10 * bb + a11 * c
-        u00 = k00 * r00 + k01 * r01
-        u01 = k00 * r01 + k01 * r11
-        u10 = k10 * r00 + k11 * r01
-        u11 = k10 * r01 + k11 * r11
-        n00 = t00 * a00 + t01 * a01 + u00 * k00 + u01 * k01
-        n01 = t00 * a10 + t01 * a11 + u00 * k10 + u01 * k11
-        n10 = t10 * a00 + t11 * a01 + u10 * k00 + u11 * k01
-        n11 = t10 * a10 + t11 * a11 + u10 * k10 + u11 * k11
-        off = 0.5 * (n01 + n10)
-        cov[j, 0, 0] = n00
-        cov[j, 0, 1] = off
-        cov[j, 1, 0] = off
-        cov[j, 1, 1] = n11
-
-
 _COMPILE_SECONDS: float | None = None
 
 
@@ -581,7 +529,6 @@ def compile_seconds() -> float:
     resample_systematic(
         x, w, np.zeros(b), np.ones(b, np.bool_), np.empty_like(x), np.empty(n + 1, np.int64)
     )
-    parts_kf_step(np.zeros((2, 2)), np.ones((2, 2, 2)), np.zeros((2, 2)), np.eye(2), np.eye(2), -1)
     gens = generator_list([np.random.default_rng(0)])
     draw_normals(gens, np.empty((1, 3, 1)))
     draw_uniforms(gens, np.zeros(1, np.intp), np.empty(1))

@@ -281,8 +281,7 @@ def test_circular_mean_about_a_reference_is_an_identity(spread):
 
 
 def test_batched_part_update_equals_the_general_kalman_update():
-    """The parts tracker's batched 2-D update (numpy; the tracker no longer uses the numba
-    kernel ``parts_kf_step``) against the general Kalman functions."""
+    """The parts tracker's batched 2-D update (numpy) against the general Kalman functions."""
     rng = np.random.default_rng(3)
     p = 7
     a = rng.normal(size=(p, 2, 2))
