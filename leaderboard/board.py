@@ -44,9 +44,8 @@ from leaderboard import stats
 from leaderboard.outcome import (
     OUTCOME_NAMES,
     OUTCOMES,
-    fmt_share,
     outcome_counts,
-    truncation_dominated,
+    share_columns,
 )
 from leaderboard.records import latest_records, read_records
 
@@ -488,11 +487,7 @@ def _outcome_rows(entries: Sequence[Mapping[str, Any]]) -> tuple[list[str], list
             label += " (noise-free reference)"
         elif e["oracle"]:
             label += " (reference: true state)"
-        shares = [fmt_share(int(e[o]), n) for o in OUTCOMES]
-        if truncation_dominated(e):
-            shares[OUTCOMES.index("truncated")] += " †"
-        row = [e["cell"], label, e["split"], str(n), *shares]
-        row += [fmt_share(int(e["unknown"]), n)] if unknown else []
+        row = [e["cell"], label, e["split"], str(n), *share_columns(e, unknown=unknown)]
         row.append(str(e["failed"]))
         body.append(row)
     return head, body

@@ -38,6 +38,7 @@ __all__ = [
     "fmt_share",
     "outcome_counts",
     "record_outcome",
+    "share_columns",
     "truncation_dominated",
 ]
 
@@ -122,6 +123,19 @@ def fmt_share(k: int, n: int) -> str:
     if n <= 0:
         return "– (0/0)"
     return f"{100.0 * k / n:.0f} % ({k}/{n})"
+
+
+def share_columns(counts: Mapping[str, int], *, unknown: bool) -> list[str]:
+    """The share cells of one table row: each outcome of :data:`OUTCOMES` as
+    :func:`fmt_share` (``" †"`` after ``truncated`` when it dominates), then ``unknown``
+    when the table has that column. Used by the board and ``summary.md``."""
+    n = int(counts["n"])
+    cells = [fmt_share(int(counts[o]), n) for o in OUTCOMES]
+    if truncation_dominated(counts):
+        cells[OUTCOMES.index("truncated")] += " †"
+    if unknown:
+        cells.append(fmt_share(int(counts["unknown"]), n))
+    return cells
 
 
 def truncation_dominated(counts: Mapping[str, int]) -> bool:

@@ -59,8 +59,8 @@ from leaderboard.figures import (
 from leaderboard.outcome import (
     OUTCOME_NAMES,
     OUTCOMES,
-    fmt_share,
     outcome_counts,
+    share_columns,
     truncation_dominated,
 )
 from leaderboard.records import MethodSpec, latest_records, read_records
@@ -1046,12 +1046,8 @@ def _outcome_table(cells: Mapping[CellKey, Mapping[str, int]], name: str) -> lis
     for k in sorted(cells, key=order):
         c = cells[k]
         n = int(c["n"])
-        shares = [fmt_share(int(c[o]), n) for o in OUTCOMES]
-        if truncation_dominated(c):
-            shares[OUTCOMES.index("truncated")] += " †"
         label = k[0] + (" [noise-free reference]" if k[3] else "")
-        row = [str(k[1]), str(k[2]), label, str(n), *shares]
-        row += [fmt_share(int(c["unknown"]), n)] if unknown else []
+        row = [str(k[1]), str(k[2]), label, str(n), *share_columns(c, unknown=unknown)]
         row.append(str(c["failed"]))
         rows.append(row)
     return [
