@@ -108,7 +108,7 @@ class NavigationController:
     Examples
     --------
     >>> import parts_env, gymnasium as gym
-    >>> env = gym.make("PartsRearrange-v1", n_parts=2, noise="none")
+    >>> env = gym.make("PartsRearrange-v2", n_parts=2, noise="none")
     >>> obs, info = env.reset(seed=1)
     >>> ctrl = NavigationController()
     >>> ctrl.reset(obs, env.unwrapped.task)

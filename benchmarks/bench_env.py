@@ -1,4 +1,4 @@
-"""Throughput of ``PartsRearrange-v1`` against a bare pymunk world, and the substep study.
+"""Throughput of ``PartsRearrange-v2`` against a bare pymunk world, and the substep study.
 
 Usage::
 

@@ -234,11 +234,15 @@ def _row_sums(w: Any, x: Any, b: int, n: int, ref: float) -> tuple[float, ...]:
     sy = 0.0
     sn = 0.0
     cs = 0.0
+    # positions relative to the first particle: a cloud far from the origin (a reading of
+    # 1e300) keeps exact deviations, so its covariance does not overflow
+    rx = x[b, 0, 0]
+    ry = x[b, 1, 0]
     for i in range(n):
         wi = w[b, i]
         ss += wi * wi
-        sx += wi * x[b, 0, i]
-        sy += wi * x[b, 1, i]
+        sx += wi * (x[b, 0, i] - rx)
+        sy += wi * (x[b, 1, i] - ry)
         dl = _wrap(x[b, 2, i] - ref)
         u = dl * dl
         sp = S12 + u * S13
@@ -270,7 +274,7 @@ def _row_sums(w: Any, x: Any, b: int, n: int, ref: float) -> tuple[float, ...]:
         cp = C0 + u * cp
         sn += wi * (dl * sp)
         cs += wi * cp
-    return ss, sx, sy, sn, cs
+    return ss, rx + sx, ry + sy, sn, cs
 
 
 @njit(cache=True, fastmath=_FAST)

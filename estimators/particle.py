@@ -824,7 +824,11 @@ class ParticleFilter:
     @staticmethod
     def _moments(x: FloatArray, w: FloatArray) -> tuple[FloatArray, FloatArray]:
         # element-wise products and sums along the particle axis only (bit-stable rows)
-        mean = np.einsum("bn,bin->bi", w, x)
+        # positions relative to the first particle (as the kernels): exact deviations for a
+        # cloud far from the origin
+        ref = x[:, :, 0].copy()
+        ref[:, 2] = 0.0
+        mean = np.einsum("bn,bin->bi", w, x - ref[:, :, None]) + ref
         th = x[:, 2]
         mean[:, 2] = np.arctan2(
             np.einsum("bn,bn->b", w, np.sin(th)), np.einsum("bn,bn->b", w, np.cos(th))

@@ -20,7 +20,7 @@ Examples
 >>> import gymnasium as gym
 >>> import parts_env
 >>> from estimators.wrapper import EstimatorWrapper
->>> env = EstimatorWrapper(gym.make("PartsRearrange-v1", n_parts=2), "kalman")
+>>> env = EstimatorWrapper(gym.make("PartsRearrange-v2", n_parts=2), "kalman")
 >>> obs, info = env.reset(seed=0)
 >>> obs["achieved_goal"].shape, env.estimate.robot_cov.shape
 ((4,), (3, 3))

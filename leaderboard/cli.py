@@ -143,7 +143,7 @@ def _cmd_episode(args: argparse.Namespace) -> int:
     if render_mode:
         os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
     env = gym.make(
-        "PartsRearrange-v1",
+        "PartsRearrange-v2",
         n_parts=args.parts,
         difficulty=args.difficulty,
         noise=noise,
@@ -188,7 +188,11 @@ def _add_run(sub: Any) -> None:
         "killed run resumes where it stopped.",
     )
     p.add_argument("--suite", required=True, help="suite name or TOML path")
-    p.add_argument("--quick", action="store_true", help="the suite's quick reduction")
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="the suite's quick subset (the full run's first arrangements, same episodes)",
+    )
     _add_method_flags(p)
     p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
     p.add_argument(

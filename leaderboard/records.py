@@ -293,7 +293,8 @@ def record_key(record: Mapping[str, Any]) -> tuple[str, str, str, int]:
 
 
 def records_path(out_dir: str | os.PathLike[str], suite: str, split: str) -> Path:
-    """``OUT_DIR/SUITE-SPLIT.jsonl`` (``--quick`` runs carry ``-quick`` in the suite name)."""
+    """``OUT_DIR/SUITE-SPLIT.jsonl`` (a ``--quick`` run writes the same file: its episodes are
+    a subset of the full run's)."""
     return Path(out_dir) / f"{suite}-{split}.jsonl"
 
 

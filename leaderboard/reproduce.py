@@ -236,17 +236,13 @@ def _format_timing(timing: Mapping[str, Any]) -> str:
 
 
 def _select(records: Sequence[Rec], base: str, quick: bool | None) -> tuple[str | None, list[Rec]]:
-    """The records of suite ``base`` (full or ``-quick``; ``quick=None``: full if present),
-    dev split preferred, sorted by (method label, episode index)."""
+    """The records of suite ``base`` (a quick run's records are a subset of the full run's,
+    under the same name: ``quick`` only labels them), dev split preferred, sorted by
+    (method label, episode index)."""
     names = {r["suite"] for r in records}
-    if quick is None:
-        name = base if base in names else (f"{base}-quick" if f"{base}-quick" in names else None)
-    else:
-        name = f"{base}-quick" if quick else base
-        if name not in names:
-            name = None
-    if name is None:
+    if base not in names:
         return None, []
+    name = base
     recs = [r for r in records if r["suite"] == name]
     splits = sorted({r["split"] for r in recs})
     split = "dev" if "dev" in splits else splits[0]
@@ -1144,12 +1140,11 @@ def summarize(
     ----------
     records_dir : path-like
         A folder of ``*.jsonl`` record files (or one file): ``paper-v2`` and ``crlb-v2``
-        records, full or ``-quick``.
+        records, of the full run or of its quick subset.
     out_dir : path-like, optional
         Where ``summary.md`` and ``figures/`` go (default ``records_dir``).
     quick : bool, optional
-        Use the ``-quick`` records (True), the full ones (False), or the full ones when
-        present and else the quick ones (None, default).
+        Label the records as the quick subset (True); they are selected the same way.
     figures : bool
         Draw the PNGs (default); False writes only ``summary.md`` and the curve CSVs.
 
@@ -1180,6 +1175,11 @@ def summarize(
         f"- paper-v2 records: {f'`{paper_name}`, {len(paper)}' if paper_name else 'none'}",
         f"- crlb-v2 records: {f'`{crlb_name}`, {len(crlb)}' if crlb_name else 'none'}",
     ]
+    if quick:
+        md.append(
+            "- the quick subset (`--quick`): the first arrangements of each cell of the full "
+            "suites, the same episodes, seeds and indices as the full run's"
+        )
     if res.truncated:
         md.append(f"- skipped incomplete lines: {', '.join(res.truncated)}")
     md.append("")

@@ -322,12 +322,12 @@ def run_suite(
         ``episode_fn(method, episode) -> metrics dict``, picklable top-level (or its
         ``"module:function"`` spec).
     out_dir : path-like
-        Records go to ``OUT_DIR/SUITE-SPLIT.jsonl`` (``SUITE`` with ``-quick`` on quick).
+        Records go to ``OUT_DIR/SUITE-SPLIT.jsonl`` (the quick subset under the same name).
     split : {"dev", "test"}
     entropy : int or str, optional
         Required for the ``test`` split (see :mod:`leaderboard.suites`).
     quick : bool
-        Apply the suite's ``[quick]`` reduction (when ``suite`` is a name).
+        Run the suite's ``[quick]`` subset of its episodes (when ``suite`` is a name).
     executor : concurrent.futures.Executor, optional
         Any executor (e.g. ``distributed.Client(...).get_executor(pure=False)``); it is not
         shut down here. Default: in-process for ``workers == 1``, else a

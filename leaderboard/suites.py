@@ -36,8 +36,8 @@ A suite file (read with :mod:`tomllib`) has
     policy = "nav"
     estimator = "raw"
 
-    [quick]                  # the --quick reduction: any of the keys above
-    arrangements = 2
+    [quick.episodes]         # the --quick subset: fewer arrangements / replicates,
+    arrangements = 2         # and optionally [quick.grid] (a subset of each axis' values)
 
 **Seeds** (SPEC.md §8; DESIGN.md "Randomness by role"). One ``numpy.random.SeedSequence``
 per episode, ``SeedSequence(entropy, spawn_key=seed_key)``, with
@@ -60,6 +60,7 @@ repository), and records then store only its SHA-256 fingerprint.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import difflib
 import hashlib
 import itertools
@@ -303,8 +304,9 @@ class Suite:
 
     @property
     def run_name(self) -> str:
-        """``name`` or ``name-quick``: the suite name written to records."""
-        return f"{self.name}-quick" if self.is_quick else self.name
+        """The suite name written to records (a quick run's records are a subset of the full
+        run's, under the same name and episode indices)."""
+        return self.name
 
     @property
     def reference_method(self) -> MethodSpec | None:
@@ -319,6 +321,8 @@ class Suite:
 
     def n_episodes(self, split: str = "dev") -> int:
         """Number of episodes of a split (reference runs included)."""
+        if self.is_quick:
+            return len(self.episodes(split, entropy=0 if split == "test" else None))
         n = len(self.cells()) * self.arrangements * self.replicates
         if self.reference is not None:
             n_seed = 1
@@ -336,10 +340,26 @@ class Suite:
         return out
 
     def quick(self) -> Suite:
-        """The ``[quick]`` reduction (records then carry ``NAME-quick`` as the suite)."""
+        """The ``[quick]`` subset: the full suite's episodes whose arrangement and replicate
+        are below ``[quick.episodes]`` and whose cell lies in ``[quick.grid]``, with their
+        seeds and indices (so quick records are full records and sit next to them)."""
         if self.is_quick:
             return self
-        return _build(_merge(self._raw(), self.quick_overrides), source=self.source, is_quick=True)
+        return dataclasses.replace(self, is_quick=True)
+
+    def _in_quick(self, e: EpisodeSpec) -> bool:
+        q = self.quick_overrides
+        ep = q.get("episodes", {})
+        if e.arrangement >= ep.get("arrangements", self.arrangements):
+            return False
+        if e.replicate >= ep.get("replicates", self.replicates):
+            return False
+        for axis, values in q.get("grid", {}).items():
+            if e.reference and axis == "noise":
+                continue
+            if e.cell.get(axis) not in values:
+                return False
+        return True
 
     def _raw(self) -> dict[str, Any]:
         raw: dict[str, Any] = {
@@ -446,6 +466,8 @@ class Suite:
                 cell["noise_model"] = "gaussian"
                 for a in range(self.arrangements):
                     add(cell, sc, a, 0, reference=True)
+        if self.is_quick:
+            out = [e for e in out if self._in_quick(e)]
         return out
 
     def tasks(
@@ -525,7 +547,29 @@ def _build(raw: Mapping[str, Any], *, source: str | None, is_quick: bool = False
             raise ValueError(f"{where}: a [reference] needs a noise setting to replace")
         reference = dict(reference)
     quick = dict(raw.get("quick", {}))
-    _fail_keys(f"{where} [quick]", set(quick), _TOP_KEYS - {"name", "version", "quick"})
+    _fail_keys(f"{where} [quick]", set(quick), {"episodes", "grid"})
+    q_ep = dict(quick.get("episodes", {}))
+    _fail_keys(f"{where} [quick.episodes]", set(q_ep), {"arrangements", "replicates"})
+    for label, full in (("arrangements", arrangements), ("replicates", replicates)):
+        v = q_ep.get(label, full)
+        if not isinstance(v, int) or not 1 <= v <= full:
+            raise ValueError(
+                f"{where}: quick.episodes.{label} must be an int in [1, {full}] (a subset of "
+                f"the full run), got {v!r}"
+            )
+    for axis, values in dict(quick.get("grid", {})).items():
+        full_values = grid.get(axis)
+        if full_values is None or not isinstance(values, list) or not values:
+            raise ValueError(
+                f"{where}: quick.grid.{axis} must be a non-empty list of values of grid.{axis} "
+                f"(the grid axes are {list(grid)}), got {values!r}"
+            )
+        extra = [v for v in values if v not in full_values]
+        if extra:
+            raise ValueError(
+                f"{where}: quick.grid.{axis} values {extra} are not in grid.{axis} "
+                f"{full_values} (the quick run is a subset of the full one)"
+            )
     metrics = tuple(raw.get("metrics", ("dry", "kh", "collisions", "success")))
     for m in metrics:
         try:

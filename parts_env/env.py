@@ -148,7 +148,7 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
 
     ## Arguments
 
-    ``gym.make("PartsRearrange-v1", n_parts=6, difficulty=None, noise="medium",
+    ``gym.make("PartsRearrange-v2", n_parts=6, difficulty=None, noise="medium",
     noise_model="gaussian", reward_type="dense", render_mode=None, task=None, physics=None,
     **task_overrides)``
 
@@ -171,6 +171,10 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
 
     ## Version History
 
+    * v2: free flight (``PhysicsParams.free_flight``): the leading substeps of a control step
+      in which no contact can begin are advanced in closed form, the others run at a count
+      set by the largest closing speed (at most 0.008 units per substep, at most 100); the
+      same trajectories as v1 to rounding between contacts, contacts in distribution.
     * v1: opening the gripper sets the part down at rest (``PhysicsParams.release_at_rest``);
       in v0 a released part kept the carry's velocity and slid up to 0.3 units.
     * v0: initial version (pymunk 7 physics, 100 substeps per 0.1 s control step).
@@ -236,11 +240,20 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
         self._meas_L = _psd_sqrt(task.meas_cov)
         self._part_L = _psd_sqrt(task.part_meas_cov)
         self._proc_L = _psd_sqrt(task.proc_cov)
+        self._proc_L_rows = self._proc_L.tolist()
         self._exact = task.meas_var == 0 and task.meas_var_heading == 0
+        # one matrix maps the reading's standard draws to its noise (block diagonal)
+        p = task.n_parts
+        self._noise_L = np.zeros((3 + 2 * p, 3 + 2 * p))
+        self._noise_L[:3, :3] = self._meas_L
+        for j in range(p):
+            self._noise_L[3 + 2 * j : 5 + 2 * j, 3 + 2 * j : 5 + 2 * j] = self._part_L
+        self._xy_rows = np.r_[0, 1, 3 : 3 + 2 * p]
         self._lo = np.asarray(task.sensor_low, dtype=float)
         self._hi = np.asarray(task.sensor_high, dtype=float)
         self._world: World | None = None
         self._goals_flat = np.zeros(2 * task.n_parts, dtype=np.float32)
+        self._goals_list: list[tuple[float, float]] = []
         self._elapsed = 0
         self._layout_rng: np.random.Generator | None = None
         self._meas_rng = np.random.default_rng(0)
@@ -280,6 +293,7 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
             layout = sample_layout(base, self._layout_rng, goals=goals)
         self.task = base.replace(goals=tuple((float(x), float(y)) for x, y in layout.goals))
         self._goals_flat = np.asarray(layout.goals, dtype=np.float32).reshape(-1)
+        self._goals_list = [tuple(g) for g in self.task.goals_array.tolist()]
         self._world = World(self.task, layout.robot, layout.parts, self.physics_params)
         self._elapsed = 0
         parts = self._world.part_positions()
@@ -295,16 +309,16 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
         world = self._world
         if world is None:
             raise RuntimeError("call reset() before step()")
-        a = self._check_action(action)
+        ax, ay, aw, grip = self._check_action(action)
         task = self.task
-        v = a[:2]
-        n = math.hypot(float(v[0]), float(v[1]))
+        n = math.hypot(ax, ay)
         if n > 1.0:
-            v = v / n
-        velocity = v * task.max_speed
-        omega = float(a[2]) * task.max_turn_rate
-        eta = self._proc_L @ self._act_rng.standard_normal(3)
-        events = world.step(velocity, omega, eta, bool(a[3] > 0.0))
+            ax, ay = ax / n, ay / n
+        velocity = (ax * task.max_speed, ay * task.max_speed)
+        omega = aw * task.max_turn_rate
+        z = self._act_rng.standard_normal(3).tolist()
+        eta = [sum(lij * zj for lij, zj in zip(row, z, strict=True)) for row in self._proc_L_rows]
+        events = world.step(velocity, omega, eta, grip > 0.0)
         self._elapsed += 1
         parts = world.part_positions()
         terminated = self._success(parts)
@@ -338,11 +352,12 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
         dg = np.asarray(desired_goal, dtype=np.float64)
         p = self.n_parts
         if ag.shape == dg.shape == (2 * p,):  # the per-step case, without the batch machinery
-            d = ag - dg
-            dist1 = np.sqrt(d[0::2] ** 2 + d[1::2] ** 2)
+            d = (ag - dg).tolist()
+            dist1 = [math.hypot(d[2 * i], d[2 * i + 1]) for i in range(p)]
             if self.reward_type == "dense":
-                return float(np.float32(-dist1.mean()))
-            return float(np.float32(0.0 if bool(np.all(dist1 <= self.task.goal_tol)) else -1.0))
+                return float(np.float32(-(math.fsum(dist1) / p)))
+            ok = all(x <= self.task.goal_tol for x in dist1)
+            return float(np.float32(0.0 if ok else -1.0))
         if ag.shape[-1:] != (2 * p,) or dg.shape[-1:] != (2 * p,):
             raise ValueError(
                 f"achieved_goal and desired_goal must end in an axis of length 2p = {2 * p}, "
@@ -403,7 +418,8 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
             raise RuntimeError("call reset() first")
         return self._world
 
-    def _check_action(self, action: ArrayLike) -> FloatArray:
+    def _check_action(self, action: ArrayLike) -> list[float]:
+        """The action as four Python floats ``[vx, vy, ω, grip]``, or a ``ValueError``."""
         a = np.asarray(action)
         if a.dtype.kind not in "fiu":
             raise ValueError(
@@ -413,30 +429,32 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
             raise ValueError(
                 f"action must have shape (4,) (vx, vy, omega, grip), got shape {a.shape}"
             )
-        a = a.astype(np.float64)
-        lo, hi = float(a.min()), float(a.max())
-        if math.isnan(lo) or math.isnan(hi):
-            raise ValueError(f"action must be finite, got {a.tolist()}")
-        if lo < -1.0 or hi > 1.0:
+        vals = [float(x) for x in a.tolist()]
+        # NaN fails every comparison: -1 <= x <= 1 is False for it, as for values outside
+        if not all(-1.0 <= x <= 1.0 for x in vals):
+            if any(math.isnan(x) for x in vals):
+                raise ValueError(f"action must be finite, got {vals}")
             raise ValueError(
-                f"action must lie in [-1, 1] (the action space), got {a.tolist()}; "
+                f"action must lie in [-1, 1] (the action space), got {vals}; "
                 "wrap the env in gymnasium.wrappers.ClipAction to clip"
             )
-        return a
+        return vals
 
     def _success(self, parts: FloatArray) -> bool:
-        d = parts - self.task.goals_array
-        return bool(np.all(np.hypot(d[:, 0], d[:, 1]) <= self.task.goal_tol))
+        tol = self.task.goal_tol
+        goals = self._goals_list
+        return all(
+            math.hypot(x - gx, y - gy) <= tol
+            for (x, y), (gx, gy) in zip(parts.tolist(), goals, strict=True)
+        )
 
     def _observe(self, parts: FloatArray) -> tuple[ObsDict, int]:
         world = self._require_world()
         task = self.task
         p = task.n_parts
-        pose = world.robot_pose()
-        xy = np.empty((1 + p, 2))
-        xy[0] = pose[:2]
-        xy[1:] = parts
-        theta = float(pose[2])
+        state = world.body_state()
+        xy = state[:, 1:3].copy()  # robot, then the parts
+        theta = float(state[0, 0])
         if not self._exact:
             rng = self._meas_rng
             if task.noise_model == "student_t":
@@ -444,10 +462,9 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
                 z = rng.standard_t(dof, size=3 + 2 * p) * math.sqrt((dof - 2.0) / dof)
             else:
                 z = rng.standard_normal(3 + 2 * p)
-            nr = self._meas_L @ z[:3]
-            xy[0] += nr[:2]
-            theta += float(nr[2])
-            xy[1:] += z[3:].reshape(p, 2) @ self._part_L.T
+            noise = self._noise_L @ z  # [robot x, y, θ, part 0 x, y, ...]
+            xy += noise[self._xy_rows].reshape(1 + p, 2)
+            theta += float(noise[2])
             if task.noise_model == "outliers":
                 hit = rng.random(1 + p) < task.outlier_prob
                 uni = rng.uniform(self._lo, self._hi, size=(1 + p, 2))
@@ -456,7 +473,7 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
                     theta = float(uth)
                 xy = np.where(hit[:, None], uni, xy)
         theta = math.pi - (math.pi - theta) % (2.0 * math.pi)  # wrap to (-π, π]
-        clipped = np.clip(xy, self._lo, self._hi)
+        clipped = np.minimum(np.maximum(xy, self._lo), self._hi)
         saturated = int(np.count_nonzero(clipped != xy))
         vec = np.zeros(4 + 3 * p, dtype=np.float32)
         vec[0:2] = clipped[0]

@@ -80,6 +80,26 @@ seed (60 and 70 fail, 80 and 90 are within 0.03 of each other), so the default i
 (``tests/test_physics.py``) checks the 2 % bound at the end of every control step
 over 1000 random configurations and action sequences. A substep costs about 3 µs here
 (chipmunk is called directly after the first substep of a step, see :meth:`World.step`).
+These are the dynamics of ``PartsRearrange-v1`` (``PhysicsParams(free_flight=False)``).
+
+Free flight (``PartsRearrange-v2``)
+-----------------------------------
+Most control steps have no body within reach of another. At the start of a step every body's
+speed over the step is bounded: the robot's by its command plus noise (and its current speed,
+in contact it only slows), the held part's by that plus ``|ω|`` times its arm, a free part's
+by its current speed (the floor only slows it; no elasticity, so a pushed part is no faster
+than its pusher). The step's substep count is the smallest that keeps the largest closing
+motion per substep at :data:`SUBSTEP_TRAVEL` = 0.008 units (at least :data:`MIN_SUBSTEPS`, at
+most ``substeps``). When nothing touches the robot or its held part and every free part is at
+rest, a mover cannot touch anything before its gap (less :data:`FREE_FLIGHT_MARGIN`) over its
+speed bound has passed: those leading substeps are *free flight*, advanced in closed form
+(``r ← r + (τu + η)·t/τ``, the held part turned rigidly about the robot, written to pymunk in
+one batched call, :mod:`pymunk.batch`); the rest run in pymunk. Free space is exact (the
+robot's displacement is ``τu + η`` to 1e-12 and a carried part's arm is constant to 1e-14;
+the 100-substep world's joint lets the arm drift by up to 2e-3 over 120 steps). Worst
+end-of-substep interpenetration over the ``--overlap`` scenarios (5 seeds): 1.38 % (push
+1.13, walls 1.00, swing 1.38, random 0.92). The step costs 0.36-0.46 times the bare
+100-substep world (``python benchmarks/bench_env.py``), most of it the env's own Python.
 """
 
 from __future__ import annotations
@@ -91,6 +111,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import pymunk
+import pymunk.batch
 from numpy.typing import ArrayLike, NDArray
 
 from parts_env.geometry import grasp_candidate
@@ -118,6 +139,17 @@ FloatArray = NDArray[np.float64]
 
 #: Collision types.
 ROBOT, PART, WALL = 1, 2, 3
+#: Gap (workspace units) kept between a mover and everything else at the end of the free
+#: flight: the pymunk substeps take over before any contact can begin.
+FREE_FLIGHT_MARGIN = 0.02
+#: A free part slower than this (units/s, rad/s) counts as at rest for the free flight.
+REST_SPEED = 1e-9
+#: Largest closing motion per substep (workspace units) when the count is chosen per step:
+#: the worst case of the fixed 100 substeps (a carried part swung at the full turn rate,
+#: ~17 units/s; 1.74 % of a radius measured) is 0.017 units per substep.
+SUBSTEP_TRAVEL = 0.008
+#: Fewest substeps of a control step that is not all free flight.
+MIN_SUBSTEPS = 10
 #: Contact kinds reported per step, in ``info["contacts"]`` order.
 CONTACT_KINDS: tuple[str, ...] = ("robot_part", "held_part", "part_part", "wall")
 _GRIP_GROUP = 1
@@ -153,6 +185,10 @@ class PhysicsParams:
         the grasp: "opening releases the part where it is"). ``False`` is the round-one
         dynamics of ``PartsRearrange-v0``, where a released part kept the carry's velocity
         and slid up to ``v²/(2 μ g)`` = 0.3 units after a full-speed step.
+    free_flight : bool
+        Advance the leading substeps of a control step in closed form while no contact can
+        begin in them (module docstring, "Free flight"); the rest run in pymunk. ``False``
+        runs every substep in pymunk (``PartsRearrange-v1`` and ``-v0``).
     """
 
     substeps: int = 100
@@ -165,6 +201,7 @@ class PhysicsParams:
     contact_friction: float = 0.2
     wall_thickness: float = 2.0
     release_at_rest: bool = True
+    free_flight: bool = True
 
     def __post_init__(self) -> None:
         if not (isinstance(self.substeps, int) and self.substeps >= 1):
@@ -298,6 +335,31 @@ class World:
             index[shape] = j + 1
         self._index = index
         self._wall_index = p + 1
+        # one batched read of every body's state per control step (pymunk.batch): a Python
+        # attribute read of a body costs as much as a substep
+        self._batch = pymunk.batch.Buffer()
+        self._batch_fields = (
+            pymunk.batch.BodyFields.BODY_ID
+            | pymunk.batch.BodyFields.ANGLE
+            | pymunk.batch.BodyFields.POSITION
+            | pymunk.batch.BodyFields.VELOCITY
+            | pymunk.batch.BodyFields.ANGULAR_VELOCITY
+        )
+        self._set_fields = (
+            pymunk.batch.BodyFields.ANGLE
+            | pymunk.batch.BodyFields.POSITION
+            | pymunk.batch.BodyFields.VELOCITY
+            | pymunk.batch.BodyFields.ANGULAR_VELOCITY
+        )
+        self._ids_bytes = b""
+        self._order = np.zeros(0, dtype=int)
+        self._control_row = 0
+        self._native = np.zeros((0, 6))
+        self._set_rows = np.zeros((0, 6))
+        self._set_buf = pymunk.batch.Buffer()
+        self._body_ids = np.array([self.robot.id] + [b.id for b in self.part_bodies])
+        self._radii_list = [float(task.robot_radius)] + [float(r) for r in task.radii]
+        self._state: FloatArray | None = None
 
         # gripper state
         self.gripper_closed = False
@@ -334,12 +396,64 @@ class World:
     # ------------------------------------------------------------------ state
     def robot_pose(self) -> FloatArray:
         """``(3,)`` true robot pose ``[x, y, θ]`` (θ unwrapped, as integrated)."""
-        pos = self.robot.position
-        return np.array([pos.x, pos.y, self.robot.angle])
+        st = self.body_state()
+        return np.array([st[0, 1], st[0, 2], st[0, 0]])
 
     def part_positions(self) -> FloatArray:
         """``(p, 2)`` true part centres."""
-        return np.array([(b.position.x, b.position.y) for b in self.part_bodies], dtype=float)
+        return self.body_state()[1:, 1:3].copy()
+
+    def body_state(self) -> FloatArray:
+        """``(1 + p, 6)`` state of the robot (row 0) and the parts: angle, x, y, vx, vy, ω.
+
+        Read from pymunk in one batched call and cached until the world next changes;
+        the returned array is the cache (read-only to callers).
+        """
+        if self._state is None:
+            self._read_native()
+        assert self._state is not None
+        return self._state
+
+    def _read_native(self) -> None:
+        """Read every body's state (native order) and map it to robot-then-parts rows."""
+        buf = self._batch
+        buf.clear()
+        pymunk.batch.get_space_bodies(self.space, self._batch_fields, buf)
+        ids = bytes(buf.int_buf())
+        if ids != self._ids_bytes:
+            native = np.frombuffer(ids, dtype=np.uintp)
+            where = {int(b): k for k, b in enumerate(native)}
+            self._order = np.array([where[int(b)] for b in self._body_ids])
+            self._control_row = where[int(self.control.id)]
+            self._ids_bytes = ids
+            self._set_rows = np.zeros((len(native), 6))
+            self._set_buf = pymunk.batch.Buffer()
+            self._set_buf.set_float_buf(self._set_rows)
+        self._native = np.frombuffer(buf.float_buf(), dtype=np.float64).reshape(-1, 6).copy()
+        self._state = self._native[self._order]
+
+    def _fly(self, vx: float, vy: float, w: float, t: float) -> None:
+        """Free flight for ``t`` seconds, written to pymunk in one batched call: the robot
+        (and the control body) moves by ``(vx, vy) t`` and turns by ``w t``; the held part
+        turns rigidly with it; nothing else moves. Requires a fresh :meth:`body_state`."""
+        nat = self._native
+        rows = self._set_rows
+        rows[:] = nat
+        ir = int(self._order[0])
+        ic = self._control_row
+        a0, x0, y0 = float(nat[ir, 0]), float(nat[ir, 1]), float(nat[ir, 2])
+        x1, y1 = x0 + vx * t, y0 + vy * t
+        rows[ir] = (a0 + w * t, x1, y1, vx, vy, w)
+        rows[ic] = (float(nat[ic, 0]) + w * t, x1, y1, vx, vy, w)
+        if self.held is not None:
+            ih = int(self._order[self.held + 1])
+            ox, oy = float(nat[ih, 1]) - x0, float(nat[ih, 2]) - y0
+            c, s = math.cos(w * t), math.sin(w * t)
+            rx, ry = c * ox - s * oy, s * ox + c * oy
+            rows[ih] = (float(nat[ih, 0]) + w * t, x1 + rx, y1 + ry, vx - w * ry, vy + w * rx, w)
+        pymunk.batch.set_space_bodies(self.space, self._set_fields, self._set_buf)
+        self._native = rows.copy()
+        self._state = self._native[self._order]
 
     def _in_contact(self) -> bool:
         """Does the robot or its held part touch anything now?"""
@@ -358,6 +472,7 @@ class World:
         return grasp_candidate(self.robot_pose(), self.part_positions(), self.task)
 
     def _grasp(self, j: int) -> None:
+        self._state = None
         body = self.part_bodies[j]
         anchor = self.robot.world_to_local(body.position)
         grip = pymunk.PivotJoint(self.robot, body, anchor, (0.0, 0.0))
@@ -369,6 +484,7 @@ class World:
         self.held = j
 
     def _release(self) -> None:
+        self._state = None
         j = self.held
         if j is None or self._grip is None:
             return
@@ -435,11 +551,24 @@ class World:
             self._release()
 
         tau = self.task.tau
-        v = np.asarray(velocity, dtype=float)
-        e = np.asarray(eta, dtype=float)
-        vx = float(v[0] + e[0] / tau)
-        vy = float(v[1] + e[1] / tau)
-        w = float(omega + e[2] / tau)
+        v0, v1 = (float(x) for x in np.asarray(velocity, dtype=float).tolist())
+        e0, e1, e2 = (float(x) for x in np.asarray(eta, dtype=float).tolist())
+        vx = v0 + e0 / tau
+        vy = v1 + e1 / tau
+        w = float(omega) + e2 / tau
+        space = self.space
+        dt = self.dt
+        n = self.params.substeps
+        k = 0
+        if self.params.free_flight:
+            k, n = self._free_substeps(vx, vy, w)
+            dt = self.task.tau / n
+            if k == n:
+                self._fly(vx, vy, w, self.task.tau)
+                self._began = set()
+                if on_substep is not None:
+                    on_substep()
+                return self._collect(grasped, grasp_failed, grasp_touch)
         robot = self.robot
         control = self.control
         control.position = robot.position
@@ -453,14 +582,19 @@ class World:
                 rel = body.position - robot.position
                 body.velocity = (vx - w * rel.y, vy + w * rel.x)
                 body.angular_velocity = w
-
+        self._state = None
         self._began = set()
-        space = self.space
-        dt = self.dt
-        n = self.params.substeps
+        if k > 0:
+            self.body_state()
+            self._fly(vx, vy, w, k * dt)
+            n -= k
+            if on_substep is not None:
+                on_substep()
+        self._state = None
         if on_substep is not None:
             for _ in range(n):
                 space.step(dt)
+                self._state = None
                 on_substep()
         elif _cp_step is None:
             for _ in range(n):
@@ -477,7 +611,70 @@ class World:
                     _cp_step(cp_space, dt)
             finally:
                 space._locked = False
+        self._state = None
         return self._collect(grasped, grasp_failed, grasp_touch)
+
+    def _free_substeps(self, vx: float, vy: float, w: float) -> tuple[int, int]:
+        """The substeps of this control step, and how many of them lead in free flight.
+
+        Every body's speed over the step is bounded at its start: the robot's is
+        ``sqrt(vx² + vy²)`` while it touches nothing (the drive holds the commanded velocity;
+        in contact it only slows), the held part's that plus ``|w|·|o|`` (``o`` its offset
+        from the robot), a free part's its current speed (the floor only slows it). The
+        substep count keeps the largest closing motion per substep at
+        :data:`SUBSTEP_TRAVEL` or less, between :data:`MIN_SUBSTEPS` and
+        ``params.substeps``; in contact, or with a free part moving, all ``params.substeps``
+        run. When nothing touches and every free part is at rest, each mover's gap to every
+        other part and to the walls, less :data:`FREE_FLIGHT_MARGIN`, over its speed bound
+        is a time in which no contact can begin: the substeps inside it are free flight.
+        """
+        full = self.params.substeps
+        task = self.task
+        held = self.held
+        rows = self.body_state().tolist()
+        radii = self._radii_list
+        robot = rows[0]
+        # in contact the robot's velocity is the last substep's, not the command
+        speed = max(math.hypot(vx, vy), math.hypot(robot[3], robot[4]))
+        movers = [(robot[1], robot[2], radii[0], speed)]
+        if held is not None:
+            q = rows[held + 1]
+            turn = max(abs(w), abs(robot[5]))
+            arm = math.hypot(q[1] - robot[1], q[2] - robot[2])
+            movers.append((q[1], q[2], radii[held + 1], speed + turn * arm))
+        fastest = max(m[3] for m in movers)
+        moving = 0.0  # the fastest free part (closing speeds add)
+        resting = True
+        others = []
+        for j in range(1, len(rows)):
+            if j == (held if held is not None else -2) + 1:
+                continue
+            row = rows[j]
+            vj = abs(row[3]) + abs(row[4])
+            spin = abs(row[5])
+            if vj > REST_SPEED or spin > REST_SPEED:
+                resting = False
+                moving = max(moving, vj + spin * radii[j])
+            others.append((row[1], row[2], radii[j]))
+        closing = fastest + moving
+        n = min(full, max(MIN_SUBSTEPS, math.ceil(closing * task.tau / SUBSTEP_TRAVEL)))
+        if self._touching or not resting:
+            return 0, n
+        xmin, ymin, xmax, ymax = task.workspace
+        t_free = math.inf
+        hypot = math.hypot
+        for x, y, rad, v in movers:
+            if v <= 0.0:
+                continue
+            gap = min(x - xmin, xmax - x, y - ymin, ymax - y) - rad
+            for ox, oy, orad in others:
+                gap = min(gap, hypot(ox - x, oy - y) - orad - rad)
+            t_free = min(t_free, (gap - FREE_FLIGHT_MARGIN) / v)
+        if t_free == math.inf:
+            return n, n
+        if t_free <= 0.0:
+            return 0, n
+        return min(n, int(t_free * n / task.tau)), n
 
     def _collect(self, grasped: int | None, grasp_failed: bool, grasp_touch: int) -> StepEvents:
         counts = dict.fromkeys(CONTACT_KINDS, 0)

@@ -151,7 +151,7 @@ class Renderer:
         pg = self._pg
         if self._window is None:
             pg.display.init()
-            pg.display.set_caption("PartsRearrange-v1")
+            pg.display.set_caption("PartsRearrange-v2")
             self._window = pg.display.set_mode((self.width, self.height))
             self._clock = pg.time.Clock()
         pg.event.pump()

@@ -14,7 +14,7 @@ from parts_env import control
 
 
 def _rates(p: int, difficulty: str, seeds: range) -> tuple[int, int, list[int]]:
-    env = gym.make("PartsRearrange-v1", n_parts=p, noise="none", difficulty=difficulty)
+    env = gym.make("PartsRearrange-v2", n_parts=p, noise="none", difficulty=difficulty)
     ok = clean = 0
     steps = []
     for s in seeds:
@@ -48,7 +48,7 @@ def test_noise_free_acceptance(difficulty: str) -> None:
 
 
 def test_protocol_and_closed_loop_map() -> None:
-    env = gym.make("PartsRearrange-v1", n_parts=3, noise="none", difficulty="hard")
+    env = gym.make("PartsRearrange-v2", n_parts=3, noise="none", difficulty="hard")
     obs, _ = env.reset(seed=4)
     ctrl = NavigationController()
     assert isinstance(ctrl, Policy)

@@ -19,7 +19,7 @@ from parts_env.spaces import split_observation
 from parts_env.task import NOISE_LEVELS, make_task
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
-ENV_ID = "PartsRearrange-v1"
+ENV_ID = "PartsRearrange-v2"
 INFO_KEYS = {
     "is_success",
     "contacts",
@@ -89,7 +89,7 @@ def test_make_without_import() -> None:
     code = (
         "import gymnasium as gym, sys\n"
         "assert 'parts_env' not in sys.modules\n"
-        "env = gym.make('parts_env:PartsRearrange-v1', n_parts=2)\n"
+        "env = gym.make('parts_env:PartsRearrange-v2', n_parts=2)\n"
         "obs, info = env.reset(seed=0)\n"
         "print(obs['observation'].shape)\n"
     )

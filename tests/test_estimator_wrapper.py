@@ -12,7 +12,7 @@ from gymnasium.utils.env_checker import check_env
 import parts_env  # noqa: F401
 from estimators.wrapper import EstimatorWrapper
 
-ENV_ID = "PartsRearrange-v1"
+ENV_ID = "PartsRearrange-v2"
 
 
 @pytest.mark.parametrize("name", ["raw", "kalman", "sir-pf", "opt-pf"])

@@ -194,7 +194,7 @@ def test_estimator_never_sees_the_truth(workspace: Path) -> None:
     mod = load_object(f"{workspace / 'my_filters.py'}:MeanFilter")
     seen = __import__(mod.__module__).SEEN
     seen.clear()
-    env = gym.make("PartsRearrange-v1", n_parts=3, noise="medium")
+    env = gym.make("PartsRearrange-v2", n_parts=3, noise="medium")
     truths = []
 
     class Recorder(mod):  # type: ignore[misc, valid-type]

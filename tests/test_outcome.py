@@ -61,7 +61,7 @@ class AlwaysGaveUp(Idle):
 
 
 def _env(**kw: Any) -> Any:
-    return gym.make("PartsRearrange-v1", n_parts=1, noise="none", **kw)
+    return gym.make("PartsRearrange-v2", n_parts=1, noise="none", **kw)
 
 
 def test_policy_stop() -> None:

@@ -47,6 +47,82 @@ def test_free_space_displacement_is_tau_u_plus_eta(held: bool) -> None:
     assert checked > 100
 
 
+@pytest.mark.parametrize("held", [False, True])
+def test_free_flight_is_exact_and_matches_every_substep(held: bool) -> None:
+    """Between contacts the free flight moves the robot by exactly ``τu + η`` (1e-9) and the
+    held part rigidly with it, and agrees with the world that runs all 100 substeps in pymunk
+    (1e-9; 5e-3 with a carried part, whose arm that world's joint lets drift by up to 2e-3);
+    no step of the run needs a pymunk substep."""
+    task = make_task(2, noise="medium")
+    rng = np.random.default_rng(7)
+    # held: part 0 in the gripper; else far from the robot
+    start = ([15.0, 15.0, 0.0], [[17.4, 15.0] if held else [3.0, 27.0], [1.5, 1.5]])
+    fly = World(task, *start, PhysicsParams(free_flight=True))
+    ref = World(task, *start, PhysicsParams(free_flight=False))
+    if held:
+        for w in (fly, ref):
+            w.step([0.0, 0.0], 0.0, [0.0, 0.0, 0.0], True)
+            assert w.held == 0
+    std = _chol(task)
+    calls = []
+    for _ in range(120):
+        a = rng.uniform(-1, 1, 3)
+        v = 6.0 * a[:2] / max(1.0, float(np.hypot(*a[:2])))
+        centre = fly.robot_pose()[:2] - 15.0
+        if np.hypot(*centre) > 3.0:  # stay in the middle, far from the walls and part 1
+            v = -6.0 * centre / np.hypot(*centre)
+        om = 3.0 * a[2]
+        eta = std * rng.standard_normal(3)
+        before, part_before = fly.robot_pose(), fly.part_positions()[0]
+        k, n = fly._free_substeps(float(v[0] + eta[0] / task.tau),
+                                  float(v[1] + eta[1] / task.tau),
+                                  float(om + eta[2] / task.tau))  # fmt: skip
+        calls.append(k == n)
+        fly.step(v, om, eta, held)
+        ref.step(v, om, eta, held)
+        err = fly.robot_pose() - before - np.r_[task.tau * v, task.tau * om] - eta
+        assert np.max(np.abs(err)) < 1e-9
+        if held:
+            arm = np.hypot(*(fly.part_positions()[0] - fly.robot_pose()[:2]))
+            assert abs(arm - np.hypot(*(part_before - before[:2]))) < 1e-12
+            turn = fly.robot_pose()[2] - before[2]
+            c, s = np.cos(turn), np.sin(turn)
+            off = part_before - before[:2]
+            want = fly.robot_pose()[:2] + np.array(
+                [c * off[0] - s * off[1], s * off[0] + c * off[1]]
+            )
+            np.testing.assert_allclose(fly.part_positions()[0], want, atol=1e-9, rtol=0)
+        # the substepped world's joint lets a carried part's arm drift (up to 2e-3 in this
+        # run; the free flight keeps it to 1e-14); without one both worlds are exact
+        tol = 5e-3 if held else 1e-9
+        np.testing.assert_allclose(fly.robot_pose(), ref.robot_pose(), atol=tol, rtol=0)
+        np.testing.assert_allclose(fly.part_positions(), ref.part_positions(), atol=tol, rtol=0)
+    assert all(calls)
+
+
+def test_free_flight_stops_short_of_a_contact() -> None:
+    """A robot driving at a part: the free substeps end before the gap can close, the rest run
+    in pymunk, and the push happens as in the world that runs every substep."""
+    task = make_task(1, noise="none")
+    start = ([10.0, 15.0, 0.0], [[12.5, 15.0]])  # gap 0.5, a full step is 0.6
+    fly = World(task, *start, PhysicsParams(free_flight=True))
+    ref = World(task, *start, PhysicsParams(free_flight=False))
+    k, n = fly._free_substeps(6.0, 0.0, 0.0)
+    # the gap less the margin, at 6 units/s, on the n-substep grid
+    assert k == int((0.5 - 0.02) / 6.0 * n / task.tau) and 0 < k < n
+    touching = 0
+    for _ in range(3):
+        ev_f = fly.step([6.0, 0.0], 0.0, [0.0, 0.0, 0.0], False)
+        ev_r = ref.step([6.0, 0.0], 0.0, [0.0, 0.0, 0.0], False)
+        assert ev_f.contacts == ev_r.contacts
+        if fly._touching:  # in contact: no free flight
+            touching += 1
+            assert fly._free_substeps(6.0, 0.0, 0.0)[0] == 0
+    assert touching > 0
+    assert fly.part_positions()[0, 0] > 12.6  # pushed
+    np.testing.assert_allclose(fly.part_positions(), ref.part_positions(), atol=0.02, rtol=0)
+
+
 def test_held_part_keeps_relative_pose() -> None:
     task = make_task(1, noise="none")
     w = World(task, [15.0, 15.0, 0.3], [[15.0 + 2.3 * np.cos(0.3), 15.0 + 2.3 * np.sin(0.3)]])
@@ -321,5 +397,7 @@ def test_v0_id_keeps_round_one_dynamics() -> None:
 
     v0 = gym.make("PartsRearrange-v0", n_parts=1).unwrapped
     v1 = gym.make("PartsRearrange-v1", n_parts=1).unwrapped
-    assert not v0.physics_params.release_at_rest
-    assert v1.physics_params.release_at_rest
+    v2 = gym.make("PartsRearrange-v2", n_parts=1).unwrapped
+    assert not v0.physics_params.release_at_rest and not v0.physics_params.free_flight
+    assert v1.physics_params.release_at_rest and not v1.physics_params.free_flight
+    assert v2.physics_params.release_at_rest and v2.physics_params.free_flight

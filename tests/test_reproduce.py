@@ -362,9 +362,8 @@ def test_reproduce_orchestrates_both_suites_and_skips_crlb_when_missing(
     def fake_run_suite(suite: str, methods: Any, fn: str, **kw: Any) -> runner.RunSummary:
         assert fn == rp.EPISODE_FN and kw["workers"] == 2
         calls.append((suite, [m.label for m in methods], kw["quick"]))
-        name = f"{suite}-quick" if kw["quick"] else suite
-        path = Path(kw["out_dir"]) / f"{name}-dev.jsonl"
-        write(path, [{**r, "suite": name} for r in data[suite]])
+        path = Path(kw["out_dir"]) / f"{suite}-dev.jsonl"
+        write(path, [{**r, "suite": suite} for r in data[suite]])
         return runner.RunSummary(path, len(data[suite]), 0, len(data[suite]), 0, 0, 0.1)
 
     monkeypatch.setattr(runner, "run_suite", fake_run_suite)
@@ -385,7 +384,7 @@ def test_reproduce_orchestrates_both_suites_and_skips_crlb_when_missing(
     assert "skipping crlb-v2" in capsys.readouterr().err
     md = path.read_text()
     assert "Not drawn" in md and verdicts(md)["d"] == "inconclusive"
-    assert "`paper-v2-quick (dev)`" in md and verdicts(md)["b"] == "held"
+    assert "`paper-v2 (dev)`" in md and "the quick subset" in md and verdicts(md)["b"] == "held"
 
 
 def test_truncation_dominated_cells_are_marked_in_summary_and_figures(tmp_path: Path) -> None:

@@ -49,7 +49,7 @@ def _rollout_actions(n: int, seed: int = 0) -> list[np.ndarray]:
 
 @pytest.mark.parametrize("estimator", ["raw", "opt-pf"])
 def test_belief_observation_matches_estimator_wrapper(estimator: str) -> None:
-    rec = _Recorder(gym.make("PartsRearrange-v1", n_parts=2, noise="medium"))
+    rec = _Recorder(gym.make("PartsRearrange-v2", n_parts=2, noise="medium"))
     env = EstimatorWrapper(rec, estimator)
     space = rec.observation_space
     obs, _ = env.reset(seed=3)
@@ -63,14 +63,14 @@ def test_belief_observation_matches_estimator_wrapper(estimator: str) -> None:
 
 
 def test_features_layout_and_space() -> None:
-    env = FeatureWrapper(gym.make("PartsRearrange-v1", n_parts=2, noise="medium"))
+    env = FeatureWrapper(gym.make("PartsRearrange-v2", n_parts=2, noise="medium"))
     obs, _ = env.reset(seed=0)
     task = env.unwrapped.task
     assert obs["observation"].shape == (5 + 7 * 2,)
     assert obs in env.observation_space
     assert env.observation_space == feature_space(task)
     # robot-frame bearing is a unit vector; goals are rescaled by the same affine map
-    raw = gym.make("PartsRearrange-v1", n_parts=2, noise="medium")
+    raw = gym.make("PartsRearrange-v2", n_parts=2, noise="medium")
     robs, _ = raw.reset(seed=0)
     f = features(robs, task)
     np.testing.assert_array_equal(f["observation"], obs["observation"])
@@ -81,7 +81,7 @@ def test_features_layout_and_space() -> None:
 
 def test_feature_wrapper_reward_is_compute_reward() -> None:
     env = FeatureWrapper(
-        EstimatorWrapper(gym.make("PartsRearrange-v1", n_parts=2, noise="medium"), "opt-pf"),
+        EstimatorWrapper(gym.make("PartsRearrange-v2", n_parts=2, noise="medium"), "opt-pf"),
         reward_scale=0.1,
     )
     env.reset(seed=1)
@@ -96,7 +96,7 @@ def test_feature_wrapper_reward_is_compute_reward() -> None:
 
 
 def test_shaping_is_potential_difference() -> None:
-    base = EstimatorWrapper(gym.make("PartsRearrange-v1", n_parts=1, noise="medium"), "raw")
+    base = EstimatorWrapper(gym.make("PartsRearrange-v2", n_parts=1, noise="medium"), "raw")
     env = ShapingWrapper(base, gamma=1.0)
     obs, _ = env.reset(seed=2)
     task = env.unwrapped.task
@@ -135,7 +135,7 @@ def test_hyperparams_file_matches_table() -> None:
 
     table = yaml.safe_load(DEFAULT_HYPERPARAMS_FILE.read_text())
     for key, hp in HYPERPARAMS.items():
-        entry = table[key]["PartsRearrange-v1"]
+        entry = table[key]["PartsRearrange-v2"]
         for k, v in hp.items():
             assert entry[k] == v, (key, k)
 
@@ -176,7 +176,7 @@ def _run_loaded(path: Path) -> dict[str, Any]:
     from leaderboard.episode import run_episode
 
     pol = load_policy(path)
-    env = gym.make("PartsRearrange-v1", n_parts=1, noise="medium", max_episode_steps=30)
+    env = gym.make("PartsRearrange-v2", n_parts=1, noise="medium", max_episode_steps=30)
     res = run_episode(
         env,
         pol,
@@ -231,7 +231,7 @@ def test_policy_matches_model_on_wrapper_observations(tmp_path: Path) -> None:
     env = make_env(n_parts=1, estimator="kalman", monitor=False)
     wrapped_obs, _ = env.reset(seed=5)
     est_wrapper = env.env  # FeatureWrapper -> EstimatorWrapper
-    raw_env = gym.make("PartsRearrange-v1", n_parts=1, noise="medium")
+    raw_env = gym.make("PartsRearrange-v2", n_parts=1, noise="medium")
     raw_obs, _ = raw_env.reset(seed=5)
     est = make_estimator("kalman")
     rng = np.random.default_rng(np.random.SeedSequence(5, spawn_key=(3,))).spawn(1)[0]
@@ -292,13 +292,13 @@ def test_recurrent_ppo_smoke_keeps_and_resets_state(tmp_path: Path) -> None:
     pol = out["policy"]
     assert out["label"] == "recurrentppo(raw)" and pol.recurrent
     assert pol._state is not None
-    env = gym.make("PartsRearrange-v1", n_parts=1, noise="medium")
+    env = gym.make("PartsRearrange-v2", n_parts=1, noise="medium")
     obs, _ = env.reset(seed=0)
     pol.reset(obs, env.unwrapped.task)
     assert pol._state is None and pol._start
     a = pol.act(None, obs)
     assert a.shape == (4,) and a.dtype == np.float32 and np.all(np.abs(a) <= 1)
-    env2 = gym.make("PartsRearrange-v1", n_parts=2)
+    env2 = gym.make("PartsRearrange-v2", n_parts=2)
     obs2, _ = env2.reset(seed=0)
     with pytest.raises(ValueError, match="n_parts"):
         pol.reset(obs2, env2.unwrapped.task)
@@ -313,8 +313,8 @@ def test_hyperparams_env_wrappers_build_like_rl_zoo() -> None:
 
     table = yaml.safe_load(DEFAULT_HYPERPARAMS_FILE.read_text())
     for key in ("ppo", "recurrentppo", "sac_her"):
-        env: Any = gym.make("PartsRearrange-v1", n_parts=1, max_episode_steps=400)
-        for item in table[key]["PartsRearrange-v1"]["env_wrapper"]:
+        env: Any = gym.make("PartsRearrange-v2", n_parts=1, max_episode_steps=400)
+        for item in table[key]["PartsRearrange-v2"]["env_wrapper"]:
             ((path, kwargs),) = item.items()
             mod, _, cls = path.rpartition(".")
             env = getattr(importlib.import_module(mod), cls)(env, **kwargs)
@@ -332,7 +332,7 @@ def test_done_tol_stops_on_the_belief() -> None:
         def predict(self, x: Any, **kw: Any) -> Any:
             return np.zeros(4, dtype=np.float32), None
 
-    env = gym.make("PartsRearrange-v1", n_parts=1, noise="medium")
+    env = gym.make("PartsRearrange-v2", n_parts=1, noise="medium")
     obs, _ = env.reset(seed=0)
     task = env.unwrapped.task
     meta = {"algo": "ppo", "estimator": "raw", "env_kwargs": {"n_parts": 1}}

@@ -12,7 +12,7 @@ from parts_env.arrangement import validate_layout
 
 
 def make(prob: float) -> PrePlacedCurriculum:
-    return PrePlacedCurriculum(gym.make("PartsRearrange-v1", n_parts=3, noise="none"), prob)
+    return PrePlacedCurriculum(gym.make("PartsRearrange-v2", n_parts=3, noise="none"), prob)
 
 
 def test_every_episode_starts_with_a_part_on_its_goal_at_prob_one():
@@ -32,7 +32,7 @@ def test_every_episode_starts_with_a_part_on_its_goal_at_prob_one():
 
 
 def test_prob_zero_is_the_bare_env_and_seeds_repeat():
-    env, bare = make(0.0), gym.make("PartsRearrange-v1", n_parts=3, noise="none")
+    env, bare = make(0.0), gym.make("PartsRearrange-v2", n_parts=3, noise="none")
     a, info = env.reset(seed=4)
     b, _ = bare.reset(seed=4)
     assert np.array_equal(a["observation"], b["observation"]) and info["preplaced"] == -1
@@ -44,7 +44,7 @@ def test_prob_zero_is_the_bare_env_and_seeds_repeat():
 
 def test_explicit_layout_passes_through_and_prob_is_validated():
     env = make(1.0)
-    bare = gym.make("PartsRearrange-v1", n_parts=3, noise="none")
+    bare = gym.make("PartsRearrange-v2", n_parts=3, noise="none")
     bare.reset(seed=1)
     t = bare.unwrapped.true_state()
     layout = {"robot": t.robot, "parts": t.parts, "goals": bare.unwrapped.task.goals_array}

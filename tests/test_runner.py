@@ -208,8 +208,30 @@ def test_shipped_suites() -> None:
     assert robust.bound == "none" and "crlb_gap" not in robust.metrics
     assert set(robust.grid["noise_model"]) == {"student_t", "outliers"}
     for name in list_suites():
-        q = load_suite(name, quick=True)
-        assert q.run_name == f"{name}-quick" and q.n_episodes() < load_suite(name).n_episodes()
+        q, full = load_suite(name, quick=True), load_suite(name)
+        assert q.run_name == name and q.n_episodes() < full.n_episodes()
+        # the quick run is a subset of the full run: the same episodes, seeds and indices
+        by_index = {e.index: e for e in full.episodes()}
+        for e in q.episodes():
+            assert by_index[e.index] == e
+
+
+def test_quick_table_must_describe_a_subset(tmp_path: Path) -> None:
+    lines = ['name = "s"', "version = 1", "[grid]", 'noise = ["low", "high"]', "[episodes]"]
+    base = "\n".join([*lines, "arrangements = 3", ""])
+    for bad, match in (
+        ("[quick.episodes]\narrangements = 4\n", "arrangements must be an int in"),
+        ('[quick.grid]\nnoise = ["medium"]\n', "not in grid.noise"),
+        ('[quick.grid]\ndifficulty = ["hard"]\n', "grid axes"),
+        ('[quick]\ntruth = "eq9"\n', "quick"),
+    ):
+        f = tmp_path / "s.toml"
+        f.write_text(base + bad)
+        with pytest.raises(ValueError, match=match):
+            load_suite(f)
+    f.write_text(base + '[quick.episodes]\narrangements = 1\n[quick.grid]\nnoise = ["high"]\n')
+    q = load_suite(f, quick=True)
+    assert [(e.index, e.cell["noise"], e.arrangement) for e in q.episodes()] == [(3, "high", 0)]
 
 
 def test_seeds_are_deterministic_and_the_test_split_hides_its_entropy() -> None:

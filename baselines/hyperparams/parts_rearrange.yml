@@ -1,13 +1,13 @@
-# Hyperparameters for PartsRearrange-v1 in rl-zoo3 format.
+# Hyperparameters for PartsRearrange-v2 in rl-zoo3 format.
 #
 # rl-zoo3 reads one file per algorithm, keyed by env id (hyperparams/ppo.yml ->
-# PartsRearrange-v1: {...}). This file holds the entries of several algorithms, one top-level
+# PartsRearrange-v2: {...}). This file holds the entries of several algorithms, one top-level
 # section each; every section is exactly such a per-algorithm file. `parts-bench train`
 # reads its defaults from here (baselines.rl.train.hyperparameters; HYPERPARAMS in train.py
 # holds the same values, checked by tests/test_rl.py). For rl-zoo3, extract a section:
 #
 #   python -c "import yaml,sys; d=yaml.safe_load(open('baselines/hyperparams/parts_rearrange.yml')); yaml.safe_dump(d['sac_her'], sys.stdout)" > sac.yml
-#   python -m rl_zoo3.train --algo sac --env PartsRearrange-v1 --gym-packages parts_env \
+#   python -m rl_zoo3.train --algo sac --env PartsRearrange-v2 --gym-packages parts_env \
 #       --conf-file sac.yml --env-kwargs n_parts:1 noise:"'medium'" max_episode_steps:400
 #
 # env_wrapper is the stack `parts-bench train` builds (rl-zoo3 applies it in list order):
@@ -17,7 +17,7 @@
 # itself (--max-episode-steps, default 200 + 200 p); with rl-zoo3 pass it in --env-kwargs.
 
 ppo:
-  PartsRearrange-v1:
+  PartsRearrange-v2:
     n_timesteps: !!float 2e6
     policy: MultiInputPolicy
     n_envs: 2
@@ -44,7 +44,7 @@ ppo:
           reward_scale: 1.0
 
 recurrentppo:
-  PartsRearrange-v1:
+  PartsRearrange-v2:
     n_timesteps: !!float 2e6
     policy: MultiInputLstmPolicy
     n_envs: 2
@@ -70,7 +70,7 @@ recurrentppo:
           reward_scale: 1.0
 
 sac:
-  PartsRearrange-v1:
+  PartsRearrange-v2:
     n_timesteps: !!float 3e5
     policy: MultiInputPolicy
     n_envs: 1
@@ -91,7 +91,7 @@ sac:
           reward_scale: 0.1
 
 sac_her:
-  PartsRearrange-v1:
+  PartsRearrange-v2:
     n_timesteps: !!float 3e5
     policy: MultiInputPolicy
     n_envs: 1

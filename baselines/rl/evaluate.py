@@ -135,7 +135,7 @@ def evaluate(
     for cell, env_seed, rng in runs:
         key = json.dumps(cell, sort_keys=True)
         if key not in envs:
-            envs[key] = gym.make("PartsRearrange-v1", **cell)
+            envs[key] = gym.make("PartsRearrange-v2", **cell)
         est = make_estimator(est_name, **est_kwargs)
         res = run_episode(envs[key], pol, est, seed=env_seed, estimator_rng=rng)
         out.append(res.summary)

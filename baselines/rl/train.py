@@ -1,4 +1,4 @@
-"""``parts-bench train``: train a Stable-Baselines3 policy on ``PartsRearrange-v1``.
+"""``parts-bench train``: train a Stable-Baselines3 policy on ``PartsRearrange-v2``.
 
 The policy sees the *belief*: the env is wrapped in
 :class:`estimators.wrapper.EstimatorWrapper` (``--estimator raw`` gives the raw noisy
@@ -144,7 +144,7 @@ def hyperparameters(algo: str, her: bool = False, path: str | Path | None = None
     """Hyperparameters of ``algo`` from the rl-zoo3 file (or :data:`HYPERPARAMS`).
 
     The file maps ``ppo`` / ``sac`` / ``sac_her`` / ``recurrentppo`` to rl-zoo3 entries
-    keyed by env id (``PartsRearrange-v1``). Returns the constructor kwargs with
+    keyed by env id (``PartsRearrange-v2``). Returns the constructor kwargs with
     ``policy_kwargs`` / ``replay_buffer_kwargs`` parsed to dicts (``n_envs`` kept).
     """
     key = _hp_key(algo, her)
@@ -160,10 +160,10 @@ def hyperparameters(algo: str, her: bool = False, path: str | Path | None = None
             with open(p) as fh:
                 table = yaml.safe_load(fh)
             try:
-                raw = dict(table[key]["PartsRearrange-v1"])
+                raw = dict(table[key]["PartsRearrange-v2"])
             except (KeyError, TypeError):
                 raise ValueError(
-                    f"{p} has no entry {key!r} -> 'PartsRearrange-v1' (keys: "
+                    f"{p} has no entry {key!r} -> 'PartsRearrange-v2' (keys: "
                     f"{sorted(table) if isinstance(table, dict) else type(table).__name__})"
                 ) from None
         elif path is not None:
@@ -244,7 +244,7 @@ def make_env(
     )
     if max_episode_steps:
         kwargs["max_episode_steps"] = int(max_episode_steps)
-    env: Any = gym.make("PartsRearrange-v1", **kwargs)
+    env: Any = gym.make("PartsRearrange-v2", **kwargs)
     if preplaced:
         from baselines.rl.curriculum import PrePlacedCurriculum
 
@@ -475,7 +475,7 @@ def train(
         "label": model_label(name, estimator, est_kwargs),
         "estimator": estimator,
         "estimator_kwargs": est_kwargs,
-        "env_id": "PartsRearrange-v1",
+        "env_id": "PartsRearrange-v2",
         "env_kwargs": dict(
             n_parts=n_parts, difficulty=difficulty, noise=noise, noise_model=noise_model
         ),
@@ -569,7 +569,7 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
     p: argparse.ArgumentParser = subparsers.add_parser(
         "train",
         help="train a Stable-Baselines3 policy (PPO, SAC+HER, RecurrentPPO) on the belief",
-        description="Train PPO, SAC (+HER) or RecurrentPPO on PartsRearrange-v1 through "
+        description="Train PPO, SAC (+HER) or RecurrentPPO on PartsRearrange-v2 through "
         "EstimatorWrapper (the policy sees the estimator's belief; --estimator raw: the raw "
         "noisy readings). Saves DIR/ALGO.zip and its JSON sidecar for --policy PATH. "
         "Needs the rl extra: pip install 'parts-rearrange[rl]'.",
