@@ -16,6 +16,8 @@ __all__ = ["prob_within_disk", "resolution_sd"]
 N_RAYS = 256
 #: A covariance whose largest eigenvalue is below this (squared units) is a point mass.
 POINT_MASS_VAR = 1e-12
+#: Sds of the boundary beyond which the probability is 0 or 1 to 3e-18.
+SURE_SD = 9.0
 
 
 def prob_within_disk(
@@ -31,7 +33,9 @@ def prob_within_disk(
     below 1e-5 when the mean lies inside the disk, below 1e-3 when it lies outside, where
     the integrand has kinks at the two tangent rays). A covariance below
     :data:`POINT_MASS_VAR` is a point mass: the result is then exactly the indicator of
-    ``||mean − c|| ≤ radius`` (a truth-fed controller's rule is exact).
+    ``||mean − c|| ≤ radius`` (a truth-fed controller's rule is exact). A belief whose mean
+    lies more than :data:`SURE_SD` of its largest sd outside (inside) the disk gets exactly 0
+    (1): the mass it misses is below ``exp(−SURE_SD²/2)`` ≈ 3e-18.
 
     Parameters
     ----------
@@ -70,7 +74,13 @@ def prob_within_disk(
     out = np.empty(len(m))
     point = vals[:, 1] < POINT_MASS_VAR
     out[point] = (np.sum(offset[point] ** 2, axis=1) <= radius**2).astype(float)
-    rest = ~point
+    # far from the boundary in sds: 0 or 1 (a part far from its goal, or settled on it)
+    margin = (np.sqrt(np.sum(offset**2, axis=1)) - radius) / np.sqrt(np.maximum(vals[:, 1], 1e-300))
+    outside = ~point & (margin >= SURE_SD)
+    inside = ~point & (margin <= -SURE_SD)
+    out[outside] = 0.0
+    out[inside] = 1.0
+    rest = ~(point | outside | inside)
     if np.any(rest):
         ang = (np.arange(N_RAYS) + 0.5) * (2.0 * np.pi / N_RAYS)
         u = np.stack([np.cos(ang), np.sin(ang)])  # (2, R)

@@ -92,6 +92,15 @@ _SQRT2 = math.sqrt(2.0)
 _INV_SQRT2PI = 1.0 / math.sqrt(2.0 * math.pi)
 
 
+def _median_axis1(a: FloatArray) -> FloatArray:
+    """``np.median(a, axis=1)`` by one sort (the same values; a fraction of the cost)."""
+    s = np.sort(a, axis=1)
+    n = a.shape[1]
+    if n % 2:
+        return s[:, n // 2]
+    return (s[:, n // 2 - 1] + s[:, n // 2]) / 2.0
+
+
 def _norm_cdf(x: FloatArray) -> FloatArray:
     flat = np.asarray(x, dtype=float).reshape(-1)
     out = np.array([0.5 * math.erfc(-v / _SQRT2) for v in flat.tolist()])
@@ -427,7 +436,7 @@ class PartsTracker:
         if not full:
             return
         idx = np.array(full)
-        med_all = np.median(np.array([self._lost_readings[j] for j in full]), axis=1)
+        med_all = _median_axis1(np.array([self._lost_readings[j] for j in full]))
         cov_all = MEDIAN_EFFICIENCY * self.r / window + self.cov[idx]
         d2_all = _mahalanobis2(med_all - self.mean[idx], cov_all)
         for j in idx[d2_all > LOST_NIS_WINDOW * (1.0 - 1e-9)]:

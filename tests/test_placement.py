@@ -191,3 +191,25 @@ def test_a_suite_without_a_bound_records_no_crlb_gap(tmp_path):
     assert "crlb_gap" in with_bound and "crlb_gap_parts" in with_bound
     assert not {"crlb_gap", "crlb_gap_free", "crlb_gap_parts"} & set(without)
     assert with_bound["rmse_robot"] == without["rmse_robot"]
+
+
+def test_prob_within_disk_far_from_the_boundary_is_zero_or_one(monkeypatch):
+    """Beyond SURE_SD sds of the boundary the shortcut's 0 / 1 agree with the ray quadrature
+    run without it (to 1e-15), and just inside the cut-off the quadrature still runs."""
+    import estimators.belief as belief
+
+    rng = np.random.default_rng(3)
+    n = 200
+    a = rng.normal(size=(n, 2, 2)) * 0.1
+    cov = a @ np.swapaxes(a, 1, 2) + 1e-4 * np.eye(2)
+    sd = np.sqrt(np.linalg.eigvalsh(cov)[:, 1])
+    u = rng.normal(size=(n, 2))
+    u /= np.linalg.norm(u, axis=1)[:, None]
+    k = rng.choice([-9.5, -9.01, -8.9, 8.9, 9.01, 9.5], size=n)
+    mean = (0.25 + k * sd)[:, None] * u  # k sds outside (> 0) or inside (< 0) the boundary
+    mean[k < 0] = np.clip(mean[k < 0], -0.2, 0.2)  # stay inside the disk of radius 0.25
+    fast = belief.prob_within_disk(mean, cov, np.zeros(2), 0.25)
+    monkeypatch.setattr(belief, "SURE_SD", np.inf)
+    slow = belief.prob_within_disk(mean, cov, np.zeros(2), 0.25)
+    np.testing.assert_allclose(fast, slow, atol=1e-15, rtol=0)
+    assert np.any(fast == 0.0) and np.any((fast > 0.0) & (fast < 1e-6))
