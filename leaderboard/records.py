@@ -15,7 +15,8 @@ Schema version 1 (:data:`SCHEMA_VERSION`); every line is one JSON object with th
                  "arrangement_seed", "env_streams", "estimator", "policy"}`` (see
                  :mod:`leaderboard.suites`); ``entropy`` is ``null`` on the ``test`` split
 ``metrics``      dict of JSON values returned by the episode function (``{}`` unless ok)
-``versions``     ``{"package", "numpy", "gymnasium", "pymunk", "python"}``
+``versions``     ``{"package", "numpy", "gymnasium", "pymunk", "python", "env"}`` (``env``: the
+                 environment id whose dynamics ran, e.g. ``PartsRearrange-v2``)
 ``wall_time``    seconds spent on the episode in the worker
 ``status``       ``"ok"``, ``"error"`` or ``"timeout"``
 ``message``      ``null`` when ok, else the error text
@@ -210,6 +211,10 @@ def versions() -> dict[str, str | None]:
         except metadata.PackageNotFoundError:
             out[key] = None
     out["python"] = platform.python_version()
+    # the dynamics the suites run (PartsRearrangeEnv's defaults are the current id's)
+    from parts_env import ENV_ID
+
+    out["env"] = ENV_ID
     return out
 
 

@@ -285,7 +285,8 @@ def test_same_records_with_one_and_two_workers(tmp_path: Path) -> None:
     assert _canon(s1.path) == _canon(s2.path)
     rec = read_records(s1.path).records[0]
     assert rec["schema"] == SCHEMA_VERSION and rec["suite"] == "toy-v1"
-    assert set(rec["versions"]) == {"package", "numpy", "gymnasium", "pymunk", "python"}
+    assert set(rec["versions"]) == {"package", "numpy", "gymnasium", "pymunk", "python", "env"}
+    assert rec["versions"]["env"] == "PartsRearrange-v2"
     assert rec["metrics"]["n_particles"] == 100  # the suite's estimator default
     refs = [r for r in read_records(s1.path) if r["episode"]["reference"]]
     assert len(refs) == 6 and {r["method"]["label"] for r in refs} == {"nav(raw)"}
