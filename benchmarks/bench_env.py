@@ -5,10 +5,12 @@ Usage::
     python benchmarks/bench_env.py [--steps N] [--repeats R] [--parts P]
     python benchmarks/bench_env.py --overlap [--substeps 20 40 60 80 100]
 
-The first form prints env steps/s (unwrapped env; random actions and a straight-line drive)
-and steps/s of a bare pymunk world with the same bodies, joints, collision types and substeps
-(no callbacks, no observation, no noise), all in this process, as medians of ``R`` repeats,
-and the ratio bare/env (target: at most 1.5). ``bare`` steps through pymunk's public
+The first form prints env steps/s (unwrapped env; random actions and a straight-line drive;
+``env`` is ``PartsRearrange-v2``'s free flight, ``env-v1`` the same env with every substep in
+pymunk) and steps/s of a bare pymunk world with the same bodies, joints, collision types and
+100 substeps (no callbacks, no observation, no noise), all in this process, as medians of
+``R`` repeats, and the env's step time as a fraction of the bare world's (the v2 target is
+0.25). ``bare`` steps through pymunk's public
 ``Space.step``; ``bare-C`` calls chipmunk's ``cpSpaceStep`` directly for all but the first
 substep, as the env does, so ``bare-C/env`` is the env's own overhead. The second form
 measures the worst
@@ -110,14 +112,16 @@ def bench(steps: int, repeats: int, n_parts: int) -> None:
     for _ in range(repeats):
         for kind in ("random", "straight"):
             actions = _actions(kind, steps, rng)
-            env = PartsRearrangeEnv(**task_kw)
-            env.reset(seed=0, options={"layout": layout})
-            t0 = time.perf_counter()
-            for k in range(steps):
-                _, _, term, trunc, _ = env.step(actions[k])
-                if term or trunc:
-                    env.reset(seed=k, options={"layout": layout})
-            rows.setdefault(f"env {kind}", []).append(steps / (time.perf_counter() - t0))
+            for version, physics in (("v1", PhysicsParams(free_flight=False)), ("", None)):
+                env = PartsRearrangeEnv(**task_kw, physics=physics)
+                env.reset(seed=0, options={"layout": layout})
+                t0 = time.perf_counter()
+                for k in range(steps):
+                    _, _, term, trunc, _ = env.step(actions[k])
+                    if term or trunc:
+                        env.reset(seed=k, options={"layout": layout})
+                label = f"env{'-' + version if version else ''} {kind}"
+                rows.setdefault(label, []).append(steps / (time.perf_counter() - t0))
             task = env.unwrapped.task
             params = env.unwrapped.physics_params
             env.close()
@@ -154,10 +158,11 @@ def bench(steps: int, repeats: int, n_parts: int) -> None:
     print(f"p={n_parts}, substeps={PhysicsParams().substeps}, {steps} steps x {repeats} repeats")
     for k, v in med.items():
         print(f"  {k:16s} {v:9.0f} steps/s   ({1e6 / v:7.1f} us/step)")
+    print("  env step time / bare 100-substep world's (v2 target: at most 0.25):")
     for kind in ("random", "straight"):
+        bare, v2, v1 = med[f"bare {kind}"], med[f"env {kind}"], med[f"env-v1 {kind}"]
         print(
-            f"  ratio bare/env {kind:9s} {med[f'bare {kind}'] / med[f'env {kind}']:.2f}"
-            f"   bare-C/env {med[f'bare-C {kind}'] / med[f'env {kind}']:.2f}"
+            f"    {kind:9s} v2 {bare / v2:.2f}   v1 {bare / v1:.2f}   v2 against v1 {v1 / v2:.2f}"
         )
 
 

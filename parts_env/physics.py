@@ -98,8 +98,9 @@ one batched call, :mod:`pymunk.batch`); the rest run in pymunk. Free space is ex
 robot's displacement is ``τu + η`` to 1e-12 and a carried part's arm is constant to 1e-14;
 the 100-substep world's joint lets the arm drift by up to 2e-3 over 120 steps). Worst
 end-of-substep interpenetration over the ``--overlap`` scenarios (5 seeds): 1.38 % (push
-1.13, walls 1.00, swing 1.38, random 0.92). The step costs 0.36-0.46 times the bare
-100-substep world (``python benchmarks/bench_env.py``), most of it the env's own Python.
+1.13, walls 1.00, swing 1.38, random 0.92). The env step costs 0.31-0.35 times the bare
+100-substep world (v1: 1.07-1.13; ``python benchmarks/bench_env.py``), most of it now the
+env's own Python.
 """
 
 from __future__ import annotations
