@@ -5,7 +5,8 @@ Usage::
     python benchmarks/bench_env.py [--steps N] [--repeats R] [--parts P]
     python benchmarks/bench_env.py --overlap [--substeps 20 40 60 80 100]
 
-The first form prints env steps/s (unwrapped env; random actions and a straight-line drive;
+The first form prints env steps/s (unwrapped env; random actions, a straight-line drive and,
+at p = 6, the replayed actions of the analytic controller;
 ``env`` is ``PartsRearrange-v2``'s free flight, ``env-v1`` the same env with every substep in
 pymunk) and steps/s of a bare pymunk world with the same bodies, joints, collision types and
 100 substeps (no callbacks, no observation, no noise), all in this process, as medians of
@@ -93,6 +94,8 @@ def _public_step(cp_space: object, dt: float) -> None:  # pragma: no cover - fal
 
 
 def _actions(kind: str, n: int, rng: np.random.Generator) -> np.ndarray:
+    if kind == "controller":
+        return _controller_actions(n)
     if kind == "random":
         a = rng.uniform(-1, 1, size=(n, 4)).astype(np.float32)
         a[:, 3] = -1.0  # keep the gripper open so both worlds have the same bodies/joints
@@ -104,13 +107,38 @@ def _actions(kind: str, n: int, rng: np.random.Generator) -> np.ndarray:
     return a
 
 
+def _controller_actions(n: int) -> np.ndarray:
+    """The actions of the analytic controller on the raw readings (p = 6, medium noise, the
+    benchmark layout, reset seed 0, restarted when an episode ends): a scripted episode
+    whose contacts (approaches, grasps, carries) are the controller's. Replayed with the same
+    reset, the env (v2) repeats the episode exactly; v1 and the bare world see the same
+    commands (the bare world keeps its gripper open)."""
+    from baselines.nav import NavigationController
+
+    env = PartsRearrangeEnv(n_parts=6, noise="medium")
+    obs, _ = env.reset(seed=0, options={"layout": LAYOUT6})
+    ctrl = NavigationController()
+    ctrl.reset(obs, env.task)
+    out = np.empty((n, 4), dtype=np.float32)
+    for k in range(n):
+        a = ctrl.act(None, obs)
+        out[k] = a
+        obs, _, term, trunc, _ = env.step(a)
+        if term or trunc or ctrl.done:
+            obs, _ = env.reset(seed=k, options={"layout": LAYOUT6})
+            ctrl.reset(obs, env.task)
+    return out
+
+
 def bench(steps: int, repeats: int, n_parts: int) -> None:
     task_kw = {"n_parts": n_parts, "noise": "medium"}
     layout = {k: v[:n_parts] if k != "robot" else v for k, v in LAYOUT6.items()}
     rows: dict[str, list[float]] = {}
     rng = np.random.default_rng(0)
     for _ in range(repeats):
-        for kind in ("random", "straight"):
+        for kind in ("random", "straight", "controller"):
+            if kind == "controller" and n_parts != 6:
+                continue
             actions = _actions(kind, steps, rng)
             for version, physics in (("v1", PhysicsParams(free_flight=False)), ("", None)):
                 env = PartsRearrangeEnv(**task_kw, physics=physics)
@@ -159,7 +187,9 @@ def bench(steps: int, repeats: int, n_parts: int) -> None:
     for k, v in med.items():
         print(f"  {k:16s} {v:9.0f} steps/s   ({1e6 / v:7.1f} us/step)")
     print("  env step time / bare 100-substep world's (v2 target: at most 0.25):")
-    for kind in ("random", "straight"):
+    for kind in ("random", "straight", "controller"):
+        if f"env {kind}" not in med:
+            continue
         bare, v2, v1 = med[f"bare {kind}"], med[f"env {kind}"], med[f"env-v1 {kind}"]
         print(
             f"    {kind:9s} v2 {bare / v2:.2f}   v1 {bare / v1:.2f}   v2 against v1 {v1 / v2:.2f}"
