@@ -59,7 +59,6 @@ repository), and records then store only its SHA-256 fingerprint.
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import difflib
 import hashlib
@@ -361,30 +360,6 @@ class Suite:
                 return False
         return True
 
-    def _raw(self) -> dict[str, Any]:
-        raw: dict[str, Any] = {
-            "name": self.name,
-            "version": self.version,
-            "description": self.description,
-            "truth": self.truth,
-            "bound": self.bound,
-            "time_budget_s": self.time_budget_s,
-            "metrics": list(self.metrics),
-            "task": copy.deepcopy(self.task),
-            "grid": copy.deepcopy(self.grid),
-            "episodes": {
-                "arrangements": self.arrangements,
-                "replicates": self.replicates,
-                "seed_axes": list(self.seed_axes),
-            },
-            "estimator_defaults": copy.deepcopy(self.estimator_defaults),
-            "policy_defaults": copy.deepcopy(self.policy_defaults),
-            "quick": copy.deepcopy(self.quick_overrides),
-        }
-        if self.reference is not None:
-            raw["reference"] = copy.deepcopy(self.reference)
-        return raw
-
     def episodes(self, split: str = "dev", entropy: int | str | None = None) -> list[EpisodeSpec]:
         """All episodes of a split: cells × arrangements × replicates, then references.
 
@@ -484,16 +459,6 @@ class Suite:
         if ref is not None:
             out += [(ref, e) for e in eps if e.reference]
         return out
-
-
-def _merge(base: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
-    out = copy.deepcopy(base)
-    for k, v in over.items():
-        if isinstance(v, Mapping) and isinstance(out.get(k), dict):
-            out[k] = _merge(out[k], v)
-        else:
-            out[k] = copy.deepcopy(v)
-    return out
 
 
 def _build(raw: Mapping[str, Any], *, source: str | None, is_quick: bool = False) -> Suite:

@@ -297,7 +297,7 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
         self._world = World(self.task, layout.robot, layout.parts, self.physics_params)
         self._elapsed = 0
         parts = self._world.part_positions()
-        obs, saturated = self._observe(parts)
+        obs, saturated = self._observe()
         events = StepEvents(dict.fromkeys(CONTACT_KINDS, 0), [], None, False, 0)
         info = self._info(events, self._success(parts), saturated)
         if self.render_mode == "human":
@@ -323,7 +323,7 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
         parts = world.part_positions()
         terminated = self._success(parts)
         truncated = (not terminated) and self._elapsed >= task.max_episode_steps
-        obs, saturated = self._observe(parts)
+        obs, saturated = self._observe()
         info = self._info(events, terminated, saturated)
         reward = float(self.compute_reward(obs["achieved_goal"], obs["desired_goal"], info))
         if self.render_mode == "human":
@@ -448,7 +448,7 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
             for (x, y), (gx, gy) in zip(parts.tolist(), goals, strict=True)
         )
 
-    def _observe(self, parts: FloatArray) -> tuple[ObsDict, int]:
+    def _observe(self) -> tuple[ObsDict, int]:
         world = self._require_world()
         task = self.task
         p = task.n_parts

@@ -591,7 +591,6 @@ class World:
             n -= k
             if on_substep is not None:
                 on_substep()
-        self._state = None
         if on_substep is not None:
             for _ in range(n):
                 space.step(dt)
@@ -622,10 +621,10 @@ class World:
         ``sqrt(vx² + vy²)`` while it touches nothing (the drive holds the commanded velocity;
         in contact it only slows), the held part's that plus ``|w|·|o|`` (``o`` its offset
         from the robot), a free part's its current speed (the floor only slows it). The
-        substep count keeps the largest closing motion per substep at
-        :data:`SUBSTEP_TRAVEL` or less, between :data:`MIN_SUBSTEPS` and
-        ``params.substeps``; in contact, or with a free part moving, all ``params.substeps``
-        run. When nothing touches and every free part is at rest, each mover's gap to every
+        substep count keeps the largest closing motion per substep (a mover's speed plus the
+        fastest free part's) at :data:`SUBSTEP_TRAVEL` or less, between
+        :data:`MIN_SUBSTEPS` and ``params.substeps``, in contact too. When nothing touches
+        and every free part is at rest, each mover's gap to every
         other part and to the walls, less :data:`FREE_FLIGHT_MARGIN`, over its speed bound
         is a time in which no contact can begin: the substeps inside it are free flight.
         """
@@ -647,8 +646,9 @@ class World:
         moving = 0.0  # the fastest free part (closing speeds add)
         resting = True
         others = []
+        held_row = -1 if held is None else held + 1
         for j in range(1, len(rows)):
-            if j == (held if held is not None else -2) + 1:
+            if j == held_row:
                 continue
             row = rows[j]
             vj = abs(row[3]) + abs(row[4])
