@@ -6,19 +6,19 @@ while turning the gripper towards it, close the gripper, *move* it in SE(2) by t
 ``log ψ_i``, release it at its goal, repeat. Every decision is taken on the *estimate* of the
 state (the raw observation, or a filter's output): the controller never sees the truth.
 
-Events (not in any source; SPEC.md §2, PAPER_NOTES.md §3; all tolerances live in the
-:class:`~parts_env.task.Task`):
+Events (the seed leaves them unspecified: these are the project's; all tolerances live in
+the :class:`~parts_env.task.Task`):
 
 * **grasp**: in engage, when the estimated gap ``||r̂ − b̂_i|| − c_ri <= engage_tol`` and the
   bearing error is within half of ``grasp_half_angle``, close the gripper. If the next
   observation shows nothing held (a failed grasp), reopen and keep approaching; the grasp is
   retried after ``GRASP_COOLDOWN`` steps.
 * **grasp offset**: the gripper holds the part rigidly at its relative pose at the grasp
-  (SPEC.md §2), which need not lie exactly on the heading. At the grasp the controller
-  estimates the offset, distance ``d̂ = ||b̂_i − r̂||`` clipped to the reachable
-  ``[c_ri, c_ri + grasp_reach]`` and bearing ``δ̂ = atan2(b̂_i − r̂) − θ̂``; in move it runs
-  the move law on the gripper-frame pose ``(x, y, θ + δ̂)``, so the carried part is
-  predicted at ``q̂ = r̂ + d̂ u(θ̂ + δ̂)``.
+  (the env's grasp rule, :mod:`parts_env.physics`), which need not lie exactly on the
+  heading. At the grasp the controller estimates the offset, distance
+  ``d̂ = ||b̂_i − r̂||`` clipped to the reachable ``[c_ri, c_ri + grasp_reach]`` and bearing
+  ``δ̂ = atan2(b̂_i − r̂) − θ̂``; in move it runs the move law on the gripper-frame pose
+  ``(x, y, θ + δ̂)``, so the carried part is predicted at ``q̂ = r̂ + d̂ u(θ̂ + δ̂)``.
 * **release**: in move, when the carried part's estimate ``b̂_i`` (the estimator's, which
   tracks it rigidly with the gripper) is within ``release_fraction · goal_tol`` of the goal.
   Within one full step of the goal the move law hands over to a straight final step onto the

@@ -1,4 +1,5 @@
-"""The policy protocol (SPEC.md §8): what the harness, the env wrappers and RL baselines call."""
+"""The policy protocol (docs/DESIGN.md, "Key interfaces"): what the harness, the env wrappers and
+RL baselines call."""
 
 from __future__ import annotations
 

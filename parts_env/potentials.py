@@ -1,7 +1,7 @@
-r"""Batched log-space navigation potentials with analytic gradients and Hessians (SPEC.md §2).
+r"""Batched log-space navigation potentials with analytic gradients and Hessians (seed §2).
 
 All potentials are evaluated as logarithms: ``|∇φ|`` spans 10⁹–10¹⁹ over the workspace
-(PAPER_NOTES.md §12 a) and ``γ^k`` overflows long before ``k = 40``, while ``log φ`` and its
+(measured) and ``γ^k`` overflows long before ``k = 40``, while ``log φ`` and its
 derivatives are well scaled. Every function takes a leading axis ``M`` of robot states
 (particles call these every step); batches longer than :data:`CHUNK` rows run in blocks so
 the temporaries stay in cache.
@@ -505,7 +505,7 @@ def next_part(
     """Next part to work on: ``h(b) = argmax_i ||∂ log ϕ / ∂b_i||`` (seed §2.3).
 
     Candidates are the parts not in ``exclude`` and, with ``task.h_skip_finished`` (the
-    default, SPEC.md §2), not within ``task.goal_tol`` of their goals (the literal argmax over
+    default), not within ``task.goal_tol`` of their goals (the literal argmax over
     all parts re-selects finished parts and livelocks). Ties go to the lowest index.
 
     Parameters

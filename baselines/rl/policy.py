@@ -1,4 +1,5 @@
-"""A trained Stable-Baselines3 model as a :class:`baselines.Policy` (SPEC.md §8).
+"""A trained Stable-Baselines3 model as a :class:`baselines.Policy` (the policy protocol of
+docs/DESIGN.md, "Key interfaces").
 
 The harness feeds a policy the estimate of the method's estimator; :class:`SB3Policy` builds
 from it the observation dict that :class:`estimators.wrapper.EstimatorWrapper` would have
