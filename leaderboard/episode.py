@@ -29,6 +29,12 @@ class EpisodeResult:
         True part positions.
     estimates : (K+1, 3) ndarray or None
         Estimated robot poses (None without an estimator: the raw observation is used).
+    parts_estimates : (K+1, p, 2) ndarray or None
+        Estimated part positions.
+    robot_covs : (K+1, 3, 3) ndarray or None
+        The estimator's robot pose covariances.
+    parts_covs : (K+1, p, 2, 2) ndarray or None
+        The estimator's part covariances.
     infos : list of dict
         The env's per-step ``info``.
     outcome : str
@@ -42,6 +48,8 @@ class EpisodeResult:
     parts: NDArray[np.float64]
     estimates: NDArray[np.float64] | None
     parts_estimates: NDArray[np.float64] | None
+    robot_covs: NDArray[np.float64] | None
+    parts_covs: NDArray[np.float64] | None
     infos: list[dict[str, Any]]
     success: bool
     steps: int
@@ -103,12 +111,16 @@ def run_episode(
     est = None
     est_hist: list[NDArray[np.float64]] = []
     part_hist: list[NDArray[np.float64]] = []
+    rcov_hist: list[NDArray[np.float64]] = []
+    pcov_hist: list[NDArray[np.float64]] = []
     if estimator is not None:
         if estimator_rng is None:
             raise ValueError("an estimator needs estimator_rng= (its own random stream)")
         est = estimator.reset(obs, task, rng=estimator_rng)
         est_hist.append(np.asarray(est.robot_mean, dtype=float))
         part_hist.append(np.asarray(est.parts_mean, dtype=float))
+        rcov_hist.append(np.asarray(est.robot_cov, dtype=float))
+        pcov_hist.append(np.asarray(est.parts_cov, dtype=float))
         if on_estimate is not None:
             on_estimate(0, est)
     if getattr(estimator, "motion", None) == "closed-loop":
@@ -142,6 +154,8 @@ def run_episode(
             est = estimator.step(action, obs)
             est_hist.append(np.asarray(est.robot_mean, dtype=float))
             part_hist.append(np.asarray(est.parts_mean, dtype=float))
+            rcov_hist.append(np.asarray(est.robot_cov, dtype=float))
+            pcov_hist.append(np.asarray(est.parts_cov, dtype=float))
             if on_estimate is not None:
                 on_estimate(k, est)
         if deadline is not None and k % 64 == 0 and time.monotonic() > deadline:
@@ -156,6 +170,8 @@ def run_episode(
         parts=parts,
         estimates=np.array(est_hist) if est_hist else None,
         parts_estimates=np.array(part_hist) if part_hist else None,
+        robot_covs=np.array(rcov_hist) if rcov_hist else None,
+        parts_covs=np.array(pcov_hist) if pcov_hist else None,
         infos=infos,
         success=bool(terminated),
         steps=k,

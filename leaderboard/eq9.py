@@ -34,6 +34,7 @@ from baselines.nav import NavigationController
 from estimators.base import Estimate
 from estimators.model import command_displacement
 from leaderboard import crlb
+from leaderboard.consistency import nees_metrics
 from leaderboard.evaluate import build_estimator, excess_kurtosis
 from leaderboard.outcome import episode_outcome
 from leaderboard.records import MethodSpec
@@ -179,6 +180,15 @@ def simulate_eq9(
         estimator.bind_closed_loop(lambda poses: ctrl.closed_loop_map(poses, holder["parts"]))
     q_sd = np.sqrt(np.diag(task.proc_cov))
     sq_err = [float(np.sum((np.asarray(est.robot_mean)[:2] - x[:2]) ** 2))]
+    nees_in: list[tuple[FloatArray, FloatArray, FloatArray, FloatArray]] = []
+
+    def keep(est: Estimate) -> None:
+        e = np.asarray(est.robot_mean, dtype=float) - x
+        e[2] = float(wrap_angle(e[2]))
+        pe = np.asarray(est.parts_mean, dtype=float) - b
+        nees_in.append((e, np.asarray(est.robot_cov), pe, np.asarray(est.parts_cov)))
+
+    keep(est)
     phase = ["engage"]
     jac: list[FloatArray] = []
     kurt: list[float] = []
@@ -207,6 +217,7 @@ def simulate_eq9(
         if est.particles is not None and est.weights is not None:
             kurt.append(excess_kurtosis(est.particles, est.weights))
         sq_err.append(float(np.sum((np.asarray(est.robot_mean)[:2] - x[:2]) ** 2)))
+        keep(est)
         phase.append("move" if held is not None else "engage")
         if bool(np.all(np.hypot(*(b - task.goals_array).T) <= task.goal_tol)):
             success = True
@@ -220,7 +231,13 @@ def simulate_eq9(
     seed_valid = np.asarray(seed.valid, dtype=bool) & seed_ok
     err = np.sqrt(np.asarray(sq_err))
     outcome = episode_outcome(terminated=success, truncated=not success, policy_done=False)
+    robot_nees = nees_metrics(np.array([t[0] for t in nees_in]), np.array([t[1] for t in nees_in]))
+    parts_nees = nees_metrics(np.array([t[2] for t in nees_in]), np.array([t[3] for t in nees_in]))
     return {
+        "nees_robot": robot_nees["nees"],
+        "nees_robot_inside": robot_nees["inside"],
+        "nees_parts": parts_nees["nees"],
+        "nees_parts_inside": parts_nees["inside"],
         "steps": len(phase) - 1,
         "success": success,
         "outcome": outcome,

@@ -24,17 +24,20 @@ from estimators.base import (
     resolve_estimator_class,
 )
 from leaderboard import crlb
+from leaderboard.consistency import nees_metrics
 from leaderboard.episode import EpisodeResult, run_episode
 from leaderboard.records import MethodSpec
 from leaderboard.runner import load_object
 from leaderboard.suites import EpisodeSpec
 from parts_env.env import PartsRearrangeEnv
+from parts_env.geometry import wrap_angle
 from parts_env.task import Task
 
 __all__ = [
     "OracleEstimator",
     "build_estimator",
     "build_policy",
+    "consistency_metrics",
     "env_bound",
     "evaluate_episode",
     "excess_kurtosis",
@@ -199,13 +202,47 @@ def parts_bound_gap(result: EpisodeResult, task: Task) -> float | None:
     return float(np.sqrt(np.mean(err2)) / np.sqrt(np.mean(bound2)))
 
 
+def consistency_metrics(
+    result: EpisodeResult, free: NDArray[np.bool_] | None = None
+) -> dict[str, Any]:
+    """NEES of the robot pose (3-D, heading error wrapped) and of the parts (2-D per part),
+    over every step and over the contact-free steps ``free``
+    (:func:`leaderboard.consistency.nees_metrics`; each value is the mean NEES divided by the
+    dimension, ideal 1, and the share inside the per-step 95 % χ² interval, ideal 0.95)."""
+    if result.estimates is None or result.robot_covs is None or result.parts_covs is None:
+        return {}
+    assert result.parts_estimates is not None
+    err = result.estimates - result.robot
+    err[:, 2] = wrap_angle(err[:, 2])
+    perr = result.parts_estimates - result.parts
+    out: dict[str, Any] = {}
+    for name, mask in (("", None), ("_free", free)):
+        if name and mask is None:
+            continue
+        robot = nees_metrics(err, result.robot_covs, mask)
+        parts = nees_metrics(perr, result.parts_covs, mask)
+        out[f"nees_robot{name}"] = robot["nees"]
+        out[f"nees_robot_inside{name}"] = robot["inside"]
+        out[f"nees_parts{name}"] = parts["nees"]
+        out[f"nees_parts_inside{name}"] = parts["inside"]
+    return out
+
+
 def score(
-    result: EpisodeResult, task: Task, extra: dict[str, Any], *, bound: str = "env"
+    result: EpisodeResult,
+    task: Task,
+    extra: dict[str, Any],
+    *,
+    bound: str = "env",
+    consistency: bool = True,
 ) -> dict[str, Any]:
     """JSON metrics of an episode on the environment's truth.
 
     ``bound`` is the suite's: ``"none"`` (e.g. heavy-tailed noise, where no Gaussian bound
     applies) records no ``crlb_gap``, ``crlb_gap_free`` or ``crlb_gap_parts``.
+    ``consistency`` adds the NEES of the robot and the parts (:func:`consistency_metrics`);
+    the harness turns it off for the ``oracle`` reference (a point mass has no NEES) and it
+    is skipped on noise-free tasks (the covariances there are the filters' variance floor).
     """
     metrics: dict[str, Any] = dict(result.summary)
     metrics.pop("seed", None)
@@ -225,6 +262,10 @@ def score(
         gap_parts = parts_bound_gap(result, task)
         if gap_parts is not None:
             metrics["crlb_gap_parts"] = gap_parts
+    if consistency and result.estimates is not None and not task.noise_free:
+        free = ~(contact | np.roll(contact, 1))
+        free[0] = True
+        metrics.update(consistency_metrics(result, free))
     metrics.update(extra)
     return metrics
 
@@ -268,6 +309,12 @@ def evaluate_episode(method: MethodSpec, episode: EpisodeSpec) -> dict[str, Any]
         extra: dict[str, Any] = {}
         if kurt:
             extra["kurtosis_excess"] = float(np.nanmean(kurt))
-        return score(result, env.task, extra, bound=episode.bound)
+        return score(
+            result,
+            env.task,
+            extra,
+            bound=episode.bound,
+            consistency=method.estimator != "oracle",
+        )
     finally:
         env.close()

@@ -46,6 +46,7 @@ import numpy as np
 
 from leaderboard import stats
 from leaderboard.board import DEFAULT_KH_FLOOR, add_reference_ratios
+from leaderboard.consistency import chi2_interval
 from leaderboard.figures import (
     CRLB_KEYS,
     DIFFICULTY_X,
@@ -1127,6 +1128,54 @@ def _time_table(groups: Mapping[str, Sequence[Rec]]) -> list[str]:
 # summarize
 
 
+def _consistency_section(paper: Sequence[Rec]) -> list[str]:
+    """Mean NEES (divided by the dimension) and share of steps inside the per-step 95 % χ²
+    interval, per method and noise level, from the paper-v2 records that carry them."""
+    recs = [r for r in _ok(paper) if "nees_robot" in r["metrics"]]
+    md = ["## Consistency: NEES of the robot pose and of the parts (paper-v2)", ""]
+    if not recs:
+        return [*md, "(no record carries a NEES)", ""]
+    lo3, hi3 = chi2_interval(3)
+    lo2, hi2 = chi2_interval(2)
+    md += [
+        "Per episode the NEES `eᵀP⁻¹e` of the robot pose (3-D) and of each part (2-D), "
+        "divided by the dimension (1 for a filter whose covariance matches its errors; above "
+        "1 overconfident, below 1 underconfident), averaged over the episode's steps; and "
+        "the share of steps (part-steps) whose NEES lies inside the per-step 95 % interval "
+        f"of χ²ₙ/n ([{lo3:.3f}, {hi3:.2f}] for the robot, [{lo2:.3f}, {hi2:.2f}] for a "
+        "part; 0.95 for a consistent filter). Means over episodes with 95 % CIs. The "
+        "`oracle` reference has no NEES (a point mass). Contact steps are included: the "
+        "Gaussian pushes of the parts model are approximations there (the records also "
+        "carry `*_free`, contact-free steps only).",
+        "",
+    ]
+    rows = []
+    for label in _order_labels({r["method"]["label"] for r in recs}):
+        for noise in _levels(recs, "noise", NOISE_LEVELS):
+            rs = [
+                r
+                for r in recs
+                if r["method"]["label"] == label and r["episode"]["cell"].get("noise") == noise
+            ]
+            if not rs:
+                continue
+            rows.append(
+                [
+                    f"`{label}`",
+                    str(noise),
+                    str(len(rs)),
+                    _ci_of(rs, "nees_robot").fmt(),
+                    _ci_of(rs, "nees_robot_inside").fmt(),
+                    _ci_of(rs, "nees_parts").fmt(),
+                    _ci_of(rs, "nees_parts_inside").fmt(),
+                ]
+            )
+    md += _md_table(
+        ["method", "noise", "n", "NEES robot / 3", "inside", "NEES parts / 2", "inside"], rows
+    )
+    return [*md, ""]
+
+
 def summarize(
     records_dir: str | Path,
     out_dir: str | Path | None = None,
@@ -1372,6 +1421,9 @@ def summarize(
         md += [f"**Caveat** (the dry and kh comparisons of this answer): {q_caveat}.", ""]
     md += [ln if ln.startswith("  ") else f"- {ln}" for ln in lines]
     md.append("")
+
+    # ---- consistency ----------------------------------------------------------------
+    md += _consistency_section(paper)
 
     # ---- failures and time ----------------------------------------------------------
     bad = [r for r in [*paper, *crlb] if r["status"] != "ok"]

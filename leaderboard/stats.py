@@ -51,6 +51,10 @@ METRIC_DIRECTIONS: dict[str, Literal["lower", "higher"]] = {
     "crlb_gap": "lower",
     "crlb_gap_parts": "lower",
     "success": "higher",
+    # the share of steps inside the per-step 95 % χ² interval of the NEES (0.95 for a
+    # consistent filter; too small or too large covariances both lower it)
+    "nees_robot_inside": "higher",
+    "nees_parts_inside": "higher",
 }
 
 
