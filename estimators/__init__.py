@@ -1,5 +1,5 @@
 """Estimators: the ``Estimate`` record, the ``Estimator`` protocol, raw / kalman / sir-pf /
-opt-pf, resampling schemes (SPEC.md §4, §8)."""
+opt-pf, resampling schemes (docs/MODEL.md §5, §9)."""
 
 from estimators.base import (
     ESTIMATORS,

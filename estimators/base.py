@@ -1,4 +1,4 @@
-"""The estimator record, protocol and registry (SPEC.md §8).
+"""The estimator record, protocol and registry (docs/MODEL.md §5.1, §9).
 
 An estimator is any object with ``reset(obs, task, *, rng) -> Estimate`` and
 ``step(action, obs) -> Estimate``. Built-ins are named by short strings (``raw``,

@@ -2,9 +2,9 @@
 
 The functions are batched over any leading axes (parts, environments). The estimator
 filters the robot pose ``[x, y, θ]`` under the control-input model
-``x_{k+1} = x_k + τ·u_k + η_k`` (SPEC.md §3-4; optimal between contacts) with the heading
-innovation wrapped, and each part under the static model (seed §3.2, PAPER_NOTES.md §6) via
-:class:`estimators.parts.PartsTracker`.
+``x_{k+1} = x_k + τ·u_k + η_k`` (docs/MODEL.md §4.2, §5.2; optimal between contacts) with
+the heading innovation wrapped, and each part under the static model (seed §3.2,
+docs/MODEL.md §5.5) via :class:`estimators.parts.PartsTracker`.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """What the filters know of the system: command decoding, floored noise, observation checks.
 
-The command decoding mirrors the environment's documented action meaning (SPEC.md §3): the
+The command decoding mirrors the environment's documented action meaning (docs/MODEL.md §4.1): the
 planar part ``(vx, vy)`` of an action is in units of the speed limit and is scaled into the
 unit disk (a vector longer than 1 is shortened to length 1, so ``(1, 1)`` moves at the
 limit), the turn command is ``ω = a[2] · max_turn_rate``; the displacement of one control

@@ -2,7 +2,7 @@
 
 ``gaussian``: ``z = x + ν``, ``ν ~ N(0, Σ_ν)``. ``student_t``: each axis independently
 Student-t with ``task.student_t_dof`` degrees of freedom scaled to the variance on the
-diagonal of ``Σ_ν`` (the env's construction; SPEC.md §3). ``outliers``: with probability
+diagonal of ``Σ_ν`` (the env's construction; docs/MODEL.md §4.4). ``outliers``: with probability
 ``task.outlier_prob`` the whole pose reading is replaced by a uniform draw over the sensor
 range (position) and the circle (heading), otherwise Gaussian. All covariances are floored
 on the diagonal at ``task.variance_floor``.

@@ -10,7 +10,7 @@ proposal, ``(N,)`` uniforms if the proposal picks mixture components (the optima
 under the outlier model), ``(3, N)`` more normals if it re-initialises (recovery), then its
 resampler's block (:mod:`estimators.resampling`) if it resamples.
 
-Per step (SPEC.md §4, seed Table 1; PAPER_NOTES.md §5):
+Per step (docs/MODEL.md §5.3, seed Table 1):
 
 1. ``f^i = f(x^i_{k−1})`` from the motion model: ``control-input`` ``f(x) = x + τ·u_k``,
    or ``closed-loop`` ``f(x) = x + τ·u(x)`` from a bound callable.
@@ -150,7 +150,7 @@ class BootstrapProposal:
 
 
 class OptimalGaussianProposal:
-    """The optimal importance density for ``z = x + ν`` (SPEC.md §4; module docstring).
+    """The optimal importance density for ``z = x + ν`` (docs/MODEL.md §5.3; module docstring).
 
     Gaussian noise: ``N(m, Σ_k)``, weight ``p(z | x') = N(z − f; 0, Σ_η + Σ_ν)``.
 
@@ -350,7 +350,7 @@ class ParticleFilter:
     resampler : str
         Scheme name (:data:`estimators.resampling.RESAMPLERS`).
     threshold : float
-        Resample when ``ESS < threshold · N`` (default 0.5, SPEC.md §4); in ``[0, 1]``.
+        Resample when ``ESS < threshold · N`` (default 0.5, docs/MODEL.md §5.3); in ``[0, 1]``.
     recovery_sigma : float or None
         Re-initialise when no particle explains a reading within this many standard
         deviations (Gaussian noise); ``None`` only recovers from all-zero likelihoods.

@@ -1,4 +1,4 @@
-"""Resampling schemes (PAPER_NOTES.md §5; Douc, Cappé, Moulines 2005), all O(N), batched.
+"""Resampling schemes (docs/MODEL.md §5.4; Douc, Cappé, Moulines 2005), all O(N), batched.
 
 Every scheme is split into a *draw* (the random numbers one filter needs, a fixed-size block
 from its own generator) and a vectorised *kernel* that turns normalised weights and those

@@ -1,4 +1,4 @@
-"""Posterior Cramér–Rao lower bounds along a true trajectory (seed §6, SPEC.md §6).
+"""Posterior Cramér–Rao lower bounds along a true trajectory (seed §6, docs/MODEL.md §6).
 
 Three recursions on the Fisher information ``J_k`` of the state ``x_k`` (dimension ``d``),
 all for the measurement model ``z_k = H x_k + ν_k``, ``ν_k ~ N(0, R)`` (``H = I`` unless
@@ -10,13 +10,13 @@ given) and the transition ``x_{k+1} = f(x_k) + η_k``, ``η_k ~ N(0, Q)``:
   ``N(z_0, R)``). For ``F = I`` it is the Kalman filter's posterior information.
 * :func:`seed_crlb` — the seed's eq. 10, process noise dropped,
   ``J_{k+1} = F_k⁻ᵀ J_k F_k⁻¹ + Hᵀ R⁻¹ H``. It needs ``F_k`` invertible and decays towards
-  0 along a contracting flow, where it stops being a bound (PAPER_NOTES §12 e).
+  0 along a contracting flow, where it stops being a bound (docs/MODEL.md §6.3, §6.5).
 * :func:`tichavsky_general` — the general form ``J_{k+1} = D22 − D21 (J_k + D11)⁻¹ D12``
   with caller-supplied (e.g. Monte-Carlo) expectations; :func:`tichavsky_terms` builds them
   from sampled Jacobians.
 
 :func:`crlb_position` turns ``J`` into the position bound of eq. 12 and :func:`crlb_gap`
-into the RMS ratio of SPEC.md §5. Everything is pure numpy; batch over trajectories with a
+into the RMS ratio of docs/MODEL.md §7.3. Everything is pure numpy; batch over trajectories with a
 Python loop or by stacking runs (``combine_position_bounds``).
 
 References
@@ -137,7 +137,7 @@ def posterior_crlb(
 ) -> FloatArray:
     """Full posterior Cramér–Rao bound (Tichavský et al. 1998) along a true trajectory.
 
-    ``J_{k+1} = (Q + F_k J_k⁻¹ F_kᵀ)⁻¹ + Hᵀ R⁻¹ H`` (SPEC.md §6), computed in covariance
+    ``J_{k+1} = (Q + F_k J_k⁻¹ F_kᵀ)⁻¹ + Hᵀ R⁻¹ H`` (docs/MODEL.md §6.1), computed in covariance
     form: ``P_k = J_k⁻¹``, ``P⁻ = Q + F_k P_k F_kᵀ``, ``J_{k+1} = (P⁻)⁻¹ + Hᵀ R⁻¹ H``.
 
     Parameters
@@ -218,7 +218,7 @@ def seed_crlb(
     flattens across track just before a goal) the Moore–Penrose pseudo-inverse replaces
     ``F_k⁻¹`` and step ``k+1`` is marked invalid; the information along ``F_k``'s null
     direction then restarts from the measurement alone. Along a contracting flow the result
-    decays towards 0 and is no longer a lower bound (PAPER_NOTES §12 e): use it for figures,
+    decays towards 0 and is no longer a lower bound (docs/MODEL.md §6.5): use it for figures,
     :func:`posterior_crlb` for ``crlb_gap``.
 
     Parameters
@@ -262,7 +262,7 @@ def seed_crlb(
 def tichavsky_general(D11: ArrayLike, D12: ArrayLike, D22: ArrayLike, J0: ArrayLike) -> FloatArray:
     """General Tichavský recursion ``J_{k+1} = D22_k − D21_k (J_k + D11_k)⁻¹ D12_k``.
 
-    ``D21 = D12ᵀ``. For additive Gaussian noise (PAPER_NOTES §7)
+    ``D21 = D12ᵀ``. For additive Gaussian noise (docs/MODEL.md §6.2)
     ``D11 = E[F̃ᵀ Q⁻¹ F̃]``, ``D12 = −E[F̃ᵀ] Q⁻¹``, ``D22 = Q⁻¹ + E[Hᵀ R⁻¹ H]``, the
     expectations over the joint law of the states (e.g. Monte-Carlo means over runs, see
     :func:`tichavsky_terms`). With one deterministic trajectory it equals
@@ -355,7 +355,7 @@ def crlb_position(J: ArrayLike, axes: tuple[int, int] = (0, 1)) -> FloatArray:
 
 
 def combine_position_bounds(bounds: ArrayLike) -> FloatArray:
-    """Combine per-run bounds in the squared domain (SPEC.md §6).
+    """Combine per-run bounds in the squared domain (docs/MODEL.md §6.4).
 
     Parameters
     ----------
@@ -375,7 +375,7 @@ def combine_position_bounds(bounds: ArrayLike) -> FloatArray:
 
 
 def crlb_gap(err: ArrayLike, bound: ArrayLike, mask: ArrayLike | None = None) -> float:
-    """RMS ratio of estimation error to bound (SPEC.md §5); 1 means efficient.
+    """RMS ratio of estimation error to bound (docs/MODEL.md §7.3); 1 means efficient.
 
     ``crlb_gap = sqrt(mean_k ||r̂_k − r_k||²) / sqrt(mean_k CRLB_k²)``.
 

@@ -1,6 +1,6 @@
 """The seed's CRLB study (suite ``crlb-v2``): truth by eq. 9 and both Cramér-Rao bounds.
 
-Truth (SPEC.md §3, "Truth in the seed's CRLB study"): ``r_{k+1} = f(r_k) + η_k`` with
+Truth (the seed's CRLB study, docs/MODEL.md §4.7): ``r_{k+1} = f(r_k) + η_k`` with
 ``f(x) = x + τ·u(x)``, the control law of the analytic controller evaluated at the *true*
 state with the *true* parts; no physics, parts move only when carried (rigidly, at their
 grasp pose). The subtask schedule is the controller's own plan, run on the truth, and is
@@ -15,7 +15,7 @@ the true state (eq. 11), and both bounds run along the true trajectory:
 
 Each episode returns per-step lists (``sq_err``, ``bound_full_sq``, ``bound_seed_sq``,
 ``seed_valid``, ``phase``) so that the Monte-Carlo RMSE and the bounds combine across runs in
-the squared domain (SPEC.md §6).
+the squared domain (docs/MODEL.md §6.4).
 
 Each episode also returns its ``outcome`` (:mod:`leaderboard.outcome`) by the rule of
 :func:`leaderboard.episode.run_episode`: the loop has no policy stop (the controller only
@@ -62,7 +62,7 @@ def _obs(
     held: int | None,
     rng: np.random.Generator | None,
 ) -> dict[str, NDArray[np.float32]]:
-    """An observation in the env's layout; noisy (Gaussian, SPEC.md §3) when ``rng`` is given."""
+    """An observation in the env's layout; noisy (Gaussian, docs/MODEL.md §4.4) given ``rng``."""
     p = task.n_parts
     z_pose = pose.copy()
     z_parts = parts.copy()
@@ -158,7 +158,7 @@ def simulate_eq9(
         Step limit (default ``task.max_episode_steps``).
     jacobian : {"analytic", "fd"}
         ``F̃`` from the law's analytic Jacobian, or by central differences of the
-        closed-loop map (``h = 1e-6``; a check of the former, SPEC.md §6).
+        closed-loop map (``h = 1e-6``; a check of the former, docs/MODEL.md §6.4).
     """
     if jacobian not in ("analytic", "fd"):
         raise ValueError(f"jacobian must be 'analytic' or 'fd', got {jacobian!r}")

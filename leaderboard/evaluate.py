@@ -117,7 +117,7 @@ def build_policy(
 
 
 def env_bound(task: Task, steps: int) -> NDArray[np.float64]:
-    """Position CRLB per step for the environment's truth (``F̃ = I``, SPEC.md §6).
+    """Position CRLB per step for the environment's truth (``F̃ = I``, docs/MODEL.md §6.4).
 
     With the command a known input the full bound is the Kalman covariance of the position;
     returns ``(steps + 1,)`` values of ``sqrt(J⁻¹[x,x] + J⁻¹[y,y])``.

@@ -1,4 +1,4 @@
-"""The paper's figures, drawn from result records (SPEC.md §7, seed Figs 1–6).
+"""The paper's figures, drawn from result records (docs/MODEL.md §8, seed Figs 1–6).
 
 * Figs 1–3 (:func:`plot_task_figure`), one per noise level (low, medium, high): ``dry`` and
   ``kh``, each divided by the noise-free run of the same arrangement (``dry_ratio``,
@@ -50,7 +50,7 @@ __all__ = [
 
 FloatArray = NDArray[np.float64]
 
-#: x position of each named difficulty (SPEC.md §5: easy 23, medium 26, hard 30).
+#: x position of each named difficulty (docs/MODEL.md §1.2: easy 23, medium 26, hard 30).
 DIFFICULTY_X: dict[str, float] = {"easy": 23.0, "medium": 26.0, "hard": 30.0}
 #: Noise levels in figure order (fig1/fig4 = low, fig2/fig5 = medium, fig3/fig6 = high).
 NOISE_LEVELS: tuple[str, ...] = ("low", "medium", "high")

@@ -1,4 +1,4 @@
-"""Result records: one JSON line per (method, episode) under a versioned schema (SPEC.md §8).
+"""Result records: one JSON line per (method, episode) under a versioned schema (docs/MODEL.md §9).
 
 Schema version 1 (:data:`SCHEMA_VERSION`); every line is one JSON object with the keys
 
@@ -83,7 +83,7 @@ def _fmt_value(v: Any) -> str:
     return json.dumps(v, sort_keys=True, separators=(",", ":"))
 
 
-#: Built-in particle filters: their labels name the motion model (SPEC.md §4).
+#: Built-in particle filters: their labels name the motion model (docs/MODEL.md §5.3).
 PARTICLE_FILTERS = ("sir-pf", "opt-pf")
 
 
@@ -117,7 +117,7 @@ def method_label(
 
 @dataclass(frozen=True)
 class MethodSpec:
-    """A method: a policy fed by an estimator (SPEC.md §8).
+    """A method: a policy fed by an estimator (docs/MODEL.md §9).
 
     Parameters
     ----------

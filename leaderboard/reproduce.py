@@ -9,7 +9,7 @@ particle filter; then :func:`summarize` derives, from the records only,
   noise level) and ``fig4.png`` … ``fig6.png`` (CRLB and PF RMSE against step and
   phase-aligned time), with the curves of Figs 4–6 as ``fig4.csv`` … ``fig6.csv``;
 * ``summary.md``: the numbers behind every figure, the posterior (excess) kurtosis, each
-  claim of SPEC.md §7 marked **held**, **not held** or **inconclusive** with paired
+  claim of docs/MODEL.md §8 marked **held**, **not held** or **inconclusive** with paired
   bootstrap evidence (:mod:`leaderboard.stats`), and the answer to "with the commanded
   velocity known, does the seed's closed-loop motion model beat a Kalman filter with the
   control input?";
@@ -1394,7 +1394,7 @@ def summarize(
         ("(d) The bound is rougher in the move phase than in the engage phase", v_d),
         ("(e) Posterior kurtosis 1.5–2 per step (excess kurtosis)", v_e),
     ]
-    md += ["## The paper's claims (SPEC.md §7)", ""]
+    md += ["## The paper's claims (docs/MODEL.md §8)", ""]
     md += _md_table(
         ["claim", "verdict", "caveat"],
         [

@@ -39,7 +39,7 @@ A suite file (read with :mod:`tomllib`) has
     [quick.episodes]         # the --quick subset: fewer arrangements / replicates,
     arrangements = 2         # and optionally [quick.grid] (a subset of each axis' values)
 
-**Seeds** (SPEC.md §8; DESIGN.md "Randomness by role"). One ``numpy.random.SeedSequence``
+**Seeds** (docs/MODEL.md §9; docs/DESIGN.md "Seeds"). One ``numpy.random.SeedSequence``
 per episode, ``SeedSequence(entropy, spawn_key=seed_key)``, with
 ``seed_key = (seed cell, arrangement, replicate)``. The *seed cell* counts only the
 combinations of ``seed_axes``: the other axes (the noise level) share seeds, so every
@@ -98,7 +98,7 @@ DEFAULT_TIME_BUDGET_S: float = 300.0
 SPLITS: tuple[str, ...] = ("dev", "test")
 #: Child index of each role under an episode's ``SeedSequence``.
 ROLES: dict[str, int] = {"env": 0, "estimator": 1, "policy": 2}
-#: Spawn keys of the env's own streams under ``SeedSequence(env_seed)`` (SPEC.md §8).
+#: Spawn keys of the env's own streams under ``SeedSequence(env_seed)`` (docs/MODEL.md §9).
 ENV_STREAMS: dict[str, list[int]] = {"layout": [0], "sensor": [1], "actuation": [2]}
 
 _TOP_KEYS = {

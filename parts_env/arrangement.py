@@ -1,7 +1,7 @@
 """Arrangements: task difficulty (seed §5) and the seeded layout generator.
 
 The difficulty of a goal set is ``100·C(p,2) / ln β_g`` with
-``β_g = Π_{i<j} (||g_i − g_j||² − (ρ_i + ρ_j)²)`` (natural log; SPEC.md §5). It is a
+``β_g = Π_{i<j} (||g_i − g_j||² − (ρ_i + ρ_j)²)`` (natural log; docs/MODEL.md §1.2). It is a
 per-pair mean, so comparable across ``p``. Scaling the goals about their centroid by ``s``
 makes ``ln β_g(s) = Σ ln(s² d_ij² − c_ij²)`` strictly increasing, so the generator draws a
 random goal *shape*, solves ``ln β_g(s) = 100·C(p,2)/D`` for ``s`` by bisection (to machine

@@ -1,7 +1,7 @@
 r"""The control law: one saturated log-gradient step, its Jacobian and the closed-loop map.
 
 The controller, the particle filters' closed-loop motion model and the Cramér–Rao bounds
-all use the functions of this module (SPEC.md §2, §3, §6), so the three agree by
+all use the functions of this module (docs/MODEL.md §2.6, §4.7, §6), so the three agree by
 construction.
 
 The law
@@ -17,7 +17,7 @@ move: ``ψ_i`` of the pose, :mod:`parts_env.potentials`) the displacement per co
              f_g·||q − g_i|| )                 move only (task.goal_fraction)
     Δ = −S · g / ||g||                         (Δ = 0 where g = 0)
 
-*Why saturate.* ``|∇φ|`` spans 10⁹–10¹⁹ over the workspace (PAPER_NOTES.md §12 a): any
+*Why saturate.* ``|∇φ|`` spans 10⁹–10¹⁹ over the workspace (docs/MODEL.md §2.6): any
 fixed Euler step on ``φ`` jumps hundreds of units at some points and stalls at others. The
 log-gradient has the same direction (``∇ log φ = ∇φ / φ``) and is well scaled (0.1–4 away
 from contact), so only its norm needs shaping.

@@ -1,4 +1,4 @@
-"""``PartsRearrangeEnv``: the Gymnasium environment (SPEC.md §1-3, §8)."""
+"""``PartsRearrangeEnv``: the Gymnasium environment (docs/MODEL.md §1-4, §9)."""
 
 from __future__ import annotations
 
@@ -69,7 +69,7 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
     parts-moving robots under sensing uncertainty; controller of Karagöz, Bozma and
     Koditschek, IEEE T-RO 2004). A disk robot (radius ``ρ_r``, gripper heading ``θ``) shares a
     walled rectangle with ``p`` disk parts; each part has a goal. The robot pushes parts by
-    contact or grasps one (gripper, SPEC.md §2) and carries it rigidly. Physics is pymunk 7
+    contact or grasps one (gripper, docs/MODEL.md §3.1) and carries it rigidly. Physics is pymunk 7
     (``parts_env.physics``): top-down floor friction, force-limited drive, walls. The robot's
     pose and the part positions are observed through a noisy sensor; the true state is never
     in an observation or ``info`` (``true_state()`` gives it to the harness).
@@ -85,7 +85,7 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
     | 0   | vx     | planar velocity x, in units of ``task.max_speed`` |
     | 1   | vy     | planar velocity y (``(vx, vy)`` is scaled into the unit disk) |
     | 2   | ω      | heading rate, in units of ``task.max_turn_rate`` |
-    | 3   | grip   | ``> 0`` closed, ``<= 0`` open; closing grasps per SPEC.md §2 |
+    | 3   | grip   | ``> 0`` closed, ``<= 0`` open; closing grasps per docs/MODEL.md §3.1 |
 
     Actuation noise ``η ~ N(0, task.proc_cov)`` per control step perturbs the commanded pose
     increment ``τ u``; in free space the realised increment is exactly ``τ u + η``. The planar
@@ -93,8 +93,8 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
 
     ## Observation Space
 
-    A ``Dict`` of flat float32 Boxes in workspace units (SPEC.md §3). Position bounds are the
-    sensor range (``task.sensor_low`` .. ``task.sensor_high``: the workspace grown by
+    A ``Dict`` of flat float32 Boxes in workspace units (docs/MODEL.md §4.5). Position bounds
+    are the sensor range (``task.sensor_low`` .. ``task.sensor_high``: the workspace grown by
     ``task.sensor_margin``); a reading beyond it saturates to the bound and is counted in
     ``info["saturated"]``.
 
@@ -142,9 +142,9 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
     → contact onsets this step, debounced across substeps), ``touched`` (sorted part indices in
     those onsets), ``grasped`` (the part taken this step or None), ``grasp_failed`` (closed with
     nothing in reach), ``grasp_touch`` (1 when the part just grasped was touching the robot: that
-    contact is not a collision, SPEC.md §5), ``saturated`` (readings clipped to the sensor range
-    this step), ``cost`` (float: contact onsets this step, walls apart). Episode collisions are
-    ``sum(cost) - sum(grasp_touch)`` (``parts_env.metrics.episode_collisions``).
+    contact is not a collision, docs/MODEL.md §7.2), ``saturated`` (readings clipped to the
+    sensor range this step), ``cost`` (float: contact onsets this step, walls apart). Episode
+    collisions are ``sum(cost) - sum(grasp_touch)`` (``parts_env.metrics.episode_collisions``).
 
     ## Arguments
 

@@ -49,7 +49,7 @@ def heading_normal(theta: ArrayLike) -> NDArray[np.float64]:
 
 
 def grasp_candidate(pose: ArrayLike, parts: ArrayLike, task: Task) -> int | None:
-    """The part the gripper takes when it closes (SPEC.md §2 grasp rule), or None.
+    """The part the gripper takes when it closes (docs/MODEL.md §3.1 grasp rule), or None.
 
     The nearest part whose gap ``||r − b_j|| − c_rj`` is at most ``task.grasp_reach`` and whose
     bearing is within ``±task.grasp_half_angle`` of the heading.

@@ -1,4 +1,4 @@
-"""Per-episode metrics from recorded truth and ``info`` dicts (SPEC.md §5).
+"""Per-episode metrics from recorded truth and ``info`` dicts (docs/MODEL.md §7).
 
 * :func:`episode_collisions`: collision count and counts by kind from the step ``info`` dicts.
 * :func:`normalized_path` (``dry``, eq. 7) and :func:`positional_error` (``kh``, eq. 8) from
@@ -15,12 +15,12 @@ from numpy.typing import ArrayLike
 
 __all__ = ["COLLISION_KINDS", "episode_collisions", "normalized_path", "positional_error"]
 
-#: Contact kinds that are collisions (walls apart, SPEC.md §5).
+#: Contact kinds that are collisions (walls apart, docs/MODEL.md §7.2).
 COLLISION_KINDS: tuple[str, ...] = ("robot_part", "held_part", "part_part")
 
 
 def episode_collisions(infos: Iterable[Mapping[str, Any]]) -> tuple[int, dict[str, int]]:
-    """Collisions of an episode from its per-step ``info`` dicts (SPEC.md §5).
+    """Collisions of an episode from its per-step ``info`` dicts (docs/MODEL.md §7.2).
 
     A collision is a contact onset robot–part, held-part–part or part–part, counted once per
     onset. A robot–part contact with part ``j`` that ends in grasping ``j`` before the contact

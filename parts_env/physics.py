@@ -15,12 +15,13 @@ Bodies
   position) with force limit ``drive_force`` and a ``GearJoint`` with torque limit
   ``drive_torque``. The control body moves at the commanded velocity, so the robot follows the
   command in free space, pushes parts with bounded force and stops at walls.
-* **Gripper** (SPEC.md §2): closing takes the nearest part whose gap ``||r − b_j|| − c_rj`` is at
-  most ``task.grasp_reach`` and whose bearing is within ``±task.grasp_half_angle`` of the
-  heading, and pins its centre to the robot at the current relative pose (a ``PivotJoint`` at
-  the part centre in robot coordinates). Robot and held part share a ``ShapeFilter`` group (they
-  never collide) and the held part's floor joints are removed while it is held, so the carried
-  compound moves exactly as commanded in free space. Opening releases the part where it is.
+* **Gripper** (docs/MODEL.md §3.1): closing takes the nearest part whose gap
+  ``||r − b_j|| − c_rj`` is at most ``task.grasp_reach`` and whose bearing is within
+  ``±task.grasp_half_angle`` of the heading, and pins its centre to the robot at the current
+  relative pose (a ``PivotJoint`` at the part centre in robot coordinates). Robot and held
+  part share a ``ShapeFilter`` group (they never collide) and the held part's floor joints are
+  removed while it is held, so the carried compound moves exactly as commanded in free space.
+  Opening releases the part where it is.
 
 Actuation and free-space exactness
 ----------------------------------
@@ -49,12 +50,12 @@ Contacts
 Collision types :data:`ROBOT`, :data:`PART`, :data:`WALL`; ``space.on_collision`` (pymunk 7)
 ``begin``/``separate`` callbacks keep the set of touching body pairs (all wall segments are one
 body). After the substeps of a control step, an *onset* is a pair that began during this step
-and was not touching at the end of the previous step (ECOSYSTEM_NOTES §5: it debounces substep
-chatter). Kinds: ``robot_part`` (robot vs a non-held part), ``held_part`` (held part vs another
-part), ``part_part``, ``wall`` (anything vs a wall). A robot–part contact with part ``j`` that is
-still touching when ``j`` is grasped is reported as ``grasp_touch`` (SPEC.md §5: not a
-collision; :func:`parts_env.metrics.episode_collisions` subtracts it). A part released while it
-touches the robot continues that contact (no new onset).
+and was not touching at the end of the previous step (this debounces substep chatter).
+Kinds: ``robot_part`` (robot vs a non-held part), ``held_part`` (held part vs another part),
+``part_part``, ``wall`` (anything vs a wall). A robot–part contact with part ``j`` that is
+still touching when ``j`` is grasped is reported as ``grasp_touch`` (docs/MODEL.md §7.2: not
+a collision; :func:`parts_env.metrics.episode_collisions` subtracts it). A part released while
+it touches the robot continues that contact (no new onset).
 
 Substeps and interpenetration
 -----------------------------
@@ -182,10 +183,10 @@ class PhysicsParams:
     wall_thickness : float
         Radius of the wall segments (outside the workspace).
     release_at_rest : bool
-        Opening the gripper sets the part down where it is (its velocity zeroed; SPEC of
-        the grasp: "opening releases the part where it is"). ``False`` is the round-one
-        dynamics of ``PartsRearrange-v0``, where a released part kept the carry's velocity
-        and slid up to ``v²/(2 μ g)`` = 0.3 units after a full-speed step.
+        Opening the gripper sets the part down where it is (its velocity zeroed; the grasp
+        rule of docs/MODEL.md §3.1: "opening releases the part where it is"). ``False`` is
+        the round-one dynamics of ``PartsRearrange-v0``, where a released part kept the
+        carry's velocity and slid up to ``v²/(2 μ g)`` = 0.3 units after a full-speed step.
     free_flight : bool
         Advance the leading substeps of a control step in closed form while no contact can
         begin in them (module docstring, "Free flight"); the rest run in pymunk. ``False``
@@ -469,7 +470,7 @@ class World:
 
     # ------------------------------------------------------------------ gripper
     def grasp_candidate(self) -> int | None:
-        """The part the gripper would take now (SPEC.md §2 grasp rule), or None."""
+        """The part the gripper would take now (docs/MODEL.md §3.1 grasp rule), or None."""
         return grasp_candidate(self.robot_pose(), self.part_positions(), self.task)
 
     def _grasp(self, j: int) -> None:

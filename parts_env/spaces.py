@@ -1,4 +1,4 @@
-"""Observation and action spaces and the observation layout (SPEC.md §3).
+"""Observation and action spaces and the observation layout (docs/MODEL.md §4.1, §4.5).
 
 ``observation`` = ``[x, y, θ, gripper_closed, held one-hot (p,), x1, y1, ..., xp, yp]``;
 ``achieved_goal`` = the perceived part positions ``(2p,)``; ``desired_goal`` = the goals

@@ -1,7 +1,8 @@
 """The task model: everything the robot knows a priori and the simulator needs.
 
-One frozen :class:`Task` describes an episode's constants (SPEC.md §1-3): geometry, radii,
-goals, control period, speed limits, noise covariances, potential exponents and tolerances.
+One frozen :class:`Task` describes an episode's constants (docs/MODEL.md §1-4, §11):
+geometry, radii, goals, control period, speed limits, noise covariances, potential exponents
+and tolerances.
 The environment, the analytic controller, the estimators and the Cramér-Rao bounds all read
 the same object; nothing re-derives a constant.
 
@@ -37,7 +38,7 @@ NOISE_LEVELS: dict[str, float] = {"none": 0.0, "low": 0.2, "medium": 1.0, "high"
 PROCESS_VARIANCE: float = 0.06
 #: Task difficulty (seed §5 formula) per named level.
 DIFFICULTY_LEVELS: dict[str, float] = {"easy": 23.0, "medium": 26.0, "hard": 30.0}
-#: Measurement noise distributions (SPEC.md §3; ``robust-v2``).
+#: Measurement noise distributions (docs/MODEL.md §4.4; ``robust-v2``).
 NOISE_MODELS: tuple[str, ...] = ("gaussian", "student_t", "outliers")
 
 FloatArray = NDArray[np.float64]
@@ -79,7 +80,7 @@ def resolve_difficulty(difficulty: str | float | None, n_parts: int) -> float | 
     """Map a difficulty name (or value) to the target of the seed's §5 formula.
 
     ``None`` means ``medium`` for ``n_parts >= 2`` and free goals for ``n_parts == 1``
-    (SPEC.md §5); an explicit difficulty with one part is an error (it is undefined).
+    (docs/MODEL.md §1.2); an explicit difficulty with one part is an error (it is undefined).
     """
     if difficulty is None:
         return None if n_parts == 1 else DIFFICULTY_LEVELS["medium"]
@@ -105,7 +106,7 @@ def resolve_difficulty(difficulty: str | float | None, n_parts: int) -> float | 
 
 @dataclass(frozen=True)
 class Task:
-    """Constants of one rearrangement task (SPEC.md §1-3). Units: workspace units, seconds.
+    """Constants of one rearrangement task (docs/MODEL.md §1-4). Units: workspace units, seconds.
 
     Parameters
     ----------
@@ -129,7 +130,7 @@ class Task:
         Heading rate limit (rad/s).
     meas_var, meas_var_heading : float
         Measurement variance of each position axis and of the heading. The heading default
-        is ``meas_var / d̄²`` with ``d̄ = robot_radius + mean(part_radii)`` (SPEC.md §3).
+        is ``meas_var / d̄²`` with ``d̄ = robot_radius + mean(part_radii)`` (docs/MODEL.md §4.4).
     proc_var, proc_var_heading : float
         Actuation (process) variance per axis per control step, and of the heading.
     noise_model : {"gaussian", "student_t", "outliers"}
@@ -145,16 +146,16 @@ class Task:
         saturates (counted in ``info["saturated"]``).
     k1, k2, k3 : float
         Exponents of the global, engage and move potentials (defaults: ``2``, ``p + 1``,
-        ``2(p - 1) + 1``; SPEC.md §2).
+        ``2(p - 1) + 1``; docs/MODEL.md §2.5).
     move_gamma_offset : bool
         Use the literal move ``γ = ||q - g_i||² + C_i`` (True) or the decoupled ``C_i = 0``.
     h_skip_finished : bool
-        Take the next-part argmax over unfinished parts only (SPEC.md §2).
+        Take the next-part argmax over unfinished parts only (docs/MODEL.md §2.3).
     workspace_boundary : bool
         Add the four wall gaps of the robot (and of the carried part) as factors of the
         engage and move potentials' ``β`` (Rimon-Koditschek's boundary term for a rectangle;
         not in the seed, which has no walls in its model). Without it the move law can swing
-        the robot into a wall and stall there (PAPER_NOTES.md §2.5; README "Controller").
+        the robot into a wall and stall there (docs/MODEL.md §2.4; README, "The controller").
     gain : float
         ``κ`` of the control law ``u = sat(-κ ∇ log Φ)`` (units² per step).
     clearance_fraction : float
@@ -298,7 +299,7 @@ class Task:
             _check(
                 math.isfinite(v) and v > lo,
                 f"{name} must be > {lo:g} for n_parts={p} (more than the number of obstacle "
-                f"factors, SPEC.md §2), got {v!r}",
+                f"factors, docs/MODEL.md §2.5), got {v!r}",
             )
             set_(self, name, v)
         for name in ("gain", "heading_gain"):
@@ -475,7 +476,7 @@ def make_task(
     difficulty: str | float | None = None,
     **overrides: Any,
 ) -> Task:
-    """Build a :class:`Task` from the paper's named levels (SPEC.md §3, §5).
+    """Build a :class:`Task` from the paper's named levels (docs/MODEL.md §4.4, §1.2).
 
     Parameters
     ----------

@@ -48,7 +48,7 @@ def test_difficulty_matches_formula() -> None:
 
 
 def test_hexagon_reference_from_paper_notes() -> None:
-    # PAPER_NOTES §12 f: a regular hexagon of unit disks has difficulty 30 at side 4.01
+    # docs/MODEL.md §1.2: a regular hexagon of unit disks has difficulty 30 at side 4.01
     ang = np.arange(6) * np.pi / 3
     hexagon = 4.01 * np.stack([np.cos(ang), np.sin(ang)], axis=1)
     assert difficulty(hexagon, np.ones(6)) == pytest.approx(30.0, abs=0.05)

@@ -1,5 +1,5 @@
 """Cramér–Rao bounds against independent references: a Kalman recursion, the dense joint
-Fisher information, the Woodbury identity, the Q → 0 limit and PAPER_NOTES §12(e)."""
+Fisher information, the Woodbury identity, the Q → 0 limit and docs/MODEL.md §6.5."""
 
 from __future__ import annotations
 
@@ -130,7 +130,7 @@ def test_seed_form_flags_singular_and_ill_conditioned_F() -> None:
     assert np.all(np.linalg.eigvalsh(out.J) > 0)
 
 
-# PAPER_NOTES §12(e): 1 axis, J_0 = 1/R, Q = 0.06, constant F; sqrt(2/J) at k = 200,
+# docs/MODEL.md §6.5: 1 axis, J_0 = 1/R, Q = 0.06, constant F; sqrt(2/J) at k = 200,
 # "no-Q / full" (the printed digits).
 _TABLE_E = {
     (0.2, 1.0): (0.045, 0.41),
@@ -170,7 +170,7 @@ def test_full_bound_steady_state_is_the_kalman_closed_form() -> None:
     q = 0.06
     for r in (0.2, 1.0, 5.0):
         J = posterior_crlb(np.ones((400, 1, 1)), [[q]], [[r]])
-        p_inf = (-q + np.sqrt(q * q + 4 * q * r)) / 2  # PAPER_NOTES §6
+        p_inf = (-q + np.sqrt(q * q + 4 * q * r)) / 2  # docs/MODEL.md §5.5
         assert 1 / J[-1, 0, 0] == pytest.approx(p_inf, rel=1e-12)
 
 

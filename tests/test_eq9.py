@@ -48,7 +48,7 @@ def test_truth_is_the_controllers_plan_and_pf_is_near_the_bound() -> None:
     full, seed = np.array(r["bound_full_sq"]), np.array(r["bound_seed_sq"])
     ok = np.array(r["seed_valid"])
     assert np.all(seed[ok] <= full[ok] + 1e-9)
-    assert not ok.all()  # it breaks where the saturated law is singular (SPEC.md §6)
+    assert not ok.all()  # it breaks where the saturated law is singular (docs/MODEL.md §6.3)
 
 
 def test_suite_episode_and_bad_methods() -> None:

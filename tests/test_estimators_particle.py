@@ -214,7 +214,7 @@ def test_optimal_proposal_moments_use_sigma_k():
     f = np.array([1.0, 2.0, 0.1])
     z = np.array([1.5, 1.0, 0.4])
     x, _, _ = prop.propose(f[None, :, None], z[None], np.zeros((1, 3, 1)))
-    m = sk @ (np.linalg.solve(q, f) + np.linalg.solve(r, z))  # SPEC.md §4, Σ_k corrected
+    m = sk @ (np.linalg.solve(q, f) + np.linalg.solve(r, z))  # docs/MODEL.md §5.3, Σ_k corrected
     np.testing.assert_allclose(x[0, :, 0], m, atol=1e-12)
 
 

@@ -22,7 +22,7 @@ def test_noise_presets(level: str, var: float) -> None:
     task = make_task(6, noise=level)
     assert task.meas_var == var
     assert task.proc_var == (0.0 if level == "none" else 0.06)
-    # heading variances scale with the contact distance d̄ = 2 (SPEC.md §3)
+    # heading variances scale with the contact distance d̄ = 2 (docs/MODEL.md §4.4)
     assert task.meas_var_heading == pytest.approx(var / 4.0)
     assert task.proc_var_heading == pytest.approx(task.proc_var / 4.0)
     np.testing.assert_allclose(np.diag(task.meas_cov), [var, var, var / 4.0])
@@ -105,7 +105,7 @@ def test_round_trip_and_pickle() -> None:
 
 
 def test_step_length_matches_spec_range() -> None:
-    # SPEC.md §3: a full-speed step of about 0.5-1 unit, several times the process noise
+    # docs/MODEL.md §4.2: a full-speed step of about 0.5-1 unit, several times the process noise
     task = make_task(6)
     assert 0.5 <= task.step_length <= 1.0
     assert task.step_length >= 2 * math.sqrt(task.proc_var)
