@@ -141,32 +141,26 @@ def test_kalman_is_consistent_and_scaled_covariances_are_caught() -> None:
     assert mean < 0.35 and inside < 0.1
 
 
-def test_records_carry_nees_except_for_the_oracle_and_noise_free() -> None:
-    env = PartsRearrangeEnv(n_parts=2, noise="low")
+def _kalman_episode(noise: str, steps: int) -> tuple[Any, Any]:
+    env = PartsRearrangeEnv(n_parts=2, noise=noise)
     res = run_episode(
-        TimeLimit(env, max_episode_steps=40),
+        TimeLimit(env, max_episode_steps=steps),
         NavigationController(),
         make_estimator("kalman"),
         seed=3,
         estimator_rng=np.random.default_rng(0),
     )
-    m = score(res, env.task, {})
-    for key in ("nees_robot", "nees_robot_inside", "nees_parts", "nees_parts_inside"):
+    return res, env.task
+
+
+def test_records_carry_nees_except_for_the_oracle_and_noise_free() -> None:
+    res, task = _kalman_episode("low", 40)
+    m = score(res, task, {})
+    keys = ("nees_robot", "nees_robot_inside", "nees_parts", "nees_parts_inside")
+    for key in keys:
         assert isinstance(m[key], float) and m[key] >= 0
         assert f"{key}_free" in m
-    assert set(consistency_metrics(res)) == {
-        "nees_robot",
-        "nees_robot_inside",
-        "nees_parts",
-        "nees_parts_inside",
-    }
-    assert not any(k.startswith("nees") for k in score(res, env.task, {}, consistency=False))
-    quiet = PartsRearrangeEnv(n_parts=2, noise="none")
-    res = run_episode(
-        TimeLimit(quiet, max_episode_steps=10),
-        NavigationController(),
-        make_estimator("kalman"),
-        seed=3,
-        estimator_rng=np.random.default_rng(0),
-    )
-    assert not any(k.startswith("nees") for k in score(res, quiet.task, {}))
+    assert set(consistency_metrics(res)) == set(keys)
+    assert not any(k.startswith("nees") for k in score(res, task, {}, consistency=False))
+    res, task = _kalman_episode("none", 10)
+    assert not any(k.startswith("nees") for k in score(res, task, {}))
