@@ -7,8 +7,10 @@ One command for all of ``leaderboard/results/`` (run it whenever a change moves 
 
 It runs, with the runner's resume (a killed run continues where it stopped):
 
-* ``paper-v2``'s extra rows (the truth-fed ``oracle`` reference and ``sir-pf``), then
-  ``parts-bench reproduce`` (``paper-v2`` and ``crlb-v2``: Figs 1–6, ``summary.md``);
+* ``paper-v2``'s extra rows (the truth-fed ``oracle`` reference and ``sir-pf``), and
+  ``withheld-v1`` (the eq. 9 truth with the command withheld: the closed-loop PFs against the
+  random-walk Kalman filter and the EKF), then ``parts-bench reproduce`` (``paper-v2`` and
+  ``crlb-v2``: Figs 1–6, ``summary.md``, which also reads the ``withheld-v1`` records);
 * ``filters-v2``, ``robust-v2`` and ``loop-v1`` for the built-in estimators and the
   third-party example ``docs/examples/gated_kalman.py``;
 * ``rl-v1``: the controller's row and the committed RL models (``baselines/models/``; skipped
@@ -74,10 +76,12 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--fresh", action="store_true", help="move the old records aside first")
-    ap.add_argument("--only", nargs="+", help="a subset: reproduce filters robust loop rl board")
+    ap.add_argument(
+        "--only", nargs="+", help="a subset: withheld reproduce filters robust loop rl board"
+    )
     args = ap.parse_args(argv)
     from leaderboard.board import write_board
-    from leaderboard.reproduce import reproduce
+    from leaderboard.reproduce import WITHHELD_METHODS, reproduce
     from leaderboard.runner import run_suite
 
     os.chdir(ROOT)  # the example's path spec is relative to the repository
@@ -86,12 +90,15 @@ def main(argv: list[str] | None = None) -> int:
         shutil.move(str(RESULTS), str(old))
         print(f"regenerate: old records moved to {old}")
     RESULTS.mkdir(parents=True, exist_ok=True)
-    steps = ("paper-extra", "reproduce", "filters", "robust", "loop", "rl", "board")
+    steps = ("paper-extra", "withheld", "reproduce", "filters", "robust", "loop", "rl", "board")
     want = set(args.only or steps)
     fn = "leaderboard.evaluate:evaluate_episode"
     if "paper-extra" in want:
         s = run_suite("paper-v2", PAPER_EXTRA, fn, out_dir=RESULTS, workers=args.workers)
         print(f"regenerate: paper-v2 (extra rows): {s.ok} ok, {s.error} error")
+    if "withheld" in want:  # before reproduce: its summary reads these records
+        s = run_suite("withheld-v1", WITHHELD_METHODS, fn, out_dir=RESULTS, workers=args.workers)
+        print(f"regenerate: withheld-v1: {s.ok} ok, {s.error} error, {s.timeout} timeout")
     if "reproduce" in want:  # runs its own methods (resumed when present), then summarises
         reproduce(RESULTS, workers=args.workers)
     runs = {

@@ -4,7 +4,9 @@ The functions are batched over any leading axes (parts, environments). The estim
 filters the robot pose ``[x, y, θ]`` under the control-input model
 ``x_{k+1} = x_k + τ·u_k + η_k`` (docs/MODEL.md §4.2, §5.2; optimal between contacts) with
 the heading innovation wrapped, and each part under the static model (seed §3.2,
-docs/MODEL.md §5.5) via :class:`estimators.parts.PartsTracker`.
+docs/MODEL.md §5.5) via :class:`estimators.parts.PartsTracker`. Without the command
+(``motion="random-walk"`` or ``"closed-loop"``, an EKF on the controller's closed-loop map)
+it runs with ``action=None`` (docs/MODEL.md §4.7, §5.2).
 """
 
 from __future__ import annotations
@@ -20,9 +22,29 @@ from estimators.parts import PartsTracker
 from parts_env.geometry import wrap_angle
 from parts_env.task import Task
 
-__all__ = ["KalmanEstimator", "kf_predict", "kf_update"]
+__all__ = ["KALMAN_MOTIONS", "KalmanEstimator", "kf_predict", "kf_update", "random_walk_cov"]
 
 FloatArray = NDArray[np.float64]
+
+#: Motion models of the ``kalman`` estimator's robot filter.
+KALMAN_MOTIONS: tuple[str, ...] = ("control-input", "random-walk", "closed-loop")
+#: Central-difference step of the closed-loop model's Jacobian.
+FD_STEP = 1e-6
+
+
+def random_walk_cov(task: Task) -> FloatArray:
+    """``(3, 3)`` process covariance of the ``random-walk`` robot model: the actuation noise
+    plus the spread of one control step whose command is unknown.
+
+    A full-speed step in a uniformly random direction has variance ``s²/2`` per axis
+    (``s = τ·max_speed``); a turn uniform in ``±τ·max_turn_rate`` has variance
+    ``(τ·max_turn_rate)²/3``. This is the model an estimator must use when it knows neither
+    the command nor the controller's law.
+    """
+    s = task.step_length
+    turn = task.tau * task.max_turn_rate
+    extra = np.diag([0.5 * s * s, 0.5 * s * s, turn * turn / 3.0])
+    return floored_cov(task.proc_cov + extra, task.variance_floor)
 
 
 def kf_predict(
@@ -128,6 +150,15 @@ class KalmanEstimator:
 
     Parameters
     ----------
+    motion : {"control-input", "random-walk", "closed-loop"}
+        The robot's motion model. ``control-input`` (default): the command is a known input
+        (the exact filter between contacts). ``random-walk``: the command is not used,
+        ``x_{k+1} = x_k + w`` with ``w ~ N(0, random_walk_cov(task))``. ``closed-loop``: an
+        extended Kalman filter on the controller's closed-loop map ``f`` (bound with
+        :meth:`bind_closed_loop`, as for the particle filters), ``x⁻ = f(x̂)``,
+        ``P⁻ = F P Fᵀ + Σ_η`` with ``F`` the central-difference Jacobian of ``f`` at ``x̂``
+        (step :data:`FD_STEP`, heading differences wrapped). The last two accept
+        ``action=None`` (a suite that withholds the command).
     part_model : {"static", "random-walk"}
         Model of a free part (:class:`estimators.parts.PartsTracker`): static between
         contacts with the push model (default), or the seed's random walk.
@@ -137,10 +168,18 @@ class KalmanEstimator:
     """
 
     def __init__(
-        self, *, part_model: str = "static", part_process_var: float | None = None
+        self,
+        *,
+        motion: str = "control-input",
+        part_model: str = "static",
+        part_process_var: float | None = None,
     ) -> None:
         # validate now (fail at construction, not at reset)
+        if motion not in KALMAN_MOTIONS:
+            raise ValueError(f"motion must be one of {list(KALMAN_MOTIONS)}, got {motion!r}")
         PartsTracker.check_arguments(part_model, part_process_var)
+        self.motion = motion
+        self._map: Any = None
         self.part_model = part_model
         self.part_process_var = part_process_var
         self._task: Task | None = None
@@ -152,7 +191,11 @@ class KalmanEstimator:
         """Initialise from ``obs`` (``rng`` is unused: the filter is deterministic)."""
         del rng
         self._task = task
-        self._q = floored_cov(task.proc_cov, task.variance_floor)
+        self._q = (
+            random_walk_cov(task)
+            if self.motion == "random-walk"
+            else floored_cov(task.proc_cov, task.variance_floor)
+        )
         self._r = floored_cov(task.meas_cov, task.variance_floor)
         o = parse_observation(obs, task.n_parts)
         self._mean = o.robot.copy()
@@ -164,14 +207,60 @@ class KalmanEstimator:
         parts_mean, parts_cov = self._parts.reset(o, self._mean, self._cov)
         return Estimate(self._mean.copy(), self._cov.copy(), parts_mean, parts_cov)
 
-    def step(self, action: NDArray[np.floating], obs: dict[str, Any]) -> Estimate:
-        """Predict with the commanded ``action`` (4,), update with ``obs``."""
+    def bind_closed_loop(self, fn: Any) -> None:
+        """Bind the controller's closed-loop map ``poses (M, 3) -> (M, 3)`` (``x + τu(x)``)
+        for ``motion="closed-loop"``."""
+        if not callable(fn):
+            raise TypeError(f"closed_loop_map must be callable, got {type(fn).__name__}")
+        self._map = fn
+
+    def _predict_closed_loop(self) -> tuple[FloatArray, FloatArray]:
+        """EKF prediction through the bound map (one call on the mean and its six
+        central-difference neighbours)."""
+        if self._map is None:
+            raise RuntimeError(
+                "motion='closed-loop' needs the controller's closed-loop map: call "
+                "bind_closed_loop(controller.closed_loop_map) before step()"
+            )
+        x = self._mean
+        pts = np.repeat(x[None, :], 7, axis=0)
+        for a in range(3):
+            pts[1 + 2 * a, a] += FD_STEP
+            pts[2 + 2 * a, a] -= FD_STEP
+        out = np.asarray(self._map(pts), dtype=float)
+        if out.shape != (7, 3) or not np.all(np.isfinite(out)):
+            raise ValueError(f"closed-loop map must return finite poses (7, 3), got {out.shape}")
+        jac = np.empty((3, 3))
+        for a in range(3):
+            col = out[1 + 2 * a] - out[2 + 2 * a]
+            col[2] = float(wrap_angle(col[2]))
+            jac[:, a] = col / (2.0 * FD_STEP)
+        m = out[0].copy()
+        m[2] = float(wrap_angle(m[2]))
+        p = jac @ self._cov @ jac.T + self._q
+        return m, 0.5 * (p + p.T)
+
+    def step(self, action: NDArray[np.floating] | None, obs: dict[str, Any]) -> Estimate:
+        """Predict (with the commanded ``action`` (4,) under ``control-input``), update with
+        ``obs``. ``action=None`` means the command is withheld (``random-walk`` and
+        ``closed-loop`` only)."""
         if self._task is None or self._parts is None:
             raise RuntimeError("call reset(obs, task, rng=...) before step()")
         task = self._task
-        delta = command_displacement(action, task)
         o = parse_observation(obs, task.n_parts)
-        m, p = kf_predict(self._mean, self._cov, self._q, control=delta)
+        delta: FloatArray | None = None
+        if self.motion == "control-input":
+            if action is None:
+                raise ValueError(
+                    "motion='control-input' needs the commanded action, but this run withholds "
+                    "it (action=None); use motion='random-walk' or 'closed-loop'"
+                )
+            delta = command_displacement(action, task)
+            m, p = kf_predict(self._mean, self._cov, self._q, control=delta)
+        elif self.motion == "random-walk":
+            m, p = kf_predict(self._mean, self._cov, self._q)
+        else:
+            m, p = self._predict_closed_loop()
         m, p = kf_update(m, p, o.robot, self._r, angle_index=2)
         self._mean, self._cov = m, p
         parts_mean, parts_cov = self._parts.step(o, m, p, delta)

@@ -977,12 +977,26 @@ class ParticleEstimator:
         pm, pc = self._parts.reset(o, res.mean[0], cov)
         return self._estimate(res, cov, pm, pc)
 
-    def step(self, action: NDArray[np.floating], obs: dict[str, Any]) -> Estimate:
-        """Propagate with the commanded ``action`` (4,), weight by ``obs``, resample."""
+    def step(self, action: NDArray[np.floating] | None, obs: dict[str, Any]) -> Estimate:
+        """Propagate with the commanded ``action`` (4,), weight by ``obs``, resample.
+
+        ``action=None`` (the command withheld, e.g. a ``command = "withheld"`` suite) is
+        accepted by the ``closed-loop`` model, which predicts with the bound map alone; the
+        parts' tracker then takes the carried part's displacement from the robot's mean."""
         if self._filter is None or self._task is None or self._parts is None:
             raise RuntimeError("call reset(obs, task, rng=...) before step()")
         task = self._task
         o = parse_observation(obs, task.n_parts)
+        if action is None:
+            if self.motion == "control-input":
+                raise ValueError(
+                    "motion='control-input' needs the commanded action, but this run withholds "
+                    "it (action=None); use motion='closed-loop'"
+                )
+            res = self._filter.step(o.robot[None, :], None)
+            cov = self._floor(res.cov[0])
+            pm, pc = self._parts.step(o, res.mean[0], cov, None)
+            return self._estimate(res, cov, pm, pc)
         delta = command_displacement(action, task)[None, :]
         res = self._filter.step(o.robot[None, :], delta)
         cov = self._floor(res.cov[0])

@@ -138,6 +138,7 @@ def simulate_eq9(
     estimator_rng: np.random.Generator,
     max_steps: int | None = None,
     jacobian: str = "analytic",
+    command: str = "given",
 ) -> dict[str, Any]:
     """Run one eq.-9 episode and return per-step errors, bounds and phases.
 
@@ -159,7 +160,13 @@ def simulate_eq9(
     jacobian : {"analytic", "fd"}
         ``F̃`` from the law's analytic Jacobian, or by central differences of the
         closed-loop map (``h = 1e-6``; a check of the former, docs/MODEL.md §6.4).
+    command : {"given", "withheld"}
+        Whether the estimator's ``step`` receives the truth's commanded action or ``None``
+        (the comparison in which the estimator must model the motion itself: a closed-loop
+        filter needs only the plan, a Kalman filter a random-walk or closed-loop model).
     """
+    if command not in ("given", "withheld"):
+        raise ValueError(f"command must be 'given' or 'withheld', got {command!r}")
     if jacobian not in ("analytic", "fd"):
         raise ValueError(f"jacobian must be 'analytic' or 'fd', got {jacobian!r}")
     if task.noise_model != "gaussian":
@@ -212,7 +219,7 @@ def simulate_eq9(
         if held is not None:
             b[held] = x[:2] + _rot(x[2]) @ offset
         obs = _obs(task, x, b, closed, held, meas_rng)
-        est = estimator.step(action, obs)
+        est = estimator.step(None if command == "withheld" else action, obs)
         holder["parts"] = np.asarray(est.parts_mean, dtype=float)
         if est.particles is not None and est.weights is not None:
             kurt.append(excess_kurtosis(est.particles, est.weights))
@@ -289,4 +296,5 @@ def evaluate_eq9(method: MethodSpec, episode: EpisodeSpec) -> dict[str, Any]:
         meas_rng=np.random.default_rng(meas),
         act_rng=np.random.default_rng(act),
         estimator_rng=episode.rng("estimator"),
+        command=episode.command,
     )

@@ -91,13 +91,19 @@ PF_CI = MethodSpec(policy="nav", estimator="opt-pf", estimator_kwargs={"motion":
 PAPER_METHODS: tuple[MethodSpec, ...] = (RAW, PF, KALMAN, PF_CI)
 #: ``crlb-v2`` methods: the seed's particle filter.
 CRLB_METHODS: tuple[MethodSpec, ...] = (PF,)
+SIR_CL = MethodSpec(policy="nav", estimator="sir-pf", estimator_kwargs={"motion": "closed-loop"})
+KALMAN_RW = MethodSpec(policy="nav", estimator="kalman", estimator_kwargs={"motion": "random-walk"})
+EKF = MethodSpec(policy="nav", estimator="kalman", estimator_kwargs={"motion": "closed-loop"})
+#: The command-withheld comparison (suite withheld-v1; run by benchmarks/regenerate.py, read
+#: by :func:`summarize` when its records are in the folder).
+WITHHELD_METHODS: tuple[MethodSpec, ...] = (PF, SIR_CL, KALMAN_RW, EKF)
 #: A relative reduction at least this large (of the baseline's mean) counts as "marked".
 MARKED: float = 0.20
 #: The seed's claimed range of the posterior kurtosis (read here as *excess* kurtosis).
 KURTOSIS_RANGE: tuple[float, float] = (1.5, 2.0)
 
 HELD, NOT_HELD, INCONCLUSIVE = "held", "not held", "inconclusive"
-_PAPER, _CRLB = "paper-v2", "crlb-v2"
+_PAPER, _CRLB, _WITHHELD = "paper-v2", "crlb-v2", "withheld-v1"
 _TABLE_METRICS = ("dry_ratio", "kh_ratio", "collisions", "rmse_robot", "crlb_gap", "success")
 
 Rec = dict[str, Any]
@@ -1128,6 +1134,192 @@ def _time_table(groups: Mapping[str, Sequence[Rec]]) -> list[str]:
 # summarize
 
 
+def _phase_rmse(m: Mapping[str, Any], phase: str, key: str = "sq_err") -> float:
+    """RMS over the steps of one phase of a per-step squared series of an eq. 9 record."""
+    sq, ph = m.get(key), m.get("phase")
+    if not sq or not ph or len(sq) != len(ph):
+        return math.nan
+    v = [float(a) for a, b in zip(sq, ph, strict=True) if b == phase]
+    return math.sqrt(sum(v) / len(v)) if v else math.nan
+
+
+def _buys(rels: Mapping[str, Mapping[str, stats.CI]]) -> str:
+    """One sentence per comparison of the closed-loop PF with the command withheld."""
+
+    def side(ci: stats.CI) -> str:
+        return "PF lower" if ci.low > 0 else "PF higher" if ci.high < 0 else "no difference"
+
+    def desc(label: str) -> str:
+        got = rels.get(label, {})
+        return ", ".join(
+            f"{nz} {100 * c.estimate:+.1f} % [{100 * c.low:+.1f}, {100 * c.high:+.1f}] ({side(c)})"
+            for nz, c in got.items()
+        )
+
+    out = []
+    rw = rels.get(KALMAN_RW.label, {})
+    if rw:
+        head = (
+            "against a Kalman filter that must treat the motion as a random walk, the "
+            "closed-loop PF is significantly better at every noise level"
+            if all(c.low > 0 for c in rw.values())
+            else "against the random-walk Kalman filter the result depends on the noise level"
+        )
+        out.append(f"{head} (random-walk KF relative to the PF: {desc(KALMAN_RW.label)})")
+    ekf = rels.get(EKF.label, {})
+    if ekf:
+        if not any(c.low > 0 for c in ekf.values()):
+            head = (
+                "a Kalman filter on the same closed-loop map (an EKF) does as well or "
+                "better at every noise level: the gain is the motion model's, not the "
+                "particle filter's"
+            )
+        else:
+            head = "the EKF on the same closed-loop map is worse at some noise level"
+        out.append(f"{head} (EKF relative to the PF: {desc(EKF.label)})")
+    if rels.get(SIR_CL.label):
+        out.append(f"the bootstrap PF with the same model: {desc(SIR_CL.label)}")
+    return "; ".join(out) + "." if out else "no paired records."
+
+
+def _withheld_section(recs: Sequence[Rec], name: str | None, known: str) -> list[str]:
+    """The central finding in two parts: the command known (paper-v2: the Kalman filter is
+    exact by construction) and withheld (withheld-v1: what the closed-loop model buys)."""
+    md = ["## The central finding, in two parts", ""]
+    md += [
+        "1. **With the command known** (paper-v2, the environment's truth `r + τu + η` with "
+        "`u` the command the estimator is handed): the control-input Kalman filter is the "
+        "exact filter between contacts, by construction, so the seed's closed-loop model "
+        f"cannot beat it there. Measured (the question above): {known}",
+        "2. **With the command withheld** (withheld-v1: the seed's eq. 9 truth, the estimator "
+        "is handed no command): each filter must model the motion itself. The closed-loop "
+        "particle filters evaluate the robot's own plan at each particle; the Kalman filter "
+        'models the motion as a random walk (`motion = "random-walk"`, the actuation noise '
+        "plus the spread of an unknown full-speed step) or linearises the closed-loop map (an "
+        'EKF, `motion = "closed-loop"`).',
+        "",
+    ]
+    ok = _ok(recs)
+    if not ok:
+        return [
+            *md,
+            "(no withheld-v1 records in this folder: `python benchmarks/regenerate.py "
+            "--only withheld` runs them)",
+            "",
+        ]
+    by_label = _by_label(ok)
+    labels = [m.label for m in WITHHELD_METHODS if m.label in by_label]
+    noises = [str(n) for n in _levels(ok, "noise", NOISE_LEVELS)]
+    pf_recs = [r for r in ok if r["method"]["label"] == PF.label]
+    n_runs = sorted(
+        {sum(r["episode"]["cell"].get("noise") == nz for r in pf_recs) for nz in noises}
+    )
+    n_arr = len({r["episode"]["arrangement"] for r in pf_recs})
+    n_rep = len({r["episode"]["replicate"] for r in pf_recs})
+    md += [
+        f"Records `{name}`: {', '.join(str(n) for n in n_runs)} runs per noise level "
+        f"({n_arr} arrangements × {n_rep} noise replicates, hard, p = 3), every method on the "
+        "same runs. Relative differences are paired ratio-bootstrap CIs of "
+        f"`mean(x)/mean(y) − 1` against `{PF.label}` ({stats.DEFAULT_N_BOOT} resamples of the "
+        "runs; they cannot fall below −100 %). RMSE per phase is the run's RMS error over its "
+        "engage (or move) steps.",
+        "",
+    ]
+    rows = []
+    verdicts = []
+    rels: dict[str, dict[str, stats.CI]] = {}
+    for noise in noises:
+        keep = _cell_is(noise=noise)
+        for label in labels:
+            rs = [r for r in by_label[label].values() if keep(r)]
+            if not rs:
+                continue
+            rel = "–"
+            if label != PF.label:
+                idx = sorted(
+                    i
+                    for i in by_label[label]
+                    if i in by_label.get(PF.label, {}) and keep(by_label[label][i])
+                )
+                a = [_num(by_label[label][i]["metrics"].get("rmse_robot")) for i in idx]
+                b = [_num(by_label[PF.label][i]["metrics"].get("rmse_robot")) for i in idx]
+                ci = stats.paired_ratio(a, b)
+                rels.setdefault(label, {})[noise] = ci
+                rel = f"{100 * ci.estimate:+.1f} % [{100 * ci.low:+.1f}, {100 * ci.high:+.1f}]"
+                sig = (
+                    "the closed-loop PF significantly lower"
+                    if ci.low > 0
+                    else "the closed-loop PF significantly higher"
+                    if ci.high < 0
+                    else "no significant difference"
+                )
+                verdicts.append(f"{noise}: `{label}` − `{PF.label}` robot RMSE {rel}: {sig}")
+            eng = stats.bootstrap_ci([_phase_rmse(r["metrics"], "engage") for r in rs])
+            mov = stats.bootstrap_ci([_phase_rmse(r["metrics"], "move") for r in rs])
+            rows.append(
+                [
+                    noise,
+                    f"`{label}`",
+                    str(len(rs)),
+                    _ci_of(rs, "rmse_robot").fmt(),
+                    rel,
+                    eng.fmt(),
+                    mov.fmt(),
+                    _ci_of(rs, "crlb_gap").fmt(),
+                    _ci_of(rs, "nees_robot").fmt(),
+                ]
+            )
+    md += _md_table(
+        [
+            "noise",
+            "method",
+            "n",
+            "robot RMSE",
+            "vs closed-loop PF",
+            "RMSE engage",
+            "RMSE move",
+            "crlb_gap",
+            "NEES / 3",
+        ],
+        rows,
+    )
+    md += ["", *[f"- {v}" for v in verdicts], ""]
+    md += [f"**What the seed's closed-loop model buys** (robot RMSE, paired): {_buys(rels)}", ""]
+    # the bounds depend on the true trajectory only: the same for every method of a run
+    brows = []
+    for noise in noises:
+        rs = [r for r in by_label.get(PF.label, {}).values() if _cell_is(noise=noise)(r)]
+        if not rs:
+            continue
+        cells = [noise]
+        for phase in ("engage", "move"):
+            full = stats.bootstrap_ci(
+                [_phase_rmse(r["metrics"], phase, "bound_full_sq") for r in rs]
+            )
+            cells.append(full.fmt())
+        seed_valid = []
+        for r in rs:
+            m = r["metrics"]
+            v = [
+                float(b)
+                for b, ok_ in zip(m.get("bound_seed_sq", []), m.get("seed_valid", []), strict=False)
+                if ok_
+            ]
+            seed_valid.append(math.sqrt(sum(v) / len(v)) if v else math.nan)
+        cells.append(stats.bootstrap_ci(seed_valid).fmt())
+        brows.append(cells)
+    md += [
+        "Both bounds along the true trajectories (RMS over the phase's steps; the seed's "
+        "eq. 10 over its valid steps only, docs/MODEL.md §6.3):",
+        "",
+        *_md_table(
+            ["noise", "full bound, engage", "full bound, move", "eq. 10 (valid steps)"], brows
+        ),
+        "",
+    ]
+    return md
+
+
 def _consistency_section(paper: Sequence[Rec]) -> list[str]:
     """Mean NEES (divided by the dimension) and share of steps inside the per-step 95 % χ²
     interval, per method and noise level, from the paper-v2 records that carry them."""
@@ -1210,6 +1402,7 @@ def summarize(
     allrecs = latest_records(res.records)
     paper_name, paper = _select(allrecs, _PAPER, quick)
     crlb_name, crlb = _select(allrecs, _CRLB, quick)
+    withheld_name, withheld = _select(allrecs, _WITHHELD, quick)
     paper = add_reference_ratios(paper)
 
     md: list[str] = ["# Reproduction of the seed's experiments", ""]
@@ -1414,6 +1607,7 @@ def summarize(
     ]
     answer, lines = _question(by_label, noises)
     md += [answer, ""]
+    central_known = answer
     q_caveat = _truncation_caveat(
         paper_cells, (PF.label, KALMAN.label, PF_CI.label), None, references=False
     )
@@ -1421,6 +1615,9 @@ def summarize(
         md += [f"**Caveat** (the dry and kh comparisons of this answer): {q_caveat}.", ""]
     md += [ln if ln.startswith("  ") else f"- {ln}" for ln in lines]
     md.append("")
+
+    # ---- the central finding, command known and withheld ----------------------------
+    md += _withheld_section(withheld, withheld_name, central_known)
 
     # ---- consistency ----------------------------------------------------------------
     md += _consistency_section(paper)

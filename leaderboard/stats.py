@@ -28,6 +28,7 @@ __all__ = [
     "iqm",
     "lower_is_better",
     "paired_difference",
+    "paired_ratio",
     "probability_of_improvement",
     "tie_groups",
 ]
@@ -241,6 +242,46 @@ def paired_difference(
     """
     a, b = _pairs(x, y)
     return bootstrap_ci(a - b, stat, n_boot=n_boot, level=level, seed=seed)
+
+
+def paired_ratio(
+    x: ArrayLike,
+    y: ArrayLike,
+    *,
+    n_boot: int = DEFAULT_N_BOOT,
+    level: float = 0.95,
+    seed: int = 0,
+) -> CI:
+    """Bootstrap CI of ``mean(x) / mean(y) − 1`` over paired episodes (a relative
+    difference that cannot fall below −100 % for positive metrics: both means are taken on
+    the same resample of pairs).
+
+    Parameters
+    ----------
+    x, y : (n,) array_like
+        Values of two methods on the same episodes; pairs with a non-finite member are
+        dropped. ``y``'s resampled means must be non-zero.
+    n_boot, level, seed
+        As in :func:`bootstrap_ci`.
+
+    Returns
+    -------
+    CI
+        Of the relative difference (negative: ``x`` lower).
+    """
+    _check_level(level, n_boot)
+    a, b = _pairs(x, y)
+    n = a.size
+    if n == 0:
+        return CI(float("nan"), float("nan"), float("nan"), 0, level)
+    if not np.mean(b) != 0:
+        raise ValueError("paired_ratio needs mean(y) != 0")
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, n, size=(int(n_boot), n))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        boot = a[idx].mean(axis=1) / b[idx].mean(axis=1) - 1.0
+    boot = boot[np.isfinite(boot)]
+    return _percentile_ci(float(np.mean(a) / np.mean(b) - 1.0), boot, n, level)
 
 
 def probability_of_improvement(

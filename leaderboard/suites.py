@@ -9,6 +9,7 @@ A suite file (read with :mod:`tomllib`) has
     description = "..."
     truth = "env"            # "env" (pymunk environment) | "eq9" (the seed's CRLB truth)
     bound = "env"            # crlb_gap bound: "env" (F = I), "closed-loop" (eq. 11), "none"
+    command = "given"        # the estimator gets the commanded action, or None ("withheld")
     time_budget_s = 300.0    # per (method, episode); default DEFAULT_TIME_BUDGET_S
     metrics = ["dry_ratio", "kh_ratio", ...]   # what the board shows, in order
 
@@ -107,6 +108,7 @@ _TOP_KEYS = {
     "description",
     "truth",
     "bound",
+    "command",
     "time_budget_s",
     "metrics",
     "task",
@@ -121,6 +123,8 @@ _EPISODE_KEYS = {"arrangements", "replicates", "seed_axes"}
 _REFERENCE_KEYS = {"noise", "policy", "estimator", "estimator_kwargs"}
 _TRUTHS = ("env", "eq9")
 _BOUNDS = ("env", "closed-loop", "none")
+#: Whether the estimator is handed the step's commanded action, or ``None``.
+COMMANDS = ("given", "withheld")
 
 
 def _fail_keys(where: str, keys: set[str], allowed: set[str]) -> None:
@@ -195,6 +199,10 @@ class EpisodeSpec:
     truth, bound : str
         The suite's truth process (``env`` | ``eq9``) and ``crlb_gap`` bound
         (``env`` | ``closed-loop`` | ``none``).
+    command : str
+        ``given``: ``estimator.step(action, obs)`` receives the commanded action;
+        ``withheld``: it receives ``None`` (the eq. 9 comparison in which the estimator must
+        model the motion without the command; only ``truth = "eq9"``).
     estimator_defaults : dict
         Suite defaults for the estimator (e.g. ``n_particles``), overridden by the method.
     policy_defaults : dict
@@ -221,6 +229,7 @@ class EpisodeSpec:
     arrangement_seed: int
     truth: str = "env"
     bound: str = "env"
+    command: str = "given"
     estimator_defaults: dict[str, Any] = field(default_factory=dict)
     policy_defaults: dict[str, Any] = field(default_factory=dict)
     time_budget_s: float = DEFAULT_TIME_BUDGET_S
@@ -289,6 +298,7 @@ class Suite:
     bound: str
     time_budget_s: float
     metrics: tuple[str, ...]
+    command: str
     task: dict[str, Any]
     grid: dict[str, list[Any]]
     arrangements: int
@@ -404,6 +414,7 @@ class Suite:
             "entropy": ent,
             "truth": self.truth,
             "bound": self.bound,
+            "command": self.command,
             "estimator_defaults": dict(self.estimator_defaults),
             "policy_defaults": dict(self.policy_defaults),
             "time_budget_s": self.time_budget_s,
@@ -479,6 +490,14 @@ def _build(raw: Mapping[str, Any], *, source: str | None, is_quick: bool = False
     bound = raw.get("bound", "env")
     if bound not in _BOUNDS:
         raise ValueError(f"{where}: bound must be one of {_BOUNDS}, got {bound!r}")
+    command = raw.get("command", "given")
+    if command not in COMMANDS:
+        raise ValueError(f"{where}: command must be one of {COMMANDS}, got {command!r}")
+    if command == "withheld" and truth != "eq9":
+        raise ValueError(
+            f"{where}: command = 'withheld' needs truth = 'eq9' (the environment's episodes "
+            f"hand the estimator the action the policy took), got truth = {truth!r}"
+        )
     budget = float(raw.get("time_budget_s", DEFAULT_TIME_BUDGET_S))
     if not budget > 0:
         raise ValueError(f"{where}: time_budget_s must be > 0, got {budget!r}")
@@ -549,6 +568,7 @@ def _build(raw: Mapping[str, Any], *, source: str | None, is_quick: bool = False
         bound=bound,
         time_budget_s=budget,
         metrics=metrics,
+        command=command,
         task=task,
         grid=grid,
         arrangements=arrangements,

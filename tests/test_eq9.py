@@ -59,3 +59,38 @@ def test_suite_episode_and_bad_methods() -> None:
         evaluate_eq9(MethodSpec("some.module:Policy", "kalman"), ep)
     with pytest.raises(ValueError, match="oracle"):
         evaluate_eq9(MethodSpec("nav", "oracle"), ep)
+
+
+def test_withheld_command_reaches_no_estimator() -> None:
+    """withheld-v1: every estimator step gets ``action=None``; a control-input filter is
+    refused with a message that names the fix; the suite key is validated."""
+    ep = load_suite("withheld-v1", quick=True).episodes()[0]
+    assert ep.command == "withheld"
+    seen: list = []
+    inner = make_estimator("kalman", motion="random-walk")
+
+    class Spy:
+        motion = "random-walk"
+
+        def reset(self, obs, task, *, rng):
+            return inner.reset(obs, task, rng=rng)
+
+        def step(self, action, obs):
+            seen.append(action)
+            return inner.step(action, obs)
+
+    env = PartsRearrangeEnv(n_parts=3, difficulty="hard", noise="medium")
+    env.reset(seed=ep.arrangement_seed)
+    st, task = env.true_state(), env.task
+    env.close()
+    out = simulate_eq9(
+        task, st.robot, st.parts, Spy(),
+        meas_rng=np.random.default_rng(1), act_rng=np.random.default_rng(2),
+        estimator_rng=np.random.default_rng(3), command="withheld",
+    )  # fmt: skip
+    assert out["steps"] == len(seen) > 10 and all(a is None for a in seen)
+    with pytest.raises(ValueError, match="withholds it"):
+        evaluate_eq9(MethodSpec("nav", "opt-pf"), ep)
+    for spec in ("kalman", "opt-pf"):
+        kw = {"motion": "random-walk" if spec == "kalman" else "closed-loop"}
+        assert evaluate_eq9(MethodSpec("nav", spec, kw), ep)["steps"] > 10

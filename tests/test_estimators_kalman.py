@@ -223,3 +223,56 @@ def test_carried_part_moves_rigidly_with_the_command_and_is_static_after_release
         np.testing.assert_allclose(e.parts_cov[0], ref_c, atol=1e-9, rtol=0)
         assert est._parts.held == held
         assert np.all(est._parts.push_prob == 0.0)
+
+
+@pytest.mark.parametrize("motion", ["random-walk", "closed-loop"])
+def test_command_free_motion_models_equal_dense_posterior(motion):
+    """``random-walk``: x' = x + N(0, random_walk_cov); ``closed-loop`` bound to a linear map
+    f(x) = A x + c: the EKF is then the exact filter of x' = A x + c + N(0, Σ_η). Both run
+    with the command withheld (action=None) and match a dense joint Gaussian solve."""
+    from estimators.kalman import random_walk_cov
+
+    rng = np.random.default_rng(5)
+    task = make_task(3, noise="medium")
+    est = KalmanEstimator(motion=motion)
+    a_map = np.array([[0.9, 0.05, 0.0], [-0.04, 0.95, 0.0], [0.0, 0.0, 0.8]])
+    c_map = np.array([0.3, -0.2, 0.05])
+    if motion == "closed-loop":
+        est.bind_closed_loop(lambda poses: poses @ a_map.T + c_map)
+        f, u, q = a_map, c_map, task.proc_cov
+    else:
+        f, u, q = np.eye(3), np.zeros(3), random_walk_cov(task)
+    parts = np.array([[45.0, 45.0], [45.0, -20.0], [-20.0, 45.0]])
+    robot = np.array([10.0, 12.0, 0.3])
+    zs, steps = [], 6
+    for k in range(steps + 1):
+        z = robot + rng.normal(size=3) * np.sqrt(np.diag(task.meas_cov)) * [1, 1, 0.1]
+        obs = make_obs(z, parts + rng.normal(size=(3, 2)))
+        zs.append(np.asarray(obs["observation"][:3], dtype=float))  # the float32 reading
+        e = est.reset(obs, task, rng=np.random.default_rng(0)) if k == 0 else est.step(None, obs)
+        hs, rs = [np.eye(3)] * (k + 1), [task.meas_cov] * (k + 1)
+        ref_m, ref_c = dense_filter_marginal(None, None, [f] * k, [u] * k, [q] * k, hs, zs, rs)
+        np.testing.assert_allclose(e.robot_mean, ref_m, atol=1e-8, rtol=0)
+        np.testing.assert_allclose(e.robot_cov, ref_c, atol=1e-8, rtol=0)
+        robot = robot + rng.normal(size=3) * 0.2
+
+
+def test_random_walk_cov_and_motion_errors():
+    from estimators.kalman import random_walk_cov
+
+    task = make_task(2, noise="low")
+    s, turn = task.step_length, task.tau * task.max_turn_rate
+    np.testing.assert_allclose(
+        random_walk_cov(task), task.proc_cov + np.diag([s * s / 2, s * s / 2, turn**2 / 3])
+    )
+    with pytest.raises(ValueError, match="motion must be one of"):
+        KalmanEstimator(motion="constant-velocity")
+    obs = make_obs(np.zeros(3), np.ones((2, 2)) * 5)
+    est = KalmanEstimator()
+    est.reset(obs, task, rng=np.random.default_rng(0))
+    with pytest.raises(ValueError, match="withholds it"):
+        est.step(None, obs)
+    ekf = KalmanEstimator(motion="closed-loop")
+    ekf.reset(obs, task, rng=np.random.default_rng(0))
+    with pytest.raises(RuntimeError, match="bind_closed_loop"):
+        ekf.step(None, obs)

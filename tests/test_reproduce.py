@@ -444,3 +444,46 @@ def test_task_figure_marks_truncated_points(tmp_path: Path) -> None:
     assert TRUNCATED_MARK in marked and TRUNCATED_CAPTION.split(":")[1].strip()[:20] in marked
     assert 'id="truncated-caption"' in marked
     assert "truncated-mark" not in plain and "truncated-caption" not in plain
+
+
+def _withheld_records(rw_factor: float, ekf_factor: float, n: int = 12) -> list[dict[str, Any]]:
+    """withheld-v1 records: the random-walk KF's and the EKF's RMSE as factors of the PF's,
+    per run, with per-step squared errors and phases."""
+    from leaderboard.reproduce import EKF, KALMAN_RW, SIR_CL
+
+    rng = np.random.default_rng(2)
+    out: list[dict[str, Any]] = []
+    index = 0
+    for noise in NOISES:
+        for i in range(n):
+            base = 0.5 + 0.1 * rng.random()
+            for m, f in ((PF, 1.0), (SIR_CL, 1.0), (KALMAN_RW, rw_factor), (EKF, ekf_factor)):
+                metrics = {
+                    "rmse_robot": base * f,
+                    "crlb_gap": f,
+                    "nees_robot": 1.0,
+                    "sq_err": [(base * f) ** 2] * 6,
+                    "bound_full_sq": [0.2] * 6,
+                    "bound_seed_sq": [0.1] * 6,
+                    "seed_valid": [True, True, False, True, True, True],
+                    "phase": ["engage"] * 3 + ["move"] * 3,
+                }
+                key = [0, i % 4, i // 4]
+                out.append(_rec("withheld-v1", m, index, {"noise": noise}, key, metrics))
+            index += 1
+    return out
+
+
+def test_withheld_section_states_what_the_closed_loop_model_buys(tmp_path: Path) -> None:
+    write(tmp_path / "paper-v2-dev.jsonl", paper_records(CLEAR, n_arr=2))
+    md = summarize(tmp_path, figures=False).read_text()
+    assert "## The central finding, in two parts" in md and "no withheld-v1 records" in md
+    write(tmp_path / "withheld-v1-dev.jsonl", _withheld_records(1.5, 1.0))
+    md = summarize(tmp_path, figures=False).read_text()
+    assert "12 runs per noise level (4 arrangements × 3 noise replicates" in md
+    assert "closed-loop PF is significantly better at every noise level" in md
+    assert "+50.0 % [+50.0, +50.0] (PF lower)" in md
+    assert "an EKF) does as well or better" in md
+    write(tmp_path / "withheld-v1-dev.jsonl", _withheld_records(1.0, 1.2))
+    md = summarize(tmp_path, figures=False).read_text()
+    assert "depends on the noise level" in md and "EKF on the same closed-loop map is worse" in md

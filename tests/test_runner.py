@@ -549,3 +549,19 @@ def test_board_from_records(tmp_path: Path) -> None:
 
     assert body(render_markdown(again)) == body(md)
     assert [r.mean for r in again.rows] == [r.mean for r in board.rows]
+
+
+def test_command_key_is_validated(tmp_path) -> None:
+    from leaderboard.suites import load_suite
+
+    base = 'name = "x-v1"\nversion = 1\ntruth = "{truth}"\ncommand = "{command}"\n'
+    base += '[task]\nn_parts = 2\n[grid]\nnoise = ["low"]\n[episodes]\narrangements = 1\n'
+    for truth, command, msg in (("eq9", "hidden", "command must be one of"),
+                                ("env", "withheld", "needs truth = 'eq9'")):  # fmt: skip
+        path = tmp_path / f"{truth}-{command}.toml"
+        path.write_text(base.format(truth=truth, command=command))
+        with pytest.raises(ValueError, match=msg):
+            load_suite(path)
+    ok = tmp_path / "ok.toml"
+    ok.write_text(base.format(truth="eq9", command="withheld"))
+    assert load_suite(ok).command == "withheld"

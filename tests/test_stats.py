@@ -132,3 +132,23 @@ def test_directions() -> None:
 
 def test_ci_format() -> None:
     assert CI(1.23456, 1.0, 1.5, 3).fmt() == "1.23 [1, 1.5]"
+
+
+def test_paired_ratio_against_a_direct_bootstrap():
+    """The relative difference of paired means, resampled by pairs; checked against a loop
+    over the same resample indices, and bounded below by -100 % for positive data."""
+    from leaderboard.stats import paired_ratio
+
+    rng = np.random.default_rng(4)
+    y = rng.gamma(2.0, 1.0, size=60)
+    x = 0.7 * y + rng.gamma(1.0, 0.05, size=60)
+    ci = paired_ratio(x, y, n_boot=500, seed=3)
+    idx = np.random.default_rng(3).integers(0, 60, size=(500, 60))
+    boot = np.array([x[i].mean() / y[i].mean() - 1.0 for i in idx])
+    assert ci.estimate == pytest.approx(x.mean() / y.mean() - 1.0)
+    assert ci.low == pytest.approx(np.quantile(boot, 0.025))
+    assert ci.high == pytest.approx(np.quantile(boot, 0.975))
+    assert -1.0 < ci.low < ci.estimate < ci.high < 0.0
+    tiny = paired_ratio(1e-9 * y, y, n_boot=200)
+    assert tiny.low > -1.0
+    assert paired_ratio([], []).n == 0
