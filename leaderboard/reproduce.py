@@ -314,14 +314,17 @@ class Paired:
     diff: stats.CI
     base_mean: float  # mean of y over the pairs
     pi: stats.CI  # probability that x is better than y
+    ratio: stats.CI | None = None  # mean(x)/mean(y) − 1, paired ratio bootstrap
 
     @property
     def rel(self) -> tuple[float, float, float]:
-        """``(estimate, low, high)`` of the difference relative to ``base_mean``."""
-        b = self.base_mean
-        if not (math.isfinite(b) and b != 0):
+        """``(estimate, low, high)`` of the relative difference ``mean(x)/mean(y) − 1``: a
+        paired ratio bootstrap (both means on the same resample of pairs, so the interval
+        cannot fall below −100 % for a positive metric); nan when ``mean(y)`` is 0."""
+        r = self.ratio
+        if r is None or not (math.isfinite(self.base_mean) and self.base_mean != 0):
             return (math.nan, math.nan, math.nan)
-        return (self.diff.estimate / b, self.diff.low / b, self.diff.high / b)
+        return (r.estimate, r.low, r.high)
 
     @property
     def better(self) -> bool:
@@ -366,7 +369,9 @@ def _paired(
         return None
     diff = stats.paired_difference(a, b)
     pi = stats.probability_of_improvement(a, b, lower_is_better=stats.lower_is_better(metric))
-    return Paired(metric, diff, float(np.mean(b[fin])), pi)
+    base = float(np.mean(b[fin]))
+    ratio = stats.paired_ratio(a, b) if base != 0 else None
+    return Paired(metric, diff, base, pi, ratio)
 
 
 def _cell_is(**want: Any) -> Callable[[Rec], bool]:
