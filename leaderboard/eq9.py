@@ -47,6 +47,8 @@ from parts_env.task import Task
 __all__ = ["evaluate_eq9", "simulate_eq9"]
 
 FloatArray = NDArray[np.float64]
+#: The per-step series of a record (Figs 4-6), dropped by suites that withhold the command.
+PER_STEP_KEYS = ("sq_err", "bound_full_sq", "bound_seed_sq", "seed_valid", "phase")
 
 
 def _rot(theta: float) -> FloatArray:
@@ -240,7 +242,19 @@ def simulate_eq9(
     outcome = episode_outcome(terminated=success, truncated=not success, policy_done=False)
     robot_nees = nees_metrics(np.array([t[0] for t in nees_in]), np.array([t[1] for t in nees_in]))
     parts_nees = nees_metrics(np.array([t[2] for t in nees_in]), np.array([t[3] for t in nees_in]))
+    ph = np.array(phase)
+
+    def rms(values: FloatArray, mask: NDArray[np.bool_]) -> float | None:
+        return float(np.sqrt(np.mean(values[mask]))) if mask.any() else None
+
+    sq = np.asarray(sq_err)
+    full_sq = np.asarray(bound_full, dtype=float) ** 2
     return {
+        "rmse_engage": rms(sq, ph == "engage"),
+        "rmse_move": rms(sq, ph == "move"),
+        "bound_full_engage": rms(full_sq, ph == "engage"),
+        "bound_full_move": rms(full_sq, ph == "move"),
+        "bound_seed_valid": rms(np.asarray(bound_seed, dtype=float) ** 2, seed_valid),
         "nees_robot": robot_nees["nees"],
         "nees_robot_inside": robot_nees["inside"],
         "nees_parts": parts_nees["nees"],
@@ -288,7 +302,7 @@ def evaluate_eq9(method: MethodSpec, episode: EpisodeSpec) -> dict[str, Any]:
         defaults=episode.estimator_defaults,
     )
     _, meas, act = np.random.SeedSequence(episode.env_seed).spawn(3)
-    return simulate_eq9(
+    out = simulate_eq9(
         task,
         st.robot,
         st.parts,
@@ -298,3 +312,9 @@ def evaluate_eq9(method: MethodSpec, episode: EpisodeSpec) -> dict[str, Any]:
         estimator_rng=episode.rng("estimator"),
         command=episode.command,
     )
+    if episode.command == "withheld":
+        # the per-phase summaries are enough there; the per-step series (Figs 4-6) stay
+        # crlb-v2's, which keeps these records ~1 KB
+        for key in PER_STEP_KEYS:
+            out.pop(key, None)
+    return out

@@ -1139,13 +1139,9 @@ def _time_table(groups: Mapping[str, Sequence[Rec]]) -> list[str]:
 # summarize
 
 
-def _phase_rmse(m: Mapping[str, Any], phase: str, key: str = "sq_err") -> float:
-    """RMS over the steps of one phase of a per-step squared series of an eq. 9 record."""
-    sq, ph = m.get(key), m.get("phase")
-    if not sq or not ph or len(sq) != len(ph):
-        return math.nan
-    v = [float(a) for a, b in zip(sq, ph, strict=True) if b == phase]
-    return math.sqrt(sum(v) / len(v)) if v else math.nan
+def _phase_value(m: Mapping[str, Any], key: str) -> float:
+    """A per-phase summary of an eq. 9 record (``rmse_engage``, ``bound_full_move``, …)."""
+    return _num(m.get(key))
 
 
 def _buys(rels: Mapping[str, Mapping[str, stats.CI]]) -> str:
@@ -1259,8 +1255,8 @@ def _withheld_section(recs: Sequence[Rec], name: str | None, known: str) -> list
                     else "no significant difference"
                 )
                 verdicts.append(f"{noise}: `{label}` − `{PF.label}` robot RMSE {rel}: {sig}")
-            eng = stats.bootstrap_ci([_phase_rmse(r["metrics"], "engage") for r in rs])
-            mov = stats.bootstrap_ci([_phase_rmse(r["metrics"], "move") for r in rs])
+            eng = stats.bootstrap_ci([_phase_value(r["metrics"], "rmse_engage") for r in rs])
+            mov = stats.bootstrap_ci([_phase_value(r["metrics"], "rmse_move") for r in rs])
             rows.append(
                 [
                     noise,
@@ -1297,21 +1293,8 @@ def _withheld_section(recs: Sequence[Rec], name: str | None, known: str) -> list
         if not rs:
             continue
         cells = [noise]
-        for phase in ("engage", "move"):
-            full = stats.bootstrap_ci(
-                [_phase_rmse(r["metrics"], phase, "bound_full_sq") for r in rs]
-            )
-            cells.append(full.fmt())
-        seed_valid = []
-        for r in rs:
-            m = r["metrics"]
-            v = [
-                float(b)
-                for b, ok_ in zip(m.get("bound_seed_sq", []), m.get("seed_valid", []), strict=False)
-                if ok_
-            ]
-            seed_valid.append(math.sqrt(sum(v) / len(v)) if v else math.nan)
-        cells.append(stats.bootstrap_ci(seed_valid).fmt())
+        for key in ("bound_full_engage", "bound_full_move", "bound_seed_valid"):
+            cells.append(stats.bootstrap_ci([_phase_value(r["metrics"], key) for r in rs]).fmt())
         brows.append(cells)
     md += [
         "Both bounds along the true trajectories (RMS over the phase's steps; the seed's "

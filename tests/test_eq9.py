@@ -94,3 +94,14 @@ def test_withheld_command_reaches_no_estimator() -> None:
     for spec in ("kalman", "opt-pf"):
         kw = {"motion": "random-walk" if spec == "kalman" else "closed-loop"}
         assert evaluate_eq9(MethodSpec("nav", spec, kw), ep)["steps"] > 10
+
+
+def test_per_phase_summaries_match_the_per_step_series() -> None:
+    r = _episode("medium", "analytic")
+    ph = np.array(r["phase"])
+    sq, full = np.array(r["sq_err"]), np.array(r["bound_full_sq"])
+    assert r["rmse_engage"] == pytest.approx(np.sqrt(sq[ph == "engage"].mean()))
+    assert r["rmse_move"] == pytest.approx(np.sqrt(sq[ph == "move"].mean()))
+    assert r["bound_full_move"] == pytest.approx(np.sqrt(full[ph == "move"].mean()))
+    ok = np.array(r["seed_valid"])
+    assert r["bound_seed_valid"] == pytest.approx(np.sqrt(np.array(r["bound_seed_sq"])[ok].mean()))

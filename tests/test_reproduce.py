@@ -448,7 +448,7 @@ def test_task_figure_marks_truncated_points(tmp_path: Path) -> None:
 
 def _withheld_records(rw_factor: float, ekf_factor: float, n: int = 12) -> list[dict[str, Any]]:
     """withheld-v1 records: the random-walk KF's and the EKF's RMSE as factors of the PF's,
-    per run, with per-step squared errors and phases."""
+    per run, with the per-phase summaries."""
     from leaderboard.reproduce import EKF, KALMAN_RW, SIR_CL
 
     rng = np.random.default_rng(2)
@@ -462,11 +462,11 @@ def _withheld_records(rw_factor: float, ekf_factor: float, n: int = 12) -> list[
                     "rmse_robot": base * f,
                     "crlb_gap": f,
                     "nees_robot": 1.0,
-                    "sq_err": [(base * f) ** 2] * 6,
-                    "bound_full_sq": [0.2] * 6,
-                    "bound_seed_sq": [0.1] * 6,
-                    "seed_valid": [True, True, False, True, True, True],
-                    "phase": ["engage"] * 3 + ["move"] * 3,
+                    "rmse_engage": base * f,
+                    "rmse_move": base * f,
+                    "bound_full_engage": 0.2,
+                    "bound_full_move": 0.2,
+                    "bound_seed_valid": 0.1,
                 }
                 key = [0, i % 4, i // 4]
                 out.append(_rec("withheld-v1", m, index, {"noise": noise}, key, metrics))
@@ -484,6 +484,7 @@ def test_withheld_section_states_what_the_closed_loop_model_buys(tmp_path: Path)
     assert "closed-loop PF is significantly better at every noise level" in md
     assert "+50.0 % [+50.0, +50.0] (PF lower)" in md
     assert "an EKF) does as well or better" in md
+    assert "| low | 0.2 [0.2, 0.2] | 0.2 [0.2, 0.2] | 0.1 [0.1, 0.1] |" in md
     write(tmp_path / "withheld-v1-dev.jsonl", _withheld_records(1.0, 1.2))
     md = summarize(tmp_path, figures=False).read_text()
     assert "depends on the noise level" in md and "EKF on the same closed-loop map is worse" in md
