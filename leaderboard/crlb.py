@@ -27,6 +27,7 @@ nonlinear filtering", IEEE Trans. Signal Processing 46(5), 1998.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
@@ -39,6 +40,7 @@ __all__ = [
     "combine_position_bounds",
     "crlb_gap",
     "crlb_position",
+    "ensemble_crlb",
     "floor_covariance",
     "posterior_crlb",
     "seed_crlb",
@@ -328,6 +330,41 @@ def tichavsky_terms(
     D12 = -np.swapaxes(np.mean(Fs, axis=0), -1, -2) @ Qi
     D22 = np.broadcast_to(_sym(Qi + Jz), D11.shape).copy()
     return D11, D12, D22
+
+
+def ensemble_crlb(
+    F_runs: Sequence[ArrayLike], Q: ArrayLike, R: ArrayLike, *, var_floor: float = VAR_FLOOR
+) -> FloatArray:
+    """The bound in its expectation form over an ensemble of true trajectories.
+
+    Tichavský et al.'s bound takes its ``D`` terms as expectations over the joint law of the
+    states; over a Monte-Carlo ensemble of runs these are means over the runs at each step
+    (:func:`tichavsky_terms`), and the recursion is :func:`tichavsky_general` from
+    ``J_0 = R⁻¹`` (the prior ``N(z_0, R)``). Runs of different lengths are cut to the
+    shortest one (no conditioning on which runs are still going). With identical runs it
+    equals :func:`posterior_crlb` of one of them.
+
+    Parameters
+    ----------
+    F_runs : sequence of (K_i, d, d) array_like
+        Each run's Jacobians ``F̃`` along its true trajectory.
+    Q, R : (d, d) array_like
+        As in :func:`posterior_crlb`.
+
+    Returns
+    -------
+    (K+1, d, d) ndarray
+        ``J_0 .. J_K`` with ``K = min K_i``.
+    """
+    runs = [_stack("F", f) for f in F_runs]
+    if not runs:
+        raise ValueError("ensemble_crlb needs at least one run")
+    k = min(len(f) for f in runs)
+    d = runs[0].shape[1]
+    stack = np.stack([f[:k] for f in runs])
+    D11, D12, D22 = tichavsky_terms(stack, Q, R, var_floor=var_floor)
+    J0 = _measurement_information(R, None, d, var_floor)
+    return tichavsky_general(D11, D12, D22, J0)
 
 
 def crlb_position(J: ArrayLike, axes: tuple[int, int] = (0, 1)) -> FloatArray:

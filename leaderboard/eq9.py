@@ -47,8 +47,18 @@ from parts_env.task import Task
 __all__ = ["evaluate_eq9", "simulate_eq9"]
 
 FloatArray = NDArray[np.float64]
-#: The per-step series of a record (Figs 4-6), dropped by suites that withhold the command.
-PER_STEP_KEYS = ("sq_err", "bound_full_sq", "bound_seed_sq", "seed_valid", "phase")
+#: The per-step series of a record (Figs 4-6) and what the ensemble bound needs (the
+#: Jacobians, the noise covariances): dropped by suites that withhold the command.
+PER_STEP_KEYS = (
+    "sq_err",
+    "bound_full_sq",
+    "bound_seed_sq",
+    "seed_valid",
+    "phase",
+    "jacobian",
+    "proc_cov",
+    "meas_cov",
+)
 
 
 def _rot(theta: float) -> FloatArray:
@@ -270,6 +280,11 @@ def simulate_eq9(
         "bound_seed_sq": [round(float(v) ** 2, 12) for v in bound_seed],
         "seed_valid": [bool(v) for v in seed_valid],
         "phase": phase,
+        # F̃ per step (row-major, 6 significant digits) and the noise covariances: the
+        # ensemble (expectation-form) bound over the runs of a suite (crlb.ensemble_crlb)
+        "jacobian": [[float(f"{v:.6g}") for v in fk.ravel()] for fk in f],
+        "proc_cov": np.asarray(task.proc_cov, dtype=float).tolist(),
+        "meas_cov": r.tolist(),
     }
 
 

@@ -44,7 +44,7 @@ from typing import Any
 
 import numpy as np
 
-from leaderboard import stats
+from leaderboard import crlb, stats
 from leaderboard.board import DEFAULT_KH_FLOOR, add_reference_ratios
 from leaderboard.consistency import chi2_interval
 from leaderboard.figures import (
@@ -865,6 +865,61 @@ def _task_section(
     return out, series
 
 
+def _ensemble_table(by_noise: Mapping[str, Sequence[Rec]]) -> list[str]:
+    """The bound in its expectation form (over the ensemble of runs) beside the
+    per-trajectory one, and the share of steps where the Monte-Carlo RMSE falls below each."""
+    rows = []
+    for noise, rs in by_noise.items():
+        ms = [
+            r["metrics"] for r in rs if r["metrics"].get("jacobian") and "proc_cov" in r["metrics"]
+        ]
+        if len(ms) < 2:
+            continue
+        f_runs = [np.asarray(m["jacobian"], dtype=float).reshape(-1, 3, 3) for m in ms]
+        J = crlb.ensemble_crlb(f_runs, ms[0]["proc_cov"], ms[0]["meas_cov"])
+        k = len(J)
+        expect = crlb.crlb_position(J)
+        sq = np.array([m["sq_err"][:k] for m in ms], dtype=float)
+        traj = np.sqrt(np.mean(np.array([m["bound_full_sq"][:k] for m in ms], dtype=float), 0))
+        rmse = np.sqrt(np.mean(sq, axis=0))
+        late = slice(k // 2, k)
+        rows.append(
+            [
+                noise,
+                f"{len(ms)} × {k - 1}",
+                f"{np.mean(expect[1:] / traj[1:]):.3f}",
+                f"{np.mean(rmse[1:] < expect[1:]):.0%}",
+                f"{np.mean(rmse[1:] < traj[1:]):.0%}",
+                f"{np.mean(rmse[late] < expect[late]):.0%}",
+                f"{np.mean(rmse[late] < traj[late]):.0%}",
+            ]
+        )
+    if not rows:
+        return []
+    head = [
+        "noise",
+        "runs × steps",
+        "expectation / per-trajectory (mean)",
+        "RMSE below expectation form",
+        "below per-trajectory",
+        "late half: below expectation",
+        "below per-trajectory",
+    ]
+    return [
+        "",
+        "The bound in its original expectation form (Tichavský et al.: the `D` terms are "
+        "expectations over the truths, here Monte-Carlo means over the runs at each step, "
+        "`leaderboard.crlb:ensemble_crlb`), beside the per-trajectory bound (each run's own "
+        "recursion along its truth, RMS over the runs). Steps up to the shortest run; RMSE is "
+        "the Monte-Carlo RMSE over the runs at each step. A valid bound has the RMSE above it "
+        "(up to Monte-Carlo error): the share of steps below is where the bound fails or the "
+        "sample is too small.",
+        "",
+        *_md_table(head, rows),
+        "",
+    ]
+
+
 def _crlb_table(curves: Mapping[str, CrlbCurves], recs: Mapping[str, Sequence[Rec]]) -> list[str]:
     out = [
         "Per noise level (runs of `nav(opt-pf, closed-loop)`): per-run `rmse_robot` and "
@@ -1472,6 +1527,7 @@ def summarize(
                 _write_curves_csv(fig_dir / f"fig{i}.csv", curves[noise])
                 drawn.append(f"fig{i}.png (noise {noise})")
         md += _crlb_table(curves, crlb_by_noise)
+        md += _ensemble_table(crlb_by_noise)
     elif not crlb:
         why = crlb_unavailable()
         md.append(

@@ -224,3 +224,35 @@ def test_kalman_filter_is_efficient_in_monte_carlo() -> None:
     )
     gap = crlb_gap(np.sqrt(np.mean(np.sum(err**2, axis=2), axis=1)), bound)
     assert gap == pytest.approx(1.0, abs=0.03)
+
+
+def test_ensemble_bound_equals_the_per_trajectory_bound_for_identical_runs() -> None:
+    """One trajectory repeated: the expectation form is the per-trajectory bound (Woodbury)."""
+    from leaderboard.crlb import ensemble_crlb
+
+    rng = np.random.default_rng(7)
+    f = np.eye(3) + 0.1 * rng.normal(size=(40, 3, 3))
+    q, r = np.diag([0.06, 0.06, 0.01]), np.diag([1.0, 1.0, 0.2])
+    want = posterior_crlb(f, q, r)
+    got = ensemble_crlb([f, f.copy(), f.copy()], q, r)
+    np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
+    # runs of different lengths are cut to the shortest
+    assert len(ensemble_crlb([f, f[:25]], q, r)) == 26
+
+
+def test_ensemble_bound_of_a_scalar_mixture_in_closed_form() -> None:
+    """Scalar x' = a x + w with a = a1 or a2 (half the runs each): the D terms are
+    E[a²]/q, −E[a]/q, 1/q + 1/r, and one step of J' = D22 − D12² / (J + D11) by hand."""
+    from leaderboard.crlb import ensemble_crlb
+
+    a1, a2, q, r = 0.5, 1.5, 0.2, 0.7
+    runs = [np.full((1, 1, 1), a1), np.full((1, 1, 1), a2)]
+    j0 = 1.0 / r
+    d11, d12, d22 = (a1**2 + a2**2) / 2 / q, -(a1 + a2) / 2 / q, 1 / q + 1 / r
+    want = d22 - d12**2 / (j0 + d11)
+    got = ensemble_crlb(runs, [[q]], [[r]])
+    assert got[0, 0, 0] == pytest.approx(j0)
+    assert got[1, 0, 0] == pytest.approx(want, rel=1e-12)
+    # Jensen: the ensemble's information differs from the mean of the per-run bounds
+    per_run = np.mean([posterior_crlb(f, [[q]], [[r]])[1, 0, 0] for f in runs])
+    assert got[1, 0, 0] != pytest.approx(per_run, rel=1e-6)
