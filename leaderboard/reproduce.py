@@ -502,6 +502,125 @@ def _claim_pf_vs_raw(
     return va, Verdict("b", sb, reason_b, ev_b)
 
 
+def _unpaired_rel(a: Sequence[float], b: Sequence[float], seed: int = 0) -> stats.CI:
+    """Bootstrap CI of ``mean(a)/mean(b) − 1`` for two independent samples (each resampled
+    on its own; different arrangements, so no pairing)."""
+    x = np.array([v for v in a if math.isfinite(v)], dtype=float)
+    y = np.array([v for v in b if math.isfinite(v)], dtype=float)
+    if x.size == 0 or y.size == 0 or np.mean(y) == 0:
+        return stats.CI(math.nan, math.nan, math.nan, 0, 0.95)
+    rng = np.random.default_rng(seed)
+    bx = x[rng.integers(0, x.size, (stats.DEFAULT_N_BOOT, x.size))].mean(axis=1)
+    by = y[rng.integers(0, y.size, (stats.DEFAULT_N_BOOT, y.size))].mean(axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        boot = bx / by - 1.0
+    boot = boot[np.isfinite(boot)]
+    lo, hi = np.quantile(boot, [0.025, 0.975])
+    return stats.CI(float(np.mean(x) / np.mean(y) - 1.0), float(lo), float(hi), int(x.size), 0.95)
+
+
+def _pct(c: stats.CI) -> str:
+    return f"{100 * c.estimate:+.1f} % [{100 * c.low:+.1f}, {100 * c.high:+.1f}]"
+
+
+def _claims_unchecked(
+    by_label: Mapping[str, Mapping[int, Rec]], noises: Sequence[str]
+) -> tuple[Verdict, Verdict, Verdict]:
+    """The seed's three claims that round one did not check, on paper-v2:
+
+    (f) at low noise the PF's performance does not change with difficulty (``dry``/``kh`` or
+    their ratios, hard and medium against easy; unpaired: the arrangements differ);
+    (g) the PF's improvement over raw does not fall as noise rises (the paired relative
+    reduction at medium and high against low);
+    (h) the filter lowers the collision count (paired, PF − raw, per noise level).
+    """
+    metrics = _ratio_metrics(by_label)
+    pf = by_label.get(PF.label, {})
+    # (f)
+    ev_f: list[str] = [f"`{PF.label}` at low noise, relative to easy (unpaired bootstrap):"]
+    st_f: list[str] = []
+    for metric in metrics:
+        vals: dict[str, list[float]] = {}
+        for r in pf.values():
+            c = r["episode"]["cell"]
+            if c.get("noise") == "low":
+                vals.setdefault(str(c.get("difficulty")), []).append(_num(r["metrics"].get(metric)))
+        for diff in ("medium", "hard"):
+            if "easy" not in vals or diff not in vals:
+                continue
+            ci = _unpaired_rel(vals[diff], vals["easy"])
+            changed = ci.n and (ci.low > 0 or ci.high < 0)
+            st_f.append(NOT_HELD if changed else HELD)
+            ev_f.append(
+                f"{diff} vs easy, `{metric}`: {_pct(ci)} → "
+                + ("changes" if changed else "no significant change")
+            )
+    sf = _combine(st_f) if st_f else INCONCLUSIVE
+    vf = Verdict(
+        "f",
+        sf,
+        {
+            HELD: "no significant change of dry or kh with difficulty at low noise (the CIs "
+            "bound how large a change could be)",
+            NOT_HELD: "at low noise the PF's dry or kh changes significantly with difficulty",
+            INCONCLUSIVE: "no low-noise records at two difficulties",
+        }[sf],
+        ev_f,
+    )
+    # (g)
+    ev_g = [f"`{PF.label}` − `{RAW.label}`, paired relative difference per noise level:"]
+    st_g: list[str] = []
+    for metric in metrics:
+        rel = {}
+        for noise in noises:
+            p = _paired(by_label, PF.label, RAW.label, metric, _cell_is(noise=noise))
+            if p is not None and p.ratio is not None:
+                rel[noise] = p.ratio
+        if "low" not in rel:
+            continue
+        ev_g.append(f"`{metric}`: " + ", ".join(f"{n} {_pct(c)}" for n, c in rel.items()))
+        for noise in ("medium", "high"):
+            if noise not in rel:
+                continue
+            # the improvement is −rel; it falls when the whole CI at this level is above low's
+            fell = rel[noise].low > rel["low"].high
+            rose_or_same = rel[noise].high <= rel["low"].high
+            st_g.append(NOT_HELD if fell else HELD if rose_or_same else INCONCLUSIVE)
+    sg = _combine(st_g) if st_g else INCONCLUSIVE
+    vg = Verdict(
+        "g",
+        sg,
+        {
+            HELD: "the PF's relative improvement over raw at medium and high noise is at least "
+            "its improvement at low noise",
+            NOT_HELD: "the improvement is significantly smaller at a higher noise level",
+            INCONCLUSIVE: "the intervals overlap too much to order the improvements",
+        }[sg],
+        ev_g,
+    )
+    # (h)
+    ev_h = [f"`{PF.label}` − `{RAW.label}`, collisions per episode (paired):"]
+    st_h: list[str] = []
+    for noise in noises:
+        p = _paired(by_label, PF.label, RAW.label, "collisions", _cell_is(noise=noise))
+        if p is None:
+            continue
+        st_h.append(HELD if p.better else NOT_HELD if p.worse else INCONCLUSIVE)
+        ev_h.append(f"{noise}: {p.fmt()}")
+    sh = _combine(st_h) if st_h else INCONCLUSIVE
+    vh = Verdict(
+        "h",
+        sh,
+        {
+            HELD: "the PF has significantly fewer collisions than raw at every noise level",
+            NOT_HELD: "the PF has significantly more collisions than raw at some noise level",
+            INCONCLUSIVE: "no significant difference in collisions at some noise level",
+        }[sh],
+        ev_h,
+    )
+    return vf, vg, vh
+
+
 def _gap_pairs(recs: Sequence[Rec], label: str) -> dict[str, dict[tuple[Any, ...], float]]:
     out: dict[str, dict[tuple[Any, ...], float]] = defaultdict(dict)
     for r in recs:
@@ -1624,12 +1743,19 @@ def summarize(
     v_b.caveat = _truncation_caveat(paper_cells, pair, ("medium", "high"), references=with_refs)
     v_c = _claim_gap(_ok(paper), crlb_ok)
     v_d = _claim_rough(crlb_by_noise)
+    v_f, v_g, v_h = _claims_unchecked(by_label, noises)
+    v_f.caveat = _truncation_caveat(paper_cells, (PF.label,), ("low",), references=with_refs)
+    v_g.caveat = v_b.caveat
+    v_h.caveat = _truncation_caveat(paper_cells, pair, None, references=False)
     claims = [
         ("(a) At low noise the PF helps a little", v_a),
         ("(b) At medium and high noise dry and kh drop markedly with the PF", v_b),
         ("(c) The PF comes closer to the bound at high noise", v_c),
         ("(d) The bound is rougher in the move phase than in the engage phase", v_d),
         ("(e) Posterior kurtosis 1.5–2 per step (excess kurtosis)", v_e),
+        ("(f) At low noise the PF's performance does not change with difficulty", v_f),
+        ("(g) The PF's improvement does not fall as the noise rises", v_g),
+        ("(h) The filter lowers the collision count", v_h),
     ]
     md += ["## The paper's claims (docs/MODEL.md §8)", ""]
     md += _md_table(

@@ -488,3 +488,31 @@ def test_withheld_section_states_what_the_closed_loop_model_buys(tmp_path: Path)
     write(tmp_path / "withheld-v1-dev.jsonl", _withheld_records(1.0, 1.2))
     md = summarize(tmp_path, figures=False).read_text()
     assert "depends on the noise level" in md and "EKF on the same closed-loop map is worse" in md
+
+
+def _verdicts_fh(md: str) -> dict[str, str]:
+    return dict(re.findall(r"\| \(([f-h])\) [^|]*\| \*\*([a-z ]+)\*\* \|", md))
+
+
+def test_the_three_claims_round_one_left_unchecked(tmp_path: Path) -> None:
+    """(f) no change with difficulty at low noise, (g) the improvement does not fall with
+    noise, (h) fewer collisions: decided from the records, each way."""
+    recs = paper_records(CLEAR)
+    write(tmp_path / "paper-v2-dev.jsonl", recs)
+    v = _verdicts_fh(summarize(tmp_path, figures=False).read_text())
+    # CLEAR: the PF's gain grows with noise; equal collisions; no difficulty effect
+    assert v == {"f": "held", "g": "held", "h": "inconclusive"}, v
+    for r in recs:
+        m, cell = r["metrics"], r["episode"]["cell"]
+        if r["method"]["label"] == PF.label and m:
+            m["collisions"] = 4 + r["episode"]["index"] % 3
+        if r["method"]["label"] in (PF.label, RAW.label) and m:
+            if cell["noise"] == "low" and cell["difficulty"] == "hard":
+                for key in ("dry", "kh"):  # harder is worse for both: the PF's gain is kept
+                    m[key] *= 1.5
+        if r["method"]["label"] == RAW.label and m and cell["noise"] == "high":
+            for key in ("dry", "kh"):  # raw as good as the PF at high noise: the gain falls
+                m[key] /= 3.0
+    write(tmp_path / "paper-v2-dev.jsonl", recs)
+    v = _verdicts_fh(summarize(tmp_path, figures=False).read_text())
+    assert v == {"f": "not held", "g": "not held", "h": "held"}, v
