@@ -523,6 +523,37 @@ def _pct(c: stats.CI) -> str:
     return f"{100 * c.estimate:+.1f} % [{100 * c.low:+.1f}, {100 * c.high:+.1f}]"
 
 
+def _decide(
+    name: str, statuses: Sequence[str], reasons: Mapping[str, str], evidence: list[str]
+) -> Verdict:
+    """A verdict from its parts' statuses (:func:`_combine`; none: inconclusive), with the
+    reason for the combined status."""
+    status = _combine(statuses) if statuses else INCONCLUSIVE
+    return Verdict(name, status, reasons[status], evidence)
+
+
+#: The reasons of verdicts (f)-(h), by status.
+_UNCHECKED_REASONS: dict[str, dict[str, str]] = {
+    "f": {
+        HELD: "no significant change of dry or kh with difficulty at low noise (the CIs "
+        "bound how large a change could be)",
+        NOT_HELD: "at low noise the PF's dry or kh changes significantly with difficulty",
+        INCONCLUSIVE: "no low-noise records at two difficulties",
+    },
+    "g": {
+        HELD: "the PF's relative improvement over raw at medium and high noise is at least "
+        "its improvement at low noise",
+        NOT_HELD: "the improvement is significantly smaller at a higher noise level",
+        INCONCLUSIVE: "the intervals overlap too much to order the improvements",
+    },
+    "h": {
+        HELD: "the PF has significantly fewer collisions than raw at every noise level",
+        NOT_HELD: "the PF has significantly more collisions than raw at some noise level",
+        INCONCLUSIVE: "no significant difference in collisions at some noise level",
+    },
+}
+
+
 def _claims_unchecked(
     by_label: Mapping[str, Mapping[int, Rec]], noises: Sequence[str]
 ) -> tuple[Verdict, Verdict, Verdict]:
@@ -555,18 +586,7 @@ def _claims_unchecked(
                 f"{diff} vs easy, `{metric}`: {_pct(ci)} → "
                 + ("changes" if changed else "no significant change")
             )
-    sf = _combine(st_f) if st_f else INCONCLUSIVE
-    vf = Verdict(
-        "f",
-        sf,
-        {
-            HELD: "no significant change of dry or kh with difficulty at low noise (the CIs "
-            "bound how large a change could be)",
-            NOT_HELD: "at low noise the PF's dry or kh changes significantly with difficulty",
-            INCONCLUSIVE: "no low-noise records at two difficulties",
-        }[sf],
-        ev_f,
-    )
+    vf = _decide("f", st_f, _UNCHECKED_REASONS["f"], ev_f)
     # (g)
     ev_g = [f"`{PF.label}` − `{RAW.label}`, paired relative difference per noise level:"]
     st_g: list[str] = []
@@ -586,18 +606,7 @@ def _claims_unchecked(
             fell = rel[noise].low > rel["low"].high
             rose_or_same = rel[noise].high <= rel["low"].high
             st_g.append(NOT_HELD if fell else HELD if rose_or_same else INCONCLUSIVE)
-    sg = _combine(st_g) if st_g else INCONCLUSIVE
-    vg = Verdict(
-        "g",
-        sg,
-        {
-            HELD: "the PF's relative improvement over raw at medium and high noise is at least "
-            "its improvement at low noise",
-            NOT_HELD: "the improvement is significantly smaller at a higher noise level",
-            INCONCLUSIVE: "the intervals overlap too much to order the improvements",
-        }[sg],
-        ev_g,
-    )
+    vg = _decide("g", st_g, _UNCHECKED_REASONS["g"], ev_g)
     # (h)
     ev_h = [f"`{PF.label}` − `{RAW.label}`, collisions per episode (paired):"]
     st_h: list[str] = []
@@ -607,17 +616,7 @@ def _claims_unchecked(
             continue
         st_h.append(HELD if p.better else NOT_HELD if p.worse else INCONCLUSIVE)
         ev_h.append(f"{noise}: {p.fmt()}")
-    sh = _combine(st_h) if st_h else INCONCLUSIVE
-    vh = Verdict(
-        "h",
-        sh,
-        {
-            HELD: "the PF has significantly fewer collisions than raw at every noise level",
-            NOT_HELD: "the PF has significantly more collisions than raw at some noise level",
-            INCONCLUSIVE: "no significant difference in collisions at some noise level",
-        }[sh],
-        ev_h,
-    )
+    vh = _decide("h", st_h, _UNCHECKED_REASONS["h"], ev_h)
     return vf, vg, vh
 
 
