@@ -656,11 +656,51 @@ def _gap_verdict(recs: Sequence[Rec], source: str) -> tuple[str | None, list[str
     return s, ev
 
 
+def _seed_gap(m: Mapping[str, Any]) -> float:
+    """RMSE over the bound of the seed's eq. 10 on the steps where that bound is valid."""
+    sq = step_array(m.get("sq_err"))
+    b = step_array(m.get("bound_seed_sq"))
+    ok = step_array(m.get("seed_valid")) > 0.5
+    n = min(sq.size, b.size, ok.size)
+    sel = ok[:n] & (b[:n] > 0)
+    if not sel.any():
+        return math.nan
+    return float(np.sqrt(np.mean(sq[:n][sel])) / np.sqrt(np.mean(b[:n][sel])))
+
+
+def _seed_gap_evidence(crlb: Sequence[Rec]) -> tuple[str | None, list[str]]:
+    """(c) against the seed's own bound (what the seed plotted): RMSE / eq. 10 per run."""
+    by_noise: dict[str, list[float]] = {}
+    for r in crlb:
+        if r["method"]["label"] == PF.label:
+            g = _seed_gap(r["metrics"])
+            if math.isfinite(g):
+                by_noise.setdefault(str(r["episode"]["cell"].get("noise")), []).append(g)
+    if "low" not in by_noise or "high" not in by_noise:
+        return None, []
+    cis = {n: stats.bootstrap_ci(v) for n, v in by_noise.items()}
+    lo = np.abs(np.array(by_noise["low"]) - 1.0)
+    hi = np.abs(np.array(by_noise["high"]) - 1.0)
+    n = min(lo.size, hi.size)  # replicate i of each level shares its seeds (seed_axes = [])
+    d = stats.paired_difference(hi[:n], lo[:n])
+    s = HELD if d.high < 0 else NOT_HELD if d.low > 0 else INCONCLUSIVE
+    ev = [
+        "against the seed's own eq. 10 bound (valid steps only; it drops the process noise, "
+        "so it is not a bound, docs/MODEL.md §6.3): RMSE / bound "
+        + ", ".join(f"{k} {c.fmt()}" for k, c in cis.items())
+        + f"; |ratio − 1| at high − at low {d.fmt()} → {s} against that bound"
+    ]
+    return s, ev
+
+
 def _claim_gap(paper: Sequence[Rec], crlb: Sequence[Rec]) -> Verdict:
-    """(c) the PF comes closer to the bound at high noise than at low."""
+    """(c) the PF comes closer to the bound at high noise than at low: decided against the
+    full bound; the seed's own eq. 10 bound is shown beside it (the claim holds there, because
+    that bound is invalid and shrinks relative to the error as the noise falls)."""
     s_c, ev_c = _gap_verdict(crlb, "crlb-v2 (eq. 9 truth, Figs 4–6)")
     s_p, ev_p = _gap_verdict(paper, "paper-v2 (env truth, F̃ = I)")
-    ev = ev_c + ev_p
+    s_s, ev_s = _seed_gap_evidence(crlb)
+    ev = ev_c + ev_s + ev_p
     if s_c is not None:
         status = s_c
         src = "crlb-v2, the paper's setting (paper-v2 shown as a second check)"
@@ -674,15 +714,33 @@ def _claim_gap(paper: Sequence[Rec], crlb: Sequence[Rec]) -> Verdict:
         NOT_HELD: "farther from 1 at high noise than at low",
         INCONCLUSIVE: "not distinguishably closer or farther at high noise",
     }[status]
-    return Verdict("c", status, f"the PF's crlb_gap is {word}; from {src}", ev)
+    seed_txt = (
+        f"; against the seed's own (invalid) eq. 10 bound the claim is {s_s}"
+        if s_s is not None
+        else ""
+    )
+    return Verdict("c", status, f"the PF's crlb_gap is {word}; from {src}{seed_txt}", ev)
 
 
-def _roughness(m: Mapping[str, Any], key: str = "bound_full_sq") -> dict[str, tuple[float, float]]:
+#: Steps of the start-up transient (the bound falling from the prior) left out by the second
+#: reading of claim (d).
+TRANSIENT_STEPS = 30
+
+
+def _roughness(
+    m: Mapping[str, Any], key: str = "bound_full_sq", skip: int = 0
+) -> dict[str, tuple[float, float]]:
     """Per phase: (mean |ΔB_k|, mean |ΔB_k| / B_{k−1}) over consecutive steps in that phase,
-    ``B = sqrt(key)``; for the seed bound only where both steps are valid."""
+    ``B = sqrt(key)``; for the seed bound only where both steps are valid; the first ``skip``
+    steps left out."""
     b = np.sqrt(np.maximum(step_array(m.get(key)), 0.0))
     phase = [str(p) for p in (m.get("phase") or [])]
     n = min(b.size, len(phase))
+    if skip:
+        b = b[skip:n]
+        phase = phase[skip:n]
+        m = {**m, "seed_valid": list(step_array(m.get("seed_valid"))[skip:n])}
+        n = max(n - skip, 0)
     if key == "bound_seed_sq":
         valid = step_array(m.get("seed_valid")) > 0.5
         n = min(n, valid.size)
@@ -712,6 +770,7 @@ def _claim_rough(crlb_by_noise: Mapping[str, Sequence[Rec]]) -> Verdict:
             "not measured: no crlb-v2 records with per-step bounds and phases",
         )
     parts: list[str] = []
+    late_parts: dict[str, str] = {}
     ev = [
         "roughness = mean |CRLB_k − CRLB_{k−1}| over consecutive steps within a phase "
         "(full bound; per run, then paired move − engage over runs):"
@@ -740,10 +799,24 @@ def _claim_rough(crlb_by_noise: Mapping[str, Sequence[Rec]]) -> Verdict:
                 np.array([x["engage"][0] for x in seed_both]),
             )
             seed_txt = f"; seed eq. 10 bound (valid steps): move − engage {sd.fmt()}"
+        late = [_roughness(r["metrics"], skip=TRANSIENT_STEPS) for r in recs]
+        late_both = [x for x in late if "move" in x and "engage" in x]
+        late_txt = ""
+        if late_both:
+            ld = stats.paired_difference(
+                np.array([x["move"][0] for x in late_both]),
+                np.array([x["engage"][0] for x in late_both]),
+            )
+            ls = HELD if ld.low > 0 else NOT_HELD if ld.high < 0 else INCONCLUSIVE
+            late_parts[noise] = ls
+            late_txt = (
+                f"; without the first {TRANSIENT_STEPS} steps (the start-up transient, which "
+                f"sits in engage): move − engage {ld.fmt()} → {ls}"
+            )
         ev.append(
             f"noise {noise}: move {stats.bootstrap_ci(mv).fmt()}, engage "
             f"{stats.bootstrap_ci(en).fmt()}, move − engage {d.fmt()} (n = {d.n} runs) → {s}; "
-            f"relative (|ΔB|/B) move − engage {rel_d.fmt()}{seed_txt}"
+            f"relative (|ΔB|/B) move − engage {rel_d.fmt()}{seed_txt}{late_txt}"
         )
     status = _combine(parts)
     reason = {
@@ -753,6 +826,13 @@ def _claim_rough(crlb_by_noise: Mapping[str, Sequence[Rec]]) -> Verdict:
         "CI lies below 0)",
         INCONCLUSIVE: "move − engage roughness CIs contain 0 for some noise level",
     }[status]
+    if late_parts:
+        held_at = [n for n, s in late_parts.items() if s == HELD]
+        reason += f"; without the first {TRANSIENT_STEPS} steps it holds at " + (
+            ", ".join(held_at) if held_at else "no noise level"
+        )
+    else:
+        reason += f"; without the first {TRANSIENT_STEPS} steps no run has both phases left"
     return Verdict("d", status, reason, ev)
 
 

@@ -516,3 +516,19 @@ def test_the_three_claims_round_one_left_unchecked(tmp_path: Path) -> None:
     write(tmp_path / "paper-v2-dev.jsonl", recs)
     v = _verdicts_fh(summarize(tmp_path, figures=False).read_text())
     assert v == {"f": "not held", "g": "not held", "h": "held"}, v
+
+
+def test_claims_c_and_d_are_restated_with_the_seed_bound_and_without_the_transient(
+    tmp_path: Path,
+) -> None:
+    from leaderboard.reproduce import _seed_gap
+
+    write(tmp_path / "paper-v2-dev.jsonl", paper_records(CLEAR, n_arr=2))
+    write(tmp_path / "crlb-v2-dev.jsonl", crlb_records())
+    md = summarize(tmp_path, figures=False).read_text()
+    assert "against the seed's own (invalid) eq. 10 bound the claim is" in md
+    assert "RMSE / bound low" in md
+    assert "without the first 30 steps" in md
+    # RMSE over the seed bound on its valid steps only
+    m = {"sq_err": [4.0, 1.0, 9.0], "bound_seed_sq": [1.0, 1.0, 0.0], "seed_valid": [1, 1, 0]}
+    assert _seed_gap(m) == pytest.approx(np.sqrt(2.5))
