@@ -47,6 +47,8 @@ from parts_env.task import Task
 __all__ = ["evaluate_eq9", "simulate_eq9"]
 
 FloatArray = NDArray[np.float64]
+#: A valid eq. 10 position bound below this (units) has decayed to nothing.
+DECAYED_BOUND = 3e-6
 #: The per-step series of a record (Figs 4-6) and what the ensemble bound needs (the
 #: Jacobians, the noise covariances): dropped by suites that withhold the command.
 PER_STEP_KEYS = (
@@ -248,6 +250,7 @@ def simulate_eq9(
     bound_full = crlb.crlb_position(full)
     bound_seed, seed_ok = _position_bound(seed.J)
     seed_valid = np.asarray(seed.valid, dtype=bool) & seed_ok
+    singular = ~np.asarray(seed.valid, dtype=bool)
     err = np.sqrt(np.asarray(sq_err))
     outcome = episode_outcome(terminated=success, truncated=not success, policy_done=False)
     robot_nees = nees_metrics(np.array([t[0] for t in nees_in]), np.array([t[1] for t in nees_in]))
@@ -265,6 +268,13 @@ def simulate_eq9(
         "bound_full_engage": rms(full_sq, ph == "engage"),
         "bound_full_move": rms(full_sq, ph == "move"),
         "bound_seed_valid": rms(np.asarray(bound_seed, dtype=float) ** 2, seed_valid),
+        # eq. 10's invalid steps by cause: F̃ singular or ill-conditioned (a pseudo-inverse),
+        # or the information overflowing / not invertible once the bound has decayed; and the
+        # valid steps whose bound has decayed below DECAYED_BOUND
+        "seed_singular_steps": int(singular.sum()),
+        "seed_overflow_steps": int((~singular & ~seed_ok).sum()),
+        "seed_decayed_steps": int((seed_valid & (np.asarray(bound_seed) < DECAYED_BOUND)).sum()),
+        "seed_valid_steps": int(seed_valid.sum()),
         "nees_robot": robot_nees["nees"],
         "nees_robot_inside": robot_nees["inside"],
         "nees_parts": parts_nees["nees"],

@@ -668,6 +668,34 @@ def _seed_gap(m: Mapping[str, Any]) -> float:
     return float(np.sqrt(np.mean(sq[:n][sel])) / np.sqrt(np.mean(b[:n][sel])))
 
 
+def _seed_failures(crlb: Sequence[Rec]) -> list[str]:
+    """eq. 10's steps by outcome, pooled over the runs of each noise level."""
+    keys = ("seed_singular_steps", "seed_overflow_steps", "seed_decayed_steps", "seed_valid_steps")
+    out = []
+    for noise in NOISE_LEVELS:
+        ms = [
+            r["metrics"]
+            for r in crlb
+            if r["method"]["label"] == PF.label
+            and r["episode"]["cell"].get("noise") == noise
+            and all(k in r["metrics"] for k in keys)
+        ]
+        if not ms:
+            continue
+        sing, over, dec, val = (sum(int(m[k]) for m in ms) for k in keys)
+        total = sing + over + val
+        if not total:
+            continue
+        out.append(
+            f"eq. 10 at {noise} noise ({len(ms)} runs, {total} steps): {100 * sing / total:.1f} % "
+            f"invalid because F̃ is singular or ill-conditioned, {100 * over / total:.1f} % "
+            f"because the information overflowed after the bound decayed, "
+            f"{100 * val / total:.1f} % valid, of which {100 * dec / max(val, 1):.0f} % have "
+            "decayed below 3e-6"
+        )
+    return out
+
+
 def _seed_gap_evidence(crlb: Sequence[Rec]) -> tuple[str | None, list[str]]:
     """(c) against the seed's own bound (what the seed plotted): RMSE / eq. 10 per run."""
     by_noise: dict[str, list[float]] = {}
@@ -684,7 +712,8 @@ def _seed_gap_evidence(crlb: Sequence[Rec]) -> tuple[str | None, list[str]]:
     n = min(lo.size, hi.size)  # replicate i of each level shares its seeds (seed_axes = [])
     d = stats.paired_difference(hi[:n], lo[:n])
     s = HELD if d.high < 0 else NOT_HELD if d.low > 0 else INCONCLUSIVE
-    ev = [
+    ev = _seed_failures(crlb)
+    ev += [
         "against the seed's own eq. 10 bound (valid steps only; it drops the process noise, "
         "so it is not a bound, docs/MODEL.md §6.3): RMSE / bound "
         + ", ".join(f"{k} {c.fmt()}" for k, c in cis.items())

@@ -105,3 +105,14 @@ def test_per_phase_summaries_match_the_per_step_series() -> None:
     assert r["bound_full_move"] == pytest.approx(np.sqrt(full[ph == "move"].mean()))
     ok = np.array(r["seed_valid"])
     assert r["bound_seed_valid"] == pytest.approx(np.sqrt(np.array(r["bound_seed_sq"])[ok].mean()))
+
+
+def test_eq10_failures_are_classified() -> None:
+    """Every step of eq. 10 is singular-F̃, overflowed, or valid; decayed ⊂ valid."""
+    r = _episode("medium", "analytic")
+    sing, over = r["seed_singular_steps"], r["seed_overflow_steps"]
+    val, dec = r["seed_valid_steps"], r["seed_decayed_steps"]
+    assert sing + over + val == len(r["phase"]) == r["steps"] + 1
+    assert val == sum(r["seed_valid"]) and 0 <= dec <= val
+    seed = np.sqrt(np.array(r["bound_seed_sq"]))[np.array(r["seed_valid"])]
+    assert dec == int(np.sum(seed < 3e-6 * (1 + 1e-6)))
