@@ -1151,8 +1151,10 @@ def _crlb_table(curves: Mapping[str, CrlbCurves], recs: Mapping[str, Sequence[Re
     out = [
         "Per noise level (runs of `nav(opt-pf, closed-loop)`): per-run `rmse_robot` and "
         "`crlb_gap` (mean [95 % CI] over runs); the curves' RMS over steps with at least the "
-        "plot's minimum number of runs; where the seed's eq. 10 bound is invalid (singular "
-        "or non-contracting F̃: `seed_valid` false), by phase.",
+        "plot's minimum number of runs; where the seed's eq. 10 bound is invalid "
+        "(`seed_valid` false: F̃ singular or ill-conditioned, or, on nearly every such step, "
+        "the information overflowing after the bound has decayed; the shares are under claim "
+        "(c)), by phase.",
         "",
     ]
     head = [
