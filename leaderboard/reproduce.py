@@ -790,6 +790,16 @@ def _roughness(
     return out
 
 
+def _move_minus_engage(rows: Sequence[Mapping[str, tuple[float, float]]]) -> stats.CI | None:
+    """Paired move − engage roughness over the runs that have both phases (None: no run)."""
+    both = [x for x in rows if "move" in x and "engage" in x]
+    if not both:
+        return None
+    return stats.paired_difference(
+        np.array([x["move"][0] for x in both]), np.array([x["engage"][0] for x in both])
+    )
+
+
 def _claim_rough(crlb_by_noise: Mapping[str, Sequence[Rec]]) -> Verdict:
     """(d) the bound is rougher in the move phase than in the engage phase."""
     if not crlb_by_noise:
@@ -819,23 +829,13 @@ def _claim_rough(crlb_by_noise: Mapping[str, Sequence[Rec]]) -> Verdict:
         )
         s = HELD if d.low > 0 else NOT_HELD if d.high < 0 else INCONCLUSIVE
         parts.append(s)
-        seed_rows = [_roughness(r["metrics"], "bound_seed_sq") for r in recs]
-        seed_both = [x for x in seed_rows if "move" in x and "engage" in x]
-        seed_txt = ""
-        if seed_both:
-            sd = stats.paired_difference(
-                np.array([x["move"][0] for x in seed_both]),
-                np.array([x["engage"][0] for x in seed_both]),
-            )
-            seed_txt = f"; seed eq. 10 bound (valid steps): move − engage {sd.fmt()}"
-        late = [_roughness(r["metrics"], skip=TRANSIENT_STEPS) for r in recs]
-        late_both = [x for x in late if "move" in x and "engage" in x]
+        sd = _move_minus_engage([_roughness(r["metrics"], "bound_seed_sq") for r in recs])
+        seed_txt = (
+            "" if sd is None else f"; seed eq. 10 bound (valid steps): move − engage {sd.fmt()}"
+        )
+        ld = _move_minus_engage([_roughness(r["metrics"], skip=TRANSIENT_STEPS) for r in recs])
         late_txt = ""
-        if late_both:
-            ld = stats.paired_difference(
-                np.array([x["move"][0] for x in late_both]),
-                np.array([x["engage"][0] for x in late_both]),
-            )
+        if ld is not None:
             ls = HELD if ld.low > 0 else NOT_HELD if ld.high < 0 else INCONCLUSIVE
             late_parts[noise] = ls
             late_txt = (
