@@ -17,7 +17,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from estimators.base import Estimate
-from estimators.model import command_displacement, floored_cov, parse_observation
+from estimators.model import (
+    FD_STEP,
+    closed_loop_fd,
+    command_displacement,
+    floored_cov,
+    parse_observation,
+)
 from estimators.parts import PartsTracker
 from parts_env.geometry import wrap_angle
 from parts_env.task import Task
@@ -28,8 +34,6 @@ FloatArray = NDArray[np.float64]
 
 #: Motion models of the ``kalman`` estimator's robot filter.
 KALMAN_MOTIONS: tuple[str, ...] = ("control-input", "random-walk", "closed-loop")
-#: Central-difference step of the closed-loop model's Jacobian.
-FD_STEP = 1e-6
 
 
 def random_walk_cov(task: Task) -> FloatArray:
@@ -222,20 +226,7 @@ class KalmanEstimator:
                 "motion='closed-loop' needs the controller's closed-loop map: call "
                 "bind_closed_loop(controller.closed_loop_map) before step()"
             )
-        x = self._mean
-        pts = np.repeat(x[None, :], 7, axis=0)
-        for a in range(3):
-            pts[1 + 2 * a, a] += FD_STEP
-            pts[2 + 2 * a, a] -= FD_STEP
-        out = np.asarray(self._map(pts), dtype=float)
-        if out.shape != (7, 3) or not np.all(np.isfinite(out)):
-            raise ValueError(f"closed-loop map must return finite poses (7, 3), got {out.shape}")
-        jac = np.empty((3, 3))
-        for a in range(3):
-            col = out[1 + 2 * a] - out[2 + 2 * a]
-            col[2] = float(wrap_angle(col[2]))
-            jac[:, a] = col / (2.0 * FD_STEP)
-        m = out[0].copy()
+        m, jac = closed_loop_fd(self._map, self._mean, FD_STEP)
         m[2] = float(wrap_angle(m[2]))
         p = jac @ self._cov @ jac.T + self._q
         return m, 0.5 * (p + p.T)

@@ -15,10 +15,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from parts_env.geometry import wrap_angle
 from parts_env.spaces import ObservationParts, split_observation
 from parts_env.task import Task
 
 __all__ = [
+    "FD_STEP",
+    "closed_loop_fd",
     "command_displacement",
     "floored_cov",
     "parse_observation",
@@ -75,6 +78,47 @@ def command_displacement(action: NDArray[np.floating], task: Task) -> FloatArray
     out[..., 1] = v[..., 1] * scale
     out[..., 2] = a[..., 2] * (task.tau * task.max_turn_rate)
     return out
+
+
+#: Central-difference step of :func:`closed_loop_fd`.
+FD_STEP = 1e-6
+
+
+def closed_loop_fd(
+    fn: Any, x: NDArray[np.floating], h: float = FD_STEP
+) -> tuple[FloatArray, FloatArray]:
+    """A closed-loop map and its central-difference Jacobian at one pose, in one call.
+
+    Parameters
+    ----------
+    fn : callable
+        ``poses (M, 3) -> (M, 3)``, row by row (the controller's ``closed_loop_map``).
+    x : (3,) array_like
+        The pose ``[x, y, θ]``.
+    h : float
+        The difference step; heading differences are wrapped.
+
+    Returns
+    -------
+    fx : (3,) ndarray
+        ``f(x)`` (heading as the map returns it).
+    jac : (3, 3) ndarray
+        ``∂f/∂x``, column ``a`` ``(f(x + h e_a) − f(x − h e_a)) / 2h``.
+    """
+    x = np.asarray(x, dtype=float)
+    pts = np.repeat(x[None, :], 7, axis=0)
+    for a in range(3):
+        pts[1 + 2 * a, a] += h
+        pts[2 + 2 * a, a] -= h
+    out = np.asarray(fn(pts), dtype=float)
+    if out.shape != (7, 3) or not np.all(np.isfinite(out)):
+        raise ValueError(f"closed-loop map must return finite poses (7, 3), got {out.shape}")
+    jac = np.empty((3, 3))
+    for a in range(3):
+        col = out[1 + 2 * a] - out[2 + 2 * a]
+        col[2] = float(wrap_angle(col[2]))
+        jac[:, a] = col / (2.0 * h)
+    return out[0].copy(), jac
 
 
 def floored_cov(cov: NDArray[np.floating], floor: float) -> FloatArray:

@@ -987,20 +987,15 @@ class ParticleEstimator:
             raise RuntimeError("call reset(obs, task, rng=...) before step()")
         task = self._task
         o = parse_observation(obs, task.n_parts)
-        if action is None:
-            if self.motion == "control-input":
-                raise ValueError(
-                    "motion='control-input' needs the commanded action, but this run withholds "
-                    "it (action=None); use motion='closed-loop'"
-                )
-            res = self._filter.step(o.robot[None, :], None)
-            cov = self._floor(res.cov[0])
-            pm, pc = self._parts.step(o, res.mean[0], cov, None)
-            return self._estimate(res, cov, pm, pc)
-        delta = command_displacement(action, task)[None, :]
+        if action is None and self.motion == "control-input":
+            raise ValueError(
+                "motion='control-input' needs the commanded action, but this run withholds "
+                "it (action=None); use motion='closed-loop'"
+            )
+        delta = None if action is None else command_displacement(action, task)[None, :]
         res = self._filter.step(o.robot[None, :], delta)
         cov = self._floor(res.cov[0])
-        pm, pc = self._parts.step(o, res.mean[0], cov, delta[0])
+        pm, pc = self._parts.step(o, res.mean[0], cov, None if delta is None else delta[0])
         return self._estimate(res, cov, pm, pc)
 
     def _floor(self, cov: FloatArray) -> FloatArray:

@@ -32,7 +32,7 @@ from numpy.typing import NDArray
 
 from baselines.nav import NavigationController
 from estimators.base import Estimate
-from estimators.model import command_displacement
+from estimators.model import closed_loop_fd, command_displacement
 from leaderboard import crlb
 from leaderboard.consistency import nees_metrics
 from leaderboard.evaluate import build_estimator, excess_kurtosis
@@ -130,15 +130,7 @@ def _position_bound(j: FloatArray) -> tuple[FloatArray, NDArray[np.bool_]]:
 
 def _fd(ctrl: NavigationController, x: FloatArray, h: float = 1e-6) -> FloatArray:
     """Central-difference Jacobian of the controller's closed-loop map at ``x`` (3, 3)."""
-    out = np.empty((3, 3))
-    for a in range(3):
-        e = np.zeros(3)
-        e[a] = h
-        d = ctrl.closed_loop_map(np.stack([x + e, x - e]))
-        col = (d[0] - d[1]) / (2 * h)
-        col[2] = float(wrap_angle(d[0, 2] - d[1, 2])) / (2 * h)
-        out[:, a] = col
-    return out
+    return closed_loop_fd(ctrl.closed_loop_map, x, h)[1]
 
 
 def simulate_eq9(
