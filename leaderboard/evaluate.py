@@ -251,20 +251,18 @@ def score(
         c = info["contacts"]
         contact[k] = bool(c["robot_part"] or c["held_part"] or c["wall"]) or bool(info["touched"])
     metrics["contact_steps"] = int(contact.sum())
+    # contact-free stretches: a contact step and the one after it are left out
+    free = ~(contact | np.roll(contact, 1))
+    free[0] = True
     if result.estimates is not None and not task.noise_free and bound != "none":
         err = result.estimates[:, :2] - result.robot[:, :2]
         per_step = env_bound(task, result.steps)
         metrics["crlb_gap"] = crlb.crlb_gap(err, per_step)
-        # contact-free stretches: a contact step and the one after it are left out
-        free = ~(contact | np.roll(contact, 1))
-        free[0] = True
         metrics["crlb_gap_free"] = crlb.crlb_gap(err, per_step, mask=free)
         gap_parts = parts_bound_gap(result, task)
         if gap_parts is not None:
             metrics["crlb_gap_parts"] = gap_parts
     if consistency and result.estimates is not None and not task.noise_free:
-        free = ~(contact | np.roll(contact, 1))
-        free[0] = True
         metrics.update(consistency_metrics(result, free))
     metrics.update(extra)
     return metrics

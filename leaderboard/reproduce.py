@@ -47,6 +47,7 @@ import numpy as np
 from leaderboard import crlb, stats
 from leaderboard.board import DEFAULT_KH_FLOOR, add_reference_ratios
 from leaderboard.consistency import chi2_interval
+from leaderboard.eq9 import DECAYED_BOUND
 from leaderboard.figures import (
     CRLB_KEYS,
     DIFFICULTY_X,
@@ -306,6 +307,11 @@ def _kurtosis_values(m: Mapping[str, Any]) -> list[float]:
     return [] if math.isnan(x) else [x]
 
 
+def _pct(c: stats.CI) -> str:
+    """A relative difference ``est [low, high]`` in percent."""
+    return f"{100 * c.estimate:+.1f} % [{100 * c.low:+.1f}, {100 * c.high:+.1f}]"
+
+
 @dataclass(frozen=True)
 class Paired:
     """A paired comparison ``x − y`` of one metric on shared episodes."""
@@ -339,12 +345,7 @@ class Paired:
         return bool(self.diff.n and (self.diff.low > 0 if low else self.diff.high < 0))
 
     def fmt(self) -> str:
-        r = self.rel
-        rel = (
-            f"; relative {100 * r[0]:+.1f} % [{100 * r[1]:+.1f}, {100 * r[2]:+.1f}]"
-            if math.isfinite(r[0])
-            else ""
-        )
+        rel = f"; relative {_pct(self.ratio)}" if self.ratio and math.isfinite(self.rel[0]) else ""
         return (
             f"`{self.metric}` Δ = {self.diff.fmt()} (n = {self.diff.n} pairs{rel}; "
             f"P(better) = {self.pi.fmt(2)})"
@@ -502,27 +503,6 @@ def _claim_pf_vs_raw(
     return va, Verdict("b", sb, reason_b, ev_b)
 
 
-def _unpaired_rel(a: Sequence[float], b: Sequence[float], seed: int = 0) -> stats.CI:
-    """Bootstrap CI of ``mean(a)/mean(b) − 1`` for two independent samples (each resampled
-    on its own; different arrangements, so no pairing)."""
-    x = np.array([v for v in a if math.isfinite(v)], dtype=float)
-    y = np.array([v for v in b if math.isfinite(v)], dtype=float)
-    if x.size == 0 or y.size == 0 or np.mean(y) == 0:
-        return stats.CI(math.nan, math.nan, math.nan, 0, 0.95)
-    rng = np.random.default_rng(seed)
-    bx = x[rng.integers(0, x.size, (stats.DEFAULT_N_BOOT, x.size))].mean(axis=1)
-    by = y[rng.integers(0, y.size, (stats.DEFAULT_N_BOOT, y.size))].mean(axis=1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        boot = bx / by - 1.0
-    boot = boot[np.isfinite(boot)]
-    lo, hi = np.quantile(boot, [0.025, 0.975])
-    return stats.CI(float(np.mean(x) / np.mean(y) - 1.0), float(lo), float(hi), int(x.size), 0.95)
-
-
-def _pct(c: stats.CI) -> str:
-    return f"{100 * c.estimate:+.1f} % [{100 * c.low:+.1f}, {100 * c.high:+.1f}]"
-
-
 def _decide(
     name: str, statuses: Sequence[str], reasons: Mapping[str, str], evidence: list[str]
 ) -> Verdict:
@@ -579,7 +559,7 @@ def _claims_unchecked(
         for diff in ("medium", "hard"):
             if "easy" not in vals or diff not in vals:
                 continue
-            ci = _unpaired_rel(vals[diff], vals["easy"])
+            ci = stats.unpaired_ratio(vals[diff], vals["easy"])
             changed = ci.n and (ci.low > 0 or ci.high < 0)
             st_f.append(NOT_HELD if changed else HELD)
             ev_f.append(
@@ -691,26 +671,28 @@ def _seed_failures(crlb: Sequence[Rec]) -> list[str]:
             f"invalid because F̃ is singular or ill-conditioned, {100 * over / total:.1f} % "
             f"because the information overflowed after the bound decayed, "
             f"{100 * val / total:.1f} % valid, of which {100 * dec / max(val, 1):.0f} % have "
-            "decayed below 3e-6"
+            f"decayed below {DECAYED_BOUND:.0e}".replace("e-0", "e-")
         )
     return out
 
 
 def _seed_gap_evidence(crlb: Sequence[Rec]) -> tuple[str | None, list[str]]:
     """(c) against the seed's own bound (what the seed plotted): RMSE / eq. 10 per run."""
-    by_noise: dict[str, list[float]] = {}
+    by_noise: dict[str, dict[tuple[Any, ...], float]] = {}
     for r in crlb:
         if r["method"]["label"] == PF.label:
             g = _seed_gap(r["metrics"])
             if math.isfinite(g):
-                by_noise.setdefault(str(r["episode"]["cell"].get("noise")), []).append(g)
+                key = tuple(r["episode"]["seed_key"])
+                by_noise.setdefault(str(r["episode"]["cell"].get("noise")), {})[key] = g
     if "low" not in by_noise or "high" not in by_noise:
         return None, []
-    cis = {n: stats.bootstrap_ci(v) for n, v in by_noise.items()}
-    lo = np.abs(np.array(by_noise["low"]) - 1.0)
-    hi = np.abs(np.array(by_noise["high"]) - 1.0)
-    n = min(lo.size, hi.size)  # replicate i of each level shares its seeds (seed_axes = [])
-    d = stats.paired_difference(hi[:n], lo[:n])
+    cis = {n: stats.bootstrap_ci(list(v.values())) for n, v in by_noise.items()}
+    # paired on the seeds: the noise levels share them (seed_axes = [])
+    keys = sorted(set(by_noise["low"]) & set(by_noise["high"]))
+    lo = np.abs(np.array([by_noise["low"][k] for k in keys]) - 1.0)
+    hi = np.abs(np.array([by_noise["high"][k] for k in keys]) - 1.0)
+    d = stats.paired_difference(hi, lo)
     s = HELD if d.high < 0 else NOT_HELD if d.low > 0 else INCONCLUSIVE
     ev = _seed_failures(crlb)
     ev += [
@@ -902,10 +884,9 @@ def _claim_kurtosis(kurt: Mapping[str, Sequence[float]], where: str) -> Verdict:
 
 
 def _rel_txt(p: Paired) -> str:
-    r = p.rel
-    if not math.isfinite(r[0]):
+    if p.ratio is None or not math.isfinite(p.rel[0]):
         return p.diff.fmt()
-    return f"{100 * r[0]:+.1f} % [{100 * r[1]:+.1f}, {100 * r[2]:+.1f}]"
+    return _pct(p.ratio)
 
 
 def _question(
@@ -1423,11 +1404,6 @@ def _time_table(groups: Mapping[str, Sequence[Rec]]) -> list[str]:
 # summarize
 
 
-def _phase_value(m: Mapping[str, Any], key: str) -> float:
-    """A per-phase summary of an eq. 9 record (``rmse_engage``, ``bound_full_move``, …)."""
-    return _num(m.get(key))
-
-
 def _buys(rels: Mapping[str, Mapping[str, stats.CI]]) -> str:
     """One sentence per comparison of the closed-loop PF with the command withheld."""
 
@@ -1436,10 +1412,7 @@ def _buys(rels: Mapping[str, Mapping[str, stats.CI]]) -> str:
 
     def desc(label: str) -> str:
         got = rels.get(label, {})
-        return ", ".join(
-            f"{nz} {100 * c.estimate:+.1f} % [{100 * c.low:+.1f}, {100 * c.high:+.1f}] ({side(c)})"
-            for nz, c in got.items()
-        )
+        return ", ".join(f"{nz} {_pct(c)} ({side(c)})" for nz, c in got.items())
 
     out = []
     rw = rels.get(KALMAN_RW.label, {})
@@ -1521,16 +1494,12 @@ def _withheld_section(recs: Sequence[Rec], name: str | None, known: str) -> list
                 continue
             rel = "–"
             if label != PF.label:
-                idx = sorted(
-                    i
-                    for i in by_label[label]
-                    if i in by_label.get(PF.label, {}) and keep(by_label[label][i])
-                )
-                a = [_num(by_label[label][i]["metrics"].get("rmse_robot")) for i in idx]
-                b = [_num(by_label[PF.label][i]["metrics"].get("rmse_robot")) for i in idx]
-                ci = stats.paired_ratio(a, b)
+                p = _paired(by_label, label, PF.label, "rmse_robot", keep)
+                if p is None or p.ratio is None:
+                    continue
+                ci = p.ratio
                 rels.setdefault(label, {})[noise] = ci
-                rel = f"{100 * ci.estimate:+.1f} % [{100 * ci.low:+.1f}, {100 * ci.high:+.1f}]"
+                rel = _pct(ci)
                 sig = (
                     "the closed-loop PF significantly lower"
                     if ci.low > 0
@@ -1539,8 +1508,8 @@ def _withheld_section(recs: Sequence[Rec], name: str | None, known: str) -> list
                     else "no significant difference"
                 )
                 verdicts.append(f"{noise}: `{label}` − `{PF.label}` robot RMSE {rel}: {sig}")
-            eng = stats.bootstrap_ci([_phase_value(r["metrics"], "rmse_engage") for r in rs])
-            mov = stats.bootstrap_ci([_phase_value(r["metrics"], "rmse_move") for r in rs])
+            eng = stats.bootstrap_ci([_num(r["metrics"].get("rmse_engage")) for r in rs])
+            mov = stats.bootstrap_ci([_num(r["metrics"].get("rmse_move")) for r in rs])
             rows.append(
                 [
                     noise,
@@ -1578,7 +1547,7 @@ def _withheld_section(recs: Sequence[Rec], name: str | None, known: str) -> list
             continue
         cells = [noise]
         for key in ("bound_full_engage", "bound_full_move", "bound_seed_valid"):
-            cells.append(stats.bootstrap_ci([_phase_value(r["metrics"], key) for r in rs]).fmt())
+            cells.append(stats.bootstrap_ci([_num(r["metrics"].get(key)) for r in rs]).fmt())
         brows.append(cells)
     md += [
         "Both bounds along the true trajectories (RMS over the phase's steps; the seed's "

@@ -31,6 +31,7 @@ __all__ = [
     "paired_ratio",
     "probability_of_improvement",
     "tie_groups",
+    "unpaired_ratio",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -282,6 +283,42 @@ def paired_ratio(
         boot = a[idx].mean(axis=1) / b[idx].mean(axis=1) - 1.0
     boot = boot[np.isfinite(boot)]
     return _percentile_ci(float(np.mean(a) / np.mean(b) - 1.0), boot, n, level)
+
+
+def unpaired_ratio(
+    x: ArrayLike,
+    y: ArrayLike,
+    *,
+    n_boot: int = DEFAULT_N_BOOT,
+    level: float = 0.95,
+    seed: int = 0,
+) -> CI:
+    """Bootstrap CI of ``mean(x) / mean(y) − 1`` for two independent samples (each resampled
+    on its own: different episodes, no pairing); :func:`paired_ratio` for shared ones.
+
+    Parameters
+    ----------
+    x, y : (n_x,), (n_y,) array_like
+        Non-finite entries are dropped.
+    n_boot, level, seed
+        As in :func:`bootstrap_ci`.
+
+    Returns
+    -------
+    CI
+        ``n`` is the size of ``x``; all-``nan`` when a sample is empty or ``mean(y)`` is 0.
+    """
+    _check_level(level, n_boot)
+    a, b = _clean(x, "x"), _clean(y, "y")
+    if a.size == 0 or b.size == 0 or np.mean(b) == 0:
+        return CI(float("nan"), float("nan"), float("nan"), 0, level)
+    rng = np.random.default_rng(seed)
+    ba = a[rng.integers(0, a.size, (int(n_boot), a.size))].mean(axis=1)
+    bb = b[rng.integers(0, b.size, (int(n_boot), b.size))].mean(axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        boot = ba / bb - 1.0
+    boot = boot[np.isfinite(boot)]
+    return _percentile_ci(float(np.mean(a) / np.mean(b) - 1.0), boot, int(a.size), level)
 
 
 def probability_of_improvement(

@@ -152,3 +152,22 @@ def test_paired_ratio_against_a_direct_bootstrap():
     tiny = paired_ratio(1e-9 * y, y, n_boot=200)
     assert tiny.low > -1.0
     assert paired_ratio([], []).n == 0
+
+
+def test_unpaired_ratio_against_a_direct_bootstrap():
+    """Two independent samples, each resampled on its own; checked against a loop over the
+    same draws."""
+    from leaderboard.stats import unpaired_ratio
+
+    rng = np.random.default_rng(6)
+    x, y = rng.gamma(2.0, 1.0, size=25), rng.gamma(2.0, 1.5, size=40)
+    ci = unpaired_ratio(x, y, n_boot=400, seed=2)
+    draws = np.random.default_rng(2)
+    ix = draws.integers(0, 25, (400, 25))
+    iy = draws.integers(0, 40, (400, 40))
+    boot = np.array([x[i].mean() / y[j].mean() - 1.0 for i, j in zip(ix, iy, strict=True)])
+    assert ci.estimate == pytest.approx(x.mean() / y.mean() - 1.0)
+    assert ci.low == pytest.approx(np.quantile(boot, 0.025))
+    assert ci.high == pytest.approx(np.quantile(boot, 0.975))
+    assert ci.n == 25
+    assert unpaired_ratio([], y).n == 0 and unpaired_ratio(x, [0.0, 0.0]).n == 0
