@@ -8,9 +8,9 @@ One command for all of ``leaderboard/results/`` (run it whenever a change moves 
 It runs, with the runner's resume (a killed run continues where it stopped):
 
 * ``paper-v2``'s extra rows (the truth-fed ``oracle`` reference and ``sir-pf``), and
-  ``withheld-v1`` (the eq. 9 truth with the command withheld: the closed-loop PFs against the
+  ``withheld-v2`` (the eq. 9 truth with the command withheld: the closed-loop PFs against the
   random-walk Kalman filter and the EKF), then ``parts-bench reproduce`` (``paper-v2`` and
-  ``crlb-v2``: Figs 1–6, ``summary.md``, which also reads the ``withheld-v1`` records);
+  ``crlb-v3``: Figs 1–6, ``summary.md``, which also reads the ``withheld-v2`` records);
 * ``filters-v2``, ``robust-v2`` and ``loop-v1`` for the built-in estimators and the
   third-party example ``docs/examples/gated_kalman.py``;
 * ``rl-v1``: the controller's row and the committed RL models (``baselines/models/``; skipped
@@ -97,8 +97,8 @@ def main(argv: list[str] | None = None) -> int:
         s = run_suite("paper-v2", PAPER_EXTRA, fn, out_dir=RESULTS, workers=args.workers)
         print(f"regenerate: paper-v2 (extra rows): {s.ok} ok, {s.error} error")
     if "withheld" in want:  # before reproduce: its summary reads these records
-        s = run_suite("withheld-v1", WITHHELD_METHODS, fn, out_dir=RESULTS, workers=args.workers)
-        print(f"regenerate: withheld-v1: {s.ok} ok, {s.error} error, {s.timeout} timeout")
+        s = run_suite("withheld-v2", WITHHELD_METHODS, fn, out_dir=RESULTS, workers=args.workers)
+        print(f"regenerate: withheld-v2: {s.ok} ok, {s.error} error, {s.timeout} timeout")
     if "reproduce" in want:  # runs its own methods (resumed when present), then summarises
         reproduce(RESULTS, workers=args.workers)
     runs = {

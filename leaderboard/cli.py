@@ -9,7 +9,7 @@ run
 board
     Build the leaderboard from records.
 reproduce
-    Reproduce the paper's experiments (paper-v2 and crlb-v2): figures and summary.md.
+    Reproduce the paper's experiments (paper-v2 and crlb-v3): figures and summary.md.
 train
     Train a Stable-Baselines3 policy (the ``rl`` extra).
 """
@@ -132,7 +132,7 @@ def _cmd_episode(args: argparse.Namespace) -> int:
 
     import parts_env  # noqa: F401  (registers the env)
     from leaderboard.episode import run_episode
-    from leaderboard.evaluate import build_estimator, build_policy
+    from leaderboard.methods import build_estimator, build_policy
 
     noise: str | float = args.noise
     try:
@@ -183,9 +183,9 @@ def _add_run(sub: Any) -> None:
     p = sub.add_parser(
         "run",
         help="run a method on a benchmark suite, appending one JSON record per episode",
-        description="Run one method on every episode of a suite (paper-v2, crlb-v2, robust-v2, "
-        "rl-v1 or a TOML path). Records are appended atomically to OUT/SUITE-SPLIT.jsonl; a "
-        "killed run resumes where it stopped.",
+        description="Run one method on every episode of a suite (paper-v2, crlb-v3, "
+        "withheld-v2, robust-v2, rl-v1 or a TOML path). Records are appended atomically to "
+        "OUT/SUITE-SPLIT.jsonl; a killed run resumes where it stopped.",
     )
     p.add_argument("--suite", required=True, help="suite name or TOML path")
     p.add_argument(

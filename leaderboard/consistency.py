@@ -15,6 +15,9 @@ inside the two-sided 95 % interval of ``χ²_n`` (ideal 0.95); see
 :func:`chi2_cdf` by the regularised incomplete gamma function (series below ``a + 1``,
 Lentz's continued fraction above), :func:`chi2_ppf` by bisection on it; both are tested
 against ``scipy.stats.chi2``.
+
+Beside it, the shape of a particle posterior: :func:`excess_kurtosis` (the seed's claim that
+the posterior is heavy-tailed, docs/MODEL.md §8).
 """
 
 from __future__ import annotations
@@ -25,7 +28,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["chi2_cdf", "chi2_interval", "chi2_ppf", "nees", "nees_metrics"]
+__all__ = [
+    "chi2_cdf",
+    "chi2_interval",
+    "chi2_ppf",
+    "excess_kurtosis",
+    "nees",
+    "nees_metrics",
+]
 
 FloatArray = NDArray[np.float64]
 
@@ -170,3 +180,18 @@ def nees_metrics(
         "inside": float(np.mean((eps >= lo) & (eps <= hi))),
         "terms": int(eps.size),
     }
+
+
+def excess_kurtosis(particles: NDArray[np.float64], weights: NDArray[np.float64]) -> float:
+    """Weighted excess kurtosis ``Σw(x−μ)⁴/σ⁴ − 3`` of the position, averaged over x and y."""
+    w = np.asarray(weights, dtype=float)
+    w = w / w.sum()
+    out = []
+    for a in range(2):
+        x = np.asarray(particles)[:, a]
+        mu = float(w @ x)
+        var = float(w @ (x - mu) ** 2)
+        if var <= 0:
+            continue
+        out.append(float(w @ (x - mu) ** 4) / var**2 - 3.0)
+    return float(np.mean(out)) if out else float("nan")

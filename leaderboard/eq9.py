@@ -1,13 +1,22 @@
-"""The seed's CRLB study (suite ``crlb-v2``): truth by eq. 9 and both Cramér-Rao bounds.
+"""The seed's CRLB study (suite ``crlb-v3``): truth by eq. 9 and both Cramér-Rao bounds.
 
 Truth (the seed's CRLB study, docs/MODEL.md §4.7): ``r_{k+1} = f(r_k) + η_k`` with
 ``f(x) = x + τ·u(x)``, the control law of the analytic controller evaluated at the *true*
 state with the *true* parts; no physics, parts move only when carried (rigidly, at their
-grasp pose). The subtask schedule is the controller's own plan, run on the truth, and is
-known to the filter. The filter sees ``z_k = r_k + ν_k`` (and noisy part readings) and, with
-the ``closed-loop`` motion model, evaluates the same law at each particle with its own
-*estimated* parts. The bound's ``F̃_k = I + τ ∂u/∂x`` is the analytic Jacobian of the law at
-the true state (eq. 11), and both bounds run along the true trajectory:
+grasp pose). The truth's controller is the harness's: it moves the truth and gives the
+bound its Jacobians, and nothing it computes reaches the estimator.
+
+The estimator is handed only the readings ``z_k = r_k + ν_k`` (and noisy part readings), and
+never the command (``action=None``: the command is the law at the true state). A second
+controller, the *belief's*, is run as the environment harness runs the policy
+(:func:`leaderboard.episode.run_episode`): it acts on the estimator's estimate of the
+previous step and the latest reading (its action is discarded: the truth's controller moves
+the truth), and a ``closed-loop`` estimator is bound to its map, so the subtask the filter's
+motion model evaluates at each particle (target part, engage or move, grasp distance) is
+planned on the filter's own estimate. It follows the truth's grasps through the reading's
+exact gripper flag and held index. The bound's ``F̃_k = I + τ ∂u/∂x`` is the analytic
+Jacobian of the law at the true state (eq. 11), and both bounds run along the true
+trajectory:
 
 * full (Tichavský et al. 1998): ``J_{k+1} = (Σ_η + F̃ J_k⁻¹ F̃ᵀ)⁻¹ + Σ_ν⁻¹``;
 * the seed's eq. 10 (no process noise): ``J_{k+1} = F̃⁻ᵀ J_k F̃⁻¹ + Σ_ν⁻¹``, flagged invalid
@@ -15,16 +24,18 @@ the true state (eq. 11), and both bounds run along the true trajectory:
 
 Each episode returns per-step lists (``sq_err``, ``bound_full_sq``, ``bound_seed_sq``,
 ``seed_valid``, ``phase``) so that the Monte-Carlo RMSE and the bounds combine across runs in
-the squared domain (docs/MODEL.md §6.4).
+the squared domain (docs/MODEL.md §6.4); a suite with ``per_step = false`` drops them
+(:data:`PER_STEP_KEYS`).
 
 Each episode also returns its ``outcome`` (:mod:`leaderboard.outcome`) by the rule of
-:func:`leaderboard.episode.run_episode`: the loop has no policy stop (the controller only
-plans the truth's schedule here), so a run is ``success`` when every part reached its goal
-and ``truncated`` when it used up its ``max_steps``.
+:func:`leaderboard.episode.run_episode`: the loop has no policy stop (the controllers only
+plan here), so a run is ``success`` when every part reached its goal and ``truncated`` when
+it used up its ``max_steps``.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -34,8 +45,8 @@ from baselines.nav import NavigationController
 from estimators.base import Estimate
 from estimators.model import closed_loop_fd, command_displacement
 from leaderboard import crlb
-from leaderboard.consistency import nees_metrics
-from leaderboard.evaluate import build_estimator, excess_kurtosis
+from leaderboard.consistency import excess_kurtosis, nees_metrics
+from leaderboard.methods import build_estimator, build_policy
 from leaderboard.outcome import episode_outcome
 from leaderboard.records import MethodSpec
 from leaderboard.suites import EpisodeSpec
@@ -50,7 +61,7 @@ FloatArray = NDArray[np.float64]
 #: A valid eq. 10 position bound below this (units) has decayed to nothing.
 DECAYED_BOUND = 3e-6
 #: The per-step series of a record (Figs 4-6) and what the ensemble bound needs (the
-#: Jacobians, the noise covariances): dropped by suites that withhold the command.
+#: Jacobians, the noise covariances): dropped by suites with ``per_step = false``.
 PER_STEP_KEYS = (
     "sq_err",
     "bound_full_sq",
@@ -102,7 +113,7 @@ def _obs(
 
 
 class _Truth:
-    """The true state as an estimate, for the controller that runs the truth's plan."""
+    """The true state as an estimate, for the truth's controller (never the estimator's)."""
 
     def __init__(self, pose: FloatArray, parts: FloatArray) -> None:
         self.robot_mean = pose
@@ -144,7 +155,8 @@ def simulate_eq9(
     estimator_rng: np.random.Generator,
     max_steps: int | None = None,
     jacobian: str = "analytic",
-    command: str = "given",
+    command: str = "withheld",
+    controller: Callable[[], NavigationController] = NavigationController,
 ) -> dict[str, Any]:
     """Run one eq.-9 episode and return per-step errors, bounds and phases.
 
@@ -157,8 +169,9 @@ def simulate_eq9(
     parts : (p, 2) ndarray
         Initial true part centres.
     estimator : Estimator
-        The filter; a ``closed-loop`` particle filter is bound to the truth's plan evaluated
-        with the filter's own parts estimate.
+        The filter. It is handed the noisy readings and ``action=None`` only; a
+        ``closed-loop`` one is bound to the map of the belief's controller, which plans on
+        the filter's own estimate (the module docstring).
     meas_rng, act_rng, estimator_rng : numpy.random.Generator
         Measurement, process-noise and estimator streams.
     max_steps : int, optional
@@ -166,13 +179,27 @@ def simulate_eq9(
     jacobian : {"analytic", "fd"}
         ``F̃`` from the law's analytic Jacobian, or by central differences of the
         closed-loop map (``h = 1e-6``; a check of the former, docs/MODEL.md §6.4).
-    command : {"given", "withheld"}
-        Whether the estimator's ``step`` receives the truth's commanded action or ``None``
-        (the comparison in which the estimator must model the motion itself: a closed-loop
-        filter needs only the plan, a Kalman filter a random-walk or closed-loop model).
+    command : {"withheld"}
+        What ``estimator.step`` is handed as the action: always ``None``. ``"given"`` (the
+        truth's command) is refused: it is the control law evaluated at the true state, so
+        it would hand the estimator a function of the truth.
+    controller : callable, optional
+        ``controller() -> NavigationController``, called twice: the truth's controller and
+        the belief's, built alike (:func:`evaluate_eq9` passes the method's policy with the
+        suite's ``[policy_defaults]``, as the environment harness builds its policy).
+
+    Returns
+    -------
+    dict
+        JSON metrics: per-phase summaries, ``crlb_gap``, NEES, ``outcome`` and the per-step
+        series of :data:`PER_STEP_KEYS` (each of length ``steps + 1``; ``jacobian`` has
+        ``steps`` rows of 9 values).
     """
-    if command not in ("given", "withheld"):
-        raise ValueError(f"command must be 'given' or 'withheld', got {command!r}")
+    if command != "withheld":
+        raise ValueError(
+            f"command must be 'withheld', got {command!r}: in the eq. 9 truth the command is "
+            "the control law at the true state, so no estimator may be handed it"
+        )
     if jacobian not in ("analytic", "fd"):
         raise ValueError(f"jacobian must be 'analytic' or 'fd', got {jacobian!r}")
     if task.noise_model != "gaussian":
@@ -184,13 +211,17 @@ def simulate_eq9(
     b = np.asarray(parts, dtype=float).copy()
     closed, held = False, None
     offset = np.zeros(2)
-    ctrl = NavigationController()
+    # the truth's controller: moves the truth, gives the bound its Jacobians
+    ctrl = controller()
     ctrl.reset(_obs(task, x, b, closed, held, None), task)
     obs = _obs(task, x, b, closed, held, meas_rng)
     est: Estimate = estimator.reset(obs, task, rng=estimator_rng)
-    holder = {"parts": np.asarray(est.parts_mean, dtype=float)}
+    # the belief's controller, run as run_episode runs the policy: it sees only what the
+    # estimator has (its estimate, the noisy reading) and its action is discarded
+    belief_ctrl = controller()
     if getattr(estimator, "motion", None) == "closed-loop":
-        estimator.bind_closed_loop(lambda poses: ctrl.closed_loop_map(poses, holder["parts"]))
+        estimator.bind_closed_loop(belief_ctrl.closed_loop_map)
+    belief_ctrl.reset(obs, task)
     q_sd = np.sqrt(np.diag(task.proc_cov))
     sq_err = [float(np.sum((np.asarray(est.robot_mean)[:2] - x[:2]) ** 2))]
     nees_in: list[tuple[FloatArray, FloatArray, FloatArray, FloatArray]] = []
@@ -207,6 +238,9 @@ def simulate_eq9(
     kurt: list[float] = []
     success = False
     for _ in range(steps_max):
+        # the policy acts on the previous step's estimate before the world steps; the filter's
+        # closed-loop map evaluates the subtask it chose, with the parts it acted on
+        belief_ctrl.act(est, obs)
         obs_true = _obs(task, x, b, closed, held, None)
         action = ctrl.act(_Truth(x.copy(), b.copy()), obs_true)
         jac.append(
@@ -225,8 +259,7 @@ def simulate_eq9(
         if held is not None:
             b[held] = x[:2] + _rot(x[2]) @ offset
         obs = _obs(task, x, b, closed, held, meas_rng)
-        est = estimator.step(None if command == "withheld" else action, obs)
-        holder["parts"] = np.asarray(est.parts_mean, dtype=float)
+        est = estimator.step(None, obs)
         if est.particles is not None and est.weights is not None:
             kurt.append(excess_kurtosis(est.particles, est.weights))
         sq_err.append(float(np.sum((np.asarray(est.robot_mean)[:2] - x[:2]) ** 2)))
@@ -291,7 +324,15 @@ def simulate_eq9(
 
 
 def evaluate_eq9(method: MethodSpec, episode: EpisodeSpec) -> dict[str, Any]:
-    """The runner's episode function for suites with ``truth = "eq9"``."""
+    """The runner's episode function for suites with ``truth = "eq9"``.
+
+    Builds the episode's task and true start from its cell and ``arrangement_seed``, the
+    method's estimator (with the suite's ``[estimator_defaults]``) and, for both controllers
+    of :func:`simulate_eq9`, the method's ``nav`` policy with the suite's
+    ``[policy_defaults]``; the noise streams are children of ``SeedSequence(env_seed)`` and
+    the estimator's stream is ``episode.rng("estimator")``, as in the environment harness.
+    With ``episode.per_step`` false the series of :data:`PER_STEP_KEYS` are dropped.
+    """
     if method.policy != "nav":
         raise ValueError(
             f"the eq. 9 truth is the analytic controller's own law; policy must be 'nav', got "
@@ -328,10 +369,13 @@ def evaluate_eq9(method: MethodSpec, episode: EpisodeSpec) -> dict[str, Any]:
         act_rng=np.random.default_rng(act),
         estimator_rng=episode.rng("estimator"),
         command=episode.command,
+        controller=lambda: build_policy(
+            "nav", dict(method.policy_kwargs), defaults=episode.policy_defaults
+        ),
     )
-    if episode.command == "withheld":
-        # the per-phase summaries are enough there; the per-step series (Figs 4-6) stay
-        # crlb-v2's, which keeps these records ~1 KB
+    if not episode.per_step:
+        # the per-phase summaries are enough there (withheld-v2); the per-step series
+        # (Figs 4-6) stay crlb-v3's, which keeps these records ~1 KB
         for key in PER_STEP_KEYS:
             out.pop(key, None)
     return out

@@ -7,7 +7,10 @@ estimator (a built-in name, a third-party spec, or the harness-internal ``oracle
 episode, and returns JSON metrics. The method only ever sees observations and the task; the
 truth is read here, from the unwrapped env.
 
-Suites whose truth is the seed's eq. 9 (``crlb-v2``) are run by :mod:`leaderboard.eq9`.
+Suites whose truth is the seed's eq. 9 (``crlb-v3``, ``withheld-v2``) are run by
+:mod:`leaderboard.eq9`; there the estimator is handed no command and its closed-loop map
+comes from a controller run on its own estimate, so outside the ``oracle`` reference no
+estimator receives anything computed from the truth in any suite.
 """
 
 from __future__ import annotations
@@ -17,17 +20,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from estimators.base import (
-    Estimate,
-    accepted_keywords,
-    make_estimator,
-    resolve_estimator_class,
-)
+from estimators.base import Estimate
 from leaderboard import crlb
-from leaderboard.consistency import nees_metrics
+from leaderboard.consistency import excess_kurtosis, nees_metrics
 from leaderboard.episode import EpisodeResult, run_episode
+from leaderboard.methods import OracleEstimator, build_estimator, build_policy
 from leaderboard.records import MethodSpec
-from leaderboard.runner import load_object
 from leaderboard.suites import EpisodeSpec
 from parts_env.env import PartsRearrangeEnv
 from parts_env.geometry import wrap_angle
@@ -45,77 +43,6 @@ __all__ = [
 ]
 
 
-class OracleEstimator:
-    """Harness-internal reference: the true state as the estimate (never a real method)."""
-
-    def __init__(self, env: Any) -> None:
-        self._env = env.unwrapped
-
-    def _estimate(self) -> Estimate:
-        st = self._env.true_state()
-        task: Task = self._env.task
-        floor = task.variance_floor
-        p = task.n_parts
-        return Estimate(
-            robot_mean=np.asarray(st.robot, dtype=float),
-            robot_cov=floor * np.eye(3),
-            parts_mean=np.asarray(st.parts, dtype=float),
-            parts_cov=np.broadcast_to(floor * np.eye(2), (p, 2, 2)).copy(),
-        )
-
-    def reset(self, obs: Any, task: Task, *, rng: np.random.Generator) -> Estimate:
-        return self._estimate()
-
-    def step(self, action: Any, obs: Any) -> Estimate:
-        return self._estimate()
-
-
-def _accepted(cls: Any, kwargs: dict[str, Any], explicit: dict[str, Any]) -> dict[str, Any]:
-    """Suite defaults the class accepts (:func:`estimators.base.accepted_keywords`), plus
-    every explicit (method) keyword: a method's own typo fails loudly, a suite default never
-    breaks an estimator that has no use for it."""
-    names = accepted_keywords(cls)
-    kept = kwargs if names is None else {k: v for k, v in kwargs.items() if k in names}
-    return {**kept, **explicit}
-
-
-def build_estimator(
-    spec: str, kwargs: dict[str, Any], env: Any, defaults: dict[str, Any] | None = None
-) -> Any:
-    """The estimator of a method (``raw`` and the built-ins, third-party specs, ``oracle``).
-
-    ``defaults`` (suite settings such as ``n_particles``) are passed only where the class
-    accepts them; ``kwargs`` (the method's own) always are, so a typo fails loudly.
-    """
-    if spec == "oracle":
-        return OracleEstimator(env)
-    cls = resolve_estimator_class(spec)
-    return make_estimator(spec, **_accepted(cls, dict(defaults or {}), dict(kwargs)))
-
-
-def build_policy(
-    spec: str, kwargs: dict[str, Any] | None = None, defaults: dict[str, Any] | None = None
-) -> Any:
-    """The policy of a method: ``nav``, ``module:Class``, ``path.py:Class`` or an SB3 model.
-
-    ``defaults`` (a suite's ``[policy_defaults]``, e.g. the controller's ``placement`` rule)
-    go to a policy class that accepts them; ``kwargs`` (the method's own) always do.
-    """
-    kwargs = dict(kwargs or {})
-    if spec == "nav":
-        from baselines.nav import NavigationController
-
-        return NavigationController(**_accepted(NavigationController, dict(defaults or {}), kwargs))
-    if spec.endswith(".zip") or (":" not in spec):
-        from baselines.rl.policy import load_policy  # optional extra
-
-        return load_policy(spec, **kwargs)
-    obj = load_object(spec)
-    if isinstance(obj, type):
-        return obj(**_accepted(obj, dict(defaults or {}), kwargs))
-    return obj
-
-
 def env_bound(task: Task, steps: int) -> NDArray[np.float64]:
     """Position CRLB per step for the environment's truth (``F̃ = I``, docs/MODEL.md §6.4).
 
@@ -127,21 +54,6 @@ def env_bound(task: Task, steps: int) -> NDArray[np.float64]:
     r = np.maximum(task.meas_cov[:2, :2], task.variance_floor * np.eye(2))
     j = crlb.posterior_crlb(eye, q, r)
     return crlb.crlb_position(j)
-
-
-def excess_kurtosis(particles: NDArray[np.float64], weights: NDArray[np.float64]) -> float:
-    """Weighted excess kurtosis ``Σw(x−μ)⁴/σ⁴ − 3`` of the position, averaged over x and y."""
-    w = np.asarray(weights, dtype=float)
-    w = w / w.sum()
-    out = []
-    for a in range(2):
-        x = np.asarray(particles)[:, a]
-        mu = float(w @ x)
-        var = float(w @ (x - mu) ** 2)
-        if var <= 0:
-            continue
-        out.append(float(w @ (x - mu) ** 4) / var**2 - 3.0)
-    return float(np.mean(out)) if out else float("nan")
 
 
 def _make_env(episode: EpisodeSpec) -> PartsRearrangeEnv:

@@ -7,7 +7,7 @@
   whose cell has more than half of its episodes truncated (the step limit came first,
   :mod:`leaderboard.outcome`) is drawn with an open marker and a '†', explained in a
   caption line.
-* Figs 4–6 (:func:`plot_crlb_figure`), one per noise level of ``crlb-v2``: the position
+* Figs 4–6 (:func:`plot_crlb_figure`), one per noise level of ``crlb-v3``: the position
   CRLB (the full posterior bound and the seed's eq. 10) and the particle filter's
   Monte-Carlo RMSE per step, against the step index (the move phase shaded where most runs
   are in it) and against phase-aligned time (runs aligned at their first engage→move
@@ -54,7 +54,7 @@ FloatArray = NDArray[np.float64]
 DIFFICULTY_X: dict[str, float] = {"easy": 23.0, "medium": 26.0, "hard": 30.0}
 #: Noise levels in figure order (fig1/fig4 = low, fig2/fig5 = medium, fig3/fig6 = high).
 NOISE_LEVELS: tuple[str, ...] = ("low", "medium", "high")
-#: Per-step keys an eq. 9 (``crlb-v2``) record must carry for Figs 4–6.
+#: Per-step keys an eq. 9 (``crlb-v3``) record must carry for Figs 4–6.
 CRLB_KEYS: tuple[str, ...] = ("sq_err", "bound_full_sq", "bound_seed_sq", "seed_valid", "phase")
 
 _TASK_PANELS: tuple[tuple[str, str], ...] = (
@@ -89,7 +89,7 @@ def first_switch(phase: Sequence[str]) -> int | None:
 
 @dataclass(frozen=True)
 class CrlbCurves:
-    """Monte-Carlo curves of one noise level of ``crlb-v2`` (the data of one of Figs 4–6).
+    """Monte-Carlo curves of one noise level of ``crlb-v3`` (the data of one of Figs 4–6).
 
     Arrays indexed by step ``k`` (``steps``) or by aligned time ``t = k − k_switch``
     (``aligned_t``) hold, at each index, the statistic over the runs that have it.
@@ -191,7 +191,7 @@ def _curves(sums: dict[str, FloatArray]) -> tuple[FloatArray, ...]:
 def crlb_curves(
     metrics: Sequence[Mapping[str, Any]], noise: str, *, min_runs: int | None = None
 ) -> CrlbCurves | None:
-    """Monte-Carlo RMSE and bounds per step from the metrics of ``crlb-v2`` runs.
+    """Monte-Carlo RMSE and bounds per step from the metrics of ``crlb-v3`` runs.
 
     Parameters
     ----------
@@ -483,7 +483,7 @@ def plot_crlb_figure(path: str | Path, curves: CrlbCurves, *, title: str | None 
     ax2.set_title(f"phase-aligned ({c.n_aligned} runs with a switch)", fontsize=10)
     fig.suptitle(
         title
-        or f"crlb-v2, noise {c.noise}: CRLB vs particle-filter RMSE (hard, p = 3); "
+        or f"crlb-v3, noise {c.noise}: CRLB vs particle-filter RMSE (hard, p = 3); "
         f"steps with < {c.min_runs} runs left out"
     )
     out = Path(path)

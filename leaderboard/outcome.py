@@ -15,7 +15,7 @@
     The env truncated: the step limit (``task.max_episode_steps``, or a ``TimeLimit``)
     was reached first.
 
-The eq. 9 study (``crlb-v2``, :mod:`leaderboard.eq9`) does not go through
+The eq. 9 study (``crlb-v3``, ``withheld-v2``, :mod:`leaderboard.eq9`) does not go through
 :func:`~leaderboard.episode.run_episode`: it runs the controller's plan on the truth until
 every part is at its goal or ``max_episode_steps`` steps have passed, with no policy stop,
 so its records are ``success`` or ``truncated`` by the same rule.

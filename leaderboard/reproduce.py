@@ -2,7 +2,7 @@
 
 :func:`reproduce` runs ``paper-v2`` (seed Figs 1–3) for the paper's methods and the two
 that answer the motion-model question, with the suite's noise-free reference runs, and
-``crlb-v2`` (seed Figs 4–6, the eq. 9 truth of :mod:`leaderboard.eq9`) for the seed's
+``crlb-v3`` (seed Figs 4–6, the eq. 9 truth of :mod:`leaderboard.eq9`) for the seed's
 particle filter; then :func:`summarize` derives, from the records only,
 
 * ``figures/fig1.png`` … ``fig3.png`` (``dry`` and ``kh`` ratios against difficulty per
@@ -90,12 +90,12 @@ PF_CI = MethodSpec(policy="nav", estimator="opt-pf", estimator_kwargs={"motion":
 
 #: ``paper-v2`` methods: the paper's two, and the two that answer the motion-model question.
 PAPER_METHODS: tuple[MethodSpec, ...] = (RAW, PF, KALMAN, PF_CI)
-#: ``crlb-v2`` methods: the seed's particle filter.
+#: ``crlb-v3`` methods: the seed's particle filter.
 CRLB_METHODS: tuple[MethodSpec, ...] = (PF,)
 SIR_CL = MethodSpec(policy="nav", estimator="sir-pf", estimator_kwargs={"motion": "closed-loop"})
 KALMAN_RW = MethodSpec(policy="nav", estimator="kalman", estimator_kwargs={"motion": "random-walk"})
 EKF = MethodSpec(policy="nav", estimator="kalman", estimator_kwargs={"motion": "closed-loop"})
-#: The command-withheld comparison (suite withheld-v1; run by benchmarks/regenerate.py, read
+#: The command-withheld comparison (suite withheld-v2; run by benchmarks/regenerate.py, read
 #: by :func:`summarize` when its records are in the folder).
 WITHHELD_METHODS: tuple[MethodSpec, ...] = (PF, SIR_CL, KALMAN_RW, EKF)
 #: A relative reduction at least this large (of the baseline's mean) counts as "marked".
@@ -104,7 +104,7 @@ MARKED: float = 0.20
 KURTOSIS_RANGE: tuple[float, float] = (1.5, 2.0)
 
 HELD, NOT_HELD, INCONCLUSIVE = "held", "not held", "inconclusive"
-_PAPER, _CRLB, _WITHHELD = "paper-v2", "crlb-v2", "withheld-v1"
+_PAPER, _CRLB, _WITHHELD = "paper-v2", "crlb-v3", "withheld-v2"
 _TABLE_METRICS = ("dry_ratio", "kh_ratio", "collisions", "rmse_robot", "crlb_gap", "success")
 
 Rec = dict[str, Any]
@@ -115,7 +115,7 @@ Rec = dict[str, Any]
 
 
 def crlb_unavailable() -> str | None:
-    """Why ``crlb-v2`` cannot run here (``leaderboard.eq9`` missing or incomplete), or None."""
+    """Why ``crlb-v3`` cannot run here (``leaderboard.eq9`` missing or incomplete), or None."""
     if importlib.util.find_spec("leaderboard.eq9") is None:
         return "leaderboard.eq9 (the eq. 9 truth process) is not installed in this checkout"
     try:
@@ -148,7 +148,7 @@ def reproduce(
     Parameters
     ----------
     out_dir : path-like
-        Records go to ``OUT_DIR/paper-v2-dev.jsonl`` and ``OUT_DIR/crlb-v2-dev.jsonl``
+        Records go to ``OUT_DIR/paper-v2-dev.jsonl`` and ``OUT_DIR/crlb-v3-dev.jsonl``
         (``-quick`` in the names with ``quick``), the figures to ``OUT_DIR/figures/``, the
         summary to ``OUT_DIR/summary.md`` and the timing split to ``OUT_DIR/timing.json``.
         Records already there are reused (resume).
@@ -166,7 +166,7 @@ def reproduce(
 
     Notes
     -----
-    ``crlb-v2`` is skipped, with a message, when :func:`crlb_unavailable` says why; the
+    ``crlb-v3`` is skipped, with a message, when :func:`crlb_unavailable` says why; the
     summary then marks the claims that need it as inconclusive (not measured).
     """
     from leaderboard.runner import run_suite
@@ -708,16 +708,16 @@ def _claim_gap(paper: Sequence[Rec], crlb: Sequence[Rec]) -> Verdict:
     """(c) the PF comes closer to the bound at high noise than at low: decided against the
     full bound; the seed's own eq. 10 bound is shown beside it (the claim holds there, because
     that bound is invalid and shrinks relative to the error as the noise falls)."""
-    s_c, ev_c = _gap_verdict(crlb, "crlb-v2 (eq. 9 truth, Figs 4–6)")
+    s_c, ev_c = _gap_verdict(crlb, f"{_CRLB} (eq. 9 truth, Figs 4–6)")
     s_p, ev_p = _gap_verdict(paper, "paper-v2 (env truth, F̃ = I)")
     s_s, ev_s = _seed_gap_evidence(crlb)
     ev = ev_c + ev_s + ev_p
     if s_c is not None:
         status = s_c
-        src = "crlb-v2, the paper's setting (paper-v2 shown as a second check)"
+        src = f"{_CRLB}, the paper's setting (paper-v2 shown as a second check)"
     elif s_p is not None:
         status = s_p
-        src = "paper-v2 only (no crlb-v2 gaps in the records)"
+        src = f"paper-v2 only (no {_CRLB} gaps in the records)"
     else:
         return Verdict("c", INCONCLUSIVE, "no crlb_gap at both low and high noise", ev)
     word = {
@@ -788,7 +788,7 @@ def _claim_rough(crlb_by_noise: Mapping[str, Sequence[Rec]]) -> Verdict:
         return Verdict(
             "d",
             INCONCLUSIVE,
-            "not measured: no crlb-v2 records with per-step bounds and phases",
+            f"not measured: no {_CRLB} records with per-step bounds and phases",
         )
     parts: list[str] = []
     late_parts: dict[str, str] = {}
@@ -1405,7 +1405,10 @@ def _time_table(groups: Mapping[str, Sequence[Rec]]) -> list[str]:
 
 
 def _buys(rels: Mapping[str, Mapping[str, stats.CI]]) -> str:
-    """One sentence per comparison of the closed-loop PF with the command withheld."""
+    """One sentence per comparison of the closed-loop PF with the command withheld.
+
+    ``rels[label][noise]`` is the paired CI of ``mean(label)/mean(PF) − 1`` (robot RMSE):
+    above 0 the PF is lower (better)."""
 
     def side(ci: stats.CI) -> str:
         return "PF lower" if ci.low > 0 else "PF higher" if ci.high < 0 else "no difference"
@@ -1416,22 +1419,41 @@ def _buys(rels: Mapping[str, Mapping[str, stats.CI]]) -> str:
 
     out = []
     rw = rels.get(KALMAN_RW.label, {})
+    pf_wins = any(c.low > 0 for c in rw.values())
     if rw:
-        head = (
-            "against a Kalman filter that must treat the motion as a random walk, the "
-            "closed-loop PF is significantly better at every noise level"
-            if all(c.low > 0 for c in rw.values())
-            else "against the random-walk Kalman filter the result depends on the noise level"
-        )
+        groups = {
+            "better": [nz for nz, c in rw.items() if c.low > 0],
+            "worse": [nz for nz, c in rw.items() if c.high < 0],
+            "not distinguishable": [nz for nz, c in rw.items() if c.low <= 0 <= c.high],
+        }
+        lead = "against a Kalman filter that must treat the motion as a random walk, the "
+        whole = [word for word, levels in groups.items() if len(levels) == len(rw)]
+        if whole and whole[0] != "not distinguishable":
+            head = f"{lead}closed-loop PF is significantly {whole[0]} at every noise level"
+        elif whole:
+            head = f"{lead}closed-loop PF is not distinguishable from it at any noise level"
+        else:
+            head = (
+                "against the random-walk Kalman filter the result depends on the noise level "
+                "(the closed-loop PF is "
+                + "; ".join(
+                    f"{'significantly ' if w != 'not distinguishable' else ''}{w} at "
+                    + ", ".join(levels)
+                    for w, levels in groups.items()
+                    if levels
+                )
+                + ")"
+            )
         out.append(f"{head} (random-walk KF relative to the PF: {desc(KALMAN_RW.label)})")
     ekf = rels.get(EKF.label, {})
     if ekf:
         if not any(c.low > 0 for c in ekf.values()):
             head = (
                 "a Kalman filter on the same closed-loop map (an EKF) does as well or "
-                "better at every noise level: the gain is the motion model's, not the "
-                "particle filter's"
+                "better at every noise level"
             )
+            if pf_wins:
+                head += ": the gain is the motion model's, not the particle filter's"
         else:
             head = "the EKF on the same closed-loop map is worse at some noise level"
         out.append(f"{head} (EKF relative to the PF: {desc(EKF.label)})")
@@ -1442,16 +1464,18 @@ def _buys(rels: Mapping[str, Mapping[str, stats.CI]]) -> str:
 
 def _withheld_section(recs: Sequence[Rec], name: str | None, known: str) -> list[str]:
     """The central finding in two parts: the command known (paper-v2: the Kalman filter is
-    exact by construction) and withheld (withheld-v1: what the closed-loop model buys)."""
+    exact by construction) and withheld (withheld-v2: what the closed-loop model buys)."""
     md = ["## The central finding, in two parts", ""]
     md += [
-        "1. **With the command known** (paper-v2, the environment's truth `r + τu + η` with "
-        "`u` the command the estimator is handed): the control-input Kalman filter is the "
+        "1. **With the command known** (paper-v2, the environment's truth `r + τu + η`, in "
+        "the closed loop: `u` is the command the controller computed from the estimator's own "
+        "estimate, and the estimator is handed it): the control-input Kalman filter is the "
         "exact filter between contacts, by construction, so the seed's closed-loop model "
         f"cannot beat it there. Measured (the question above): {known}",
-        "2. **With the command withheld** (withheld-v1: the seed's eq. 9 truth, the estimator "
-        "is handed no command): each filter must model the motion itself. The closed-loop "
-        "particle filters evaluate the robot's own plan at each particle; the Kalman filter "
+        f"2. **With the command withheld** ({_WITHHELD}: the seed's eq. 9 truth, whose "
+        "command is the control law at the true state, so the estimator is handed none): each "
+        "filter must model the motion itself. The closed-loop particle filters evaluate, at "
+        "each particle, the plan of a controller run on their own estimate; the Kalman filter "
         'models the motion as a random walk (`motion = "random-walk"`, the actuation noise '
         "plus the spread of an unknown full-speed step) or linearises the closed-loop map (an "
         'EKF, `motion = "closed-loop"`).',
@@ -1461,7 +1485,7 @@ def _withheld_section(recs: Sequence[Rec], name: str | None, known: str) -> list
     if not ok:
         return [
             *md,
-            "(no withheld-v1 records in this folder: `python benchmarks/regenerate.py "
+            f"(no {_WITHHELD} records in this folder: `python benchmarks/regenerate.py "
             "--only withheld` runs them)",
             "",
         ]
@@ -1621,7 +1645,7 @@ def summarize(
     Parameters
     ----------
     records_dir : path-like
-        A folder of ``*.jsonl`` record files (or one file): ``paper-v2`` and ``crlb-v2``
+        A folder of ``*.jsonl`` record files (or one file): ``paper-v2`` and ``crlb-v3``
         records, of the full run or of its quick subset.
     out_dir : path-like, optional
         Where ``summary.md`` and ``figures/`` go (default ``records_dir``).
@@ -1656,7 +1680,7 @@ def summarize(
         f"at least {100 * MARKED:.0f} % of the baseline's mean on the same pairs.",
         "",
         f"- paper-v2 records: {f'`{paper_name}`, {len(paper)}' if paper_name else 'none'}",
-        f"- crlb-v2 records: {f'`{crlb_name}`, {len(crlb)}' if crlb_name else 'none'}",
+        f"- {_CRLB} records: {f'`{crlb_name}`, {len(crlb)}' if crlb_name else 'none'}",
     ]
     if quick:
         md.append(
@@ -1703,7 +1727,7 @@ def summarize(
     md.append("")
 
     # ---- Figs 4-6 -------------------------------------------------------------------
-    md += ["## Figs 4–6: CRLB and PF RMSE against time (crlb-v2)", ""]
+    md += [f"## Figs 4–6: CRLB and PF RMSE against time ({_CRLB})", ""]
     crlb_ok = [r for r in _ok(crlb) if r["method"]["label"] == PF.label]
     crlb_by_noise: dict[str, list[Rec]] = {}
     for r in crlb_ok:
@@ -1729,13 +1753,13 @@ def summarize(
     elif not crlb:
         why = crlb_unavailable()
         md.append(
-            "Not drawn: no crlb-v2 records in the records folder"
+            f"Not drawn: no {_CRLB} records in the records folder"
             + (f" ({why})." if why else " (run `parts-bench reproduce` to produce them).")
         )
     else:
         n_err = sum(r["status"] != "ok" for r in crlb)
         md.append(
-            f"Not drawn: the crlb-v2 records ({len(crlb)}, {n_err} not ok) lack the per-step "
+            f"Not drawn: the {_CRLB} records ({len(crlb)}, {n_err} not ok) lack the per-step "
             f"keys {', '.join(f'`{k}`' for k in CRLB_KEYS)} that Figs 4–6 need."
         )
     if crlb:
@@ -1763,10 +1787,10 @@ def summarize(
     kurt = {k: v for k, v in kurt.items() if v}
     v_e = _claim_kurtosis(kurt, ", ".join(where) or "paper-v2")
     if ck:
-        extra = _claim_kurtosis(ck, "crlb-v2")
-        v_e.evidence += ["crlb-v2:", *extra.evidence[1:]]
+        extra = _claim_kurtosis(ck, _CRLB)
+        v_e.evidence += [f"{_CRLB}:", *extra.evidence[1:]]
     kurt_rows = []
-    for src_name, kd in (("paper-v2", kurt), ("crlb-v2", ck)):
+    for src_name, kd in (("paper-v2", kurt), (_CRLB, ck)):
         for noise, vals in kd.items():
             a = np.asarray(vals)
             ci = stats.bootstrap_ci(a)
@@ -1908,9 +1932,9 @@ def add_reproduce_parser(subparsers: Any) -> argparse.ArgumentParser:
     """
     p: argparse.ArgumentParser = subparsers.add_parser(
         "reproduce",
-        help="run the paper's experiments (paper-v2, crlb-v2); write Figs 1-6 and summary.md",
+        help="run the paper's experiments (paper-v2, crlb-v3); write Figs 1-6 and summary.md",
         description="Run paper-v2 for nav(raw), nav(opt-pf, closed-loop), nav(kalman), "
-        "nav(opt-pf, control-input) and the noise-free reference, and crlb-v2 for "
+        "nav(opt-pf, control-input) and the noise-free reference, and crlb-v3 for "
         "nav(opt-pf, closed-loop); then write OUT/figures/fig1..6.png and OUT/summary.md "
         "(each claim of the paper held / not held / inconclusive) from the records only. "
         "Finished episodes in OUT are reused.",

@@ -9,7 +9,10 @@ A suite file (read with :mod:`tomllib`) has
     description = "..."
     truth = "env"            # "env" (pymunk environment) | "eq9" (the seed's CRLB truth)
     bound = "env"            # crlb_gap bound: "env" (F = I), "closed-loop" (eq. 11), "none"
-    command = "given"        # the estimator gets the commanded action, or None ("withheld")
+    command = "given"        # the estimator gets the commanded action, or None ("withheld");
+                             # default "given" for truth "env", "withheld" (the only value
+                             # allowed) for truth "eq9"
+    per_step = true          # eq9 only: false drops the per-step series from the records
     time_budget_s = 300.0    # per (method, episode); default DEFAULT_TIME_BUDGET_S
     metrics = ["dry_ratio", "kh_ratio", ...]   # what the board shows, in order
 
@@ -51,7 +54,7 @@ across methods). Its children ``spawn_key + (0,)``, ``(1,)``, ``(2,)`` give the 
 ``SeedSequence(env_seed)``, children 0, 1, 2), the estimator's and the policy's
 generators. ``arrangement_seed`` is the env seed of replicate 0: the layout comes from its
 layout stream, the noise from ``env_seed`` (they differ only for ``replicates > 1``, the
-``crlb-v2`` Monte-Carlo runs from one arrangement).
+``crlb-v3`` Monte-Carlo runs from one arrangement).
 
 ``entropy`` is derived from ``sha256("parts-rearrange/<name>/v<version>/dev")`` on the
 ``dev`` split; the ``test`` split needs entropy given at run time (never stored in the
@@ -109,6 +112,7 @@ _TOP_KEYS = {
     "truth",
     "bound",
     "command",
+    "per_step",
     "time_budget_s",
     "metrics",
     "task",
@@ -200,9 +204,11 @@ class EpisodeSpec:
         The suite's truth process (``env`` | ``eq9``) and ``crlb_gap`` bound
         (``env`` | ``closed-loop`` | ``none``).
     command : str
-        ``given``: ``estimator.step(action, obs)`` receives the commanded action;
-        ``withheld``: it receives ``None`` (the eq. 9 comparison in which the estimator must
-        model the motion without the command; only ``truth = "eq9"``).
+        ``given``: ``estimator.step(action, obs)`` receives the action the policy computed
+        from the estimator's own estimate (``truth = "env"`` only); ``withheld``: it receives
+        ``None`` (``truth = "eq9"`` only, where the command is the law at the true state).
+    per_step : bool
+        Whether an eq. 9 record keeps its per-step series (``leaderboard.eq9.PER_STEP_KEYS``).
     estimator_defaults : dict
         Suite defaults for the estimator (e.g. ``n_particles``), overridden by the method.
     policy_defaults : dict
@@ -230,6 +236,7 @@ class EpisodeSpec:
     truth: str = "env"
     bound: str = "env"
     command: str = "given"
+    per_step: bool = True
     estimator_defaults: dict[str, Any] = field(default_factory=dict)
     policy_defaults: dict[str, Any] = field(default_factory=dict)
     time_budget_s: float = DEFAULT_TIME_BUDGET_S
@@ -309,6 +316,7 @@ class Suite:
     quick_overrides: dict[str, Any]
     is_quick: bool = False
     policy_defaults: dict[str, Any] = field(default_factory=dict)
+    per_step: bool = True
     source: str | None = None
 
     @property
@@ -415,6 +423,7 @@ class Suite:
             "truth": self.truth,
             "bound": self.bound,
             "command": self.command,
+            "per_step": self.per_step,
             "estimator_defaults": dict(self.estimator_defaults),
             "policy_defaults": dict(self.policy_defaults),
             "time_budget_s": self.time_budget_s,
@@ -490,13 +499,27 @@ def _build(raw: Mapping[str, Any], *, source: str | None, is_quick: bool = False
     bound = raw.get("bound", "env")
     if bound not in _BOUNDS:
         raise ValueError(f"{where}: bound must be one of {_BOUNDS}, got {bound!r}")
-    command = raw.get("command", "given")
+    command = raw.get("command", "withheld" if truth == "eq9" else "given")
     if command not in COMMANDS:
         raise ValueError(f"{where}: command must be one of {COMMANDS}, got {command!r}")
     if command == "withheld" and truth != "eq9":
         raise ValueError(
             f"{where}: command = 'withheld' needs truth = 'eq9' (the environment's episodes "
             f"hand the estimator the action the policy took), got truth = {truth!r}"
+        )
+    if command == "given" and truth == "eq9":
+        raise ValueError(
+            f"{where}: truth = 'eq9' needs command = 'withheld' (or no command key), got "
+            "command = 'given': the eq. 9 command is the control law at the true state, so "
+            "handing it to the estimator would feed it the truth"
+        )
+    per_step = raw.get("per_step", True)
+    if not isinstance(per_step, bool):
+        raise ValueError(f"{where}: per_step must be true or false, got {per_step!r}")
+    if not per_step and truth != "eq9":
+        raise ValueError(
+            f"{where}: per_step = false needs truth = 'eq9' (only eq. 9 records carry "
+            f"per-step series), got truth = {truth!r}; remove the key"
         )
     budget = float(raw.get("time_budget_s", DEFAULT_TIME_BUDGET_S))
     if not budget > 0:
@@ -569,6 +592,7 @@ def _build(raw: Mapping[str, Any], *, source: str | None, is_quick: bool = False
         time_budget_s=budget,
         metrics=metrics,
         command=command,
+        per_step=per_step,
         task=task,
         grid=grid,
         arrangements=arrangements,

@@ -1,12 +1,13 @@
-"""crlb-v2's eq. 9 truth: bounds against a finite-difference Jacobian, PF near the bound."""
+"""crlb-v3's eq. 9 truth: bounds against a finite-difference Jacobian, PF near the bound."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
+from baselines.nav import NavigationController
 from estimators import make_estimator
-from leaderboard.eq9 import evaluate_eq9, simulate_eq9
+from leaderboard.eq9 import PER_STEP_KEYS, evaluate_eq9, simulate_eq9
 from leaderboard.records import MethodSpec
 from leaderboard.suites import load_suite
 from parts_env.env import PartsRearrangeEnv
@@ -52,9 +53,10 @@ def test_truth_is_the_controllers_plan_and_pf_is_near_the_bound() -> None:
 
 
 def test_suite_episode_and_bad_methods() -> None:
-    ep = load_suite("crlb-v2", quick=True).episodes()[0]
-    out = evaluate_eq9(MethodSpec("nav", "kalman"), ep)
+    ep = load_suite("crlb-v3", quick=True).episodes()[0]
+    out = evaluate_eq9(MethodSpec("nav", "kalman", {"motion": "closed-loop"}), ep)
     assert out["steps"] > 10 and out["kurtosis_excess"] is None
+    assert ep.per_step and all(k in out for k in PER_STEP_KEYS)  # Figs 4-6 need them
     with pytest.raises(ValueError, match="policy must be 'nav'"):
         evaluate_eq9(MethodSpec("some.module:Policy", "kalman"), ep)
     with pytest.raises(ValueError, match="oracle"):
@@ -62,10 +64,11 @@ def test_suite_episode_and_bad_methods() -> None:
 
 
 def test_withheld_command_reaches_no_estimator() -> None:
-    """withheld-v1: every estimator step gets ``action=None``; a control-input filter is
-    refused with a message that names the fix; the suite key is validated."""
-    ep = load_suite("withheld-v1", quick=True).episodes()[0]
-    assert ep.command == "withheld"
+    """withheld-v2: every estimator step gets ``action=None``; a control-input filter is
+    refused with a message that names the fix; the truth's command cannot be asked for; the
+    records drop the per-step series (``per_step = false``)."""
+    ep = load_suite("withheld-v2", quick=True).episodes()[0]
+    assert ep.command == "withheld" and not ep.per_step
     seen: list = []
     inner = make_estimator("kalman", motion="random-walk")
 
@@ -83,17 +86,59 @@ def test_withheld_command_reaches_no_estimator() -> None:
     env.reset(seed=ep.arrangement_seed)
     st, task = env.true_state(), env.task
     env.close()
-    out = simulate_eq9(
-        task, st.robot, st.parts, Spy(),
-        meas_rng=np.random.default_rng(1), act_rng=np.random.default_rng(2),
-        estimator_rng=np.random.default_rng(3), command="withheld",
-    )  # fmt: skip
+    rngs = {
+        "meas_rng": np.random.default_rng(1),
+        "act_rng": np.random.default_rng(2),
+        "estimator_rng": np.random.default_rng(3),
+    }
+    out = simulate_eq9(task, st.robot, st.parts, Spy(), **rngs)
     assert out["steps"] == len(seen) > 10 and all(a is None for a in seen)
+    with pytest.raises(ValueError, match="no estimator may be handed it"):
+        simulate_eq9(task, st.robot, st.parts, Spy(), **rngs, command="given")
     with pytest.raises(ValueError, match="withholds it"):
         evaluate_eq9(MethodSpec("nav", "opt-pf"), ep)
     for spec in ("kalman", "opt-pf"):
         kw = {"motion": "random-walk" if spec == "kalman" else "closed-loop"}
-        assert evaluate_eq9(MethodSpec("nav", spec, kw), ep)["steps"] > 10
+        got = evaluate_eq9(MethodSpec("nav", spec, kw), ep)
+        assert got["steps"] > 10 and not any(k in got for k in PER_STEP_KEYS)
+
+
+def test_closed_loop_map_is_the_belief_controllers() -> None:
+    """A closed-loop filter is bound to the second controller (the belief's, stepped on the
+    filter's estimate), never to the truth's; the replay check is tests/test_replay.py."""
+    env = PartsRearrangeEnv(n_parts=3, difficulty="hard", noise="high")
+    env.reset(seed=3)
+    st, task = env.true_state(), env.task
+    env.close()
+    made: list[NavigationController] = []
+    bound: list = []
+
+    def controller() -> NavigationController:
+        made.append(NavigationController())
+        return made[-1]
+
+    inner = make_estimator("kalman", motion="closed-loop")
+
+    class Spy:
+        motion = "closed-loop"
+
+        def bind_closed_loop(self, fn):
+            bound.append(fn)
+            inner.bind_closed_loop(fn)
+
+        def reset(self, obs, task, *, rng):
+            return inner.reset(obs, task, rng=rng)
+
+        def step(self, action, obs):
+            return inner.step(action, obs)
+
+    rng = np.random.default_rng
+    simulate_eq9(
+        task, st.robot, st.parts, Spy(), meas_rng=rng(0), act_rng=rng(1),
+        estimator_rng=rng(2), max_steps=30, controller=controller,
+    )  # fmt: skip
+    assert len(made) == 2 and bound == [made[1].closed_loop_map]
+    assert made[1].target is not None  # it planned: it was stepped on the estimate
 
 
 def test_per_phase_summaries_match_the_per_step_series() -> None:

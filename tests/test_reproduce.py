@@ -126,7 +126,7 @@ def math_gap(noise: str) -> float:
 
 
 def crlb_records(n_runs: int = 12, length: int = 60, seed: int = 2) -> list[dict[str, Any]]:
-    """crlb-v2 records: a smooth bound in engage, a jagged one in move; gap 1.5 at low
+    """crlb-v3 records: a smooth bound in engage, a jagged one in move; gap 1.5 at low
     noise, 1.1 at high."""
     rng = np.random.default_rng(seed)
     out = []
@@ -153,7 +153,7 @@ def crlb_records(n_runs: int = 12, length: int = 60, seed: int = 2) -> list[dict
             }
             out.append(
                 _rec(
-                    "crlb-v2", PF, index, {"difficulty": "hard", "noise": noise}, [0, 0, r], metrics
+                    "crlb-v3", PF, index, {"difficulty": "hard", "noise": noise}, [0, 0, r], metrics
                 )
             )
             index += 1
@@ -175,7 +175,7 @@ CLEAR = {"low": (1.10, 1.02), "medium": (3.0, 1.2), "high": (6.0, 2.0)}
 
 def test_clear_pf_win_marks_claims_held_and_draws_figures(tmp_path: Path) -> None:
     write(tmp_path / "paper-v2-dev.jsonl", paper_records(CLEAR))
-    write(tmp_path / "crlb-v2-dev.jsonl", crlb_records())
+    write(tmp_path / "crlb-v3-dev.jsonl", crlb_records())
     path = summarize(tmp_path, tmp_path / "out")
     md = path.read_text()
     v = verdicts(md)
@@ -203,7 +203,7 @@ def test_no_pf_effect_marks_claims_not_held(tmp_path: Path) -> None:
     assert v["b"] == "not held"
     assert v["a"] in ("inconclusive", "not held")
     assert v["e"] == "not held"
-    assert v["d"] == "inconclusive"  # no crlb-v2 records: not measured
+    assert v["d"] == "inconclusive"  # no crlb-v3 records: not measured
     assert "**No**" in md
     assert "Figs 4–6" in md and "Not drawn" in md
     assert (tmp_path / "figures" / "fig1.png").is_file()
@@ -344,7 +344,7 @@ def test_crlb_records_without_per_step_keys_are_reported(tmp_path: Path) -> None
     for r in recs:
         r["metrics"] = {"rmse_robot": 1.0, "crlb_gap": 1.0}
     write(tmp_path / "paper-v2-dev.jsonl", paper_records(CLEAR, n_arr=2))
-    write(tmp_path / "crlb-v2-dev.jsonl", recs)
+    write(tmp_path / "crlb-v3-dev.jsonl", recs)
     md = summarize(tmp_path, figures=False).read_text()
     assert "lack the per-step keys" in md and "`sq_err`" in md
     assert verdicts(md)["d"] == "inconclusive"
@@ -357,7 +357,7 @@ def test_reproduce_orchestrates_both_suites_and_skips_crlb_when_missing(
     import leaderboard.runner as runner
 
     calls: list[tuple[str, list[str], bool]] = []
-    data = {"paper-v2": paper_records(CLEAR, n_arr=2), "crlb-v2": crlb_records(n_runs=3)}
+    data = {"paper-v2": paper_records(CLEAR, n_arr=2), "crlb-v3": crlb_records(n_runs=3)}
 
     def fake_run_suite(suite: str, methods: Any, fn: str, **kw: Any) -> runner.RunSummary:
         assert fn == rp.EPISODE_FN and kw["workers"] == 2
@@ -369,11 +369,11 @@ def test_reproduce_orchestrates_both_suites_and_skips_crlb_when_missing(
     monkeypatch.setattr(runner, "run_suite", fake_run_suite)
     monkeypatch.setattr(rp, "crlb_unavailable", lambda: None)
     path = rp.reproduce(tmp_path / "a", workers=2)
-    assert [c[0] for c in calls] == ["paper-v2", "crlb-v2"]
+    assert [c[0] for c in calls] == ["paper-v2", "crlb-v3"]
     assert calls[0][1] == [RAW.label, PF.label, KALMAN.label, PF_CI.label]
     assert calls[1][1] == [PF.label]
     timing = json.loads((tmp_path / "a" / "timing.json").read_text())
-    assert set(timing["suites"]) == {"paper-v2", "crlb-v2"}
+    assert set(timing["suites"]) == {"paper-v2", "crlb-v3"}
     assert verdicts(path.read_text())["d"] == "held"
     assert "timing (wall" in capsys.readouterr().out
 
@@ -381,7 +381,7 @@ def test_reproduce_orchestrates_both_suites_and_skips_crlb_when_missing(
     monkeypatch.setattr(rp, "crlb_unavailable", lambda: "leaderboard.eq9 is not installed")
     path = rp.reproduce(tmp_path / "b", quick=True, progress=False)
     assert [c[0] for c in calls] == ["paper-v2"] and calls[0][2] is True
-    assert "skipping crlb-v2" in capsys.readouterr().err
+    assert "skipping crlb-v3" in capsys.readouterr().err
     md = path.read_text()
     assert "Not drawn" in md and verdicts(md)["d"] == "inconclusive"
     assert "`paper-v2 (dev)`" in md and "the quick subset" in md and verdicts(md)["b"] == "held"
@@ -447,7 +447,7 @@ def test_task_figure_marks_truncated_points(tmp_path: Path) -> None:
 
 
 def _withheld_records(rw_factor: float, ekf_factor: float, n: int = 12) -> list[dict[str, Any]]:
-    """withheld-v1 records: the random-walk KF's and the EKF's RMSE as factors of the PF's,
+    """withheld-v2 records: the random-walk KF's and the EKF's RMSE as factors of the PF's,
     per run, with the per-phase summaries."""
     from leaderboard.reproduce import EKF, KALMAN_RW, SIR_CL
 
@@ -469,7 +469,7 @@ def _withheld_records(rw_factor: float, ekf_factor: float, n: int = 12) -> list[
                     "bound_seed_valid": 0.1,
                 }
                 key = [0, i % 4, i // 4]
-                out.append(_rec("withheld-v1", m, index, {"noise": noise}, key, metrics))
+                out.append(_rec("withheld-v2", m, index, {"noise": noise}, key, metrics))
             index += 1
     return out
 
@@ -477,17 +477,24 @@ def _withheld_records(rw_factor: float, ekf_factor: float, n: int = 12) -> list[
 def test_withheld_section_states_what_the_closed_loop_model_buys(tmp_path: Path) -> None:
     write(tmp_path / "paper-v2-dev.jsonl", paper_records(CLEAR, n_arr=2))
     md = summarize(tmp_path, figures=False).read_text()
-    assert "## The central finding, in two parts" in md and "no withheld-v1 records" in md
-    write(tmp_path / "withheld-v1-dev.jsonl", _withheld_records(1.5, 1.0))
+    assert "## The central finding, in two parts" in md and "no withheld-v2 records" in md
+    write(tmp_path / "withheld-v2-dev.jsonl", _withheld_records(1.5, 1.0))
     md = summarize(tmp_path, figures=False).read_text()
     assert "12 runs per noise level (4 arrangements × 3 noise replicates" in md
     assert "closed-loop PF is significantly better at every noise level" in md
     assert "+50.0 % [+50.0, +50.0] (PF lower)" in md
-    assert "an EKF) does as well or better" in md
+    assert "an EKF) does as well or better at every noise level: the gain is the motion" in md
     assert "| low | 0.2 [0.2, 0.2] | 0.2 [0.2, 0.2] | 0.1 [0.1, 0.1] |" in md
-    write(tmp_path / "withheld-v1-dev.jsonl", _withheld_records(1.0, 1.2))
+    write(tmp_path / "withheld-v2-dev.jsonl", _withheld_records(1.0, 1.2))
     md = summarize(tmp_path, figures=False).read_text()
-    assert "depends on the noise level" in md and "EKF on the same closed-loop map is worse" in md
+    assert "closed-loop PF is not distinguishable from it at any noise level" in md
+    assert "EKF on the same closed-loop map is worse" in md
+    # the random walk wins: no gain is claimed for the closed-loop model
+    write(tmp_path / "withheld-v2-dev.jsonl", _withheld_records(0.7, 0.9))
+    md = summarize(tmp_path, figures=False).read_text()
+    assert "closed-loop PF is significantly worse at every noise level" in md
+    assert "does as well or better at every noise level (EKF relative" in md
+    assert "the gain is the motion model's" not in md
 
 
 def _verdicts_fh(md: str) -> dict[str, str]:
@@ -524,7 +531,7 @@ def test_claims_c_and_d_are_restated_with_the_seed_bound_and_without_the_transie
     from leaderboard.reproduce import _seed_gap
 
     write(tmp_path / "paper-v2-dev.jsonl", paper_records(CLEAR, n_arr=2))
-    write(tmp_path / "crlb-v2-dev.jsonl", crlb_records())
+    write(tmp_path / "crlb-v3-dev.jsonl", crlb_records())
     md = summarize(tmp_path, figures=False).read_text()
     assert "against the seed's own (invalid) eq. 10 bound the claim is" in md
     assert "RMSE / bound low" in md

@@ -184,7 +184,7 @@ def test_done_keys_and_retry_semantics() -> None:
 
 # ----------------------------------------------------------------------------- suites
 def test_shipped_suites() -> None:
-    assert {"paper-v2", "crlb-v2", "robust-v2"} <= set(list_suites())
+    assert {"paper-v2", "crlb-v3", "robust-v2"} <= set(list_suites())
     paper = load_suite("paper-v2")
     eps = paper.episodes()
     assert paper.n_episodes() == len(eps) == 9 * 10 + 3 * 10
@@ -199,9 +199,11 @@ def test_shipped_suites() -> None:
         assert e.arrangement_seed == e.env_seed
     assert len(by_key) == 30 and all(len(v) == 1 for v in by_key.values())
     assert len({e.env_seed for e in eps}) == 30
-    crlb = load_suite("crlb-v2")
+    crlb = load_suite("crlb-v3")
     ceps = crlb.episodes()
     assert crlb.replicates >= 100 and crlb.task["n_parts"] == 3 and crlb.truth == "eq9"
+    assert crlb.command == "withheld" and crlb.per_step  # Figs 4-6 need the per-step series
+    assert load_suite("withheld-v2").per_step is False
     assert len({e.arrangement_seed for e in ceps}) == 1  # one arrangement
     assert len({e.env_seed for e in ceps}) == 100  # M noise replicates
     robust = load_suite("robust-v2")
@@ -552,16 +554,25 @@ def test_board_from_records(tmp_path: Path) -> None:
 
 
 def test_command_key_is_validated(tmp_path) -> None:
+    """eq. 9 suites withhold the command (the default; 'given' is refused: it is computed
+    from the truth); env suites hand it over; ``per_step`` is a bool, false for eq9 only."""
     from leaderboard.suites import load_suite
 
-    base = 'name = "x-v1"\nversion = 1\ntruth = "{truth}"\ncommand = "{command}"\n'
-    base += '[task]\nn_parts = 2\n[grid]\nnoise = ["low"]\n[episodes]\narrangements = 1\n'
-    for truth, command, msg in (("eq9", "hidden", "command must be one of"),
-                                ("env", "withheld", "needs truth = 'eq9'")):  # fmt: skip
-        path = tmp_path / f"{truth}-{command}.toml"
-        path.write_text(base.format(truth=truth, command=command))
+    head = 'name = "x-v1"\nversion = 1\ntruth = "{truth}"\n'
+    tail = '[task]\nn_parts = 2\n[grid]\nnoise = ["low"]\n[episodes]\narrangements = 1\n'
+    for truth, extra, msg in (("eq9", 'command = "hidden"', "command must be one of"),
+                              ("env", 'command = "withheld"', "needs truth = 'eq9'"),
+                              ("eq9", 'command = "given"', "needs command = 'withheld'"),
+                              ("eq9", "per_step = 0", "per_step must be true or false"),
+                              ("env", "per_step = false", "per_step = false needs")):  # fmt: skip
+        path = tmp_path / "bad.toml"
+        path.write_text(head.format(truth=truth) + extra + "\n" + tail)
         with pytest.raises(ValueError, match=msg):
             load_suite(path)
     ok = tmp_path / "ok.toml"
-    ok.write_text(base.format(truth="eq9", command="withheld"))
-    assert load_suite(ok).command == "withheld"
+    ok.write_text(head.format(truth="eq9") + tail)
+    assert load_suite(ok).command == "withheld" and load_suite(ok).per_step
+    ok.write_text(head.format(truth="eq9") + "per_step = false\n" + tail)
+    assert load_suite(ok).episodes()[0].per_step is False
+    ok.write_text(head.format(truth="env") + tail)
+    assert load_suite(ok).command == "given"

@@ -1,0 +1,94 @@
+"""A method's parts, built from their specs: the policy, the estimator, and the harness's
+true-state reference (``oracle``), with a suite's defaults passed where they apply.
+
+Both truths' episode functions use these (:mod:`leaderboard.evaluate` for the environment,
+:mod:`leaderboard.eq9` for the seed's eq. 9), and so does ``parts-bench episode``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from estimators.base import (
+    Estimate,
+    accepted_keywords,
+    make_estimator,
+    resolve_estimator_class,
+)
+from leaderboard.runner import load_object
+from parts_env.task import Task
+
+__all__ = ["OracleEstimator", "build_estimator", "build_policy"]
+
+
+class OracleEstimator:
+    """Harness-internal reference: the true state as the estimate (never a real method)."""
+
+    def __init__(self, env: Any) -> None:
+        self._env = env.unwrapped
+
+    def _estimate(self) -> Estimate:
+        st = self._env.true_state()
+        task: Task = self._env.task
+        floor = task.variance_floor
+        p = task.n_parts
+        return Estimate(
+            robot_mean=np.asarray(st.robot, dtype=float),
+            robot_cov=floor * np.eye(3),
+            parts_mean=np.asarray(st.parts, dtype=float),
+            parts_cov=np.broadcast_to(floor * np.eye(2), (p, 2, 2)).copy(),
+        )
+
+    def reset(self, obs: Any, task: Task, *, rng: np.random.Generator) -> Estimate:
+        return self._estimate()
+
+    def step(self, action: Any, obs: Any) -> Estimate:
+        return self._estimate()
+
+
+def _accepted(cls: Any, kwargs: dict[str, Any], explicit: dict[str, Any]) -> dict[str, Any]:
+    """Suite defaults the class accepts (:func:`estimators.base.accepted_keywords`), plus
+    every explicit (method) keyword: a method's own typo fails loudly, a suite default never
+    breaks an estimator that has no use for it."""
+    names = accepted_keywords(cls)
+    kept = kwargs if names is None else {k: v for k, v in kwargs.items() if k in names}
+    return {**kept, **explicit}
+
+
+def build_estimator(
+    spec: str, kwargs: dict[str, Any], env: Any, defaults: dict[str, Any] | None = None
+) -> Any:
+    """The estimator of a method (``raw`` and the built-ins, third-party specs, ``oracle``).
+
+    ``defaults`` (suite settings such as ``n_particles``) are passed only where the class
+    accepts them; ``kwargs`` (the method's own) always are, so a typo fails loudly.
+    """
+    if spec == "oracle":
+        return OracleEstimator(env)
+    cls = resolve_estimator_class(spec)
+    return make_estimator(spec, **_accepted(cls, dict(defaults or {}), dict(kwargs)))
+
+
+def build_policy(
+    spec: str, kwargs: dict[str, Any] | None = None, defaults: dict[str, Any] | None = None
+) -> Any:
+    """The policy of a method: ``nav``, ``module:Class``, ``path.py:Class`` or an SB3 model.
+
+    ``defaults`` (a suite's ``[policy_defaults]``, e.g. the controller's ``placement`` rule)
+    go to a policy class that accepts them; ``kwargs`` (the method's own) always do.
+    """
+    kwargs = dict(kwargs or {})
+    if spec == "nav":
+        from baselines.nav import NavigationController
+
+        return NavigationController(**_accepted(NavigationController, dict(defaults or {}), kwargs))
+    if spec.endswith(".zip") or (":" not in spec):
+        from baselines.rl.policy import load_policy  # optional extra
+
+        return load_policy(spec, **kwargs)
+    obj = load_object(spec)
+    if isinstance(obj, type):
+        return obj(**_accepted(obj, dict(defaults or {}), kwargs))
+    return obj
