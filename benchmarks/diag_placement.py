@@ -42,7 +42,7 @@ def _episode(args: tuple[int, int, str, str, dict[str, Any]]) -> dict[str, Any]:
     from baselines.nav import NavigationController
     from estimators.base import make_estimator
     from leaderboard.episode import run_episode
-    from leaderboard.evaluate import OracleEstimator
+    from leaderboard.methods import OracleEstimator
     from parts_env.env import PartsRearrangeEnv
 
     seed, n_parts, noise, name, kwargs = args

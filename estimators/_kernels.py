@@ -77,6 +77,86 @@ def _wrap(a: float) -> float:
     return a - t
 
 
+@njit(cache=True, inline="always")
+def _unpack3(m: Any) -> tuple[float, ...]:
+    return (m[0, 0], m[0, 1], m[0, 2], m[1, 0], m[1, 1], m[1, 2], m[2, 0], m[2, 1], m[2, 2])
+
+
+@njit(cache=True, inline="always")
+def _start_row(b: int, x: Any, f: Any, d: Any, use_f: bool, x_out: Any) -> None:
+    """``x_out[b] =`` the propagated particles ``f[b]``, or ``x[b] + d[b]``."""
+    n = x.shape[2]
+    if use_f:
+        for j in range(3):
+            for i in range(n):
+                x_out[b, j, i] = f[b, j, i]
+    else:
+        for j in range(3):
+            dj = d[b, j]
+            for i in range(n):
+                x_out[b, j, i] = x[b, j, i] + dj
+
+
+@njit(cache=True, inline="always")
+def _optimal_row(
+    b: int, z: Any, eps: Any, gain: Any, chol: Any, prec: Any, log_norm: float, logw: Any,
+    x_out: Any, lw_out: Any, q_out: Any,
+) -> None:  # fmt: skip
+    """The optimal importance density: ``y = f + K (z − f) + L ε``, weighted by
+    ``N(z; f, P)`` (``q = rᵀ P⁻¹ r``, ``r = z − f``)."""
+    n = x_out.shape[2]
+    g00, g01, g02, g10, g11, g12, g20, g21, g22 = _unpack3(gain)
+    l00, l01, l02, l10, l11, l12, l20, l21, l22 = _unpack3(chol)
+    p00, p11, p22 = prec[0, 0], prec[1, 1], prec[2, 2]
+    p01, p02, p12 = 2.0 * prec[0, 1], 2.0 * prec[0, 2], 2.0 * prec[1, 2]
+    z0, z1, z2 = z[b, 0], z[b, 1], z[b, 2]
+    for i in range(n):
+        f0, f1, f2 = x_out[b, 0, i], x_out[b, 1, i], x_out[b, 2, i]
+        e0, e1, e2 = eps[b, 0, i], eps[b, 1, i], eps[b, 2, i]
+        r0 = z0 - f0
+        r1 = z1 - f1
+        r2 = _wrap(z2 - f2)
+        y0 = ((g00 * r0 + g01 * r1 + g02 * r2) + f0) + (l00 * e0 + l01 * e1 + l02 * e2)
+        y1 = ((g10 * r0 + g11 * r1 + g12 * r2) + f1) + (l10 * e0 + l11 * e1 + l12 * e2)
+        y2 = ((g20 * r0 + g21 * r1 + g22 * r2) + f2) + (l20 * e0 + l21 * e1 + l22 * e2)
+        q = p00 * r0 * r0 + p11 * r1 * r1 + p22 * r2 * r2
+        q = q + p01 * r0 * r1 + p02 * r0 * r2 + p12 * r1 * r2
+        x_out[b, 0, i] = y0
+        x_out[b, 1, i] = y1
+        x_out[b, 2, i] = _wrap(y2)
+        q_out[b, i] = q
+        lw_out[b, i] = logw[b, i] + (log_norm - 0.5 * q)
+
+
+@njit(cache=True, inline="always")
+def _prior_row(
+    b: int, z: Any, eps: Any, chol: Any, prec: Any, log_norm: float, logw: Any,
+    x_out: Any, lw_out: Any, q_out: Any,
+) -> None:  # fmt: skip
+    """The prior as proposal (SIR): ``y = f + L ε``, weighted by ``N(z; y, R)``."""
+    n = x_out.shape[2]
+    l00, l01, l02, l10, l11, l12, l20, l21, l22 = _unpack3(chol)
+    p00, p11, p22 = prec[0, 0], prec[1, 1], prec[2, 2]
+    p01, p02, p12 = 2.0 * prec[0, 1], 2.0 * prec[0, 2], 2.0 * prec[1, 2]
+    z0, z1, z2 = z[b, 0], z[b, 1], z[b, 2]
+    for i in range(n):
+        f0, f1, f2 = x_out[b, 0, i], x_out[b, 1, i], x_out[b, 2, i]
+        e0, e1, e2 = eps[b, 0, i], eps[b, 1, i], eps[b, 2, i]
+        y0 = (l00 * e0 + l01 * e1 + l02 * e2) + f0
+        y1 = (l10 * e0 + l11 * e1 + l12 * e2) + f1
+        y2 = (l20 * e0 + l21 * e1 + l22 * e2) + f2
+        r0 = z0 - y0
+        r1 = z1 - y1
+        r2 = _wrap(z2 - y2)
+        q = p00 * r0 * r0 + p11 * r1 * r1 + p22 * r2 * r2
+        q = q + p01 * r0 * r1 + p02 * r0 * r2 + p12 * r1 * r2
+        x_out[b, 0, i] = y0
+        x_out[b, 1, i] = y1
+        x_out[b, 2, i] = _wrap(y2)
+        q_out[b, i] = q
+        lw_out[b, i] = logw[b, i] + (log_norm - 0.5 * q)
+
+
 @njit(cache=True)
 def _propose_row(
     b: int,
@@ -106,63 +186,15 @@ def _propose_row(
     each case's loop reads and overwrites it. The full 3×3 forms equal numpy's diagonal
     shortcuts bit for bit (the extra terms add exact zeros), so ``diag`` is not needed.
     """
-    n = x.shape[2]
-    g00, g01, g02 = gain[0, 0], gain[0, 1], gain[0, 2]
-    g10, g11, g12 = gain[1, 0], gain[1, 1], gain[1, 2]
-    g20, g21, g22 = gain[2, 0], gain[2, 1], gain[2, 2]
-    l00, l01, l02 = chol[0, 0], chol[0, 1], chol[0, 2]
-    l10, l11, l12 = chol[1, 0], chol[1, 1], chol[1, 2]
-    l20, l21, l22 = chol[2, 0], chol[2, 1], chol[2, 2]
-    p00, p11, p22 = prec[0, 0], prec[1, 1], prec[2, 2]
-    p01, p02, p12 = 2.0 * prec[0, 1], 2.0 * prec[0, 2], 2.0 * prec[1, 2]
-    z0, z1, z2 = z[b, 0], z[b, 1], z[b, 2]
-    if use_f:
-        for j in range(3):
-            for i in range(n):
-                x_out[b, j, i] = f[b, j, i]
-    else:
-        for j in range(3):
-            dj = d[b, j]
-            for i in range(n):
-                x_out[b, j, i] = x[b, j, i] + dj
+    _start_row(b, x, f, d, use_f, x_out)
     if optimal:
-        for i in range(n):
-            f0, f1, f2 = x_out[b, 0, i], x_out[b, 1, i], x_out[b, 2, i]
-            e0, e1, e2 = eps[b, 0, i], eps[b, 1, i], eps[b, 2, i]
-            r0 = z0 - f0
-            r1 = z1 - f1
-            r2 = _wrap(z2 - f2)
-            y0 = ((g00 * r0 + g01 * r1 + g02 * r2) + f0) + (l00 * e0 + l01 * e1 + l02 * e2)
-            y1 = ((g10 * r0 + g11 * r1 + g12 * r2) + f1) + (l10 * e0 + l11 * e1 + l12 * e2)
-            y2 = ((g20 * r0 + g21 * r1 + g22 * r2) + f2) + (l20 * e0 + l21 * e1 + l22 * e2)
-            q = p00 * r0 * r0 + p11 * r1 * r1 + p22 * r2 * r2
-            q = q + p01 * r0 * r1 + p02 * r0 * r2 + p12 * r1 * r2
-            x_out[b, 0, i] = y0
-            x_out[b, 1, i] = y1
-            x_out[b, 2, i] = _wrap(y2)
-            q_out[b, i] = q
-            lw_out[b, i] = logw[b, i] + (log_norm - 0.5 * q)
+        _optimal_row(b, z, eps, gain, chol, prec, log_norm, logw, x_out, lw_out, q_out)
     else:
-        for i in range(n):
-            f0, f1, f2 = x_out[b, 0, i], x_out[b, 1, i], x_out[b, 2, i]
-            e0, e1, e2 = eps[b, 0, i], eps[b, 1, i], eps[b, 2, i]
-            y0 = (l00 * e0 + l01 * e1 + l02 * e2) + f0
-            y1 = (l10 * e0 + l11 * e1 + l12 * e2) + f1
-            y2 = (l20 * e0 + l21 * e1 + l22 * e2) + f2
-            r0 = z0 - y0
-            r1 = z1 - y1
-            r2 = _wrap(z2 - y2)
-            q = p00 * r0 * r0 + p11 * r1 * r1 + p22 * r2 * r2
-            q = q + p01 * r0 * r1 + p02 * r0 * r2 + p12 * r1 * r2
-            x_out[b, 0, i] = y0
-            x_out[b, 1, i] = y1
-            x_out[b, 2, i] = _wrap(y2)
-            q_out[b, i] = q
-            lw_out[b, i] = logw[b, i] + (log_norm - 0.5 * q)
+        _prior_row(b, z, eps, chol, prec, log_norm, logw, x_out, lw_out, q_out)
     mx = -np.inf
     km = 0
     qm = np.inf
-    for i in range(n):
+    for i in range(x.shape[2]):
         v = lw_out[b, i]
         if v > mx:
             mx = v

@@ -53,7 +53,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from estimators.base import Estimate
-from estimators.model import command_displacement, parse_observation
+from estimators.model import command_displacement, floored_cov, parse_observation
 from estimators.noise import PoseNoise, _is_diag, diag_or_none, mat_apply, quad_form
 from estimators.parts import PartsTracker
 from estimators.resampling import Resampler, counts_to_indices, get_resampler
@@ -1000,10 +1000,7 @@ class ParticleEstimator:
 
     def _floor(self, cov: FloatArray) -> FloatArray:
         assert self._task is not None
-        c = cov.copy()
-        diag = c.reshape(-1)[::4]  # a view of the diagonal of the (3, 3) copy
-        np.maximum(diag, self._task.variance_floor, out=diag)
-        return c
+        return floored_cov(cov, self._task.variance_floor)
 
     def _estimate(
         self, res: FilterStep, cov: FloatArray, pm: FloatArray, pc: FloatArray

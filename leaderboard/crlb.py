@@ -17,7 +17,7 @@ given) and the transition ``x_{k+1} = f(x_k) + η_k``, ``η_k ~ N(0, Q)``:
 
 :func:`crlb_position` turns ``J`` into the position bound of eq. 12 and :func:`crlb_gap`
 into the RMS ratio of docs/MODEL.md §7.3. Everything is pure numpy; batch over trajectories with a
-Python loop or by stacking runs (``combine_position_bounds``).
+Python loop or by stacking runs.
 
 References
 ----------
@@ -37,7 +37,6 @@ __all__ = [
     "COND_MAX",
     "VAR_FLOOR",
     "SeedBound",
-    "combine_position_bounds",
     "crlb_gap",
     "crlb_position",
     "ensemble_crlb",
@@ -388,26 +387,6 @@ def crlb_position(J: ArrayLike, axes: tuple[int, int] = (0, 1)) -> FloatArray:
     P = np.linalg.inv(Jm)
     i, j = axes
     out: FloatArray = np.sqrt(P[..., i, i] + P[..., j, j])
-    return out
-
-
-def combine_position_bounds(bounds: ArrayLike) -> FloatArray:
-    """Combine per-run bounds in the squared domain (docs/MODEL.md §6.4).
-
-    Parameters
-    ----------
-    bounds : (M, K+1) array_like
-        Per-run position bounds ``CRLB_k`` (e.g. :func:`crlb_position` of each run).
-
-    Returns
-    -------
-    (K+1,) ndarray
-        ``sqrt(mean over runs of CRLB_k²)``, the bound on the Monte-Carlo RMSE per step.
-    """
-    b = np.asarray(bounds, dtype=float)
-    if b.ndim != 2:
-        raise ValueError(f"bounds must have shape (M, K+1), got {b.shape}")
-    out: FloatArray = np.sqrt(np.mean(b**2, axis=0))
     return out
 
 

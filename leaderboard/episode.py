@@ -9,8 +9,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from leaderboard import metrics
 from leaderboard.outcome import episode_outcome
+from parts_env import metrics
 from parts_env.arrangement import difficulty
 from parts_env.metrics import episode_collisions
 

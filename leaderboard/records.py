@@ -34,7 +34,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import platform
 import warnings
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
@@ -42,6 +41,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from baselines.labels import method_label
+from parts_env.provenance import versions
 
 __all__ = [
     "SCHEMA_VERSION",
@@ -63,56 +65,6 @@ __all__ = [
 
 SCHEMA_VERSION: int = 1
 STATUSES: tuple[str, ...] = ("ok", "error", "timeout")
-
-#: Estimator keyword arguments whose *value* is shown bare in a label (the motion model).
-_BARE_OPTIONS: tuple[str, ...] = ("motion", "motion_model")
-
-
-def _short(spec: str) -> str:
-    """Display name of a policy/estimator spec: built-in name, ``Class`` or file stem."""
-    if ":" in spec:
-        return spec.rpartition(":")[2]
-    if "/" in spec or "\\" in spec or spec.endswith(".zip"):
-        return Path(spec).stem
-    return spec
-
-
-def _fmt_value(v: Any) -> str:
-    if isinstance(v, str):
-        return v
-    return json.dumps(v, sort_keys=True, separators=(",", ":"))
-
-
-#: Built-in particle filters: their labels name the motion model (docs/MODEL.md §5.3).
-PARTICLE_FILTERS = ("sir-pf", "opt-pf")
-
-
-def method_label(
-    policy: str, estimator: str, estimator_kwargs: Mapping[str, Any] | None = None
-) -> str:
-    """Board label ``policy(estimator[, options])``.
-
-    The motion model (kwarg ``motion``) is shown by its value; other keyword arguments as
-    ``key=value`` in sorted order.
-
-    Examples
-    --------
-    >>> method_label("nav", "opt-pf", {"motion": "closed-loop"})
-    'nav(opt-pf, closed-loop)'
-    >>> method_label("nav", "opt-pf", {"motion": "control-input", "n_particles": 1000})
-    'nav(opt-pf, control-input, n_particles=1000)'
-    >>> method_label("nav", "my_filters/ukf.py:UKF")
-    'nav(UKF)'
-    >>> method_label("nav", "sir-pf")  # a particle filter's label always names its model
-    'nav(sir-pf, control-input)'
-    """
-    kw = dict(estimator_kwargs or {})
-    if estimator in PARTICLE_FILTERS:
-        kw.setdefault("motion", "control-input")
-    opts = [_fmt_value(kw.pop(k)) for k in _BARE_OPTIONS if k in kw]
-    opts += [f"{k}={_fmt_value(kw[k])}" for k in sorted(kw)]
-    inner = ", ".join([_short(estimator), *opts])
-    return f"{_short(policy)}({inner})"
 
 
 @dataclass(frozen=True)
@@ -163,11 +115,6 @@ class MethodSpec:
             return self.name
         return method_label(self.policy, self.estimator, self.estimator_kwargs)
 
-    @property
-    def is_oracle(self) -> bool:
-        """True for the harness-internal true-state reference."""
-        return self.estimator == "oracle"
-
     def to_dict(self) -> dict[str, Any]:
         """The record's ``method`` entry."""
         return {
@@ -193,29 +140,6 @@ class MethodSpec:
                 spec.policy, spec.estimator, spec.estimator_kwargs, spec.policy_kwargs, label
             )
         return spec
-
-
-def versions() -> dict[str, str | None]:
-    """Versions of the package and its key dependencies (``None`` if not installed)."""
-    from importlib import metadata
-
-    out: dict[str, str | None] = {}
-    for key, dist in (
-        ("package", "parts-rearrange"),
-        ("numpy", "numpy"),
-        ("gymnasium", "gymnasium"),
-        ("pymunk", "pymunk"),
-    ):
-        try:
-            out[key] = metadata.version(dist)
-        except metadata.PackageNotFoundError:
-            out[key] = None
-    out["python"] = platform.python_version()
-    # the dynamics the suites run (PartsRearrangeEnv's defaults are the current id's)
-    from parts_env import ENV_ID
-
-    out["env"] = ENV_ID
-    return out
 
 
 def jsonable(value: Any) -> Any:

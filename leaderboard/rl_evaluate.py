@@ -6,7 +6,7 @@ streams as ``parts-bench run``; suite seeds are SHA-256-derived, so training nev
 them) or over plain integer seeds. The analytic controller (``policy="nav"``) runs through
 the same loop for paired comparisons.
 
-``python -m baselines.rl.evaluate runs/ppo-p1/ppo.zip --suite rl-v1 --parts 1`` prints one
+``python -m leaderboard.rl_evaluate runs/ppo-p1/ppo.zip --suite rl-v1 --parts 1`` prints one
 JSON summary (success rate, means, per-episode lists under ``--episodes-out``).
 """
 
@@ -206,8 +206,8 @@ def _read_jsonl(path: str) -> list[dict[str, Any]]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m baselines.rl.evaluate MODEL|nav [--suite rl-v1] [--parts P] ...``."""
-    ap = argparse.ArgumentParser(prog="python -m baselines.rl.evaluate")
+    """``python -m leaderboard.rl_evaluate MODEL|nav [--suite rl-v1] [--parts P] ...``."""
+    ap = argparse.ArgumentParser(prog="python -m leaderboard.rl_evaluate")
     ap.add_argument("policy", nargs="?", help="DIR/ALGO.zip, nav or nav-nostop")
     ap.add_argument(
         "--compare",

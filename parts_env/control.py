@@ -88,7 +88,7 @@ from typing import Any, Literal, NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from parts_env.geometry import wrap_angle
+from parts_env.geometry import wrap_angle, wrap_angle_scalar
 from parts_env.potentials import (
     EPS_GAP,
     GAMMA_FLOOR,
@@ -279,7 +279,35 @@ def _move_law(
     delta = delta * scale[:, None]
     if not jac:
         return _Law(delta, None)
+    step = _MoveStep(ev, gx, gy, gs, ngs, dist, caps, alpha, k, gaps if rows_list else None, pre)
+    return _Law(delta, _move_jacobian(task, d, step, over, scale))
 
+
+class _MoveStep(NamedTuple):
+    """The move law's intermediate values at each pose, which its Jacobian reuses."""
+
+    ev: Any  # the potential's evaluation (_move_eval, with the Hessian)
+    gx: FloatArray  # (M,) gradient of log ψ in metric coordinates (x, y, s = dθ)
+    gy: FloatArray
+    gs: FloatArray
+    ngs: FloatArray  # (M,) its norm, floored
+    dist: FloatArray  # (M,) carried part to goal
+    caps: FloatArray  # (4, M) the step-length caps
+    alpha: FloatArray  # (M,) step length over gradient norm
+    k: int  # obstacle parts
+    gaps: FloatArray | None  # (2k + 8 or 2k, M) clearance gaps, or None without obstacles
+    pre: FloatArray  # (M, 3) the step before the turn-rate rescale
+
+
+def _move_jacobian(
+    task: Task, d: float, st: _MoveStep, over: NDArray[np.bool_], scale: FloatArray
+) -> FloatArray:
+    """``∂Δ/∂x`` of the move law (module docstring, "Jacobian"), shape ``(M, 3, 3)``."""
+    ev, gx, gy, gs, ngs, dist, caps, alpha, k = (
+        st.ev, st.gx, st.gy, st.gs, st.ngs, st.dist, st.caps, st.alpha, st.k
+    )  # fmt: skip
+    m = gx.shape[0]
+    pre = st.pre
     assert ev.hess is not None
     # Hessian in metric coordinates (x, y, s = dθ): D⁻¹ H D⁻¹, D = diag(1, 1, d).
     hm = ev.hess.copy()
@@ -292,9 +320,10 @@ def _move_law(
     grad_s = np.zeros((m, 3))
     rows = np.arange(m)
     ux, uy = -ev.sin, ev.cos  # u'(θ) = ∂q/∂s
-    if rows_list:
+    if st.gaps is not None:
+        gaps = st.gaps
         jmin = gaps.argmin(axis=0)
-        on = (active == _CLEAR) & (gmin > EPS_GAP)
+        on = (active == _CLEAR) & (gaps.min(axis=0) > EPS_GAP)
         nx = np.zeros(m)
         ny = np.zeros(m)
         on_part = np.zeros(m, dtype=bool)  # the nearest obstacle is the carried part's
@@ -338,7 +367,7 @@ def _move_law(
         po = pre[over]
         corr = jo - po[:, :, None] * (jo[:, 2, :] / po[:, 2, None])[:, None, :]
         jm[over] = scale[over, None, None] * corr
-    return _Law(delta, jm)
+    return jm
 
 
 def _law(poses: ArrayLike, parts: ArrayLike, task: Task, subtask: Subtask, jac: bool) -> _Law:
@@ -366,9 +395,8 @@ NUMBA_MAX_M: int = sys.maxsize
 _NUMBA: Any = None  # None: not tried yet; False: numba unavailable; else the two kernels
 
 
-def _wrap1(a: float) -> float:
-    # wrap_angle for one float: π − mod(π − a, 2π), Python's (= numpy's) float modulo
-    return math.pi - ((math.pi - a) % (2.0 * math.pi))
+# wrap_angle of one float (numba compiles it into the scalar kernels below)
+_wrap1 = wrap_angle_scalar
 
 
 def _wall_push(x: float, y: float, wall: Any) -> tuple[float, float, float]:
@@ -458,6 +486,39 @@ def _engage_rows(poses: Any, parts: Any, c: Any, prm: Any, add: bool, out: Any) 
             out[r, 2] = dth
 
 
+def _move_obstacles(
+    x: float, y: float, qx: float, qy: float, bo: Any, cr: Any, fr: Any, cq: Any, fq: Any
+) -> tuple[float, float, float, float, float]:
+    """The obstacle sums of ``∇ log β`` for the robot at ``(x, y)`` and the carried part at
+    ``(qx, qy)`` (``Σ_j w_j e_j`` each, ``w_j = 1 / max(||e_j||² − c_j², floor_j)``), and the
+    smallest gap to the other parts ``bo``."""
+    srx = 0.0
+    sry = 0.0
+    sqx = 0.0
+    sqy = 0.0
+    gmin = math.inf
+    for j in range(bo.shape[0]):
+        ex = x - bo[j, 0]
+        ey = y - bo[j, 1]
+        n2 = ex * ex
+        n2 += ey * ey
+        c = cr[j]
+        w = 1.0 / max(n2 - c * c, fr[j])
+        srx += w * ex
+        sry += w * ey
+        gmin = min(gmin, math.sqrt(n2) - c)
+        ex = qx - bo[j, 0]
+        ey = qy - bo[j, 1]
+        n2 = ex * ex
+        n2 += ey * ey
+        c = cq[j]
+        w = 1.0 / max(n2 - c * c, fq[j])
+        sqx += w * ex
+        sqy += w * ey
+        gmin = min(gmin, math.sqrt(n2) - c)
+    return srx, sry, sqx, sqy, gmin
+
+
 def _move_rows(poses: Any, bo: Any, c: Any, prm: Any, offset: float, add: bool, out: Any) -> None:
     """:func:`_move_law` (``jac=False``) one pose at a time; ``out = x + Δ`` if ``add``.
 
@@ -471,8 +532,7 @@ def _move_rows(poses: Any, bo: Any, c: Any, prm: Any, offset: float, add: bool, 
     wall_q = prm[14:18]
     cr, fr, cq, fq = c[0], c[1], c[2], c[3]
     m = poses.shape[0]
-    kk = bo.shape[0]
-    has_clear = kk > 0 or boundary
+    has_clear = bo.shape[0] > 0 or boundary
     for r in range(m):
         x = poses[r, 0]
         y = poses[r, 1]
@@ -484,30 +544,7 @@ def _move_rows(poses: Any, bo: Any, c: Any, prm: Any, offset: float, add: bool, 
         egx = qx - goal_x
         egy = qy - goal_y
         gam = egx * egx + egy * egy + offset
-        srx = 0.0
-        sry = 0.0
-        sqx = 0.0
-        sqy = 0.0
-        gmin = math.inf
-        for j in range(kk):
-            ex = x - bo[j, 0]
-            ey = y - bo[j, 1]
-            n2 = ex * ex
-            n2 += ey * ey
-            c = cr[j]
-            w = 1.0 / max(n2 - c * c, fr[j])
-            srx += w * ex
-            sry += w * ey
-            gmin = min(gmin, math.sqrt(n2) - c)
-            ex = qx - bo[j, 0]
-            ey = qy - bo[j, 1]
-            n2 = ex * ex
-            n2 += ey * ey
-            c = cq[j]
-            w = 1.0 / max(n2 - c * c, fq[j])
-            sqx += w * ex
-            sqy += w * ey
-            gmin = min(gmin, math.sqrt(n2) - c)
+        srx, sry, sqx, sqy, gmin = _move_obstacles(x, y, qx, qy, bo, cr, fr, cq, fq)
         rx = -2.0 * srx
         ry = -2.0 * sry
         qgx = -2.0 * sqx
@@ -562,9 +599,11 @@ def _numba_kernels() -> Any:
             _NUMBA = False
         else:
             jit = numba.njit(cache=True)
-            global _wrap1, _wall_push
-            _wrap1 = numba.njit(cache=True, inline="always")(_wrap1)
-            _wall_push = numba.njit(cache=True, inline="always")(_wall_push)
+            global _wrap1, _wall_push, _move_obstacles
+            inline = numba.njit(cache=True, inline="always")
+            _wrap1 = inline(_wrap1)
+            _wall_push = inline(_wall_push)
+            _move_obstacles = inline(_move_obstacles)
             _NUMBA = (jit(_engage_rows), jit(_move_rows))
     return _NUMBA or None
 

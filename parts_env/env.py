@@ -11,7 +11,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from parts_env.arrangement import Layout, sample_goals, sample_layout, validate_layout
-from parts_env.geometry import wrap_angle
+from parts_env.geometry import wrap_angle, wrap_angle_scalar
+from parts_env.metrics import success
 from parts_env.physics import CONTACT_KINDS, PhysicsParams, StepEvents, World
 from parts_env.spaces import action_space, make_observation_space
 from parts_env.task import Task, make_task
@@ -253,7 +254,6 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
         self._hi = np.asarray(task.sensor_high, dtype=float)
         self._world: World | None = None
         self._goals_flat = np.zeros(2 * task.n_parts, dtype=np.float32)
-        self._goals_list: list[tuple[float, float]] = []
         self._elapsed = 0
         self._layout_rng: np.random.Generator | None = None
         self._meas_rng = np.random.default_rng(0)
@@ -293,13 +293,12 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
             layout = sample_layout(base, self._layout_rng, goals=goals)
         self.task = base.replace(goals=tuple((float(x), float(y)) for x, y in layout.goals))
         self._goals_flat = np.asarray(layout.goals, dtype=np.float32).reshape(-1)
-        self._goals_list = [tuple(g) for g in self.task.goals_array.tolist()]
         self._world = World(self.task, layout.robot, layout.parts, self.physics_params)
         self._elapsed = 0
         parts = self._world.part_positions()
         obs, saturated = self._observe()
         events = StepEvents(dict.fromkeys(CONTACT_KINDS, 0), [], None, False, 0)
-        info = self._info(events, self._success(parts), saturated)
+        info = self._info(events, success(parts, self.task), saturated)
         if self.render_mode == "human":
             self.render()
         return obs, info
@@ -321,7 +320,7 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
         events = world.step(velocity, omega, eta, grip > 0.0)
         self._elapsed += 1
         parts = world.part_positions()
-        terminated = self._success(parts)
+        terminated = success(parts, self.task)
         truncated = (not terminated) and self._elapsed >= task.max_episode_steps
         obs, saturated = self._observe()
         info = self._info(events, terminated, saturated)
@@ -440,14 +439,6 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
             )
         return vals
 
-    def _success(self, parts: FloatArray) -> bool:
-        tol = self.task.goal_tol
-        goals = self._goals_list
-        return all(
-            math.hypot(x - gx, y - gy) <= tol
-            for (x, y), (gx, gy) in zip(parts.tolist(), goals, strict=True)
-        )
-
     def _observe(self) -> tuple[ObsDict, int]:
         world = self._require_world()
         task = self.task
@@ -472,7 +463,7 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
                 if hit[0]:
                     theta = float(uth)
                 xy = np.where(hit[:, None], uni, xy)
-        theta = math.pi - (math.pi - theta) % (2.0 * math.pi)  # wrap to (-π, π]
+        theta = wrap_angle_scalar(theta)
         clipped = np.minimum(np.maximum(xy, self._lo), self._hi)
         saturated = int(np.count_nonzero(clipped != xy))
         vec = np.zeros(4 + 3 * p, dtype=np.float32)

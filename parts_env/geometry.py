@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -10,7 +11,7 @@ from numpy.typing import ArrayLike, NDArray
 if TYPE_CHECKING:
     from parts_env.task import Task
 
-__all__ = ["heading_normal", "heading_vector", "wrap_angle"]
+__all__ = ["heading_normal", "heading_vector", "wrap_angle", "wrap_angle_scalar"]
 
 
 def wrap_angle(theta: ArrayLike) -> NDArray[np.float64]:
@@ -34,6 +35,18 @@ def wrap_angle(theta: ArrayLike) -> NDArray[np.float64]:
     t = np.asarray(theta, dtype=float)
     out = np.pi - np.mod(np.pi - t, 2.0 * np.pi)
     return np.asarray(out)
+
+
+def wrap_angle_scalar(theta: float) -> float:
+    """:func:`wrap_angle` of one float, in plain float arithmetic (the same formula,
+    ``π − mod(π − θ, 2π)``, and the same bits: Python's float ``%`` is numpy's ``mod``).
+
+    Examples
+    --------
+    >>> wrap_angle_scalar(math.pi), wrap_angle_scalar(-math.pi)
+    (3.141592653589793, 3.141592653589793)
+    """
+    return math.pi - (math.pi - theta) % (2.0 * math.pi)
 
 
 def heading_vector(theta: ArrayLike) -> NDArray[np.float64]:

@@ -1,19 +1,36 @@
-"""Per-episode metrics from recorded truth and ``info`` dicts (docs/MODEL.md §7).
+"""Per-episode metrics from the recorded truth and the step ``info`` dicts (docs/MODEL.md §7).
 
-* :func:`episode_collisions`: collision count and counts by kind from the step ``info`` dicts.
-* :func:`normalized_path` (``dry``, eq. 7) and :func:`positional_error` (``kh``, eq. 8) from
-  the true trajectory (``env.unwrapped.true_state()``).
+Every metric is a function of the *true* trajectory (``env.unwrapped.true_state()``) and the
+task, never of an estimate:
+
+* :func:`dry`: the normalised robot path (seed eq. 7), from :func:`path_length` and
+  :func:`dry_denominator`;
+* :func:`kh`: the positional error (seed eq. 8);
+* :func:`success`: every part within ``task.goal_tol`` of its goal (the env's termination);
+* :func:`episode_collisions`: the collision count and the counts by kind.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-__all__ = ["COLLISION_KINDS", "episode_collisions", "normalized_path", "positional_error"]
+if TYPE_CHECKING:
+    from parts_env.task import Task
+
+__all__ = [
+    "COLLISION_KINDS",
+    "dry",
+    "dry_denominator",
+    "episode_collisions",
+    "kh",
+    "path_length",
+    "success",
+]
 
 #: Contact kinds that are collisions (walls apart, docs/MODEL.md §7.2).
 COLLISION_KINDS: tuple[str, ...] = ("robot_part", "held_part", "part_part")
@@ -65,56 +82,87 @@ def episode_collisions(infos: Iterable[Mapping[str, Any]]) -> tuple[int, dict[st
     return collisions, {**totals, "grasp_touch": grasp_touch}
 
 
-def normalized_path(
-    robot_path: ArrayLike,
-    initial_parts: ArrayLike,
-    goals: ArrayLike,
-    radii: ArrayLike,
-    robot_radius: float,
-) -> float:
-    """``dry`` (seed eq. 7): true robot path length over a task-size normaliser.
+def path_length(robot_xy: ArrayLike) -> float:
+    """``Σ_k ||r_{k+1} − r_k||`` of a ``(K+1, 2)`` true robot trajectory."""
+    r = np.asarray(robot_xy, dtype=float)
+    if r.ndim != 2 or r.shape[1] != 2:
+        raise ValueError(f"robot_xy must have shape (K+1, 2), got {r.shape}")
+    return float(np.sum(np.hypot(*np.diff(r, axis=0).T)))
 
-    ``dry = Σ_k ||r_{k+1} − r_k|| / D`` with
-    ``D = Σ_i (||r(0) − b_i(0)|| − (ρ_i + ρ_r)) + Σ_{i<j} ||g_i − g_j||``.
+
+def dry_denominator(robot0: ArrayLike, parts0: ArrayLike, task: Task) -> float:
+    """Denominator of eq. 7: ``Σ_i (||r(0) − b_i(0)|| − (ρ_i + ρ_r)) + Σ_{i<j} ||g_i − g_j||``.
 
     Parameters
     ----------
-    robot_path : (T, 2) or (T, 3) array_like
-        True robot positions (a pose's heading is ignored), ``T >= 1``.
-    initial_parts : (p, 2) array_like
+    robot0 : (2,) or (3,) array_like
+        The true robot position (a pose's heading is ignored) at the start.
+    parts0 : (p, 2) array_like
+        The true part centres at the start.
+    task : Task
+        With goals set.
+    """
+    r0 = np.asarray(robot0, dtype=float)[:2]
+    b0 = np.asarray(parts0, dtype=float)
+    g = task.goals_array
+    approach = np.sum(np.hypot(*(b0 - r0).T) - task.robot_part_contact)
+    iu, ju = np.triu_indices(task.n_parts, k=1)
+    spread = np.sum(np.hypot(*(g[iu] - g[ju]).T))
+    denom = float(approach + spread)
+    if not denom > 0:
+        raise ValueError(
+            f"dry's denominator must be > 0, got {denom} (the robot starts touching every part "
+            "and all goals coincide?)"
+        )
+    return denom
+
+
+def dry(robot_xy: ArrayLike, parts0: ArrayLike, task: Task) -> float:
+    """Normalised robot path (eq. 7) of a true trajectory.
+
+    Parameters
+    ----------
+    robot_xy : (K+1, 2) array_like
+        True robot positions, the start first.
+    parts0 : (p, 2) array_like
         True part centres at the start.
-    goals : (p, 2) array_like
-    radii : (p,) array_like
-    robot_radius : float
+    task : Task
 
     Examples
     --------
-    >>> normalized_path([[0, 0], [3, 4]], [[7, 0]], [[0, 0]], [1.0], 1.0)
+    >>> from parts_env.task import Task
+    >>> task = Task(n_parts=1, goals=((20.0, 20.0),))
+    >>> dry([[3.0, 3.0], [6.0, 7.0]], [[10.0, 3.0]], task)  # path 5 over approach 7 - 2
     1.0
     """
-    path = np.asarray(robot_path, dtype=float)[:, :2]
-    b0 = np.asarray(initial_parts, dtype=float)
-    g = np.asarray(goals, dtype=float)
-    r = np.asarray(radii, dtype=float)
-    length = float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1)))
-    engage = float(np.sum(np.linalg.norm(path[0] - b0, axis=1) - (r + robot_radius)))
-    iu, ju = np.triu_indices(len(g), k=1)
-    spread = float(np.sum(np.linalg.norm(g[iu] - g[ju], axis=1)))
-    denom = engage + spread
-    if denom <= 0:
-        raise ValueError(f"dry normaliser must be > 0, got {denom}")
-    return length / denom
+    r = np.asarray(robot_xy, dtype=float)
+    return path_length(r) / dry_denominator(r[0], parts0, task)
 
 
-def positional_error(final_parts: ArrayLike, goals: ArrayLike, radii: ArrayLike) -> float:
-    """``kh`` (seed eq. 8): ``(1/p) Σ_i ||b_i(t_f) − g_i|| / ρ_i`` on the true final state.
+def kh(parts_final: ArrayLike, task: Task) -> float:
+    """Positional error (eq. 8): ``(1/p) Σ_i ||b_i(t_f) − g_i|| / ρ_i`` on the true final state.
 
-    Examples
-    --------
-    >>> positional_error([[1.0, 0.0], [0.0, 0.0]], [[0.0, 0.0], [0.0, 0.0]], [1.0, 1.0])
-    0.5
+    Parameters
+    ----------
+    parts_final : (p, 2) array_like
+    task : Task
     """
-    b = np.asarray(final_parts, dtype=float)
-    g = np.asarray(goals, dtype=float)
-    r = np.asarray(radii, dtype=float)
-    return float(np.mean(np.linalg.norm(b - g, axis=1) / r))
+    b = np.asarray(parts_final, dtype=float)
+    return float(np.mean(np.hypot(*(b - task.goals_array).T) / task.radii))
+
+
+def success(parts: ArrayLike, task: Task) -> bool:
+    """Every part within ``task.goal_tol`` of its goal (the env terminates on it).
+
+    Parameters
+    ----------
+    parts : (p, 2) array_like
+        True part centres.
+    task : Task
+    """
+    tol = task.goal_tol
+    goals = task.goals_array.tolist()
+    return all(
+        math.hypot(x - gx, y - gy) <= tol
+        for (x, y), (gx, gy) in zip(np.asarray(parts, dtype=float).tolist(), goals, strict=True)
+    )

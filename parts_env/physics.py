@@ -267,9 +267,28 @@ class World:
         space.collision_slop = params.collision_slop
         space.iterations = params.iterations
         self.space = space
-        static = space.static_body
+        walls = self._add_walls()
+        rshape = self._add_robot(r0)
+        self._add_parts(b0, rshape, walls)
+        self._init_batch()
 
-        # walls: thick segments whose inner faces are the workspace sides
+        # gripper state
+        self.gripper_closed = False
+        self.held: int | None = None
+        self._grip: pymunk.PivotJoint | None = None
+
+        # contact bookkeeping (body-index pairs (a, b), a < b)
+        self._touching: dict[tuple[int, int], int] = {}
+        self._began: set[tuple[int, int]] = set()
+        self._prev_touching: set[tuple[int, int]] = set()
+        self._counted: set[tuple[int, int]] = set()
+        for a, b in ((ROBOT, PART), (PART, PART), (ROBOT, WALL), (PART, WALL)):
+            space.on_collision(a, b, begin=self._on_begin, separate=self._on_separate)
+
+    def _add_walls(self) -> list[pymunk.Segment]:
+        """Four thick static segments whose inner faces are the workspace sides."""
+        task, params, space = self.task, self.params, self.space
+        static = space.static_body
         xmin, ymin, xmax, ymax = task.workspace
         w = params.wall_thickness
         walls = [
@@ -283,8 +302,11 @@ class World:
             seg.friction = params.contact_friction
             seg.elasticity = 0.0
         space.add(*walls)
+        return walls
 
-        # robot and its kinematic control body
+    def _add_robot(self, r0: FloatArray) -> pymunk.Circle:
+        """The robot disk, dragged by its kinematic control body (force-limited joints)."""
+        task, params, space = self.task, self.params, self.space
         rr = task.robot_radius
         robot_mass = rr * rr
         self.control = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
@@ -306,8 +328,16 @@ class World:
         turn.max_bias = 0.0
         turn.max_force = params.drive_torque * self.robot.moment
         space.add(self.control, self.robot, rshape, drive, turn)
+        return rshape
 
-        # parts with floor friction
+    def _add_parts(
+        self, b0: FloatArray, rshape: pymunk.Circle, walls: list[pymunk.Segment]
+    ) -> None:
+        """The part disks, each held by floor friction (force-limited joints to the static
+        body), and the shape -> body-index map of the contact bookkeeping."""
+        task, params, space = self.task, self.params, self.space
+        static = space.static_body
+        p = task.n_parts
         self.part_bodies: list[pymunk.Body] = []
         self.part_shapes: list[pymunk.Circle] = []
         self._floor: list[tuple[pymunk.PivotJoint, pymunk.GearJoint]] = []
@@ -337,6 +367,10 @@ class World:
             index[shape] = j + 1
         self._index = index
         self._wall_index = p + 1
+
+    def _init_batch(self) -> None:
+        """Buffers of the batched body reads and writes (:mod:`pymunk.batch`)."""
+        task = self.task
         # one batched read of every body's state per control step (pymunk.batch): a Python
         # attribute read of a body costs as much as a substep
         self._batch = pymunk.batch.Buffer()
@@ -362,19 +396,6 @@ class World:
         self._body_ids = np.array([self.robot.id] + [b.id for b in self.part_bodies])
         self._radii_list = [float(task.robot_radius)] + [float(r) for r in task.radii]
         self._state: FloatArray | None = None
-
-        # gripper state
-        self.gripper_closed = False
-        self.held: int | None = None
-        self._grip: pymunk.PivotJoint | None = None
-
-        # contact bookkeeping (body-index pairs (a, b), a < b)
-        self._touching: dict[tuple[int, int], int] = {}
-        self._began: set[tuple[int, int]] = set()
-        self._prev_touching: set[tuple[int, int]] = set()
-        self._counted: set[tuple[int, int]] = set()
-        for a, b in ((ROBOT, PART), (PART, PART), (ROBOT, WALL), (PART, WALL)):
-            space.on_collision(a, b, begin=self._on_begin, separate=self._on_separate)
 
     # ------------------------------------------------------------------ callbacks
     def _key(self, arbiter: pymunk.Arbiter) -> tuple[int, int]:
@@ -533,32 +554,13 @@ class World:
         -------
         StepEvents
         """
-        grasped: int | None = None
-        grasp_failed = False
-        grasp_touch = 0
-        if grip and not self.gripper_closed:
-            self.gripper_closed = True
-            j = self.grasp_candidate()
-            if j is None:
-                grasp_failed = True
-            else:
-                key = (0, j + 1)
-                if key in self._counted and key in self._touching:
-                    grasp_touch = 1
-                    self._counted.discard(key)
-                self._grasp(j)
-                grasped = j
-        elif not grip and self.gripper_closed:
-            self.gripper_closed = False
-            self._release()
-
+        grasped, grasp_failed, grasp_touch = self._apply_grip(grip)
         tau = self.task.tau
         v0, v1 = (float(x) for x in np.asarray(velocity, dtype=float).tolist())
         e0, e1, e2 = (float(x) for x in np.asarray(eta, dtype=float).tolist())
         vx = v0 + e0 / tau
         vy = v1 + e1 / tau
         w = float(omega) + e2 / tau
-        space = self.space
         dt = self.dt
         n = self.params.substeps
         k = 0
@@ -592,6 +594,39 @@ class World:
             n -= k
             if on_substep is not None:
                 on_substep()
+        self._run_substeps(n, dt, on_substep)
+        self._state = None
+        return self._collect(grasped, grasp_failed, grasp_touch)
+
+    def _apply_grip(self, grip: bool) -> tuple[int | None, bool, int]:
+        """Close (grasp the candidate, if any) or open the gripper at the start of a step.
+
+        Returns the part taken (or None), whether a closing found nothing in reach, and
+        whether the part taken was touching the robot (``grasp_touch``, 0 or 1).
+        """
+        grasped: int | None = None
+        grasp_failed = False
+        grasp_touch = 0
+        if grip and not self.gripper_closed:
+            self.gripper_closed = True
+            j = self.grasp_candidate()
+            if j is None:
+                grasp_failed = True
+            else:
+                key = (0, j + 1)
+                if key in self._counted and key in self._touching:
+                    grasp_touch = 1
+                    self._counted.discard(key)
+                self._grasp(j)
+                grasped = j
+        elif not grip and self.gripper_closed:
+            self.gripper_closed = False
+            self._release()
+        return grasped, grasp_failed, grasp_touch
+
+    def _run_substeps(self, n: int, dt: float, on_substep: Callable[[], None] | None) -> None:
+        """``n`` pymunk substeps of ``dt`` (``on_substep`` after each, if given)."""
+        space = self.space
         if on_substep is not None:
             for _ in range(n):
                 space.step(dt)
@@ -612,8 +647,6 @@ class World:
                     _cp_step(cp_space, dt)
             finally:
                 space._locked = False
-        self._state = None
-        return self._collect(grasped, grasp_failed, grasp_touch)
 
     def _free_substeps(self, vx: float, vy: float, w: float) -> tuple[int, int]:
         """The substeps of this control step, and how many of them lead in free flight.

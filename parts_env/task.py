@@ -235,6 +235,14 @@ class Task:
         )
         _check(self.n_parts >= 1, f"n_parts must be an int >= 1, got {self.n_parts!r}")
         set_(self, "n_parts", int(self.n_parts))
+        self._check_geometry()
+        self._check_noise()
+        self._check_law()
+        self._check_goals()
+
+    def _check_geometry(self) -> None:
+        """Sizes, speeds and the workspace (normalised in place: tuples of floats)."""
+        set_ = object.__setattr__
         p = self.n_parts
         _pos = ("robot_radius", "tau", "max_speed", "max_turn_rate", "goal_tol", "grasp_reach")
         for name in _pos:
@@ -264,6 +272,10 @@ class Task:
             f"{2 * (self.robot_radius + max(radii))}",
         )
         set_(self, "workspace", ws)
+
+    def _check_noise(self) -> None:
+        """The noise variances (the heading's default from the position's) and model."""
+        set_ = object.__setattr__
         for name in ("meas_var", "proc_var", "meas_var_heading", "proc_var_heading"):
             v = getattr(self, name)
             if v is None:
@@ -290,6 +302,11 @@ class Task:
             f"outlier_prob must be in [0, 1], got {self.outlier_prob!r}",
         )
         _check(self.sensor_margin >= 0, f"sensor_margin must be >= 0, got {self.sensor_margin}")
+
+    def _check_law(self) -> None:
+        """The potentials' exponents and the controller's gains and tolerances."""
+        set_ = object.__setattr__
+        p = self.n_parts
         if self.k2 is None:
             set_(self, "k2", float(p + 1))
         if self.k3 is None:
@@ -322,6 +339,13 @@ class Task:
             f"stall_window must be an int >= 2, got {self.stall_window!r}",
         )
         _check(self.variance_floor > 0, f"variance_floor must be > 0, got {self.variance_floor}")
+
+    def _check_goals(self) -> None:
+        """The difficulty and the goals (inside the workspace, not overlapping)."""
+        set_ = object.__setattr__
+        p = self.n_parts
+        ws = self.workspace
+        radii = self.radii.tolist()  # part_radii, normalised by _check_geometry
         if self.difficulty is not None:
             set_(self, "difficulty", resolve_difficulty(self.difficulty, p))
         if self.goals is not None:

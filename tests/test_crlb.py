@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 
 from leaderboard.crlb import (
-    combine_position_bounds,
     crlb_gap,
     crlb_position,
     floor_covariance,
@@ -197,9 +196,6 @@ def test_crlb_position_and_gap() -> None:
     assert np.isnan(crlb_gap(np.zeros((3, 2)), np.zeros(3)))
     with pytest.raises(ValueError, match="shape"):
         crlb_gap(np.zeros((4, 2)), b)
-    np.testing.assert_allclose(
-        combine_position_bounds([[1.0, 2.0], [1.0, 0.0]]), [1.0, np.sqrt(2.0)]
-    )
 
 
 def test_kalman_filter_is_efficient_in_monte_carlo() -> None:

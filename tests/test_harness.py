@@ -252,7 +252,7 @@ class _Opaque:
 
 
 def test_suite_defaults_reach_only_the_constructors_that_take_them() -> None:
-    from leaderboard.evaluate import _accepted
+    from leaderboard.methods import _accepted
 
     defaults = {"n_particles": 100, "resampler": "systematic"}
     # forwarded along the MRO to KalmanEstimator, which takes neither

@@ -146,7 +146,7 @@ def test_bad_arguments_name_the_value(kwargs):
 def test_suite_policy_defaults_reach_the_controller():
     """[policy_defaults] go to a policy class that takes them; the method's own kwargs win;
     a policy that does not take a default never receives it."""
-    from leaderboard.evaluate import build_policy
+    from leaderboard.methods import build_policy
 
     ctrl = build_policy("nav", {}, defaults={"placement": "literal"})
     assert ctrl.placement == "literal"

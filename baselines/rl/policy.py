@@ -110,7 +110,7 @@ class SB3Policy:
         self._start = True
 
     def _default_label(self) -> str:
-        from leaderboard.records import method_label
+        from baselines.labels import method_label
 
         return method_label(self.algo, self.estimator, self.estimator_kwargs)
 

@@ -32,20 +32,23 @@ from __future__ import annotations
 
 import argparse
 import ast
+import dataclasses
 import json
 import resource
 import shutil
 import sys
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 __all__ = [
     "ALGOS",
     "DEFAULT_HYPERPARAMS_FILE",
     "HYPERPARAMS",
     "SHAPING_DEFAULTS",
+    "TrainConfig",
     "add_train_parser",
     "cmd_train",
     "default_max_episode_steps",
@@ -182,7 +185,7 @@ def hyperparameters(algo: str, her: bool = False, path: str | Path | None = None
 
 def model_label(algo: str, estimator: str, estimator_kwargs: dict[str, Any] | None) -> str:
     """Board label, ``ppo(opt-pf, control-input)``: the harness's ``method_label``."""
-    from leaderboard.records import method_label
+    from baselines.labels import method_label
 
     return method_label(algo, estimator, estimator_kwargs)
 
@@ -323,181 +326,257 @@ def _cpu_seconds() -> float:
     return float(me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime)
 
 
-def train(
-    *,
-    algo: str = "ppo",
-    her: bool = False,
-    recurrent: bool = False,
-    n_parts: int = 1,
-    difficulty: str | float | None = None,
-    noise: str | float = "medium",
-    noise_model: str = "gaussian",
-    estimator: str = "opt-pf",
-    estimator_kwargs: dict[str, Any] | None = None,
-    steps: int = 100_000,
-    seed: int = 0,
-    out: str | Path = "runs/rl",
-    n_envs: int | None = None,
-    vec_env: str = "dummy",
-    eval_freq: int = 25_000,
-    eval_episodes: int = 10,
-    max_episode_steps: int | None = None,
-    reward_scale: float | None = None,
-    shaping: str = "none",
-    shaping_kwargs: dict[str, Any] | None = None,
-    preplaced: float = 0.0,
-    hyperparams_file: str | Path | None = None,
-    overrides: dict[str, Any] | None = None,
-    torch_threads: int = 1,
-    cpu_budget_s: float | None = None,
-    progress: bool = True,
-    verbose: int = 0,
-) -> Path:
-    """Train one model and save it with its sidecar; returns the model's path.
+@dataclass(frozen=True)
+class TrainConfig:
+    """What :func:`train` trains, on what, and how (the command line's options).
 
-    Parameters mirror the command line (``parts-bench train --help``). ``recurrent`` turns
-    ``ppo`` into ``recurrentppo``; ``her`` needs ``sac``; ``max_episode_steps`` None means
-    :func:`default_max_episode_steps`, 0 the env's own limit only; ``overrides`` replace
-    hyperparameters of the file; ``cpu_budget_s`` stops training after that much CPU time of
-    this process (with ``vec_env="subproc"`` the env workers are not counted; the sidecar
-    records the steps actually taken).
+    Attributes
+    ----------
+    algo : {"ppo", "sac"}
+    her : bool
+        SAC with ``HerReplayBuffer`` (needs ``algo="sac"`` and ``shaping="none"``).
+    recurrent : bool
+        PPO as sb3-contrib ``RecurrentPPO`` (needs ``algo="ppo"``).
+    n_parts, difficulty, noise, noise_model
+        The task (:func:`parts_env.task.make_task`).
+    estimator, estimator_kwargs
+        The belief the policy sees (:class:`estimators.wrapper.EstimatorWrapper`).
+    steps, seed, out
+        Environment steps, the seed of every stream, the output folder.
+    n_envs, vec_env
+        Training envs (default the hyperparameter file's) in one process (``"dummy"``) or
+        in subprocesses (``"subproc"``).
+    eval_freq, eval_episodes
+        Periodic evaluation on its own env (no shaping, no curriculum); 0 turns it off.
+    max_episode_steps
+        ``None``: :func:`default_max_episode_steps`; 0: the env's own limit only.
+    reward_scale
+        ``None``: 1.0 with potential shaping, else 0.1.
+    shaping, shaping_kwargs
+        ``"none"`` or ``"potential"`` (:class:`baselines.rl.features.ShapingWrapper`).
+    preplaced
+        Share of training episodes that start with parts already placed (curriculum).
+    hyperparams_file, overrides
+        The rl-zoo3 file (default :data:`DEFAULT_HYPERPARAMS_FILE`) and replacements.
+    torch_threads, cpu_budget_s, progress, verbose
+        Torch threads; stop after this much CPU time of this process (``vec_env="subproc"``
+        workers are not counted; the sidecar records the steps taken); a progress bar; SB3's
+        verbosity.
     """
-    import numpy as np
-    import torch
-    from stable_baselines3.common.callbacks import CallbackList, EvalCallback
-    from stable_baselines3.common.logger import configure
-    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
-    if algo not in ("ppo", "sac"):
-        raise ValueError(f"algo must be 'ppo' or 'sac', got {algo!r}")
-    if her and algo != "sac":
-        raise ValueError("--her needs --algo sac (HER relabels an off-policy replay buffer)")
-    if recurrent and algo != "ppo":
-        raise ValueError("--recurrent needs --algo ppo (sb3-contrib RecurrentPPO)")
-    if her and shaping != "none":
-        raise ValueError(
-            "shaping is not a function of the goals alone, so HER's relabelled rewards would "
-            "drop it; use --shaping none with --her"
-        )
-    if steps < 1:
-        raise ValueError(f"steps must be >= 1, got {steps}")
-    if vec_env not in ("dummy", "subproc"):
-        raise ValueError(f"vec_env must be 'dummy' or 'subproc', got {vec_env!r}")
-    name = "recurrentppo" if recurrent else algo
-    hp = hyperparameters(name, her, hyperparams_file)
-    hp.update(overrides or {})
-    n = int(n_envs if n_envs is not None else hp.pop("n_envs", 1))
+    algo: str = "ppo"
+    her: bool = False
+    recurrent: bool = False
+    n_parts: int = 1
+    difficulty: str | float | None = None
+    noise: str | float = "medium"
+    noise_model: str = "gaussian"
+    estimator: str = "opt-pf"
+    estimator_kwargs: dict[str, Any] | None = None
+    steps: int = 100_000
+    seed: int = 0
+    out: str | Path = "runs/rl"
+    n_envs: int | None = None
+    vec_env: str = "dummy"
+    eval_freq: int = 25_000
+    eval_episodes: int = 10
+    max_episode_steps: int | None = None
+    reward_scale: float | None = None
+    shaping: str = "none"
+    shaping_kwargs: dict[str, Any] | None = None
+    preplaced: float = 0.0
+    hyperparams_file: str | Path | None = None
+    overrides: dict[str, Any] | None = None
+    torch_threads: int = 1
+    cpu_budget_s: float | None = None
+    progress: bool = True
+    verbose: int = 0
+
+    def __post_init__(self) -> None:
+        if self.algo not in ("ppo", "sac"):
+            raise ValueError(f"algo must be 'ppo' or 'sac', got {self.algo!r}")
+        if self.her and self.algo != "sac":
+            raise ValueError("--her needs --algo sac (HER relabels an off-policy replay buffer)")
+        if self.recurrent and self.algo != "ppo":
+            raise ValueError("--recurrent needs --algo ppo (sb3-contrib RecurrentPPO)")
+        if self.her and self.shaping != "none":
+            raise ValueError(
+                "shaping is not a function of the goals alone, so HER's relabelled rewards "
+                "would drop it; use --shaping none with --her"
+            )
+        if self.steps < 1:
+            raise ValueError(f"steps must be >= 1, got {self.steps}")
+        if self.vec_env not in ("dummy", "subproc"):
+            raise ValueError(f"vec_env must be 'dummy' or 'subproc', got {self.vec_env!r}")
+        if self.n_envs is not None and self.n_envs < 1:
+            raise ValueError(f"n_envs must be >= 1, got {self.n_envs}")
+
+    @property
+    def name(self) -> str:
+        """The algorithm's name and the saved model's file stem (:data:`ALGOS`)."""
+        return "recurrentppo" if self.recurrent else self.algo
+
+
+class _Settings(NamedTuple):
+    """What :func:`train` derives from a :class:`TrainConfig` before it starts."""
+
+    hp: dict[str, Any]  # hyperparameters passed to the algorithm (without n_envs, policy)
+    policy: str
+    n_envs: int
+    max_episode_steps: int
+    est_kwargs: dict[str, Any]
+    reward_scale: float
+    shaping_kwargs: dict[str, Any] | None
+
+
+def _settings(cfg: TrainConfig) -> _Settings:
+    hp = hyperparameters(cfg.name, cfg.her, cfg.hyperparams_file)
+    hp.update(cfg.overrides or {})
+    n = int(cfg.n_envs if cfg.n_envs is not None else hp.pop("n_envs", 1))
     hp.pop("n_envs", None)
     if n < 1:
-        raise ValueError(f"n_envs must be >= 1, got {n}")
-    if max_episode_steps is None:
-        max_episode_steps = default_max_episode_steps(n_parts)
-    est_kwargs = _explicit_estimator_kwargs(estimator, estimator_kwargs)
+        raise ValueError(f"n_envs must be >= 1, got {n} (from the hyperparameter file)")
+    max_steps = cfg.max_episode_steps
+    if max_steps is None:
+        max_steps = default_max_episode_steps(cfg.n_parts)
+    reward_scale = cfg.reward_scale
     if reward_scale is None:
-        reward_scale = 1.0 if shaping == "potential" else 0.1
-    if shaping == "potential":
+        reward_scale = 1.0 if cfg.shaping == "potential" else 0.1
+    shaping_kwargs = cfg.shaping_kwargs
+    if cfg.shaping == "potential":
         shaping_kwargs = {**SHAPING_DEFAULTS, **(shaping_kwargs or {})}
-    gamma = float(hp.get("gamma", 0.99))
-    torch.set_num_threads(int(torch_threads))
-    out_dir = Path(out)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    policy = hp.pop("policy")
+    return _Settings(
+        hp=hp,
+        policy=policy,
+        n_envs=n,
+        max_episode_steps=max_steps,
+        est_kwargs=_explicit_estimator_kwargs(cfg.estimator, cfg.estimator_kwargs),
+        reward_scale=reward_scale,
+        shaping_kwargs=shaping_kwargs,
+    )
+
+
+def _vec_envs(cfg: TrainConfig, st: _Settings) -> tuple[Any, Any]:
+    """The training envs (seeds ``seed + rank``) and the evaluation env (no shaping, no
+    curriculum: it runs the task itself)."""
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
     env_kwargs: dict[str, Any] = dict(
-        n_parts=n_parts,
-        difficulty=difficulty,
-        noise=noise,
-        noise_model=noise_model,
-        estimator=estimator,
-        estimator_kwargs=est_kwargs,
-        max_episode_steps=max_episode_steps or None,
-        reward_scale=reward_scale,
-        gamma=gamma,
+        n_parts=cfg.n_parts,
+        difficulty=cfg.difficulty,
+        noise=cfg.noise,
+        noise_model=cfg.noise_model,
+        estimator=cfg.estimator,
+        estimator_kwargs=st.est_kwargs,
+        max_episode_steps=st.max_episode_steps or None,
+        reward_scale=st.reward_scale,
+        gamma=float(st.hp.get("gamma", 0.99)),
     )
 
     def factory(rank: int, training: bool) -> Callable[[], Any]:
-        # evaluation envs run the task itself: no shaping, no curriculum
         def _make() -> Any:
             return make_env(
                 **env_kwargs,
-                shaping=shaping if training else "none",
-                shaping_kwargs=shaping_kwargs,
-                seed=seed + rank,
-                preplaced=preplaced if training else 0.0,
+                shaping=cfg.shaping if training else "none",
+                shaping_kwargs=st.shaping_kwargs,
+                seed=cfg.seed + rank,
+                preplaced=cfg.preplaced if training else 0.0,
             )
 
         return _make
 
-    vec_cls: Any = SubprocVecEnv if vec_env == "subproc" else DummyVecEnv
-    venv = vec_cls([factory(i, True) for i in range(n)])
-    venv.seed(seed)
+    vec_cls: Any = SubprocVecEnv if cfg.vec_env == "subproc" else DummyVecEnv
+    venv = vec_cls([factory(i, True) for i in range(st.n_envs)])
+    venv.seed(cfg.seed)
     eval_env = DummyVecEnv([factory(10_000, False)])
-    eval_env.seed(seed + 1_000_000)
+    eval_env.seed(cfg.seed + 1_000_000)
+    return venv, eval_env
 
+
+def _make_model(cfg: TrainConfig, st: _Settings, venv: Any, out_dir: Path) -> Any:
+    """The SB3 (or sb3-contrib) model, logging to ``out_dir``."""
     from sb3_contrib import RecurrentPPO
     from stable_baselines3 import PPO, SAC, HerReplayBuffer
+    from stable_baselines3.common.logger import configure
 
-    cls: Any = {"ppo": PPO, "sac": SAC, "recurrentppo": RecurrentPPO}[name]
+    cls: Any = {"ppo": PPO, "sac": SAC, "recurrentppo": RecurrentPPO}[cfg.name]
+    hp = dict(st.hp)
     if hp.get("replay_buffer_class") == "HerReplayBuffer":
         hp["replay_buffer_class"] = HerReplayBuffer
-    policy = hp.pop("policy")
-    model = cls(policy, venv, seed=seed, device="cpu", verbose=verbose, **hp)
-    model.set_logger(configure(str(out_dir), _log_formats(verbose)))
+    model = cls(st.policy, venv, seed=cfg.seed, device="cpu", verbose=cfg.verbose, **hp)
+    model.set_logger(configure(str(out_dir), _log_formats(cfg.verbose)))
+    return model
+
+
+def _callbacks(
+    cfg: TrainConfig, st: _Settings, eval_env: Any, out_dir: Path, cpu0: float
+) -> list[Any]:
+    """Periodic evaluation (best model kept), the progress bar and the CPU budget."""
+    from stable_baselines3.common.callbacks import EvalCallback
 
     callbacks: list[Any] = []
-    if eval_freq > 0:
+    if cfg.eval_freq > 0:
         callbacks.append(
             EvalCallback(
                 eval_env,
-                n_eval_episodes=int(eval_episodes),
-                eval_freq=max(int(eval_freq) // n, 1),
+                n_eval_episodes=int(cfg.eval_episodes),
+                eval_freq=max(int(cfg.eval_freq) // st.n_envs, 1),
                 best_model_save_path=str(out_dir / "best"),
                 log_path=str(out_dir / "eval"),
                 deterministic=True,
-                verbose=verbose,
+                verbose=cfg.verbose,
             )
         )
-    if progress:
-        callbacks.append(_progress_callback(int(steps)))
-    cpu0, wall0 = _cpu_seconds(), time.perf_counter()
-    if cpu_budget_s:
-        callbacks.append(_budget_callback(float(cpu_budget_s), cpu0))
-    model.learn(total_timesteps=int(steps), callback=CallbackList(callbacks))
-    venv.close()
-    eval_env.close()
-    cpu, wall = _cpu_seconds() - cpu0, time.perf_counter() - wall0
+    if cfg.progress:
+        callbacks.append(_progress_callback(int(cfg.steps)))
+    if cfg.cpu_budget_s:
+        callbacks.append(_budget_callback(float(cfg.cpu_budget_s), cpu0))
+    return callbacks
 
-    from leaderboard.records import versions
 
+def _sidecar(
+    cfg: TrainConfig, st: _Settings, model: Any, cpu: float, wall: float, out_dir: Path
+) -> dict[str, Any]:
+    """The model's sidecar: what was trained, how, on which versions, and its evaluations."""
+    import numpy as np
+
+    from parts_env.provenance import versions
+
+    hp = st.hp  # classes named by their names, as the file gives them
     meta: dict[str, Any] = {
         "format": 1,
-        "algo": name,
-        "her": bool(her),
-        "label": model_label(name, estimator, est_kwargs),
-        "estimator": estimator,
-        "estimator_kwargs": est_kwargs,
+        "algo": cfg.name,
+        "her": bool(cfg.her),
+        "label": model_label(cfg.name, cfg.estimator, st.est_kwargs),
+        "estimator": cfg.estimator,
+        "estimator_kwargs": st.est_kwargs,
         "env_id": "PartsRearrange-v2",
         "env_kwargs": dict(
-            n_parts=n_parts, difficulty=difficulty, noise=noise, noise_model=noise_model
+            n_parts=cfg.n_parts,
+            difficulty=cfg.difficulty,
+            noise=cfg.noise,
+            noise_model=cfg.noise_model,
         ),
-        "max_episode_steps": max_episode_steps or None,
+        "max_episode_steps": st.max_episode_steps or None,
         "features": "baselines.rl.features:features",
-        "reward_scale": reward_scale,
-        "shaping": shaping,
-        "shaping_kwargs": dict(shaping_kwargs or {}),
-        "preplaced": preplaced,
-        "seed": seed,
+        "reward_scale": st.reward_scale,
+        "shaping": cfg.shaping,
+        "shaping_kwargs": dict(st.shaping_kwargs or {}),
+        "preplaced": cfg.preplaced,
+        "seed": cfg.seed,
         "steps": int(model.num_timesteps),
-        "steps_requested": int(steps),
-        "cpu_budget_s": cpu_budget_s,
-        "n_envs": n,
-        "vec_env": vec_env,
+        "steps_requested": int(cfg.steps),
+        "cpu_budget_s": cfg.cpu_budget_s,
+        "n_envs": st.n_envs,
+        "vec_env": cfg.vec_env,
         "hyperparams": {k: (v.__name__ if isinstance(v, type) else v) for k, v in hp.items()}
-        | {"policy": policy},
+        | {"policy": st.policy},
         "cpu_time_s": round(cpu, 1),
         # SubprocVecEnv workers are children of SB3's forkserver, not of this process
-        "cpu_time_scope": "this process" if vec_env == "dummy" else "learner process only",
+        "cpu_time_scope": "this process" if cfg.vec_env == "dummy" else "learner process only",
         "wall_time_s": round(wall, 1),
-        "torch_threads": int(torch_threads),
+        "torch_threads": int(cfg.torch_threads),
         "versions": versions(),
     }
     try:
@@ -520,7 +599,42 @@ def train(
                 else None
             ),
         }
-    path = out_dir / f"{name}.zip"
+    return meta
+
+
+def train(config: TrainConfig | None = None, /, **kwargs: Any) -> Path:
+    """Train one model and save it with its sidecar; returns the model's path.
+
+    Parameters
+    ----------
+    config : TrainConfig, optional
+        The run; keyword arguments are :class:`TrainConfig` fields and replace the config's
+        (``train(n_parts=2, steps=10_000)`` is ``train(TrainConfig(n_parts=2, steps=10_000))``).
+
+    Returns
+    -------
+    Path
+        ``out/ALGO.zip``; its sidecar is ``out/ALGO.json`` (the best periodic evaluation's
+        model, if any, is ``out/best/best_model.zip``).
+    """
+    import torch
+    from stable_baselines3.common.callbacks import CallbackList
+
+    cfg = dataclasses.replace(config, **kwargs) if config is not None else TrainConfig(**kwargs)
+    st = _settings(cfg)
+    torch.set_num_threads(int(cfg.torch_threads))
+    out_dir = Path(cfg.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    venv, eval_env = _vec_envs(cfg, st)
+    model = _make_model(cfg, st, venv, out_dir)
+    cpu0, wall0 = _cpu_seconds(), time.perf_counter()
+    callbacks = _callbacks(cfg, st, eval_env, out_dir, cpu0)
+    model.learn(total_timesteps=int(cfg.steps), callback=CallbackList(callbacks))
+    venv.close()
+    eval_env.close()
+    cpu, wall = _cpu_seconds() - cpu0, time.perf_counter() - wall0
+    meta = _sidecar(cfg, st, model, cpu, wall, out_dir)
+    path = out_dir / f"{cfg.name}.zip"
     model.save(path)
     _write_json(path.with_suffix(".json"), meta)
     best = out_dir / "best" / "best_model.zip"
@@ -579,6 +693,16 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument(
         "--recurrent", action="store_true", help="PPO with an LSTM (sb3-contrib RecurrentPPO)"
     )
+    _add_task_arguments(p)
+    _add_run_arguments(p)
+    _add_reward_arguments(p)
+    _add_algorithm_arguments(p)
+    p.set_defaults(func=cmd_train)
+    return p
+
+
+def _add_task_arguments(p: argparse.ArgumentParser) -> None:
+    """The task and the belief the policy sees."""
     p.add_argument("--parts", type=int, default=1, help="number of parts p (default 1)")
     p.add_argument(
         "--difficulty",
@@ -600,6 +724,10 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
         metavar="JSON",
         help="estimator keyword arguments, e.g. '{\"n_particles\": 100}'",
     )
+
+
+def _add_run_arguments(p: argparse.ArgumentParser) -> None:
+    """Steps, seed, output, parallel envs, evaluation."""
     p.add_argument("--steps", type=int, default=100_000, help="environment steps (total)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
@@ -614,6 +742,10 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
         "--eval-freq", type=int, default=25_000, help="evaluate every F steps (0: never)"
     )
     p.add_argument("--eval-episodes", type=int, default=10, help="episodes per evaluation")
+
+
+def _add_reward_arguments(p: argparse.ArgumentParser) -> None:
+    """Episode limit, reward scale, shaping and the curriculum."""
     p.add_argument(
         "--max-episode-steps",
         type=int,
@@ -649,6 +781,10 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
         '{"scale": 1, "env_weight": 0.01, "success_bonus": 10}; also w_goal, w_bearing, '
         "grasp_bonus)",
     )
+
+
+def _add_algorithm_arguments(p: argparse.ArgumentParser) -> None:
+    """Hyperparameters, threads, the CPU budget, output verbosity."""
     p.add_argument(
         "--hyperparams", default=None, metavar="YML", help="rl-zoo3 file (default: shipped)"
     )
@@ -669,8 +805,6 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--verbose", type=int, default=0)
-    p.set_defaults(func=cmd_train)
-    return p
 
 
 def cmd_train(args: argparse.Namespace) -> int:
