@@ -83,6 +83,27 @@ def _unpack3(m: Any) -> tuple[float, ...]:
 
 
 @njit(cache=True, inline="always")
+def _quadratic_terms(prec: Any) -> tuple[float, ...]:
+    """``P⁻¹``'s coefficients of ``rᵀ P⁻¹ r``: the diagonal, then twice the off-diagonal."""
+    return (
+        prec[0, 0], prec[1, 1], prec[2, 2], 2.0 * prec[0, 1], 2.0 * prec[0, 2], 2.0 * prec[1, 2]
+    )  # fmt: skip
+
+
+@njit(cache=True, inline="always")
+def _store(
+    b: int, i: int, y0: float, y1: float, y2: float, q: float, log_norm: float, logw: Any,
+    x_out: Any, lw_out: Any, q_out: Any,
+) -> None:  # fmt: skip
+    """Particle ``i`` of row ``b``: its pose (heading wrapped), ``q`` and its log-weight."""
+    x_out[b, 0, i] = y0
+    x_out[b, 1, i] = y1
+    x_out[b, 2, i] = _wrap(y2)
+    q_out[b, i] = q
+    lw_out[b, i] = logw[b, i] + (log_norm - 0.5 * q)
+
+
+@njit(cache=True, inline="always")
 def _start_row(b: int, x: Any, f: Any, d: Any, use_f: bool, x_out: Any) -> None:
     """``x_out[b] =`` the propagated particles ``f[b]``, or ``x[b] + d[b]``."""
     n = x.shape[2]
@@ -107,8 +128,7 @@ def _optimal_row(
     n = x_out.shape[2]
     g00, g01, g02, g10, g11, g12, g20, g21, g22 = _unpack3(gain)
     l00, l01, l02, l10, l11, l12, l20, l21, l22 = _unpack3(chol)
-    p00, p11, p22 = prec[0, 0], prec[1, 1], prec[2, 2]
-    p01, p02, p12 = 2.0 * prec[0, 1], 2.0 * prec[0, 2], 2.0 * prec[1, 2]
+    p00, p11, p22, p01, p02, p12 = _quadratic_terms(prec)
     z0, z1, z2 = z[b, 0], z[b, 1], z[b, 2]
     for i in range(n):
         f0, f1, f2 = x_out[b, 0, i], x_out[b, 1, i], x_out[b, 2, i]
@@ -121,11 +141,7 @@ def _optimal_row(
         y2 = ((g20 * r0 + g21 * r1 + g22 * r2) + f2) + (l20 * e0 + l21 * e1 + l22 * e2)
         q = p00 * r0 * r0 + p11 * r1 * r1 + p22 * r2 * r2
         q = q + p01 * r0 * r1 + p02 * r0 * r2 + p12 * r1 * r2
-        x_out[b, 0, i] = y0
-        x_out[b, 1, i] = y1
-        x_out[b, 2, i] = _wrap(y2)
-        q_out[b, i] = q
-        lw_out[b, i] = logw[b, i] + (log_norm - 0.5 * q)
+        _store(b, i, y0, y1, y2, q, log_norm, logw, x_out, lw_out, q_out)
 
 
 @njit(cache=True, inline="always")
@@ -136,8 +152,7 @@ def _prior_row(
     """The prior as proposal (SIR): ``y = f + L ε``, weighted by ``N(z; y, R)``."""
     n = x_out.shape[2]
     l00, l01, l02, l10, l11, l12, l20, l21, l22 = _unpack3(chol)
-    p00, p11, p22 = prec[0, 0], prec[1, 1], prec[2, 2]
-    p01, p02, p12 = 2.0 * prec[0, 1], 2.0 * prec[0, 2], 2.0 * prec[1, 2]
+    p00, p11, p22, p01, p02, p12 = _quadratic_terms(prec)
     z0, z1, z2 = z[b, 0], z[b, 1], z[b, 2]
     for i in range(n):
         f0, f1, f2 = x_out[b, 0, i], x_out[b, 1, i], x_out[b, 2, i]
@@ -150,11 +165,7 @@ def _prior_row(
         r2 = _wrap(z2 - y2)
         q = p00 * r0 * r0 + p11 * r1 * r1 + p22 * r2 * r2
         q = q + p01 * r0 * r1 + p02 * r0 * r2 + p12 * r1 * r2
-        x_out[b, 0, i] = y0
-        x_out[b, 1, i] = y1
-        x_out[b, 2, i] = _wrap(y2)
-        q_out[b, i] = q
-        lw_out[b, i] = logw[b, i] + (log_norm - 0.5 * q)
+        _store(b, i, y0, y1, y2, q, log_norm, logw, x_out, lw_out, q_out)
 
 
 @njit(cache=True)

@@ -26,16 +26,9 @@ from typing import Any
 
 import numpy as np
 
+from parts_env.task import parse_difficulty, parse_noise
+
 __all__ = ["main"]
-
-
-def _difficulty(value: str) -> str | float | None:
-    if value.lower() in ("none", "null"):
-        return None
-    try:
-        return float(value)
-    except ValueError:
-        return value
 
 
 def _add_episode(sub: Any) -> None:
@@ -49,7 +42,7 @@ def _add_episode(sub: Any) -> None:
     p.add_argument("--parts", type=int, default=6, help="number of parts p (default 6)")
     p.add_argument(
         "--difficulty",
-        type=_difficulty,
+        type=parse_difficulty,
         default=None,
         help="easy | medium | hard | a float | none (default: medium for p >= 2)",
     )
@@ -133,12 +126,9 @@ def _cmd_episode(args: argparse.Namespace) -> int:
     import parts_env  # noqa: F401  (registers the env)
     from leaderboard.episode import run_episode
     from leaderboard.methods import build_estimator, build_policy
+    from parts_env.env import side_stream
 
-    noise: str | float = args.noise
-    try:
-        noise = float(args.noise)
-    except ValueError:
-        pass
+    noise = parse_noise(args.noise)
     render_mode = "rgb_array" if args.gif else None
     if render_mode:
         os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
@@ -157,7 +147,7 @@ def _cmd_episode(args: argparse.Namespace) -> int:
         estimator = None
         if args.estimator is not None:
             estimator = build_estimator(method.estimator, dict(method.estimator_kwargs), env)
-        rng = np.random.default_rng(np.random.SeedSequence(args.seed, spawn_key=(3,)))
+        rng = np.random.default_rng(side_stream(args.seed))
         result = run_episode(
             env,
             policy,

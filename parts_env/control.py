@@ -486,37 +486,33 @@ def _engage_rows(poses: Any, parts: Any, c: Any, prm: Any, add: bool, out: Any) 
             out[r, 2] = dth
 
 
-def _move_obstacles(
-    x: float, y: float, qx: float, qy: float, bo: Any, cr: Any, fr: Any, cq: Any, fq: Any
-) -> tuple[float, float, float, float, float]:
-    """The obstacle sums of ``∇ log β`` for the robot at ``(x, y)`` and the carried part at
-    ``(qx, qy)`` (``Σ_j w_j e_j`` each, ``w_j = 1 / max(||e_j||² − c_j², floor_j)``), and the
-    smallest gap to the other parts ``bo``."""
-    srx = 0.0
-    sry = 0.0
-    sqx = 0.0
-    sqy = 0.0
+def _obstacle_sum(x: float, y: float, bo: Any, c: Any, floor: Any) -> tuple[float, float, float]:
+    """``Σ_j w_j (p − b_j)`` with ``w_j = 1 / max(||p − b_j||² − c_j², floor_j)`` for a disk at
+    ``p = (x, y)`` among the parts ``bo``, and its smallest gap ``min_j ||p − b_j|| − c_j``."""
+    sx = 0.0
+    sy = 0.0
     gmin = math.inf
     for j in range(bo.shape[0]):
         ex = x - bo[j, 0]
         ey = y - bo[j, 1]
         n2 = ex * ex
         n2 += ey * ey
-        c = cr[j]
-        w = 1.0 / max(n2 - c * c, fr[j])
-        srx += w * ex
-        sry += w * ey
-        gmin = min(gmin, math.sqrt(n2) - c)
-        ex = qx - bo[j, 0]
-        ey = qy - bo[j, 1]
-        n2 = ex * ex
-        n2 += ey * ey
-        c = cq[j]
-        w = 1.0 / max(n2 - c * c, fq[j])
-        sqx += w * ex
-        sqy += w * ey
-        gmin = min(gmin, math.sqrt(n2) - c)
-    return srx, sry, sqx, sqy, gmin
+        cj = c[j]
+        w = 1.0 / max(n2 - cj * cj, floor[j])
+        sx += w * ex
+        sy += w * ey
+        gmin = min(gmin, math.sqrt(n2) - cj)
+    return sx, sy, gmin
+
+
+def _move_obstacles(
+    x: float, y: float, qx: float, qy: float, bo: Any, cr: Any, fr: Any, cq: Any, fq: Any
+) -> tuple[float, float, float, float, float]:
+    """:func:`_obstacle_sum` of the robot at ``(x, y)`` and of the carried part at
+    ``(qx, qy)``, and the smallest of their gaps to the other parts."""
+    srx, sry, gr = _obstacle_sum(x, y, bo, cr, fr)
+    sqx, sqy, gq = _obstacle_sum(qx, qy, bo, cq, fq)
+    return srx, sry, sqx, sqy, min(gr, gq)
 
 
 def _move_rows(poses: Any, bo: Any, c: Any, prm: Any, offset: float, add: bool, out: Any) -> None:
@@ -599,10 +595,11 @@ def _numba_kernels() -> Any:
             _NUMBA = False
         else:
             jit = numba.njit(cache=True)
-            global _wrap1, _wall_push, _move_obstacles
+            global _wrap1, _wall_push, _obstacle_sum, _move_obstacles
             inline = numba.njit(cache=True, inline="always")
             _wrap1 = inline(_wrap1)
             _wall_push = inline(_wall_push)
+            _obstacle_sum = inline(_obstacle_sum)
             _move_obstacles = inline(_move_obstacles)
             _NUMBA = (jit(_engage_rows), jit(_move_rows))
     return _NUMBA or None

@@ -17,10 +17,39 @@ from parts_env.physics import CONTACT_KINDS, PhysicsParams, StepEvents, World
 from parts_env.spaces import action_space, make_observation_space
 from parts_env.task import Task, make_task
 
-__all__ = ["REWARD_TYPES", "PartsRearrangeEnv", "TrueState"]
+__all__ = [
+    "ENV_STREAMS",
+    "REWARD_TYPES",
+    "PartsRearrangeEnv",
+    "TrueState",
+    "env_streams",
+    "side_stream",
+]
 
 FloatArray = NDArray[np.float64]
 ObsDict = dict[str, NDArray[np.float32]]
+
+#: The env's random streams, in spawn order: ``reset(seed=s)`` uses the children of
+#: ``SeedSequence(s)`` (:func:`env_streams`).
+ENV_STREAMS: tuple[str, ...] = ("layout", "sensor", "actuation")
+
+
+def env_streams(seed: int | np.random.SeedSequence) -> list[np.random.SeedSequence]:
+    """The layout, sensor and actuation streams of ``reset(seed=seed)`` (:data:`ENV_STREAMS`).
+
+    The eq. 9 truth draws its readings and actuation noise from the same children, so the two
+    truths share noise for one seed.
+    """
+    ss = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
+    return ss.spawn(len(ENV_STREAMS))
+
+
+def side_stream(seed: int) -> np.random.SeedSequence:
+    """A stream independent of the env's own for ``seed``: the next child of
+    ``SeedSequence(seed)`` after :func:`env_streams`' (an estimator run beside the env, as in
+    ``parts-bench episode --seed``)."""
+    return np.random.SeedSequence(seed, spawn_key=(len(ENV_STREAMS),))
+
 
 #: Reward options of :class:`PartsRearrangeEnv`.
 REWARD_TYPES: tuple[str, ...] = ("dense", "sparse")
@@ -275,7 +304,7 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
             ss = np.random.SeedSequence(seed)
         else:
             ss = np.random.SeedSequence(self.np_random.integers(0, 2**63, size=4).tolist())
-        layout_ss, meas_ss, act_ss = ss.spawn(3)
+        layout_ss, meas_ss, act_ss = env_streams(ss)
         self._layout_rng = np.random.default_rng(layout_ss)
         self._meas_rng = np.random.default_rng(meas_ss)
         self._act_rng = np.random.default_rng(act_ss)

@@ -28,6 +28,8 @@ __all__ = [
     "PROCESS_VARIANCE",
     "Task",
     "make_task",
+    "parse_difficulty",
+    "parse_noise",
     "resolve_difficulty",
     "resolve_noise",
 ]
@@ -47,6 +49,26 @@ FloatArray = NDArray[np.float64]
 def _check(cond: bool, message: str) -> None:
     if not cond:
         raise ValueError(message)
+
+
+def parse_difficulty(text: str) -> str | float | None:
+    """A difficulty as given on a command line: a level name, a number, or ``none``/``null``
+    (the default for the number of parts); checked later by :func:`resolve_difficulty`."""
+    if text.lower() in ("none", "null"):
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        return text
+
+
+def parse_noise(text: str) -> str | float:
+    """A noise level as given on a command line: a level name or a variance (checked later by
+    :func:`resolve_noise`)."""
+    try:
+        return float(text)
+    except ValueError:
+        return text
 
 
 def resolve_noise(noise: str | float) -> float:

@@ -43,6 +43,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
 
+from parts_env.task import parse_difficulty, parse_noise
+
 __all__ = [
     "ALGOS",
     "DEFAULT_HYPERPARAMS_FILE",
@@ -649,22 +651,6 @@ def _write_json(path: Path, data: dict[str, Any]) -> None:
     shutil.move(str(tmp), str(path))
 
 
-def _difficulty(value: str) -> str | float | None:
-    if value.lower() in ("none", "null"):
-        return None
-    try:
-        return float(value)
-    except ValueError:
-        return value
-
-
-def _noise(value: str) -> str | float:
-    try:
-        return float(value)
-    except ValueError:
-        return value
-
-
 def _json_dict(value: str) -> dict[str, Any]:
     try:
         out = json.loads(value)
@@ -706,11 +692,11 @@ def _add_task_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--parts", type=int, default=1, help="number of parts p (default 1)")
     p.add_argument(
         "--difficulty",
-        type=_difficulty,
+        type=parse_difficulty,
         default=None,
         help="easy | medium | hard | a float | none (default: medium for p >= 2)",
     )
-    p.add_argument("--noise", type=_noise, default="medium", help="none|low|medium|high")
+    p.add_argument("--noise", type=parse_noise, default="medium", help="none|low|medium|high")
     p.add_argument(
         "--noise-model", default="gaussian", choices=["gaussian", "student_t", "outliers"]
     )
