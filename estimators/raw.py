@@ -29,11 +29,13 @@ class RawEstimator:
         self._rb = floored_cov(task.part_meas_cov, task.variance_floor)
         return self._estimate(obs)
 
-    def step(self, action: NDArray[np.floating], obs: dict[str, Any]) -> Estimate:
-        """Report ``obs`` (``action`` is only checked)."""
+    def step(self, action: NDArray[np.floating] | None, obs: dict[str, Any]) -> Estimate:
+        """Report ``obs`` (``action`` is only checked; ``None``, a withheld command, is
+        accepted: the reading needs no motion model)."""
         if self._task is None:
             raise RuntimeError("call reset(obs, task, rng=...) before step()")
-        command_displacement(action, self._task)
+        if action is not None:
+            command_displacement(action, self._task)
         return self._estimate(obs)
 
     def _estimate(self, obs: dict[str, Any]) -> Estimate:

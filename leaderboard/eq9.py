@@ -50,8 +50,10 @@ from leaderboard.methods import build_estimator, build_policy
 from leaderboard.outcome import episode_outcome
 from leaderboard.records import MethodSpec
 from leaderboard.suites import EpisodeSpec
-from parts_env.env import PartsRearrangeEnv
+from parts_env.control import Subtask
+from parts_env.env import PartsRearrangeEnv, env_streams
 from parts_env.geometry import grasp_candidate, wrap_angle
+from parts_env.metrics import success as all_placed
 from parts_env.spaces import observation_size
 from parts_env.task import Task
 
@@ -110,6 +112,12 @@ def _obs(
         "achieved_goal": z_parts.reshape(-1).astype(np.float32),
         "desired_goal": task.goals_array.reshape(-1).astype(np.float32),
     }
+
+
+def _plan(subtask: Subtask | None) -> tuple[str, int] | None:
+    """The subtask a controller's last action followed, as (phase, part); None after a
+    grip-only step (the closed-loop map is then the identity)."""
+    return None if subtask is None else (subtask.phase, subtask.part)
 
 
 class _Truth:
@@ -234,6 +242,7 @@ def simulate_eq9(
 
     keep(est)
     phase = ["engage"]
+    plan_differs = 0
     jac: list[FloatArray] = []
     kurt: list[float] = []
     success = False
@@ -243,6 +252,7 @@ def simulate_eq9(
         belief_ctrl.act(est, obs)
         obs_true = _obs(task, x, b, closed, held, None)
         action = ctrl.act(_Truth(x.copy(), b.copy()), obs_true)
+        plan_differs += _plan(belief_ctrl.subtask) != _plan(ctrl.subtask)
         jac.append(
             ctrl.closed_loop_jacobian(x[None])[0] if jacobian == "analytic" else _fd(ctrl, x)
         )
@@ -265,7 +275,7 @@ def simulate_eq9(
         sq_err.append(float(np.sum((np.asarray(est.robot_mean)[:2] - x[:2]) ** 2)))
         keep(est)
         phase.append("move" if held is not None else "engage")
-        if bool(np.all(np.hypot(*(b - task.goals_array).T) <= task.goal_tol)):
+        if all_placed(b, task):
             success = True
             break
     f = np.array(jac)
@@ -305,6 +315,10 @@ def simulate_eq9(
         "nees_parts": parts_nees["nees"],
         "nees_parts_inside": parts_nees["inside"],
         "steps": len(phase) - 1,
+        # steps on which the belief's controller planned another subtask (target part or
+        # phase, or the law against a grip-only step) than the truth's: the closed-loop
+        # motion model is then not the truth's
+        "plan_differs": plan_differs / max(len(phase) - 1, 1),
         "success": success,
         "outcome": outcome,
         "rmse_robot": float(np.sqrt(np.mean(sq_err))),
@@ -359,7 +373,7 @@ def evaluate_eq9(method: MethodSpec, episode: EpisodeSpec) -> dict[str, Any]:
         env,
         defaults=episode.estimator_defaults,
     )
-    _, meas, act = np.random.SeedSequence(episode.env_seed).spawn(3)
+    _, meas, act = env_streams(episode.env_seed)
     out = simulate_eq9(
         task,
         st.robot,

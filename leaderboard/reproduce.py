@@ -1462,6 +1462,29 @@ def _buys(rels: Mapping[str, Mapping[str, stats.CI]]) -> str:
     return "; ".join(out) + "." if out else "no paired records."
 
 
+def _plan_lines(recs: Iterable[Rec], noises: Sequence[str]) -> list[str]:
+    """Why the closed-loop model can lose without the truth's plan: the share of steps on
+    which the plan of the controller run on the filter's estimate (its motion model) is not
+    the truth's (``plan_differs`` of the eq. 9 records)."""
+    recs = list(recs)
+    cells = []
+    for noise in noises:
+        vals = [_num(r["metrics"].get("plan_differs")) for r in recs if _cell_is(noise=noise)(r)]
+        if vals and all(np.isfinite(vals)):
+            ci = stats.bootstrap_ci([100.0 * v for v in vals])
+            cells.append(f"{noise} {ci.estimate:.0f} % [{ci.low:.0f}, {ci.high:.0f}]")
+    if not cells:
+        return []
+    return [
+        "The closed-loop model is the truth's only while the filter's controller, which "
+        "plans on the filter's estimate, follows the truth's plan. Steps on which it plans "
+        "another subtask (another target part or phase, or the law against a grip-only "
+        f"step), mean over `{PF.label}`'s runs: " + "; ".join(cells) + ". On those steps the "
+        "closed-loop model predicts a motion the truth does not make.",
+        "",
+    ]
+
+
 def _withheld_section(recs: Sequence[Rec], name: str | None, known: str) -> list[str]:
     """The central finding in two parts: the command known (paper-v2: the Kalman filter is
     exact by construction) and withheld (withheld-v2: what the closed-loop model buys)."""
@@ -1563,6 +1586,7 @@ def _withheld_section(recs: Sequence[Rec], name: str | None, known: str) -> list
     )
     md += ["", *[f"- {v}" for v in verdicts], ""]
     md += [f"**What the seed's closed-loop model buys** (robot RMSE, paired): {_buys(rels)}", ""]
+    md += _plan_lines(by_label.get(PF.label, {}).values(), noises)
     # the bounds depend on the true trajectory only: the same for every method of a run
     brows = []
     for noise in noises:

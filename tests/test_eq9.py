@@ -161,3 +161,34 @@ def test_eq10_failures_are_classified() -> None:
     assert val == sum(r["seed_valid"]) and 0 <= dec <= val
     seed = np.sqrt(np.array(r["bound_seed_sq"]))[np.array(r["seed_valid"])]
     assert dec == int(np.sum(seed < 3e-6 * (1 + 1e-6)))
+
+
+def test_plan_differs_counts_the_steps_the_two_plans_part() -> None:
+    """``plan_differs``: 0 when the belief's controller sees the truth (noise-free readings,
+    an estimate equal to them), positive when it plans on a noisy estimate."""
+    env = PartsRearrangeEnv(n_parts=3, difficulty="hard", noise="high")
+    env.reset(seed=3)
+    st, task = env.true_state(), env.task
+    env.close()
+    rng = np.random.default_rng
+
+    class Truthful:
+        """Returns the noise-free reading as the estimate (a point mass)."""
+
+        def reset(self, obs, task, *, rng):
+            self._raw = make_estimator("raw")
+            return self._raw.reset(obs, task, rng=rng)
+
+        def step(self, action, obs):
+            return self._raw.step(action, obs)
+
+    exact = task.replace(meas_var=0.0, meas_var_heading=0.0)
+    kw = {"act_rng": rng(1), "estimator_rng": rng(2), "max_steps": 200}
+    same = simulate_eq9(exact, st.robot, st.parts, Truthful(), meas_rng=rng(0), **kw)
+    assert same["plan_differs"] == 0.0 and same["steps"] > 50
+    kw = {"act_rng": rng(1), "estimator_rng": rng(2), "max_steps": 200}
+    noisy = simulate_eq9(
+        task, st.robot, st.parts, make_estimator("kalman", motion="random-walk"),
+        meas_rng=rng(0), **kw,
+    )  # fmt: skip
+    assert 0.0 < noisy["plan_differs"] <= 1.0
