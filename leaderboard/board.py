@@ -209,6 +209,259 @@ def _outcome_entry(
     }
 
 
+def _varying_axes(cells: Sequence[Mapping[str, Any]]) -> list[str]:
+    """The cell keys whose value differs between episodes, in first-seen order.
+
+    Returns
+    -------
+    list of str
+        The grid axes that name a suite's cells (empty: one cell, ``"all"``).
+    """
+    return [
+        k
+        for k in dict.fromkeys(k for c in cells for k in c)
+        if len({repr(c.get(k)) for c in cells}) > 1
+    ]
+
+
+def _failure_entries(suite: str, srecs: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """Episode and failure counts per (reference, method label, split) of one suite.
+
+    Returns
+    -------
+    list of dict
+        One entry per key, sorted by (reference, label, split): ``episodes``, ``ok``,
+        ``error``, ``timeout`` and the first failure's ``example`` message.
+    """
+    fail: dict[tuple[bool, str, str], dict[str, Any]] = {}
+    for r in srecs:
+        key = (bool(r["episode"].get("reference")), r["method"]["label"], r["split"])
+        f = fail.setdefault(
+            key,
+            {
+                "suite": suite,
+                "label": key[1],
+                "split": key[2],
+                "episodes": 0,
+                "ok": 0,
+                "error": 0,
+                "timeout": 0,
+                "example": None,
+                "reference": key[0],
+            },
+        )
+        f["episodes"] += 1
+        f[r["status"]] += 1
+        if r["status"] != "ok" and f["example"] is None:
+            f["example"] = f"episode {r['episode']['index']}: {r['message']}"
+    return [fail[k] for k in sorted(fail)]
+
+
+def _reference_entries(
+    suite: str, refs: Sequence[Mapping[str, Any]], ref_axes: Sequence[str]
+) -> list[dict[str, Any]]:
+    """Means of the noise-free reference runs per (split, cell) of one suite.
+
+    Returns
+    -------
+    list of dict
+        One entry per (split, cell) in first-seen order: ``label``, ``n`` (ok runs),
+        ``failures`` and the means of ``dry``, ``kh``, ``success``, ``collisions`` (NaN
+        when no run has a finite value).
+    """
+    ref_groups: dict[tuple[str, str], list[Mapping[str, Any]]] = defaultdict(list)
+    for r in refs:
+        ref_groups[(r["split"], _cell_key(r["episode"]["cell"], ref_axes))].append(r)
+    entries: list[dict[str, Any]] = []
+    for (split, cell), group in ref_groups.items():
+        ok = [g for g in group if g["status"] == "ok"]
+        entry: dict[str, Any] = {
+            "suite": suite,
+            "split": split,
+            "cell": cell,
+            "label": group[0]["method"]["label"],
+            "n": len(ok),
+            "failures": len(group) - len(ok),
+        }
+        for m in ("dry", "kh", "success", "collisions"):
+            v = np.array([_value(g["metrics"].get(m)) for g in ok], dtype=float)
+            entry[m] = float(np.nanmean(v)) if np.isfinite(v).any() else float("nan")
+        entries.append(entry)
+    return entries
+
+
+def _suite_outcomes(
+    suite: str,
+    main: Sequence[Mapping[str, Any]],
+    axes: Sequence[str],
+    refs: Sequence[Mapping[str, Any]],
+    ref_axes: Sequence[str],
+) -> list[dict[str, Any]]:
+    """How one suite's episodes ended, per (split, cell, method).
+
+    Returns
+    -------
+    list of dict
+        :func:`_outcome_entry` of each group, the main runs' first, then the reference
+        runs' (cells named by ``ref_axes``), each in first-seen order.
+    """
+    outcomes: list[dict[str, Any]] = []
+    for sel, oaxes in ((main, axes), (refs, ref_axes)):
+        per: dict[tuple[str, str, str], list[Mapping[str, Any]]] = defaultdict(list)
+        for r in sel:
+            cell = _cell_key(r["episode"]["cell"], oaxes)
+            per[(r["split"], cell, r["method"]["label"])].append(r)
+        outcomes.extend(_outcome_entry(suite, *k[:2], g) for k, g in per.items())
+    return outcomes
+
+
+def _vs_baselines(
+    lbl: str,
+    vals: Mapping[str, Mapping[int, float]],
+    baselines: Mapping[str, str | None],
+    *,
+    lower: bool,
+    n_boot: int,
+    seed: int,
+) -> dict[str, tuple[stats.CI, stats.CI] | None]:
+    """Paired comparisons of method ``lbl`` with each baseline on their shared episodes.
+
+    Returns
+    -------
+    dict
+        Baseline name -> (paired difference of the means, probability of improvement), or
+        None for the baseline itself, a missing baseline or no shared episode.
+    """
+    vs: dict[str, tuple[stats.CI, stats.CI] | None] = {}
+    for bname, blabel in baselines.items():
+        if blabel is None or blabel == lbl or blabel not in vals:
+            vs[bname] = None
+            continue
+        keys = sorted(set(vals[lbl]) & set(vals[blabel]))
+        if not keys:
+            vs[bname] = None
+            continue
+        a = np.array([vals[lbl][k] for k in keys])
+        b = np.array([vals[blabel][k] for k in keys])
+        vs[bname] = (
+            stats.paired_difference(a, b, n_boot=n_boot, seed=seed),
+            stats.probability_of_improvement(a, b, lower_is_better=lower, n_boot=n_boot, seed=seed),
+        )
+    return vs
+
+
+@dataclass(frozen=True)
+class _Cell:
+    """One (suite, split, cell) group of main runs, as :func:`_metric_rows` reads it."""
+
+    suite: str
+    split: str
+    cell: str
+    group: Sequence[Mapping[str, Any]]
+    labels: list[str]  # method labels in first-seen order
+    oracle: set[str]  # labels of oracle methods (reference rows, not ranked)
+    nfail: dict[str, int]  # label -> error/timeout records
+
+
+def _cell_group(suite: str, split: str, cell: str, group: Sequence[Mapping[str, Any]]) -> _Cell:
+    """The labels, oracle labels and failure counts of one cell's records.
+
+    Returns
+    -------
+    _Cell
+    """
+    labels = list(dict.fromkeys(r["method"]["label"] for r in group))
+    oracle = {r["method"]["label"] for r in group if r["method"]["estimator"] == "oracle"}
+    nfail = {lbl: 0 for lbl in labels}
+    for r in group:
+        if r["status"] != "ok":
+            nfail[r["method"]["label"]] += 1
+    return _Cell(suite, split, cell, group, labels, oracle, nfail)
+
+
+def _metric_rows(
+    c: _Cell,
+    metric: str,
+    baselines: Mapping[str, str | None],
+    *,
+    n_boot: int,
+    seed: int,
+) -> list[Row]:
+    """The rows of one metric in one cell: ranked methods first, then the unranked.
+
+    Returns
+    -------
+    list of Row
+        One per method with a finite value or a failure, in rank order (the oracle and
+        methods without values after, sorted by label).
+    """
+    lower = stats.lower_is_better(metric)
+    vals: dict[str, dict[int, float]] = {lbl: {} for lbl in c.labels}
+    for r in c.group:
+        if r["status"] == "ok":
+            val = _value(r["metrics"].get(metric))
+            if math.isfinite(val):
+                vals[r["method"]["label"]][int(r["episode"]["index"])] = val
+    ranked = stats.tie_groups(
+        {lbl: vv for lbl, vv in vals.items() if lbl not in c.oracle and vv},
+        lower_is_better=lower,
+        n_boot=n_boot,
+        seed=seed,
+    )
+    ranks = {e.label: e.rank for e in ranked}
+    order = [e.label for e in ranked] + sorted(lbl for lbl in c.labels if lbl not in ranks)
+    rows: list[Row] = []
+    for lbl in order:
+        x = np.fromiter(vals[lbl].values(), dtype=float, count=len(vals[lbl]))
+        if x.size == 0 and c.nfail[lbl] == 0:
+            continue
+        vs = _vs_baselines(lbl, vals, baselines, lower=lower, n_boot=n_boot, seed=seed)
+        rows.append(
+            Row(
+                suite=c.suite,
+                split=c.split,
+                cell=c.cell,
+                metric=metric,
+                label=lbl,
+                oracle=lbl in c.oracle,
+                n=int(x.size),
+                failures=c.nfail[lbl],
+                mean=stats.bootstrap_ci(x, "mean", n_boot=n_boot, seed=seed),
+                iqm=stats.bootstrap_ci(x, "iqm", n_boot=n_boot, seed=seed),
+                rank=ranks.get(lbl),
+                vs=vs,
+            )
+        )
+    return rows
+
+
+def _suite_rows(
+    suite: str,
+    main: Sequence[Mapping[str, Any]],
+    axes: Sequence[str],
+    metrics: Sequence[str],
+    baselines: Mapping[str, str | None],
+    *,
+    n_boot: int,
+    seed: int,
+) -> list[Row]:
+    """The statistics rows of one suite, per (split, cell) in first-seen order, then metric.
+
+    Returns
+    -------
+    list of Row
+    """
+    groups: dict[tuple[str, str], list[Mapping[str, Any]]] = defaultdict(list)
+    for r in main:
+        groups[(r["split"], _cell_key(r["episode"]["cell"], axes))].append(r)
+    rows: list[Row] = []
+    for (split, cell), group in groups.items():
+        c = _cell_group(suite, split, cell, group)
+        for metric in metrics:
+            rows += _metric_rows(c, metric, baselines, n_boot=n_boot, seed=seed)
+    return rows
+
+
 def build_board(
     records: Iterable[Mapping[str, Any]],
     *,
@@ -251,132 +504,17 @@ def build_board(
         srecs = sorted(by_suite[suite], key=lambda r: (r["split"], r["episode"]["index"]))
         main = [r for r in srecs if not r["episode"].get("reference")]
         refs = [r for r in srecs if r["episode"].get("reference")]
-        cells = [r["episode"]["cell"] for r in main]
-        axes = [
-            k
-            for k in dict.fromkeys(k for c in cells for k in c)
-            if len({repr(c.get(k)) for c in cells}) > 1
-        ]
-        specs = {r["method"]["label"]: r["method"] for r in main}
-        chosen[suite] = _pick_baselines(specs, wanted)
-        present = {k for r in main if r["status"] == "ok" for k in r["metrics"]}
-        metrics = _suite_metrics(suite, present)
-        suite_metrics[suite] = metrics
-        # failures per method and split
-        fail: dict[tuple[bool, str, str], dict[str, Any]] = {}
-        for r in srecs:
-            key = (bool(r["episode"].get("reference")), r["method"]["label"], r["split"])
-            f = fail.setdefault(
-                key,
-                {
-                    "suite": suite,
-                    "label": key[1],
-                    "split": key[2],
-                    "episodes": 0,
-                    "ok": 0,
-                    "error": 0,
-                    "timeout": 0,
-                    "example": None,
-                    "reference": key[0],
-                },
-            )
-            f["episodes"] += 1
-            f[r["status"]] += 1
-            if r["status"] != "ok" and f["example"] is None:
-                f["example"] = f"episode {r['episode']['index']}: {r['message']}"
-        failures.extend(fail[k] for k in sorted(fail))
-        # reference runs
-        ref_groups: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
+        axes = _varying_axes([r["episode"]["cell"] for r in main])
         ref_axes = [a for a in axes if a not in ("noise", "noise_model")]
-        for r in refs:
-            ref_groups[(r["split"], _cell_key(r["episode"]["cell"], ref_axes))].append(r)
-        for (split, cell), group in ref_groups.items():
-            ok = [g for g in group if g["status"] == "ok"]
-            entry: dict[str, Any] = {
-                "suite": suite,
-                "split": split,
-                "cell": cell,
-                "label": group[0]["method"]["label"],
-                "n": len(ok),
-                "failures": len(group) - len(ok),
-            }
-            for m in ("dry", "kh", "success", "collisions"):
-                v = np.array([_value(g["metrics"].get(m)) for g in ok], dtype=float)
-                entry[m] = float(np.nanmean(v)) if np.isfinite(v).any() else float("nan")
-            references.append(entry)
-        # how episodes ended, per cell and method (reference runs after the main ones)
-        for sel, oaxes in ((main, axes), (refs, ref_axes)):
-            per: dict[tuple[str, str, str], list[dict[str, Any]]] = defaultdict(list)
-            for r in sel:
-                cell = _cell_key(r["episode"]["cell"], oaxes)
-                per[(r["split"], cell, r["method"]["label"])].append(r)
-            outcomes.extend(_outcome_entry(suite, *k[:2], g) for k, g in per.items())
-        # statistics per split x cell
-        groups: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
-        for r in main:
-            groups[(r["split"], _cell_key(r["episode"]["cell"], axes))].append(r)
-        for (split, cell), group in groups.items():
-            labels = list(dict.fromkeys(r["method"]["label"] for r in group))
-            oracle = {r["method"]["label"] for r in group if r["method"]["estimator"] == "oracle"}
-            nfail = {lbl: 0 for lbl in labels}
-            for r in group:
-                if r["status"] != "ok":
-                    nfail[r["method"]["label"]] += 1
-            for metric in metrics:
-                lower = stats.lower_is_better(metric)
-                vals: dict[str, dict[int, float]] = {lbl: {} for lbl in labels}
-                for r in group:
-                    if r["status"] == "ok":
-                        val = _value(r["metrics"].get(metric))
-                        if math.isfinite(val):
-                            vals[r["method"]["label"]][int(r["episode"]["index"])] = val
-                ranked = stats.tie_groups(
-                    {lbl: vv for lbl, vv in vals.items() if lbl not in oracle and vv},
-                    lower_is_better=lower,
-                    n_boot=n_boot,
-                    seed=seed,
-                )
-                ranks = {e.label: e.rank for e in ranked}
-                order = [e.label for e in ranked] + sorted(
-                    lbl for lbl in labels if lbl not in ranks
-                )
-                for lbl in order:
-                    x = np.fromiter(vals[lbl].values(), dtype=float, count=len(vals[lbl]))
-                    if x.size == 0 and nfail[lbl] == 0:
-                        continue
-                    vs: dict[str, tuple[stats.CI, stats.CI] | None] = {}
-                    for bname, blabel in chosen[suite].items():
-                        if blabel is None or blabel == lbl or blabel not in vals:
-                            vs[bname] = None
-                            continue
-                        keys = sorted(set(vals[lbl]) & set(vals[blabel]))
-                        if not keys:
-                            vs[bname] = None
-                            continue
-                        a = np.array([vals[lbl][k] for k in keys])
-                        b = np.array([vals[blabel][k] for k in keys])
-                        vs[bname] = (
-                            stats.paired_difference(a, b, n_boot=n_boot, seed=seed),
-                            stats.probability_of_improvement(
-                                a, b, lower_is_better=lower, n_boot=n_boot, seed=seed
-                            ),
-                        )
-                    rows.append(
-                        Row(
-                            suite=suite,
-                            split=split,
-                            cell=cell,
-                            metric=metric,
-                            label=lbl,
-                            oracle=lbl in oracle,
-                            n=int(x.size),
-                            failures=nfail[lbl],
-                            mean=stats.bootstrap_ci(x, "mean", n_boot=n_boot, seed=seed),
-                            iqm=stats.bootstrap_ci(x, "iqm", n_boot=n_boot, seed=seed),
-                            rank=ranks.get(lbl),
-                            vs=vs,
-                        )
-                    )
+        chosen[suite] = _pick_baselines({r["method"]["label"]: r["method"] for r in main}, wanted)
+        present = {k for r in main if r["status"] == "ok" for k in r["metrics"]}
+        suite_metrics[suite] = _suite_metrics(suite, present)
+        failures += _failure_entries(suite, srecs)
+        references += _reference_entries(suite, refs, ref_axes)
+        outcomes += _suite_outcomes(suite, main, axes, refs, ref_axes)
+        rows += _suite_rows(
+            suite, main, axes, suite_metrics[suite], chosen[suite], n_boot=n_boot, seed=seed
+        )
     return Board(
         rows=rows,
         failures=failures,
