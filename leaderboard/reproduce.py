@@ -40,7 +40,7 @@ from collections import defaultdict
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -66,6 +66,9 @@ from leaderboard.outcome import (
     truncation_dominated,
 )
 from leaderboard.records import MethodSpec, latest_records, read_records
+
+if TYPE_CHECKING:
+    from leaderboard.runner import RunSummary
 
 __all__ = [
     "CRLB_METHODS",
@@ -136,6 +139,34 @@ def _episode_seconds(path: Path) -> dict[str, float]:
     return dict(sorted(out.items()))
 
 
+def _suite_plan(timing: dict[str, Any]) -> list[tuple[str, tuple[MethodSpec, ...]]]:
+    """The suites :func:`reproduce` runs, with their methods: paper-v2, and crlb-v3 unless
+    :func:`crlb_unavailable` says why not (then a message, and the reason in ``timing``)."""
+    plan: list[tuple[str, tuple[MethodSpec, ...]]] = [(_PAPER, PAPER_METHODS)]
+    reason = crlb_unavailable()
+    if reason is None:
+        plan.append((_CRLB, CRLB_METHODS))
+    else:
+        print(f"reproduce: skipping {_CRLB} (Figs 4-6): {reason}", file=sys.stderr)
+        timing["suites"][_CRLB] = {"skipped": reason}
+    return plan
+
+
+def _suite_timing(s: RunSummary) -> dict[str, Any]:
+    """The timing entry of one suite's run: wall time, episode counts by status and the
+    episodes' worker seconds per method (from its records file)."""
+    return {
+        "wall_s": round(s.wall_time, 3),
+        "episodes": s.total,
+        "run": s.total - s.skipped,
+        "resumed": s.skipped,
+        "ok": s.ok,
+        "error": s.error,
+        "timeout": s.timeout,
+        "episode_seconds_by_method": {k: round(v, 3) for k, v in _episode_seconds(s.path).items()},
+    }
+
+
 def reproduce(
     out_dir: str | Path,
     *,
@@ -176,35 +207,11 @@ def reproduce(
     say: Callable[[str], None] = print if progress else (lambda s: None)
     timing: dict[str, Any] = {"quick": bool(quick), "workers": int(workers), "suites": {}}
     t_all = time.perf_counter()
-    plan: list[tuple[str, tuple[MethodSpec, ...]]] = [(_PAPER, PAPER_METHODS)]
-    reason = crlb_unavailable()
-    if reason is None:
-        plan.append((_CRLB, CRLB_METHODS))
-    else:
-        print(f"reproduce: skipping {_CRLB} (Figs 4-6): {reason}", file=sys.stderr)
-        timing["suites"][_CRLB] = {"skipped": reason}
-    for suite, methods in plan:
+    for suite, methods in _suite_plan(timing):
         s = run_suite(
-            suite,
-            methods,
-            EPISODE_FN,
-            out_dir=out,
-            quick=quick,
-            workers=workers,
-            progress=progress,
+            suite, methods, EPISODE_FN, out_dir=out, quick=quick, workers=workers, progress=progress
         )
-        timing["suites"][suite] = {
-            "wall_s": round(s.wall_time, 3),
-            "episodes": s.total,
-            "run": s.total - s.skipped,
-            "resumed": s.skipped,
-            "ok": s.ok,
-            "error": s.error,
-            "timeout": s.timeout,
-            "episode_seconds_by_method": {
-                k: round(v, 3) for k, v in _episode_seconds(s.path).items()
-            },
-        }
+        timing["suites"][suite] = _suite_timing(s)
         if s.error or s.timeout:
             print(
                 f"reproduce: {suite}: {s.error} error and {s.timeout} timeout records "
@@ -416,65 +423,81 @@ def _ratio_metrics(by_label: Mapping[str, Mapping[int, Rec]]) -> tuple[str, str]
     return ("dry_ratio", "kh_ratio") if has else ("dry", "kh")
 
 
-def _claim_pf_vs_raw(
-    by_label: Mapping[str, Mapping[int, Rec]], noises: Sequence[str]
-) -> tuple[Verdict, Verdict]:
-    """(a) low noise: the PF helps a little; (b) medium/high: dry and kh drop markedly."""
-    metrics = _ratio_metrics(by_label)
+def _pf_raw_pairs(
+    by_label: Mapping[str, Mapping[int, Rec]], noises: Sequence[str], metrics: Sequence[str]
+) -> dict[str, dict[str, Paired]]:
+    """Paired ``PF − RAW`` comparisons per noise level and metric (those with pairs).
+
+    Returns
+    -------
+    dict
+        Noise level -> metric -> :class:`Paired`; levels without any pair are absent.
+    """
     comps: dict[str, dict[str, Paired]] = {}
     for noise in noises:
         for metric in metrics:
             p = _paired(by_label, PF.label, RAW.label, metric, _cell_is(noise=noise))
             if p is not None:
                 comps.setdefault(noise, {})[metric] = p
-    head = f"`{PF.label}` − `{RAW.label}` (negative: the PF lower)"
+    return comps
 
-    def red(noise: str) -> float:  # mean relative reduction over the metrics (positive: PF better)
-        vals = [-p.rel[0] for p in comps.get(noise, {}).values() if math.isfinite(p.rel[0])]
-        return float(np.mean(vals)) if vals else math.nan
 
-    # (a)
+def _mean_reduction(comps: Mapping[str, Mapping[str, Paired]], noise: str) -> float:
+    """The mean relative reduction over the metrics at ``noise`` (positive: the PF better);
+    nan without a finite one."""
+    vals = [-p.rel[0] for p in comps.get(noise, {}).values() if math.isfinite(p.rel[0])]
+    return float(np.mean(vals)) if vals else math.nan
+
+
+def _verdict_a(
+    comps: Mapping[str, Mapping[str, Paired]], metrics: Sequence[str], head: str
+) -> Verdict:
+    """Claim (a): at low noise the PF helps a little (better, by less than :data:`MARKED`
+    and less than at medium and high noise)."""
     ev_a = [f"{head} at low noise, over all difficulties:"]
     low = comps.get("low", {})
     ev_a += [f"{p.fmt()}" for p in low.values()]
     if not low:
-        va = Verdict("a", INCONCLUSIVE, "no paired low-noise records of both methods", ev_a)
-    else:
-        better = [p.better for p in low.values()]
-        worse = [p.worse for p in low.values()]
-        r_low, r_mid, r_high = red("low"), red("medium"), red("high")
-        ev_a.append(
-            "mean relative reduction (over "
-            + ", ".join(f"`{m}`" for m in metrics)
-            + f"): low {100 * r_low:.1f} %, medium {100 * r_mid:.1f} %, high {100 * r_high:.1f} %"
+        return Verdict("a", INCONCLUSIVE, "no paired low-noise records of both methods", ev_a)
+    better = [p.better for p in low.values()]
+    worse = [p.worse for p in low.values()]
+    r_low, r_mid, r_high = (_mean_reduction(comps, n) for n in ("low", "medium", "high"))
+    ev_a.append(
+        "mean relative reduction (over "
+        + ", ".join(f"`{m}`" for m in metrics)
+        + f"): low {100 * r_low:.1f} %, medium {100 * r_mid:.1f} %, high {100 * r_high:.1f} %"
+    )
+    little = all(-p.rel[0] < MARKED for p in low.values() if math.isfinite(p.rel[0]))
+    smaller = all(math.isfinite(r) and r_low < r for r in (r_mid, r_high))
+    if any(better) and not any(worse) and little and smaller:
+        return Verdict(
+            "a",
+            HELD,
+            "the PF is significantly better on at least one metric and worse on none, by "
+            f"less than {100 * MARKED:.0f} % and less than at medium and high noise",
+            ev_a,
         )
-        little = all(-p.rel[0] < MARKED for p in low.values() if math.isfinite(p.rel[0]))
-        smaller = all(math.isfinite(r) and r_low < r for r in (r_mid, r_high))
-        if any(better) and not any(worse) and little and smaller:
-            va = Verdict(
-                "a",
-                HELD,
-                "the PF is significantly better on at least one metric and worse on none, by "
-                f"less than {100 * MARKED:.0f} % and less than at medium and high noise",
-                ev_a,
-            )
-        elif any(worse) and not any(better):
-            va = Verdict("a", NOT_HELD, "the PF is significantly worse at low noise", ev_a)
-        elif all(better) and all(-p.rel[0] >= MARKED for p in low.values()):
-            va = Verdict(
-                "a",
-                NOT_HELD,
-                f"the PF helps markedly (≥ {100 * MARKED:.0f} % on every metric), not a little",
-                ev_a,
-            )
-        else:
-            why = (
-                "no significant difference at low noise"
-                if not any(better) and not any(worse)
-                else "the differences do not fit 'a little better' (see the numbers)"
-            )
-            va = Verdict("a", INCONCLUSIVE, why, ev_a)
-    # (b)
+    if any(worse) and not any(better):
+        return Verdict("a", NOT_HELD, "the PF is significantly worse at low noise", ev_a)
+    if all(better) and all(-p.rel[0] >= MARKED for p in low.values()):
+        return Verdict(
+            "a",
+            NOT_HELD,
+            f"the PF helps markedly (≥ {100 * MARKED:.0f} % on every metric), not a little",
+            ev_a,
+        )
+    why = (
+        "no significant difference at low noise"
+        if not any(better) and not any(worse)
+        else "the differences do not fit 'a little better' (see the numbers)"
+    )
+    return Verdict("a", INCONCLUSIVE, why, ev_a)
+
+
+def _verdict_b(
+    comps: Mapping[str, Mapping[str, Paired]], metrics: Sequence[str], head: str
+) -> Verdict:
+    """Claim (b): at medium and high noise every metric drops by at least :data:`MARKED`."""
     ev_b = [head + f"; marked = a relative reduction ≥ {100 * MARKED:.0f} %:"]
     parts: list[str] = []
     for noise in ("medium", "high"):
@@ -500,7 +523,17 @@ def _claim_pf_vs_raw(
         "(its whole 95 % CI is short of the threshold, or the PF is worse)",
         INCONCLUSIVE: "the CIs are too wide to decide for at least one metric and level",
     }[sb]
-    return va, Verdict("b", sb, reason_b, ev_b)
+    return Verdict("b", sb, reason_b, ev_b)
+
+
+def _claim_pf_vs_raw(
+    by_label: Mapping[str, Mapping[int, Rec]], noises: Sequence[str]
+) -> tuple[Verdict, Verdict]:
+    """(a) low noise: the PF helps a little; (b) medium/high: dry and kh drop markedly."""
+    metrics = _ratio_metrics(by_label)
+    comps = _pf_raw_pairs(by_label, noises, metrics)
+    head = f"`{PF.label}` − `{RAW.label}` (negative: the PF lower)"
+    return _verdict_a(comps, metrics, head), _verdict_b(comps, metrics, head)
 
 
 def _decide(
@@ -889,6 +922,94 @@ def _rel_txt(p: Paired) -> str:
     return _pct(p.ratio)
 
 
+@dataclass
+class _QuestionTally:
+    """What :func:`_question` gathers from the comparisons before it answers."""
+
+    lines: list[str] = field(default_factory=list)  # per-level comparison lines
+    #: other method's label -> noise level -> robot-RMSE outcome (win / loss / tie)
+    outcomes: dict[str, dict[str, str]] = field(default_factory=dict)
+    #: other method's label -> significant dry/kh differences, as text
+    task_notes: dict[str, list[str]] = field(default_factory=dict)
+    #: other method's label -> True when a task metric is significantly worse somewhere
+    task_worse: dict[str, bool] = field(default_factory=dict)
+
+
+def _question_compare(
+    by_label: Mapping[str, Mapping[int, Rec]],
+    noises: Sequence[str],
+    other: MethodSpec,
+    tally: _QuestionTally,
+) -> None:
+    """Compare the closed-loop PF with ``other`` per noise level (and over all levels) on
+    rmse_robot, dry and kh; record the lines and outcomes in ``tally``."""
+    metrics = ("rmse_robot", "dry", "kh")
+    tally.lines.append(f"`{PF.label}` − `{other.label}` (negative: closed-loop lower = better):")
+    for noise in [*noises, None]:
+        keep = _cell_is(noise=noise) if noise else (lambda r: True)
+        ps = [_paired(by_label, PF.label, other.label, m, keep) for m in metrics]
+        got = [p for p in ps if p is not None]
+        name = noise or "all noise levels"
+        if not got:
+            tally.lines.append(f"  - {name}: no paired records")
+            continue
+        rm = next((p for p in got if p.metric == "rmse_robot"), None)
+        o = "tie" if rm is None else "win" if rm.better else "loss" if rm.worse else "tie"
+        if noise:
+            tally.outcomes.setdefault(other.label, {})[noise] = o
+            for p in got:
+                if p.metric != "rmse_robot" and (p.better or p.worse):
+                    word = "lower" if p.diff.estimate < 0 else "higher"
+                    tally.task_notes.setdefault(other.label, []).append(
+                        f"`{p.metric}` {word} at {noise} ({_rel_txt(p)})"
+                    )
+                if p.metric != "rmse_robot" and p.worse:
+                    tally.task_worse[other.label] = True
+        tally.lines.append(f"  - {name} (robot RMSE: {o}): " + "; ".join(p.fmt() for p in got))
+
+
+def _rmse_desc(
+    by_label: Mapping[str, Mapping[int, Rec]], outcomes: Mapping[str, str], label: str
+) -> str:
+    """``"NOISE REL (OUTCOME), ..."``: closed-loop PF vs ``label`` robot RMSE per level."""
+    parts = []
+    for noise, o in outcomes.items():
+        p = _paired(by_label, PF.label, label, "rmse_robot", _cell_is(noise=noise))
+        parts.append(f"{noise} {_rel_txt(p) if p is not None else '–'} ({o})")
+    return ", ".join(parts)
+
+
+def _task_notes_txt(notes: Sequence[str]) -> str:
+    """The significant dry/kh differences as one clause (or that there are none)."""
+    return (
+        "task metrics, closed-loop significantly " + "; ".join(notes)
+        if notes
+        else "no significant difference in dry or kh at any noise level"
+    )
+
+
+def _question_head(kf: Mapping[str, str], kf_task_worse: bool) -> str:
+    """The answer's first sentence from the outcomes against the Kalman filter."""
+    vals = list(kf.values())
+    if all(v == "win" for v in vals) and not kf_task_worse:
+        return (
+            "**Yes**: the closed-loop PF's robot RMSE is significantly lower than the Kalman "
+            "filter's with the control input at every noise level"
+        )
+    if "loss" in vals and "win" not in vals:
+        return (
+            "**No**: with the command known, the Kalman filter with the control input "
+            "estimates the robot at least as well at every noise level and significantly "
+            "better at " + ", ".join(n for n, v in kf.items() if v == "loss")
+        )
+    if all(v == "tie" for v in vals):
+        return (
+            "**Inconclusive**: no significant difference in robot RMSE at any noise level; "
+            "the closed-loop model shows no detectable advantage"
+        )
+    return "**Mixed**: the robot-RMSE comparison depends on the noise level"
+
+
 def _question(
     by_label: Mapping[str, Mapping[int, Rec]], noises: Sequence[str]
 ) -> tuple[str, list[str]]:
@@ -899,85 +1020,29 @@ def _question(
     ``kh`` are reported with it. "Yes" needs a win at every level and no task metric
     significantly worse; "No" a loss at some level and a win at none.
     """
-    metrics = ("rmse_robot", "dry", "kh")
-    lines: list[str] = []
-    outcomes: dict[str, dict[str, str]] = {}
-    task_notes: dict[str, list[str]] = {}
-    task_worse: dict[str, bool] = {}
+    tally = _QuestionTally()
     for other in (KALMAN, PF_CI):
-        lines.append(f"`{PF.label}` − `{other.label}` (negative: closed-loop lower = better):")
-        for noise in [*noises, None]:
-            keep = _cell_is(noise=noise) if noise else (lambda r: True)
-            ps = [_paired(by_label, PF.label, other.label, m, keep) for m in metrics]
-            got = [p for p in ps if p is not None]
-            name = noise or "all noise levels"
-            if not got:
-                lines.append(f"  - {name}: no paired records")
-                continue
-            rm = next((p for p in got if p.metric == "rmse_robot"), None)
-            o = "tie" if rm is None else "win" if rm.better else "loss" if rm.worse else "tie"
-            if noise:
-                outcomes.setdefault(other.label, {})[noise] = o
-                for p in got:
-                    if p.metric != "rmse_robot" and (p.better or p.worse):
-                        word = "lower" if p.diff.estimate < 0 else "higher"
-                        task_notes.setdefault(other.label, []).append(
-                            f"`{p.metric}` {word} at {noise} ({_rel_txt(p)})"
-                        )
-                    if p.metric != "rmse_robot" and p.worse:
-                        task_worse[other.label] = True
-            lines.append(f"  - {name} (robot RMSE: {o}): " + "; ".join(p.fmt() for p in got))
-
-    def rmse_desc(label: str) -> str:
-        parts = []
-        for noise, o in outcomes.get(label, {}).items():
-            p = _paired(by_label, PF.label, label, "rmse_robot", _cell_is(noise=noise))
-            parts.append(f"{noise} {_rel_txt(p) if p is not None else '–'} ({o})")
-        return ", ".join(parts)
-
-    def notes(label: str) -> str:
-        got = task_notes.get(label, [])
-        return (
-            "task metrics, closed-loop significantly " + "; ".join(got)
-            if got
-            else "no significant difference in dry or kh at any noise level"
-        )
-
-    kf = outcomes.get(KALMAN.label, {})
+        _question_compare(by_label, noises, other, tally)
+    kf = tally.outcomes.get(KALMAN.label, {})
     if not kf:
         return (
             "**Inconclusive**: no paired records of the closed-loop PF and the Kalman filter.",
-            lines,
+            tally.lines,
         )
-    vals = list(kf.values())
-    if all(v == "win" for v in vals) and not task_worse.get(KALMAN.label):
-        head = (
-            "**Yes**: the closed-loop PF's robot RMSE is significantly lower than the Kalman "
-            "filter's with the control input at every noise level"
-        )
-    elif "loss" in vals and "win" not in vals:
-        head = (
-            "**No**: with the command known, the Kalman filter with the control input "
-            "estimates the robot at least as well at every noise level and significantly "
-            "better at " + ", ".join(n for n, v in kf.items() if v == "loss")
-        )
-    elif all(v == "tie" for v in vals):
-        head = (
-            "**Inconclusive**: no significant difference in robot RMSE at any noise level; "
-            "the closed-loop model shows no detectable advantage"
-        )
-    else:
-        head = "**Mixed**: the robot-RMSE comparison depends on the noise level"
+    head = _question_head(kf, bool(tally.task_worse.get(KALMAN.label)))
     answer = (
         f"{head}. Closed-loop − Kalman robot RMSE, relative to the Kalman filter's: "
-        f"{rmse_desc(KALMAN.label)}; {notes(KALMAN.label)}."
+        f"{_rmse_desc(by_label, kf, KALMAN.label)}; "
+        f"{_task_notes_txt(tally.task_notes.get(KALMAN.label, []))}."
     )
-    if outcomes.get(PF_CI.label):
+    ci_out = tally.outcomes.get(PF_CI.label)
+    if ci_out:
         answer += (
             f" Against the same PF with the control-input model (isolating the motion "
-            f"model): robot RMSE {rmse_desc(PF_CI.label)}; {notes(PF_CI.label)}."
+            f"model): robot RMSE {_rmse_desc(by_label, ci_out, PF_CI.label)}; "
+            f"{_task_notes_txt(tally.task_notes.get(PF_CI.label, []))}."
         )
-    return answer, lines
+    return answer, tally.lines
 
 
 # ---------------------------------------------------------------------------------------
@@ -1128,7 +1193,97 @@ def _ensemble_table(by_noise: Mapping[str, Sequence[Rec]]) -> list[str]:
     ]
 
 
+def _invalid_by_phase(rs: Sequence[Rec]) -> tuple[dict[str, list[int]], list[int]]:
+    """Where the seed's eq. 10 bound is invalid in the runs ``rs``.
+
+    Returns
+    -------
+    inval : dict
+        Phase (``engage``, ``move``) -> ``[invalid steps, steps]`` over the runs.
+    firsts : list of int
+        The first invalid step of each run that has one.
+    """
+    inval = {"engage": [0, 0], "move": [0, 0]}
+    firsts = []
+    for r in rs:
+        m = r["metrics"]
+        valid = step_array(m.get("seed_valid")) > 0.5
+        ph = [str(p) for p in (m.get("phase") or [])]
+        n = min(valid.size, len(ph))
+        for k in range(n):
+            if ph[k] in inval:
+                inval[ph[k]][0] += int(not valid[k])
+                inval[ph[k]][1] += 1
+        bad = np.flatnonzero(~valid[:n])
+        if bad.size:
+            firsts.append(int(bad[0]))
+    return inval, firsts
+
+
+def _crlb_row(noise: str, c: CrlbCurves, rs: Sequence[Rec]) -> list[str]:
+    """One row of the Figs 4–6 table: runs, per-run CIs, the curves' RMS, eq. 10 validity.
+
+    Returns
+    -------
+    list of str
+        The columns of :func:`_crlb_table`'s head.
+    """
+    keep = c.count >= c.min_runs
+
+    def rms(a: np.ndarray) -> float:
+        v = a[keep]
+        v = v[np.isfinite(v)]
+        return float(np.sqrt(np.mean(v**2))) if v.size else math.nan
+
+    inval, firsts = _invalid_by_phase(rs)
+
+    def frac(p: str) -> str:
+        a, b = inval[p]
+        return f"{100 * a / b:.1f} % of {b}" if b else "–"
+
+    return [
+        noise,
+        str(c.n_runs),
+        str(c.n_aligned),
+        _ci_of(rs, "rmse_robot").fmt(),
+        _ci_of(rs, "crlb_gap").fmt(),
+        _g(rms(c.rmse)),
+        _g(rms(c.full)),
+        _g(rms(c.seed)),
+        frac("engage"),
+        frac("move"),
+        f"{np.median(firsts):g} ({len(firsts)} runs)" if firsts else "never",
+    ]
+
+
+def _crlb_samples(curves: Mapping[str, CrlbCurves]) -> list[str]:
+    """Up to 12 sampled steps of each noise level's curves, as markdown tables."""
+    out = ["", "Sampled points of the curves (full series in `figures/fig4.csv` … `fig6.csv`):"]
+    for noise, c in curves.items():
+        alive = np.flatnonzero(c.count >= c.min_runs)
+        if not alive.size:
+            continue
+        pick = np.unique(np.linspace(alive[0], alive[-1], num=min(12, alive.size)).astype(int))
+        out += ["", f"noise {noise}, against step:", ""]
+        out += _md_table(
+            ["step", "runs", "in move", "RMSE", "CRLB full", "CRLB seed"],
+            [
+                [
+                    str(int(c.steps[k])),
+                    str(int(c.count[k])),
+                    f"{100 * c.move_frac[k]:.0f} %",
+                    _g(c.rmse[k]),
+                    _g(c.full[k]),
+                    _g(c.seed[k]),
+                ]
+                for k in pick
+            ],
+        )
+    return out
+
+
 def _crlb_table(curves: Mapping[str, CrlbCurves], recs: Mapping[str, Sequence[Rec]]) -> list[str]:
+    """The Figs 4–6 table per noise level and the curves' sampled points (markdown lines)."""
     out = [
         "Per noise level (runs of `nav(opt-pf, closed-loop)`): per-run `rmse_robot` and "
         "`crlb_gap` (mean [95 % CI] over runs); the curves' RMS over steps with at least the "
@@ -1151,73 +1306,8 @@ def _crlb_table(curves: Mapping[str, CrlbCurves], recs: Mapping[str, Sequence[Re
         "seed invalid: move",
         "first invalid step (median)",
     ]
-    rows = []
-    for noise, c in curves.items():
-        rs = recs[noise]
-        keep = c.count >= c.min_runs
-
-        def rms(a: np.ndarray, keep: np.ndarray = keep) -> float:
-            v = a[keep]
-            v = v[np.isfinite(v)]
-            return float(np.sqrt(np.mean(v**2))) if v.size else math.nan
-
-        inval = {"engage": [0, 0], "move": [0, 0]}
-        firsts = []
-        for r in rs:
-            m = r["metrics"]
-            valid = step_array(m.get("seed_valid")) > 0.5
-            ph = [str(p) for p in (m.get("phase") or [])]
-            n = min(valid.size, len(ph))
-            for k in range(n):
-                if ph[k] in inval:
-                    inval[ph[k]][0] += int(not valid[k])
-                    inval[ph[k]][1] += 1
-            bad = np.flatnonzero(~valid[:n])
-            if bad.size:
-                firsts.append(int(bad[0]))
-
-        def frac(p: str, inval: dict[str, list[int]] = inval) -> str:
-            a, b = inval[p]
-            return f"{100 * a / b:.1f} % of {b}" if b else "–"
-
-        rows.append(
-            [
-                noise,
-                str(c.n_runs),
-                str(c.n_aligned),
-                _ci_of(rs, "rmse_robot").fmt(),
-                _ci_of(rs, "crlb_gap").fmt(),
-                _g(rms(c.rmse)),
-                _g(rms(c.full)),
-                _g(rms(c.seed)),
-                frac("engage"),
-                frac("move"),
-                f"{np.median(firsts):g} ({len(firsts)} runs)" if firsts else "never",
-            ]
-        )
-    out += _md_table(head, rows)
-    out += ["", "Sampled points of the curves (full series in `figures/fig4.csv` … `fig6.csv`):"]
-    for noise, c in curves.items():
-        alive = np.flatnonzero(c.count >= c.min_runs)
-        if not alive.size:
-            continue
-        pick = np.unique(np.linspace(alive[0], alive[-1], num=min(12, alive.size)).astype(int))
-        out += ["", f"noise {noise}, against step:", ""]
-        out += _md_table(
-            ["step", "runs", "in move", "RMSE", "CRLB full", "CRLB seed"],
-            [
-                [
-                    str(int(c.steps[k])),
-                    str(int(c.count[k])),
-                    f"{100 * c.move_frac[k]:.0f} %",
-                    _g(c.rmse[k]),
-                    _g(c.full[k]),
-                    _g(c.seed[k]),
-                ]
-                for k in pick
-            ],
-        )
-    return out
+    out += _md_table(head, [_crlb_row(noise, c, recs[noise]) for noise, c in curves.items()])
+    return out + _crlb_samples(curves)
 
 
 def _write_curves_csv(path: Path, c: CrlbCurves) -> None:
@@ -1462,11 +1552,11 @@ def _buys(rels: Mapping[str, Mapping[str, stats.CI]]) -> str:
     return "; ".join(out) + "." if out else "no paired records."
 
 
-def _withheld_section(recs: Sequence[Rec], name: str | None, known: str) -> list[str]:
-    """The central finding in two parts: the command known (paper-v2: the Kalman filter is
-    exact by construction) and withheld (withheld-v2: what the closed-loop model buys)."""
-    md = ["## The central finding, in two parts", ""]
-    md += [
+def _withheld_intro(known: str) -> list[str]:
+    """The two parts of the central finding, as the section's opening (markdown lines)."""
+    return [
+        "## The central finding, in two parts",
+        "",
         "1. **With the command known** (paper-v2, the environment's truth `r + τu + η`, in "
         "the closed loop: `u` is the command the controller computed from the estimator's own "
         "estimate, and the estimator is handed it): the control-input Kalman filter is the "
@@ -1481,32 +1571,42 @@ def _withheld_section(recs: Sequence[Rec], name: str | None, known: str) -> list
         'EKF, `motion = "closed-loop"`).',
         "",
     ]
-    ok = _ok(recs)
-    if not ok:
-        return [
-            *md,
-            f"(no {_WITHHELD} records in this folder: `python benchmarks/regenerate.py "
-            "--only withheld` runs them)",
-            "",
-        ]
-    by_label = _by_label(ok)
-    labels = [m.label for m in WITHHELD_METHODS if m.label in by_label]
-    noises = [str(n) for n in _levels(ok, "noise", NOISE_LEVELS)]
+
+
+def _withheld_records_note(ok: Sequence[Rec], name: str | None, noises: Sequence[str]) -> str:
+    """What the withheld-v2 records are (runs per level, arrangements × replicates) and how
+    the relative differences are formed."""
     pf_recs = [r for r in ok if r["method"]["label"] == PF.label]
     n_runs = sorted(
         {sum(r["episode"]["cell"].get("noise") == nz for r in pf_recs) for nz in noises}
     )
     n_arr = len({r["episode"]["arrangement"] for r in pf_recs})
     n_rep = len({r["episode"]["replicate"] for r in pf_recs})
-    md += [
+    return (
         f"Records `{name}`: {', '.join(str(n) for n in n_runs)} runs per noise level "
         f"({n_arr} arrangements × {n_rep} noise replicates, hard, p = 3), every method on the "
         "same runs. Relative differences are paired ratio-bootstrap CIs of "
         f"`mean(x)/mean(y) − 1` against `{PF.label}` ({stats.DEFAULT_N_BOOT} resamples of the "
         "runs; they cannot fall below −100 %). RMSE per phase is the run's RMS error over its "
-        "engage (or move) steps.",
-        "",
-    ]
+        "engage (or move) steps."
+    )
+
+
+def _withheld_rows(
+    by_label: Mapping[str, Mapping[int, Rec]], labels: Sequence[str], noises: Sequence[str]
+) -> tuple[list[list[str]], list[str], dict[str, dict[str, stats.CI]]]:
+    """The withheld-v2 table: each method's robot RMSE per level, against the closed-loop PF.
+
+    Returns
+    -------
+    rows : list of list of str
+        Noise, method, n, robot RMSE, vs closed-loop PF, RMSE engage, RMSE move, crlb_gap,
+        NEES / 3 (a method without a paired ratio against the PF is left out).
+    verdicts : list of str
+        One significance sentence per (noise, method other than the PF).
+    rels : dict
+        Method label -> noise -> paired CI of ``mean(label)/mean(PF) − 1`` (robot RMSE).
+    """
     rows = []
     verdicts = []
     rels: dict[str, dict[str, stats.CI]] = {}
@@ -1547,6 +1647,51 @@ def _withheld_section(recs: Sequence[Rec], name: str | None, known: str) -> list
                     _ci_of(rs, "nees_robot").fmt(),
                 ]
             )
+    return rows, verdicts, rels
+
+
+def _withheld_bounds(by_label: Mapping[str, Mapping[int, Rec]], noises: Sequence[str]) -> list[str]:
+    """Both bounds per phase along the true trajectories of the PF's runs (markdown lines).
+
+    The bounds depend on the true trajectory only: the same for every method of a run.
+    """
+    brows = []
+    for noise in noises:
+        rs = [r for r in by_label.get(PF.label, {}).values() if _cell_is(noise=noise)(r)]
+        if not rs:
+            continue
+        cells = [noise]
+        for key in ("bound_full_engage", "bound_full_move", "bound_seed_valid"):
+            cells.append(stats.bootstrap_ci([_num(r["metrics"].get(key)) for r in rs]).fmt())
+        brows.append(cells)
+    return [
+        "Both bounds along the true trajectories (RMS over the phase's steps; the seed's "
+        "eq. 10 over its valid steps only, docs/MODEL.md §6.3):",
+        "",
+        *_md_table(
+            ["noise", "full bound, engage", "full bound, move", "eq. 10 (valid steps)"], brows
+        ),
+        "",
+    ]
+
+
+def _withheld_section(recs: Sequence[Rec], name: str | None, known: str) -> list[str]:
+    """The central finding in two parts: the command known (paper-v2: the Kalman filter is
+    exact by construction) and withheld (withheld-v2: what the closed-loop model buys)."""
+    md = _withheld_intro(known)
+    ok = _ok(recs)
+    if not ok:
+        return [
+            *md,
+            f"(no {_WITHHELD} records in this folder: `python benchmarks/regenerate.py "
+            "--only withheld` runs them)",
+            "",
+        ]
+    by_label = _by_label(ok)
+    labels = [m.label for m in WITHHELD_METHODS if m.label in by_label]
+    noises = [str(n) for n in _levels(ok, "noise", NOISE_LEVELS)]
+    md += [_withheld_records_note(ok, name, noises), ""]
+    rows, verdicts, rels = _withheld_rows(by_label, labels, noises)
     md += _md_table(
         [
             "noise",
@@ -1563,26 +1708,7 @@ def _withheld_section(recs: Sequence[Rec], name: str | None, known: str) -> list
     )
     md += ["", *[f"- {v}" for v in verdicts], ""]
     md += [f"**What the seed's closed-loop model buys** (robot RMSE, paired): {_buys(rels)}", ""]
-    # the bounds depend on the true trajectory only: the same for every method of a run
-    brows = []
-    for noise in noises:
-        rs = [r for r in by_label.get(PF.label, {}).values() if _cell_is(noise=noise)(r)]
-        if not rs:
-            continue
-        cells = [noise]
-        for key in ("bound_full_engage", "bound_full_move", "bound_seed_valid"):
-            cells.append(stats.bootstrap_ci([_num(r["metrics"].get(key)) for r in rs]).fmt())
-        brows.append(cells)
-    md += [
-        "Both bounds along the true trajectories (RMS over the phase's steps; the seed's "
-        "eq. 10 over its valid steps only, docs/MODEL.md §6.3):",
-        "",
-        *_md_table(
-            ["noise", "full bound, engage", "full bound, move", "eq. 10 (valid steps)"], brows
-        ),
-        "",
-    ]
-    return md
+    return md + _withheld_bounds(by_label, noises)
 
 
 def _consistency_section(paper: Sequence[Rec]) -> list[str]:
@@ -1633,6 +1759,386 @@ def _consistency_section(paper: Sequence[Rec]) -> list[str]:
     return [*md, ""]
 
 
+@dataclass(frozen=True)
+class _Selected:
+    """The records :func:`summarize` reads, selected per suite (:func:`_select`)."""
+
+    truncated: list[str]  # "path:line" of skipped incomplete lines
+    paper_name: str | None
+    paper: list[Rec]  # with dry_ratio/kh_ratio (add_reference_ratios)
+    crlb_name: str | None
+    crlb: list[Rec]
+    withheld_name: str | None
+    withheld: list[Rec]
+
+
+def _load_selected(src: Path, quick: bool | None) -> _Selected:
+    """Read the records under ``src``, keep the latest of each, select the three suites.
+
+    Returns
+    -------
+    _Selected
+        paper-v2 (with the reference ratios added), crlb-v3 and withheld-v2 records.
+    """
+    res = read_records(src)
+    allrecs = latest_records(res.records)
+    paper_name, paper = _select(allrecs, _PAPER, quick)
+    crlb_name, crlb = _select(allrecs, _CRLB, quick)
+    withheld_name, withheld = _select(allrecs, _WITHHELD, quick)
+    return _Selected(
+        truncated=list(res.truncated),
+        paper_name=paper_name,
+        paper=add_reference_ratios(paper),
+        crlb_name=crlb_name,
+        crlb=crlb,
+        withheld_name=withheld_name,
+        withheld=withheld,
+    )
+
+
+def _summary_header(sel: _Selected, quick: bool | None) -> list[str]:
+    """The title, the statistics' conventions and the records read (markdown lines)."""
+    paper_name, crlb_name = sel.paper_name, sel.crlb_name
+    md: list[str] = ["# Reproduction of the seed's experiments", ""]
+    md += [
+        "Derived from the records only by `leaderboard.reproduce.summarize` (rerun it on the "
+        "same records for the same file). Intervals are 95 % percentile-bootstrap CIs "
+        f"({stats.DEFAULT_N_BOOT} resamples, seed 0) over episodes; paired differences "
+        "resample episodes shared by both methods (the same arrangement and noise draws). A "
+        f"difference is significant when its CI excludes 0; 'markedly' means a reduction of "
+        f"at least {100 * MARKED:.0f} % of the baseline's mean on the same pairs.",
+        "",
+        f"- paper-v2 records: {f'`{paper_name}`, {len(sel.paper)}' if paper_name else 'none'}",
+        f"- {_CRLB} records: {f'`{crlb_name}`, {len(sel.crlb)}' if crlb_name else 'none'}",
+    ]
+    if quick:
+        md.append(
+            "- the quick subset (`--quick`): the first arrangements of each cell of the full "
+            "suites, the same episodes, seeds and indices as the full run's"
+        )
+    if sel.truncated:
+        md.append(f"- skipped incomplete lines: {', '.join(sel.truncated)}")
+    md.append("")
+    return md
+
+
+def _figs_1_3_section(
+    paper: Sequence[Rec],
+    name: str,
+    cells: Mapping[CellKey, Mapping[str, int]],
+    fig_dir: Path,
+    figures: bool,
+) -> tuple[list[str], list[str]]:
+    """Figs 1–3: their tables, the paper-v2 outcome table, and the figures (if ``figures``).
+
+    Returns
+    -------
+    md : list of str
+        The section's markdown lines.
+    drawn : list of str
+        ``"figN.png (noise LEVEL)"`` of each figure of the section (drawn or, without
+        ``figures``, that would be drawn).
+    """
+    md = ["## Figs 1–3: dry and kh against difficulty (paper-v2)", ""]
+    drawn: list[str] = []
+    if not paper:
+        return [*md, "No paper-v2 records: Figs 1–3 not drawn.", ""], drawn
+    table, series = _task_section(paper, name)
+    md += table
+    md += ["", *_outcome_table(cells, name)]
+    marks = _truncated_marks(cells)
+    marked: list[str] = []
+    for i, noise in enumerate(NOISE_LEVELS, start=1):
+        if noise not in series:
+            continue
+        here = marks.get(noise, {})
+        fig_marks = {lbl: here[lbl] for lbl in series[noise] if lbl in here}
+        if figures:
+            plot_task_figure(fig_dir / f"fig{i}.png", noise, series[noise], truncated=fig_marks)
+        drawn.append(f"fig{i}.png (noise {noise})")
+        for lbl, ds in fig_marks.items():
+            at = ", ".join(str(d) for d in _ordered(ds, list(DIFFICULTY_X)))
+            marked.append(f"fig{i} `{lbl}` at {at}")
+    md += [
+        "",
+        "Figs 1–3 mark with † (and an open marker) the points whose cell has more than "
+        "half of its episodes truncated: " + ("; ".join(marked) if marked else "none") + ".",
+        "",
+    ]
+    return md, drawn
+
+
+def _crlb_pf_by_noise(crlb_recs: Sequence[Rec]) -> tuple[list[Rec], dict[str, list[Rec]]]:
+    """The closed-loop PF's ok crlb-v3 records, and those with the per-step keys by noise.
+
+    Returns
+    -------
+    crlb_ok : list of dict
+        The ok records of ``PF``.
+    by_noise : dict
+        Noise level (figure order first, then the others sorted) -> the records of
+        ``crlb_ok`` carrying every key of :data:`CRLB_KEYS`.
+    """
+    crlb_ok = [r for r in _ok(crlb_recs) if r["method"]["label"] == PF.label]
+    by_noise: dict[str, list[Rec]] = {}
+    for r in crlb_ok:
+        if all(k in r["metrics"] for k in CRLB_KEYS):
+            by_noise.setdefault(str(r["episode"]["cell"].get("noise")), []).append(r)
+    by_noise = {n: by_noise[n] for n in [*NOISE_LEVELS, *sorted(by_noise)] if n in by_noise}
+    return crlb_ok, by_noise
+
+
+def _figs_4_6_section(
+    crlb_recs: Sequence[Rec],
+    name: str | None,
+    by_noise: Mapping[str, Sequence[Rec]],
+    fig_dir: Path,
+    figures: bool,
+) -> tuple[list[str], list[str]]:
+    """Figs 4–6: the curves' CSVs and figures, their tables, the crlb-v3 outcome table.
+
+    Returns
+    -------
+    md : list of str
+        The section's markdown lines (without the closing "Figures:" line).
+    drawn : list of str
+        ``"figN.png (noise LEVEL)"`` of each figure of the section.
+    """
+    md = [f"## Figs 4–6: CRLB and PF RMSE against time ({_CRLB})", ""]
+    drawn: list[str] = []
+    curves: dict[str, CrlbCurves] = {}
+    for noise, rs in by_noise.items():
+        c = crlb_curves([r["metrics"] for r in rs], noise)
+        if c is not None:
+            curves[noise] = c
+    if curves:
+        for i, noise in enumerate(NOISE_LEVELS, start=4):
+            if noise in curves:
+                if figures:
+                    plot_crlb_figure(fig_dir / f"fig{i}.png", curves[noise])
+                _write_curves_csv(fig_dir / f"fig{i}.csv", curves[noise])
+                drawn.append(f"fig{i}.png (noise {noise})")
+        md += _crlb_table(curves, by_noise)
+        md += _ensemble_table(by_noise)
+    elif not crlb_recs:
+        why = crlb_unavailable()
+        md.append(
+            f"Not drawn: no {_CRLB} records in the records folder"
+            + (f" ({why})." if why else " (run `parts-bench reproduce` to produce them).")
+        )
+    else:
+        n_err = sum(r["status"] != "ok" for r in crlb_recs)
+        md.append(
+            f"Not drawn: the {_CRLB} records ({len(crlb_recs)}, {n_err} not ok) lack the "
+            f"per-step keys {', '.join(f'`{k}`' for k in CRLB_KEYS)} that Figs 4–6 need."
+        )
+    if crlb_recs:
+        md += ["", *_outcome_table(_outcome_cells(crlb_recs), name or _CRLB)]
+    md.append("")
+    return md, drawn
+
+
+def _kurtosis_by_noise(recs: Iterable[Rec]) -> dict[str, list[float]]:
+    """Noise level -> the ``kurtosis_excess`` values of ``recs`` (first-seen order)."""
+    out: dict[str, list[float]] = {}
+    for r in recs:
+        out.setdefault(str(r["episode"]["cell"].get("noise")), []).extend(
+            _kurtosis_values(r["metrics"])
+        )
+    return out
+
+
+def _kurtosis_rows(sources: Sequence[tuple[str, Mapping[str, Sequence[float]]]]) -> list[list[str]]:
+    """One table row per (records, noise): n, mean [CI], range, counts in [1.5, 2].
+
+    Returns
+    -------
+    list of list of str
+        Columns: records, noise, values, mean excess kurtosis, range, excess in [1.5, 2],
+        Pearson (excess + 3) in [1.5, 2].
+    """
+    rows = []
+    for src_name, kd in sources:
+        for noise, vals in kd.items():
+            a = np.asarray(vals)
+            ci = stats.bootstrap_ci(a)
+            pearson = a + 3.0
+            rows.append(
+                [
+                    src_name,
+                    noise,
+                    str(a.size),
+                    ci.fmt(),
+                    f"{np.min(a):.3g} … {np.max(a):.3g}",
+                    str(int(np.sum((a >= 1.5) & (a <= 2.0)))),
+                    str(int(np.sum((pearson >= 1.5) & (pearson <= 2.0)))),
+                ]
+            )
+    return rows
+
+
+def _kurtosis_section(paper: Sequence[Rec], crlb_ok: Sequence[Rec]) -> tuple[list[str], Verdict]:
+    """The posterior (excess) kurtosis table and claim (e)'s verdict.
+
+    Returns
+    -------
+    md : list of str
+        The section's markdown lines.
+    verdict : Verdict
+        Claim (e), decided on paper-v2, with the crlb-v3 evidence appended.
+    """
+    md = ["## Posterior kurtosis (excess)", ""]
+    kurt = _kurtosis_by_noise(r for r in _ok(paper) if r["method"]["label"] == PF.label)
+    where = ["paper-v2 (one value per episode: the mean over its steps)"] if kurt else []
+    ck = {k: v for k, v in _kurtosis_by_noise(crlb_ok).items() if v}
+    kurt = {k: v for k, v in kurt.items() if v}
+    v_e = _claim_kurtosis(kurt, ", ".join(where) or "paper-v2")
+    if ck:
+        extra = _claim_kurtosis(ck, _CRLB)
+        v_e.evidence += [f"{_CRLB}:", *extra.evidence[1:]]
+    kurt_rows = _kurtosis_rows((("paper-v2", kurt), (_CRLB, ck)))
+    if not kurt_rows:
+        return [*md, "No `kurtosis_excess` in the particle filter's records.", ""], v_e
+    md += [
+        f"`kurtosis_excess` in the records of `{PF.label}` is the **excess** kurtosis "
+        "(Pearson kurtosis − 3; a Gaussian has 0), of the weighted particle cloud's "
+        "position, averaged over x and y; per-step values are averaged over each episode "
+        "before they are recorded, so the table is over episodes.",
+        "",
+    ]
+    md += _md_table(
+        [
+            "records",
+            "noise",
+            "values",
+            "mean excess kurtosis",
+            "range",
+            "excess in [1.5, 2]",
+            "Pearson in [1.5, 2]",
+        ],
+        kurt_rows,
+    )
+    any_in = any(r[5] != "0" for r in kurt_rows)
+    md += [
+        "",
+        "Excess-kurtosis values of 1.5–2 "
+        + ("**appear** (see the counts)." if any_in else "**do not appear** in any record.")
+        + " The seed's 'super-Gaussian' reading requires excess kurtosis > 0.",
+        "",
+    ]
+    return md, v_e
+
+
+def _claims(
+    by_label: Mapping[str, Mapping[int, Rec]],
+    noises: Sequence[str],
+    paper: Sequence[Rec],
+    crlb_ok: Sequence[Rec],
+    crlb_by_noise: Mapping[str, Sequence[Rec]],
+    paper_cells: Mapping[CellKey, Mapping[str, int]],
+    v_e: Verdict,
+) -> list[tuple[str, Verdict]]:
+    """The verdicts of claims (a)–(h), with their truncation caveats.
+
+    Returns
+    -------
+    list of (str, Verdict)
+        The claim's text and its verdict, in the order (a) … (h).
+    """
+    v_a, v_b = _claim_pf_vs_raw(by_label, noises)
+    # (a), (b) rest on dry and kh (or their ratios: the reference runs too) of paper-v2 cells
+    with_refs = _ratio_metrics(by_label)[0] == "dry_ratio"
+    pair = (PF.label, RAW.label)
+    v_a.caveat = _truncation_caveat(paper_cells, pair, ("low",), references=with_refs)
+    v_b.caveat = _truncation_caveat(paper_cells, pair, ("medium", "high"), references=with_refs)
+    v_c = _claim_gap(_ok(paper), crlb_ok)
+    v_d = _claim_rough(crlb_by_noise)
+    v_f, v_g, v_h = _claims_unchecked(by_label, noises)
+    v_f.caveat = _truncation_caveat(paper_cells, (PF.label,), ("low",), references=with_refs)
+    v_g.caveat = v_b.caveat
+    v_h.caveat = _truncation_caveat(paper_cells, pair, None, references=False)
+    return [
+        ("(a) At low noise the PF helps a little", v_a),
+        ("(b) At medium and high noise dry and kh drop markedly with the PF", v_b),
+        ("(c) The PF comes closer to the bound at high noise", v_c),
+        ("(d) The bound is rougher in the move phase than in the engage phase", v_d),
+        ("(e) Posterior kurtosis 1.5–2 per step (excess kurtosis)", v_e),
+        ("(f) At low noise the PF's performance does not change with difficulty", v_f),
+        ("(g) The PF's improvement does not fall as the noise rises", v_g),
+        ("(h) The filter lowers the collision count", v_h),
+    ]
+
+
+def _claims_section(claims: Sequence[tuple[str, Verdict]]) -> list[str]:
+    """The claims' verdict table, then each claim's evidence (markdown lines)."""
+    md = ["## The paper's claims (docs/MODEL.md §8)", ""]
+    md += _md_table(
+        ["claim", "verdict", "caveat"],
+        [
+            [text, f"**{v.status}**", "rests on truncated episodes (below)" if v.caveat else "–"]
+            for text, v in claims
+        ],
+    )
+    md.append("")
+    for text, v in claims:
+        md += [f"### {text}", "", v.markdown(), ""]
+    return md
+
+
+def _question_section(
+    by_label: Mapping[str, Mapping[int, Rec]],
+    noises: Sequence[str],
+    paper_cells: Mapping[CellKey, Mapping[str, int]],
+) -> tuple[list[str], str]:
+    """The motion-model question: its answer, caveat and per-level comparisons.
+
+    Returns
+    -------
+    md : list of str
+        The section's markdown lines.
+    answer : str
+        The answer (:func:`_question`), quoted by the central-finding section.
+    """
+    md = [
+        "## With the commanded velocity known, does the seed's closed-loop motion model beat "
+        "a Kalman filter with the control input?",
+        "",
+    ]
+    answer, lines = _question(by_label, noises)
+    md += [answer, ""]
+    q_caveat = _truncation_caveat(
+        paper_cells, (PF.label, KALMAN.label, PF_CI.label), None, references=False
+    )
+    if q_caveat:
+        md += [f"**Caveat** (the dry and kh comparisons of this answer): {q_caveat}.", ""]
+    md += [ln if ln.startswith("  ") else f"- {ln}" for ln in lines]
+    md.append("")
+    return md, answer
+
+
+def _failures_section(sel: _Selected) -> list[str]:
+    """The paper-v2 and crlb-v3 error/timeout records and the episode-time table."""
+    bad = [r for r in [*sel.paper, *sel.crlb] if r["status"] != "ok"]
+    md = ["## Failures and episode time", ""]
+    if bad:
+        md.append(f"{len(bad)} error/timeout records (left out of every statistic):")
+        md.append("")
+        for r in bad[:20]:
+            md.append(
+                f"- {r['suite']} #{r['episode']['index']} `{r['method']['label']}` "
+                f"{r['status']}: {str(r['message'])[:200]}"
+            )
+        if len(bad) > 20:
+            md.append(f"- … and {len(bad) - 20} more")
+    else:
+        md.append("No error or timeout records.")
+    md += ["", "Worker wall time per episode, from the records:", ""]
+    groups = {n: rs for n, rs in ((sel.paper_name, sel.paper), (sel.crlb_name, sel.crlb)) if n}
+    md += _time_table(groups) if groups else ["(no records)"]
+    md.append("")
+    return md
+
+
 def summarize(
     records_dir: str | Path,
     out_dir: str | Path | None = None,
@@ -1663,257 +2169,34 @@ def summarize(
     out = Path(out_dir) if out_dir is not None else (src if src.is_dir() else src.parent)
     fig_dir = out / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
-    res = read_records(src)
-    allrecs = latest_records(res.records)
-    paper_name, paper = _select(allrecs, _PAPER, quick)
-    crlb_name, crlb = _select(allrecs, _CRLB, quick)
-    withheld_name, withheld = _select(allrecs, _WITHHELD, quick)
-    paper = add_reference_ratios(paper)
-
-    md: list[str] = ["# Reproduction of the seed's experiments", ""]
-    md += [
-        "Derived from the records only by `leaderboard.reproduce.summarize` (rerun it on the "
-        "same records for the same file). Intervals are 95 % percentile-bootstrap CIs "
-        f"({stats.DEFAULT_N_BOOT} resamples, seed 0) over episodes; paired differences "
-        "resample episodes shared by both methods (the same arrangement and noise draws). A "
-        f"difference is significant when its CI excludes 0; 'markedly' means a reduction of "
-        f"at least {100 * MARKED:.0f} % of the baseline's mean on the same pairs.",
-        "",
-        f"- paper-v2 records: {f'`{paper_name}`, {len(paper)}' if paper_name else 'none'}",
-        f"- {_CRLB} records: {f'`{crlb_name}`, {len(crlb)}' if crlb_name else 'none'}",
-    ]
-    if quick:
-        md.append(
-            "- the quick subset (`--quick`): the first arrangements of each cell of the full "
-            "suites, the same episodes, seeds and indices as the full run's"
-        )
-    if res.truncated:
-        md.append(f"- skipped incomplete lines: {', '.join(res.truncated)}")
-    md.append("")
-
-    # ---- Figs 1-3 -------------------------------------------------------------------
-    md += ["## Figs 1–3: dry and kh against difficulty (paper-v2)", ""]
-    drawn: list[str] = []
-    by_label: dict[str, dict[int, Rec]] = {}
-    noises: list[str] = []
+    sel = _load_selected(src, quick)
+    paper = sel.paper
     paper_cells = _outcome_cells(paper)
-    if paper:
-        table, series = _task_section(paper, paper_name or _PAPER)
-        md += table
-        md += ["", *_outcome_table(paper_cells, paper_name or _PAPER)]
-        by_label = _by_label(_ok(paper))
-        noises = [str(n) for n in _levels(_ok(paper), "noise", NOISE_LEVELS)]
-        marks = _truncated_marks(paper_cells)
-        marked: list[str] = []
-        for i, noise in enumerate(NOISE_LEVELS, start=1):
-            if noise in series:
-                here = marks.get(noise, {})
-                fig_marks = {lbl: here[lbl] for lbl in series[noise] if lbl in here}
-                if figures:
-                    plot_task_figure(
-                        fig_dir / f"fig{i}.png", noise, series[noise], truncated=fig_marks
-                    )
-                drawn.append(f"fig{i}.png (noise {noise})")
-                for lbl, ds in fig_marks.items():
-                    at = ", ".join(str(d) for d in _ordered(ds, list(DIFFICULTY_X)))
-                    marked.append(f"fig{i} `{lbl}` at {at}")
-        md += [
-            "",
-            "Figs 1–3 mark with † (and an open marker) the points whose cell has more than "
-            "half of its episodes truncated: " + ("; ".join(marked) if marked else "none") + ".",
-        ]
-    else:
-        md.append("No paper-v2 records: Figs 1–3 not drawn.")
-    md.append("")
+    by_label = _by_label(_ok(paper))
+    noises = [str(n) for n in _levels(_ok(paper), "noise", NOISE_LEVELS)]
+    crlb_ok, crlb_by_noise = _crlb_pf_by_noise(sel.crlb)
 
-    # ---- Figs 4-6 -------------------------------------------------------------------
-    md += [f"## Figs 4–6: CRLB and PF RMSE against time ({_CRLB})", ""]
-    crlb_ok = [r for r in _ok(crlb) if r["method"]["label"] == PF.label]
-    crlb_by_noise: dict[str, list[Rec]] = {}
-    for r in crlb_ok:
-        if all(k in r["metrics"] for k in CRLB_KEYS):
-            crlb_by_noise.setdefault(str(r["episode"]["cell"].get("noise")), []).append(r)
-    crlb_by_noise = {
-        n: crlb_by_noise[n] for n in [*NOISE_LEVELS, *sorted(crlb_by_noise)] if n in crlb_by_noise
-    }
-    curves: dict[str, CrlbCurves] = {}
-    for noise, rs in crlb_by_noise.items():
-        c = crlb_curves([r["metrics"] for r in rs], noise)
-        if c is not None:
-            curves[noise] = c
-    if curves:
-        for i, noise in enumerate(NOISE_LEVELS, start=4):
-            if noise in curves:
-                if figures:
-                    plot_crlb_figure(fig_dir / f"fig{i}.png", curves[noise])
-                _write_curves_csv(fig_dir / f"fig{i}.csv", curves[noise])
-                drawn.append(f"fig{i}.png (noise {noise})")
-        md += _crlb_table(curves, crlb_by_noise)
-        md += _ensemble_table(crlb_by_noise)
-    elif not crlb:
-        why = crlb_unavailable()
-        md.append(
-            f"Not drawn: no {_CRLB} records in the records folder"
-            + (f" ({why})." if why else " (run `parts-bench reproduce` to produce them).")
-        )
-    else:
-        n_err = sum(r["status"] != "ok" for r in crlb)
-        md.append(
-            f"Not drawn: the {_CRLB} records ({len(crlb)}, {n_err} not ok) lack the per-step "
-            f"keys {', '.join(f'`{k}`' for k in CRLB_KEYS)} that Figs 4–6 need."
-        )
-    if crlb:
-        md += ["", *_outcome_table(_outcome_cells(crlb), crlb_name or _CRLB)]
-    md.append("")
+    md = _summary_header(sel, quick)
+    figs_md, drawn = _figs_1_3_section(
+        paper, sel.paper_name or _PAPER, paper_cells, fig_dir, figures
+    )
+    md += figs_md
+    figs_md, drawn_crlb = _figs_4_6_section(
+        sel.crlb, sel.crlb_name, crlb_by_noise, fig_dir, figures
+    )
+    md += figs_md
+    drawn += drawn_crlb
     md += ["Figures: " + (", ".join(drawn) if drawn else "none") + " in `figures/`.", ""]
-
-    # ---- kurtosis -------------------------------------------------------------------
-    md += ["## Posterior kurtosis (excess)", ""]
-    kurt: dict[str, list[float]] = {}
-    where = []
-    for r in _ok(paper):
-        if r["method"]["label"] == PF.label:
-            kurt.setdefault(str(r["episode"]["cell"].get("noise")), []).extend(
-                _kurtosis_values(r["metrics"])
-            )
-    if kurt:
-        where.append("paper-v2 (one value per episode: the mean over its steps)")
-    ck: dict[str, list[float]] = {}
-    for r in crlb_ok:
-        ck.setdefault(str(r["episode"]["cell"].get("noise")), []).extend(
-            _kurtosis_values(r["metrics"])
-        )
-    ck = {k: v for k, v in ck.items() if v}
-    kurt = {k: v for k, v in kurt.items() if v}
-    v_e = _claim_kurtosis(kurt, ", ".join(where) or "paper-v2")
-    if ck:
-        extra = _claim_kurtosis(ck, _CRLB)
-        v_e.evidence += [f"{_CRLB}:", *extra.evidence[1:]]
-    kurt_rows = []
-    for src_name, kd in (("paper-v2", kurt), (_CRLB, ck)):
-        for noise, vals in kd.items():
-            a = np.asarray(vals)
-            ci = stats.bootstrap_ci(a)
-            pearson = a + 3.0
-            kurt_rows.append(
-                [
-                    src_name,
-                    noise,
-                    str(a.size),
-                    ci.fmt(),
-                    f"{np.min(a):.3g} … {np.max(a):.3g}",
-                    str(int(np.sum((a >= 1.5) & (a <= 2.0)))),
-                    str(int(np.sum((pearson >= 1.5) & (pearson <= 2.0)))),
-                ]
-            )
-    if kurt_rows:
-        md.append(
-            f"`kurtosis_excess` in the records of `{PF.label}` is the **excess** kurtosis "
-            "(Pearson kurtosis − 3; a Gaussian has 0), of the weighted particle cloud's "
-            "position, averaged over x and y; per-step values are averaged over each episode "
-            "before they are recorded, so the table is over episodes."
-        )
-        md.append("")
-        md += _md_table(
-            [
-                "records",
-                "noise",
-                "values",
-                "mean excess kurtosis",
-                "range",
-                "excess in [1.5, 2]",
-                "Pearson in [1.5, 2]",
-            ],
-            kurt_rows,
-        )
-        any_in = any(r[5] != "0" for r in kurt_rows)
-        md += [
-            "",
-            "Excess-kurtosis values of 1.5–2 "
-            + ("**appear** (see the counts)." if any_in else "**do not appear** in any record.")
-            + " The seed's 'super-Gaussian' reading requires excess kurtosis > 0.",
-        ]
-    else:
-        md.append("No `kurtosis_excess` in the particle filter's records.")
-    md.append("")
-
-    # ---- claims ---------------------------------------------------------------------
-    v_a, v_b = _claim_pf_vs_raw(by_label, noises)
-    # (a), (b) rest on dry and kh (or their ratios: the reference runs too) of paper-v2 cells
-    with_refs = _ratio_metrics(by_label)[0] == "dry_ratio"
-    pair = (PF.label, RAW.label)
-    v_a.caveat = _truncation_caveat(paper_cells, pair, ("low",), references=with_refs)
-    v_b.caveat = _truncation_caveat(paper_cells, pair, ("medium", "high"), references=with_refs)
-    v_c = _claim_gap(_ok(paper), crlb_ok)
-    v_d = _claim_rough(crlb_by_noise)
-    v_f, v_g, v_h = _claims_unchecked(by_label, noises)
-    v_f.caveat = _truncation_caveat(paper_cells, (PF.label,), ("low",), references=with_refs)
-    v_g.caveat = v_b.caveat
-    v_h.caveat = _truncation_caveat(paper_cells, pair, None, references=False)
-    claims = [
-        ("(a) At low noise the PF helps a little", v_a),
-        ("(b) At medium and high noise dry and kh drop markedly with the PF", v_b),
-        ("(c) The PF comes closer to the bound at high noise", v_c),
-        ("(d) The bound is rougher in the move phase than in the engage phase", v_d),
-        ("(e) Posterior kurtosis 1.5–2 per step (excess kurtosis)", v_e),
-        ("(f) At low noise the PF's performance does not change with difficulty", v_f),
-        ("(g) The PF's improvement does not fall as the noise rises", v_g),
-        ("(h) The filter lowers the collision count", v_h),
-    ]
-    md += ["## The paper's claims (docs/MODEL.md §8)", ""]
-    md += _md_table(
-        ["claim", "verdict", "caveat"],
-        [
-            [text, f"**{v.status}**", "rests on truncated episodes (below)" if v.caveat else "–"]
-            for text, v in claims
-        ],
+    kurt_md, v_e = _kurtosis_section(paper, crlb_ok)
+    md += kurt_md
+    md += _claims_section(
+        _claims(by_label, noises, paper, crlb_ok, crlb_by_noise, paper_cells, v_e)
     )
-    md.append("")
-    for text, v in claims:
-        md += [f"### {text}", "", v.markdown(), ""]
-
-    # ---- question -------------------------------------------------------------------
-    md += [
-        "## With the commanded velocity known, does the seed's closed-loop motion model beat "
-        "a Kalman filter with the control input?",
-        "",
-    ]
-    answer, lines = _question(by_label, noises)
-    md += [answer, ""]
-    central_known = answer
-    q_caveat = _truncation_caveat(
-        paper_cells, (PF.label, KALMAN.label, PF_CI.label), None, references=False
-    )
-    if q_caveat:
-        md += [f"**Caveat** (the dry and kh comparisons of this answer): {q_caveat}.", ""]
-    md += [ln if ln.startswith("  ") else f"- {ln}" for ln in lines]
-    md.append("")
-
-    # ---- the central finding, command known and withheld ----------------------------
-    md += _withheld_section(withheld, withheld_name, central_known)
-
-    # ---- consistency ----------------------------------------------------------------
+    question_md, central_known = _question_section(by_label, noises, paper_cells)
+    md += question_md
+    md += _withheld_section(sel.withheld, sel.withheld_name, central_known)
     md += _consistency_section(paper)
-
-    # ---- failures and time ----------------------------------------------------------
-    bad = [r for r in [*paper, *crlb] if r["status"] != "ok"]
-    md += ["## Failures and episode time", ""]
-    if bad:
-        md.append(f"{len(bad)} error/timeout records (left out of every statistic):")
-        md.append("")
-        for r in bad[:20]:
-            md.append(
-                f"- {r['suite']} #{r['episode']['index']} `{r['method']['label']}` "
-                f"{r['status']}: {str(r['message'])[:200]}"
-            )
-        if len(bad) > 20:
-            md.append(f"- … and {len(bad) - 20} more")
-    else:
-        md.append("No error or timeout records.")
-    md += ["", "Worker wall time per episode, from the records:", ""]
-    groups = {n: rs for n, rs in ((paper_name, paper), (crlb_name, crlb)) if n}
-    md += _time_table(groups) if groups else ["(no records)"]
-    md.append("")
+    md += _failures_section(sel)
 
     path = out / "summary.md"
     path.write_text("\n".join(md), encoding="utf-8")
