@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Collection, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -275,6 +275,105 @@ def _color(i: int) -> tuple[float, float, float, float]:
     return (float(r), float(g), float(b), float(a))
 
 
+@dataclass
+class _MethodPoints:
+    """One method's points in one Figs 1–3 panel (x shifted so the methods do not overlap)."""
+
+    xs: list[float] = field(default_factory=list)
+    ys: list[float] = field(default_factory=list)  # means
+    lo: list[float] = field(default_factory=list)  # mean − CI low
+    hi: list[float] = field(default_factory=list)  # CI high − mean
+    #: (x, mean, top of the CI) of the points whose cell is dominated by truncation
+    flagged: list[tuple[float, float, float]] = field(default_factory=list)
+
+
+def _method_points(
+    pts: Mapping[Any, CI], i: int, n_labels: int, marked: Collection[Any], width: float = 0.5
+) -> _MethodPoints:
+    """The finite points of method ``i`` of ``n_labels``, sorted by difficulty.
+
+    Returns
+    -------
+    _MethodPoints
+        With the points of the difficulties in ``marked`` also in ``flagged``.
+    """
+    out = _MethodPoints()
+    for d, ci in sorted(pts.items(), key=lambda kv: _x_of(kv[0])):
+        if not math.isfinite(ci.estimate):
+            continue
+        shift = (i - (n_labels - 1) / 2) * width / max(n_labels, 1)
+        out.xs.append(_x_of(d) + shift)
+        out.ys.append(ci.estimate)
+        out.lo.append(ci.estimate - ci.low)
+        out.hi.append(ci.high - ci.estimate)
+        if d in marked:
+            top = ci.high if math.isfinite(ci.high) else ci.estimate
+            out.flagged.append((out.xs[-1], ci.estimate, top))
+    return out
+
+
+def _draw_method(ax: Any, p: _MethodPoints, label: str, i: int) -> None:
+    """Draw one method's error bars, and an open marker and :data:`TRUNCATED_MARK` at each
+    flagged point."""
+    # one distinct colour per method (tab10), whatever the style's cycle holds
+    bar = ax.errorbar(
+        p.xs, p.ys, yerr=[p.lo, p.hi], marker="o", capsize=3, label=label, color=_color(i)
+    )
+    color = bar.lines[0].get_color()
+    if p.flagged:
+        ax.margins(y=0.1)  # room for the marks above the CIs
+    for fx, fy, top in p.flagged:
+        # an open (white-filled) marker over the filled one, and the mark above the CI
+        ax.plot([fx], [fy], marker="o", ls="none", mfc="white", mec=color, zorder=3)
+        ax.annotate(
+            TRUNCATED_MARK,
+            (fx, top),
+            xytext=(0, 3),
+            textcoords="offset points",
+            ha="center",
+            va="bottom",
+            color=color,
+            fontsize=11,
+            gid="truncated-mark",
+        )
+
+
+def _draw_task_panel(
+    ax: Any,
+    metric: str,
+    ylabel: str,
+    series: Mapping[str, Mapping[str, Mapping[Any, CI]]],
+    marks: Mapping[str, set[Any]],
+) -> bool:
+    """Draw one metric's panel of a Figs 1–3 figure: every method, the axes, the legend.
+
+    Returns
+    -------
+    bool
+        Whether some point was flagged as truncation-dominated.
+    """
+    labels = list(series)
+    drawn = any_mark = False
+    for i, label in enumerate(labels):
+        p = _method_points(series[label].get(metric, {}), i, len(labels), marks.get(label, ()))
+        if not p.xs:
+            continue
+        drawn = True
+        any_mark = any_mark or bool(p.flagged)
+        _draw_method(ax, p, label, i)
+    ax.axhline(1.0, color="0.5", lw=0.8, ls=":")
+    ax.set_xticks(sorted(DIFFICULTY_X.values()))
+    ax.set_xticklabels([f"{v:g}\n{k}" for k, v in DIFFICULTY_X.items()])
+    ax.set_xlabel("difficulty (100·C(p,2) / ln β_g)")
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    if not drawn:
+        ax.text(0.5, 0.5, f"no {metric} in the records", ha="center", transform=ax.transAxes)
+    elif metric == _TASK_PANELS[0][0]:
+        ax.legend(fontsize=8)
+    return any_mark
+
+
 def plot_task_figure(
     path: str | Path,
     noise: str,
@@ -310,60 +409,8 @@ def plot_task_figure(
     any_mark = False
     fig = _new_figure(10.0, 4.2)
     axes = fig.subplots(1, 2)
-    labels = list(series)
-    width = 0.5
     for ax, (metric, ylabel) in zip(axes, _TASK_PANELS, strict=True):
-        drawn = False
-        for i, label in enumerate(labels):
-            pts = series[label].get(metric, {})
-            xs, ys, lo, hi = [], [], [], []
-            flagged: list[tuple[float, float, float]] = []  # x, mean, top of the CI
-            for d, ci in sorted(pts.items(), key=lambda kv: _x_of(kv[0])):
-                if not math.isfinite(ci.estimate):
-                    continue
-                shift = (i - (len(labels) - 1) / 2) * width / max(len(labels), 1)
-                xs.append(_x_of(d) + shift)
-                ys.append(ci.estimate)
-                lo.append(ci.estimate - ci.low)
-                hi.append(ci.high - ci.estimate)
-                if d in marks.get(label, ()):
-                    top = ci.high if math.isfinite(ci.high) else ci.estimate
-                    flagged.append((xs[-1], ci.estimate, top))
-            if not xs:
-                continue
-            drawn = True
-            # one distinct colour per method (tab10), whatever the style's cycle holds
-            bar = ax.errorbar(
-                xs, ys, yerr=[lo, hi], marker="o", capsize=3, label=label, color=_color(i)
-            )
-            color = bar.lines[0].get_color()
-            if flagged:
-                any_mark = True
-                ax.margins(y=0.1)  # room for the marks above the CIs
-            for fx, fy, top in flagged:
-                # an open (white-filled) marker over the filled one, and the mark above the CI
-                ax.plot([fx], [fy], marker="o", ls="none", mfc="white", mec=color, zorder=3)
-                ax.annotate(
-                    TRUNCATED_MARK,
-                    (fx, top),
-                    xytext=(0, 3),
-                    textcoords="offset points",
-                    ha="center",
-                    va="bottom",
-                    color=color,
-                    fontsize=11,
-                    gid="truncated-mark",
-                )
-        ax.axhline(1.0, color="0.5", lw=0.8, ls=":")
-        ax.set_xticks(sorted(DIFFICULTY_X.values()))
-        ax.set_xticklabels([f"{v:g}\n{k}" for k, v in DIFFICULTY_X.items()])
-        ax.set_xlabel("difficulty (100·C(p,2) / ln β_g)")
-        ax.set_ylabel(ylabel)
-        ax.grid(alpha=0.3)
-        if not drawn:
-            ax.text(0.5, 0.5, f"no {metric} in the records", ha="center", transform=ax.transAxes)
-        elif metric == _TASK_PANELS[0][0]:
-            ax.legend(fontsize=8)
+        any_mark = _draw_task_panel(ax, metric, ylabel, series, marks) or any_mark
     fig.suptitle(title or f"noise {noise}: mean and 95 % bootstrap CI over arrangements")
     if any_mark:
         fig.subplots_adjust(bottom=0.21)
