@@ -38,7 +38,7 @@ import sys
 import threading
 import time
 import traceback
-from collections.abc import Callable, Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from types import FrameType
@@ -293,6 +293,219 @@ def _check_existing(
             )
 
 
+def _prepare(
+    suite: Suite | str,
+    methods: Iterable[MethodSpec],
+    *,
+    quick: bool,
+    workers: int,
+) -> tuple[Suite, list[MethodSpec], list[MethodSpec]]:
+    """Load the suite and check the methods before anything runs.
+
+    Returns
+    -------
+    suite : Suite
+        Loaded (and reduced to its quick subset with ``quick``).
+    methods : list of MethodSpec
+        The methods, in order.
+    checked : list of MethodSpec
+        The methods and the suite's reference method (if any): whose labels the records
+        already in the folder are checked against.
+
+    Raises
+    ------
+    ValueError
+        No method, ``workers < 1``, duplicate labels or a third-party spec that cannot be
+        imported.
+    """
+    if isinstance(suite, str):
+        suite = load_suite(suite, quick=quick)
+    elif quick:
+        suite = suite.quick()
+    methods = list(methods)
+    if not methods:
+        raise ValueError("run_suite needs at least one method")
+    if int(workers) < 1:
+        raise ValueError(f"workers must be an int >= 1, got {workers!r}")
+    ref = suite.reference_method
+    checked = [*methods, *([ref] if ref is not None else [])]
+    _check_labels(checked)
+    for m in methods:
+        _check_loadable(m)
+    return suite, methods, checked
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """The pairs of a run that still need a record, and where the records go."""
+
+    path: Path  # OUT_DIR/SUITE-SPLIT.jsonl
+    total: int  # (method, episode) pairs in the run
+    todo: list[tuple[MethodSpec, EpisodeSpec]]  # pairs without a (kept) record, in order
+    wmethods: dict[str, MethodSpec]  # label -> the method as a worker loads it
+
+
+def _plan(
+    suite: Suite,
+    methods: list[MethodSpec],
+    checked: Sequence[MethodSpec],
+    out_dir: str | os.PathLike[str],
+    split: str,
+    entropy: int | str | None,
+    *,
+    retry_errors: bool,
+) -> _Plan:
+    """List the run's pairs and leave out those already recorded in ``out_dir``.
+
+    Returns
+    -------
+    _Plan
+
+    Raises
+    ------
+    ValueError
+        If the records there belong to another suite or to another method of a label in
+        ``checked`` (:func:`_check_existing`).
+    """
+    tasks = suite.tasks(methods, split, entropy)
+    path = records_path(out_dir, suite.run_name, split)
+    existing = read_records(path).records if path.exists() else []
+    _check_existing(existing, suite, checked, path)
+    done = done_keys(existing, retry_errors=retry_errors)
+    todo = [(m, e) for m, e in tasks if (m.label, split, e.index) not in done]
+    return _Plan(path, len(tasks), todo, {m.label: _worker_method(m) for m, _ in todo})
+
+
+class _Recorder:
+    """Writes each finished pair's record, counts statuses and moves the progress bar."""
+
+    def __init__(self, plan: _Plan, desc: str, *, progress: bool, fsync: bool) -> None:
+        from tqdm.auto import tqdm
+
+        self.plan = plan
+        self.bar = tqdm(
+            total=plan.total,
+            initial=plan.total - len(plan.todo),
+            desc=desc,
+            unit="ep",
+            disable=not progress,
+            file=sys.stderr,
+            dynamic_ncols=True,
+        )
+        self.writer = RecordWriter(plan.path, fsync=fsync)
+        self.counts = {"ok": 0, "error": 0, "timeout": 0}
+
+    def __call__(self, m: MethodSpec, e: EpisodeSpec, res: Mapping[str, Any]) -> None:
+        """Append the record of ``m`` on ``e`` from :func:`run_one`'s result ``res``."""
+        rec = make_record(
+            suite=e.suite,
+            suite_version=e.suite_version,
+            split=e.split,
+            method=m,
+            episode=e.record_fields(),
+            seeds=e.record_seeds(),
+            metrics=res["metrics"],
+            status=res["status"],
+            message=res["message"],
+            wall_time=res["wall_time"],
+            versions_=res["versions"],
+        )
+        self.writer.append(rec)
+        counts = self.counts
+        counts[res["status"]] += 1
+        self.bar.update(1)
+        if counts["error"] or counts["timeout"]:
+            self.bar.set_postfix(error=counts["error"], timeout=counts["timeout"], refresh=False)
+
+    def close(self) -> None:
+        """Close the records file and the progress bar."""
+        self.writer.close()
+        self.bar.close()
+
+    def summary(self, wall_time: float) -> RunSummary:
+        """The run's :class:`RunSummary` (the records written by this call, by status)."""
+        plan = self.plan
+        return RunSummary(
+            path=plan.path,
+            total=plan.total,
+            skipped=plan.total - len(plan.todo),
+            ok=self.counts["ok"],
+            error=self.counts["error"],
+            timeout=self.counts["timeout"],
+            wall_time=wall_time,
+        )
+
+
+def _execute(
+    plan: _Plan,
+    episode_fn: EpisodeFn | str,
+    record: _Recorder,
+    *,
+    executor: cf.Executor | None,
+    workers: int,
+    start_method: str,
+) -> None:
+    """Run the plan's pairs in-process (no executor, one worker) or on an executor (the
+    given one, else an own ``ProcessPoolExecutor``, shut down here); record each result.
+    Closes ``record`` in the end."""
+    own: cf.Executor | None = None
+    try:
+        if executor is None and workers == 1:
+            for m, e in plan.todo:
+                record(m, e, run_one(episode_fn, plan.wmethods[m.label], e))
+        else:
+            if executor is None:
+                ctx = multiprocessing.get_context(start_method)
+                own = executor = cf.ProcessPoolExecutor(max_workers=int(workers), mp_context=ctx)
+            _run_pooled(executor, episode_fn, plan, record)
+    finally:
+        record.close()
+        if own is not None:
+            own.shutdown(wait=True, cancel_futures=True)
+
+
+def _run_pooled(
+    executor: cf.Executor, episode_fn: EpisodeFn | str, plan: _Plan, record: _Recorder
+) -> None:
+    """Submit every pair of the plan to ``executor`` and record the results as they finish.
+
+    A result that fails in transit (e.g. a pickling error) becomes an ``error`` record; on
+    any exception the pending futures are cancelled.
+
+    Raises
+    ------
+    RuntimeError
+        If the pool breaks (a worker died).
+    """
+    futures = {
+        executor.submit(run_one, episode_fn, plan.wmethods[m.label], e): (m, e)
+        for m, e in plan.todo
+    }
+    try:
+        for fut in cf.as_completed(futures):
+            m, e = futures[fut]
+            try:
+                res = fut.result()
+            except cf.BrokenExecutor as exc:
+                raise RuntimeError(
+                    f"the worker pool broke ({exc}); {sum(record.counts.values())} records were "
+                    f"written to {plan.path}; rerun the same command to resume"
+                ) from exc
+            except Exception as exc:  # e.g. a pickling error in transit
+                res = {
+                    "status": "error",
+                    "message": f"worker failed: {_describe(exc)}",
+                    "metrics": {},
+                    "wall_time": 0.0,
+                    "versions": _versions(),
+                }
+            record(m, e, res)
+    except BaseException:
+        for fut in futures:
+            fut.cancel()
+        raise
+
+
 def run_suite(
     suite: Suite | str,
     methods: Iterable[MethodSpec],
@@ -328,21 +541,16 @@ def run_suite(
         Required for the ``test`` split (see :mod:`leaderboard.suites`).
     quick : bool
         Run the suite's ``[quick]`` subset of its episodes (when ``suite`` is a name).
-    executor : concurrent.futures.Executor, optional
-        Any executor (e.g. ``distributed.Client(...).get_executor(pure=False)``); it is not
-        shut down here. Default: in-process for ``workers == 1``, else a
-        ``ProcessPoolExecutor(workers)`` with the ``start_method`` context.
-    workers : int
-        Worker processes of the default pool.
+    executor, workers, start_method : concurrent.futures.Executor or None, int, str
+        Any executor (e.g. ``distributed.Client(...).get_executor(pure=False)``; not shut
+        down here). Default: in-process for ``workers == 1``, else a
+        ``ProcessPoolExecutor(workers)`` with the ``multiprocessing`` context
+        ``start_method`` (``spawn``: workers import everything afresh, safe with threads
+        in the parent).
     retry_errors : bool
         Run again pairs whose latest record is an ``error`` or ``timeout``.
-    progress : bool
-        Show a tqdm bar (episodes done, ETA) on stderr.
-    start_method : str
-        ``multiprocessing`` start method of the default pool (``spawn``: workers import
-        everything afresh, safe with threads in the parent).
-    fsync : bool
-        ``fsync`` after each record.
+    progress, fsync : bool
+        Show a tqdm bar (episodes done, ETA) on stderr; ``fsync`` after each record.
 
     Returns
     -------
@@ -357,107 +565,10 @@ def run_suite(
         If the worker pool breaks (a worker died); rerun to resume.
     """
     t_start = time.perf_counter()
-    if isinstance(suite, str):
-        suite = load_suite(suite, quick=quick)
-    elif quick:
-        suite = suite.quick()
-    methods = list(methods)
-    if not methods:
-        raise ValueError("run_suite needs at least one method")
-    if int(workers) < 1:
-        raise ValueError(f"workers must be an int >= 1, got {workers!r}")
-    ref = suite.reference_method
-    _check_labels([*methods, *([ref] if ref is not None else [])])
-    for m in methods:
-        _check_loadable(m)
-    tasks = suite.tasks(methods, split, entropy)
-    path = records_path(out_dir, suite.run_name, split)
-    existing = read_records(path).records if path.exists() else []
-    _check_existing(existing, suite, [*methods, *([ref] if ref is not None else [])], path)
-    done = done_keys(existing, retry_errors=retry_errors)
-    todo = [(m, e) for m, e in tasks if (m.label, split, e.index) not in done]
-    counts = {"ok": 0, "error": 0, "timeout": 0}
-    wmethods = {m.label: _worker_method(m) for m, _ in todo}
-
-    from tqdm.auto import tqdm
-
-    bar = tqdm(
-        total=len(tasks),
-        initial=len(tasks) - len(todo),
-        desc=f"{suite.run_name}/{split}",
-        unit="ep",
-        disable=not progress,
-        file=sys.stderr,
-        dynamic_ncols=True,
+    suite, methods, checked = _prepare(suite, methods, quick=quick, workers=workers)
+    plan = _plan(suite, methods, checked, out_dir, split, entropy, retry_errors=retry_errors)
+    record = _Recorder(plan, f"{suite.run_name}/{split}", progress=progress, fsync=fsync)
+    _execute(
+        plan, episode_fn, record, executor=executor, workers=workers, start_method=start_method
     )
-    writer = RecordWriter(path, fsync=fsync)
-
-    def record(m: MethodSpec, e: EpisodeSpec, res: Mapping[str, Any]) -> None:
-        rec = make_record(
-            suite=e.suite,
-            suite_version=e.suite_version,
-            split=e.split,
-            method=m,
-            episode=e.record_fields(),
-            seeds=e.record_seeds(),
-            metrics=res["metrics"],
-            status=res["status"],
-            message=res["message"],
-            wall_time=res["wall_time"],
-            versions_=res["versions"],
-        )
-        writer.append(rec)
-        counts[res["status"]] += 1
-        bar.update(1)
-        if counts["error"] or counts["timeout"]:
-            bar.set_postfix(error=counts["error"], timeout=counts["timeout"], refresh=False)
-
-    own: cf.Executor | None = None
-    try:
-        if executor is None and workers == 1:
-            for m, e in todo:
-                record(m, e, run_one(episode_fn, wmethods[m.label], e))
-        else:
-            if executor is None:
-                ctx = multiprocessing.get_context(start_method)
-                own = executor = cf.ProcessPoolExecutor(max_workers=int(workers), mp_context=ctx)
-            futures = {
-                executor.submit(run_one, episode_fn, wmethods[m.label], e): (m, e) for m, e in todo
-            }
-            try:
-                for fut in cf.as_completed(futures):
-                    m, e = futures[fut]
-                    try:
-                        res = fut.result()
-                    except cf.BrokenExecutor as exc:
-                        raise RuntimeError(
-                            f"the worker pool broke ({exc}); {sum(counts.values())} records were "
-                            f"written to {path}; rerun the same command to resume"
-                        ) from exc
-                    except Exception as exc:  # e.g. a pickling error in transit
-                        res = {
-                            "status": "error",
-                            "message": f"worker failed: {_describe(exc)}",
-                            "metrics": {},
-                            "wall_time": 0.0,
-                            "versions": _versions(),
-                        }
-                    record(m, e, res)
-            except BaseException:
-                for fut in futures:
-                    fut.cancel()
-                raise
-    finally:
-        writer.close()
-        bar.close()
-        if own is not None:
-            own.shutdown(wait=True, cancel_futures=True)
-    return RunSummary(
-        path=path,
-        total=len(tasks),
-        skipped=len(tasks) - len(todo),
-        ok=counts["ok"],
-        error=counts["error"],
-        timeout=counts["timeout"],
-        wall_time=time.perf_counter() - t_start,
-    )
+    return record.summary(time.perf_counter() - t_start)
