@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -59,6 +59,181 @@ class EpisodeResult:
     summary: dict[str, Any] = field(default_factory=dict)
 
 
+@dataclass
+class _Trace:
+    """What :func:`run_episode` records as the episode runs."""
+
+    truth: list[Any] = field(default_factory=list)  # the env's true states, (K+1)
+    infos: list[dict[str, Any]] = field(default_factory=list)  # per-step info, (K)
+    est_hist: list[NDArray[np.float64]] = field(default_factory=list)  # (3,) robot means
+    part_hist: list[NDArray[np.float64]] = field(default_factory=list)  # (p, 2) part means
+    rcov_hist: list[NDArray[np.float64]] = field(default_factory=list)  # (3, 3)
+    pcov_hist: list[NDArray[np.float64]] = field(default_factory=list)  # (p, 2, 2)
+
+    def keep(self, est: Any) -> None:
+        """Append an estimate's means and covariances (as float arrays)."""
+        self.est_hist.append(np.asarray(est.robot_mean, dtype=float))
+        self.part_hist.append(np.asarray(est.parts_mean, dtype=float))
+        self.rcov_hist.append(np.asarray(est.robot_cov, dtype=float))
+        self.pcov_hist.append(np.asarray(est.parts_cov, dtype=float))
+
+
+class _Ending(NamedTuple):
+    """How the step loop of :func:`run_episode` ended."""
+
+    steps: int
+    terminated: bool
+    truncated: bool
+    policy_done: bool
+    gave_up: bool
+
+
+def _start(
+    policy: Any,
+    estimator: Any,
+    obs: Any,
+    task: Any,
+    estimator_rng: np.random.Generator | None,
+    on_estimate: Any,
+    trace: _Trace,
+) -> Any:
+    """Reset the estimator (bind its closed-loop model to the policy) and the policy.
+
+    Returns
+    -------
+    Estimate or None
+        The estimator's first estimate (kept in ``trace``), None without an estimator.
+
+    Raises
+    ------
+    ValueError
+        An estimator without ``estimator_rng``, or a closed-loop one with a policy that has
+        no ``closed_loop_map``.
+    """
+    est = None
+    if estimator is not None:
+        if estimator_rng is None:
+            raise ValueError("an estimator needs estimator_rng= (its own random stream)")
+        est = estimator.reset(obs, task, rng=estimator_rng)
+        trace.keep(est)
+        if on_estimate is not None:
+            on_estimate(0, est)
+    if getattr(estimator, "motion", None) == "closed-loop":
+        if not hasattr(policy, "closed_loop_map"):
+            raise ValueError(
+                "the closed-loop motion model evaluates the analytic controller's law at each "
+                f"particle, but the policy {type(policy).__name__} exposes no closed_loop_map; "
+                "use the 'nav' policy or motion='control-input'"
+            )
+        estimator.bind_closed_loop(policy.closed_loop_map)
+    policy.reset(obs, task)
+    return est
+
+
+def _loop(
+    env: Any,
+    policy: Any,
+    estimator: Any,
+    est: Any,
+    obs: Any,
+    trace: _Trace,
+    *,
+    frames: list[NDArray[np.uint8]] | None,
+    frame_every: int,
+    on_estimate: Any,
+    deadline: float | None,
+) -> _Ending:
+    """Step the env with the policy's actions until it ends or the policy reports done.
+
+    Returns
+    -------
+    _Ending
+
+    Raises
+    ------
+    TimeoutError
+        Past ``deadline`` (checked every 64 steps).
+    """
+    base = env.unwrapped
+    terminated = truncated = False
+    k = 0
+    if frames is not None:
+        frames.append(env.render())
+    policy_done = gave_up = False
+    while not (terminated or truncated):
+        action = policy.act(est, obs)
+        if getattr(policy, "done", False):
+            # the policy stops: it believes the task is finished (the seed's t_f) or, with
+            # gave_up, it has given up on some part
+            policy_done = True
+            gave_up = bool(getattr(policy, "gave_up", False))
+            break
+        obs, _, terminated, truncated, info = env.step(action)
+        k += 1
+        trace.infos.append(info)
+        trace.truth.append(base.true_state())
+        if estimator is not None:
+            est = estimator.step(action, obs)
+            trace.keep(est)
+            if on_estimate is not None:
+                on_estimate(k, est)
+        if deadline is not None and k % 64 == 0 and time.monotonic() > deadline:
+            raise TimeoutError(f"episode exceeded its time budget after {k} steps")
+        if frames is not None and (k % frame_every == 0 or terminated or truncated):
+            frames.append(env.render())
+    return _Ending(k, bool(terminated), bool(truncated), policy_done, gave_up)
+
+
+def _result(seed: int | None, trace: _Trace, end: _Ending, t0: float) -> EpisodeResult:
+    """The :class:`EpisodeResult` of a finished episode (its summary not yet filled in)."""
+    return EpisodeResult(
+        seed=seed,
+        robot=np.array([s.robot for s in trace.truth]),
+        parts=np.array([s.parts for s in trace.truth]),
+        estimates=np.array(trace.est_hist) if trace.est_hist else None,
+        parts_estimates=np.array(trace.part_hist) if trace.part_hist else None,
+        robot_covs=np.array(trace.rcov_hist) if trace.rcov_hist else None,
+        parts_covs=np.array(trace.pcov_hist) if trace.pcov_hist else None,
+        infos=trace.infos,
+        success=end.terminated,
+        steps=end.steps,
+        truncated=end.truncated,
+        wall_time=time.perf_counter() - t0,
+        outcome=episode_outcome(
+            terminated=end.terminated,
+            truncated=end.truncated,
+            policy_done=end.policy_done,
+            gave_up=end.gave_up,
+        ),
+    )
+
+
+def _summary(result: EpisodeResult, task: Any, policy_done: bool) -> dict[str, Any]:
+    """The episode's JSON summary: success, steps, dry, kh, outcome, collisions, difficulty,
+    seed, and (with estimates) the RMSE of the robot position and of the parts."""
+    robot, parts = result.robot, result.parts
+    n_coll, by_kind = episode_collisions(result.infos)
+    summary = {
+        "success": result.success,
+        "steps": result.steps,
+        "dry": metrics.dry(robot[:, :2], parts[0], task),
+        "kh": metrics.kh(parts[-1], task),
+        "policy_done": policy_done,
+        "outcome": result.outcome,
+        "collisions": int(n_coll),
+        "collisions_by_kind": {key: int(v) for key, v in by_kind.items()},
+        "difficulty": difficulty(task.goals_array, task.radii),
+        "seed": result.seed,
+    }
+    if result.estimates is not None:
+        err = result.estimates[:, :2] - robot[:, :2]
+        summary["rmse_robot"] = float(np.sqrt(np.mean(np.sum(err**2, axis=1))))
+        assert result.parts_estimates is not None
+        perr = result.parts_estimates - parts
+        summary["rmse_parts"] = float(np.sqrt(np.mean(np.sum(perr**2, axis=2))))
+    return summary
+
+
 def run_episode(
     env: Any,
     policy: Any,
@@ -107,100 +282,20 @@ def run_episode(
     obs, _ = env.reset(seed=seed, options=options)
     base = env.unwrapped
     task = base.task
-    truth = [base.true_state()]
-    est = None
-    est_hist: list[NDArray[np.float64]] = []
-    part_hist: list[NDArray[np.float64]] = []
-    rcov_hist: list[NDArray[np.float64]] = []
-    pcov_hist: list[NDArray[np.float64]] = []
-    if estimator is not None:
-        if estimator_rng is None:
-            raise ValueError("an estimator needs estimator_rng= (its own random stream)")
-        est = estimator.reset(obs, task, rng=estimator_rng)
-        est_hist.append(np.asarray(est.robot_mean, dtype=float))
-        part_hist.append(np.asarray(est.parts_mean, dtype=float))
-        rcov_hist.append(np.asarray(est.robot_cov, dtype=float))
-        pcov_hist.append(np.asarray(est.parts_cov, dtype=float))
-        if on_estimate is not None:
-            on_estimate(0, est)
-    if getattr(estimator, "motion", None) == "closed-loop":
-        if not hasattr(policy, "closed_loop_map"):
-            raise ValueError(
-                "the closed-loop motion model evaluates the analytic controller's law at each "
-                f"particle, but the policy {type(policy).__name__} exposes no closed_loop_map; "
-                "use the 'nav' policy or motion='control-input'"
-            )
-        estimator.bind_closed_loop(policy.closed_loop_map)
-    policy.reset(obs, task)
-    infos: list[dict[str, Any]] = []
-    terminated = truncated = False
-    k = 0
-    if frames is not None:
-        frames.append(env.render())
-    policy_done = gave_up = False
-    while not (terminated or truncated):
-        action = policy.act(est, obs)
-        if getattr(policy, "done", False):
-            # the policy stops: it believes the task is finished (the seed's t_f) or, with
-            # gave_up, it has given up on some part
-            policy_done = True
-            gave_up = bool(getattr(policy, "gave_up", False))
-            break
-        obs, _, terminated, truncated, info = env.step(action)
-        k += 1
-        infos.append(info)
-        truth.append(base.true_state())
-        if estimator is not None:
-            est = estimator.step(action, obs)
-            est_hist.append(np.asarray(est.robot_mean, dtype=float))
-            part_hist.append(np.asarray(est.parts_mean, dtype=float))
-            rcov_hist.append(np.asarray(est.robot_cov, dtype=float))
-            pcov_hist.append(np.asarray(est.parts_cov, dtype=float))
-            if on_estimate is not None:
-                on_estimate(k, est)
-        if deadline is not None and k % 64 == 0 and time.monotonic() > deadline:
-            raise TimeoutError(f"episode exceeded its time budget after {k} steps")
-        if frames is not None and (k % frame_every == 0 or terminated or truncated):
-            frames.append(env.render())
-    robot = np.array([s.robot for s in truth])
-    parts = np.array([s.parts for s in truth])
-    result = EpisodeResult(
-        seed=seed,
-        robot=robot,
-        parts=parts,
-        estimates=np.array(est_hist) if est_hist else None,
-        parts_estimates=np.array(part_hist) if part_hist else None,
-        robot_covs=np.array(rcov_hist) if rcov_hist else None,
-        parts_covs=np.array(pcov_hist) if pcov_hist else None,
-        infos=infos,
-        success=bool(terminated),
-        steps=k,
-        truncated=bool(truncated),
-        wall_time=time.perf_counter() - t0,
-        outcome=episode_outcome(
-            terminated=bool(terminated),
-            truncated=bool(truncated),
-            policy_done=policy_done,
-            gave_up=gave_up,
-        ),
+    trace = _Trace(truth=[base.true_state()])
+    est = _start(policy, estimator, obs, task, estimator_rng, on_estimate, trace)
+    end = _loop(
+        env,
+        policy,
+        estimator,
+        est,
+        obs,
+        trace,
+        frames=frames,
+        frame_every=frame_every,
+        on_estimate=on_estimate,
+        deadline=deadline,
     )
-    n_coll, by_kind = episode_collisions(infos)
-    result.summary = {
-        "success": result.success,
-        "steps": k,
-        "dry": metrics.dry(robot[:, :2], parts[0], task),
-        "kh": metrics.kh(parts[-1], task),
-        "policy_done": policy_done,
-        "outcome": result.outcome,
-        "collisions": int(n_coll),
-        "collisions_by_kind": {key: int(v) for key, v in by_kind.items()},
-        "difficulty": difficulty(task.goals_array, task.radii),
-        "seed": seed,
-    }
-    if result.estimates is not None:
-        err = result.estimates[:, :2] - robot[:, :2]
-        result.summary["rmse_robot"] = float(np.sqrt(np.mean(np.sum(err**2, axis=1))))
-        assert result.parts_estimates is not None
-        perr = result.parts_estimates - parts
-        result.summary["rmse_parts"] = float(np.sqrt(np.mean(np.sum(perr**2, axis=2))))
+    result = _result(seed, trace, end, t0)
+    result.summary = _summary(result, task, end.policy_done)
     return result
