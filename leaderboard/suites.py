@@ -72,7 +72,7 @@ import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -378,6 +378,47 @@ class Suite:
                 return False
         return True
 
+    def _entropy(self, split: str, entropy: int | str | None) -> int:
+        """The root entropy of a split: given (or ``$PARTS_BENCH_TEST_ENTROPY``) for
+        ``test``; for ``dev`` the given one, else the public :func:`dev_entropy`."""
+        if split == "test":
+            if entropy is None:
+                entropy = os.environ.get(TEST_ENTROPY_ENV) or None
+            if entropy is None:
+                raise ValueError(
+                    "the test split needs entropy given at run time (--entropy or "
+                    "$PARTS_BENCH_TEST_ENTROPY); it is never stored in the repository"
+                )
+            return parse_entropy(entropy)
+        return (
+            parse_entropy(entropy)
+            if entropy is not None
+            else dev_entropy(self.name, self.version, split)
+        )
+
+    def _slots(self) -> list[tuple[dict[str, Any], int, int, int, bool]]:
+        """``(cell, seed cell, arrangement, replicate, reference)`` of every episode, in
+        index order: cells × arrangements × replicates, then the reference runs (one per
+        seed cell and arrangement; the arrangements of a seed cell share one cell dict)."""
+        seed_axes = [a for a in self.grid if a in self.seed_axes]
+        seed_cells = list(itertools.product(*(self.grid[a] for a in seed_axes)))
+        out: list[tuple[dict[str, Any], int, int, int, bool]] = []
+        for cell in self.cells():
+            sc = seed_cells.index(tuple(cell[a] for a in seed_axes))
+            for a in range(self.arrangements):
+                for r in range(self.replicates):
+                    out.append((dict(cell), sc, a, r, False))
+        if self.reference is not None:
+            ref_noise = self.reference.get("noise", "none")
+            for sc, values in enumerate(seed_cells):
+                base = self.cells()[0]
+                cell = {**base, **dict(zip(seed_axes, values, strict=True)), "noise": ref_noise}
+                cell.pop("noise_model", None)
+                cell["noise_model"] = "gaussian"
+                for a in range(self.arrangements):
+                    out.append((cell, sc, a, 0, True))
+        return out
+
     def episodes(self, split: str = "dev", entropy: int | str | None = None) -> list[EpisodeSpec]:
         """All episodes of a split: cells × arrangements × replicates, then references.
 
@@ -397,24 +438,7 @@ class Suite:
         """
         if split not in SPLITS:
             raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
-        if split == "test":
-            if entropy is None:
-                entropy = os.environ.get(TEST_ENTROPY_ENV) or None
-            if entropy is None:
-                raise ValueError(
-                    "the test split needs entropy given at run time (--entropy or "
-                    "$PARTS_BENCH_TEST_ENTROPY); it is never stored in the repository"
-                )
-            ent = parse_entropy(entropy)
-        else:
-            ent = (
-                parse_entropy(entropy)
-                if entropy is not None
-                else dev_entropy(self.name, self.version, split)
-            )
-        axes = list(self.grid)
-        seed_axes = [a for a in axes if a in self.seed_axes]
-        seed_cells = list(itertools.product(*(self.grid[a] for a in seed_axes)))
+        ent = self._entropy(split, entropy)
         common: dict[str, Any] = {
             "suite": self.run_name,
             "suite_version": self.version,
@@ -428,39 +452,21 @@ class Suite:
             "policy_defaults": dict(self.policy_defaults),
             "time_budget_s": self.time_budget_s,
         }
-        out: list[EpisodeSpec] = []
-
-        def add(cell: dict[str, Any], sc: int, a: int, r: int, reference: bool) -> None:
-            # the env stream varies with the replicate; the arrangement is shared by them
-            key = (sc, a, r)
-            out.append(
-                EpisodeSpec(
-                    index=len(out),
-                    cell=cell,
-                    arrangement=a,
-                    replicate=r,
-                    reference=reference,
-                    seed_key=key,
-                    env_seed=_child_seed(ent, (*key, ROLES["env"])),
-                    arrangement_seed=_child_seed(ent, (sc, a, 0, ROLES["env"])),
-                    **common,
-                )
+        # the env stream varies with the replicate; the arrangement is shared by them
+        out = [
+            EpisodeSpec(
+                index=i,
+                cell=cell,
+                arrangement=a,
+                replicate=r,
+                reference=reference,
+                seed_key=(sc, a, r),
+                env_seed=_child_seed(ent, (sc, a, r, ROLES["env"])),
+                arrangement_seed=_child_seed(ent, (sc, a, 0, ROLES["env"])),
+                **common,
             )
-
-        for cell in self.cells():
-            sc = seed_cells.index(tuple(cell[a] for a in seed_axes))
-            for a in range(self.arrangements):
-                for r in range(self.replicates):
-                    add(dict(cell), sc, a, r, reference=False)
-        if self.reference is not None:
-            ref_noise = self.reference.get("noise", "none")
-            for sc, values in enumerate(seed_cells):
-                base = self.cells()[0]
-                cell = {**base, **dict(zip(seed_axes, values, strict=True)), "noise": ref_noise}
-                cell.pop("noise_model", None)
-                cell["noise_model"] = "gaussian"
-                for a in range(self.arrangements):
-                    add(cell, sc, a, 0, reference=True)
+            for i, (cell, sc, a, r, reference) in enumerate(self._slots())
+        ]
         if self.is_quick:
             out = [e for e in out if self._in_quick(e)]
         return out
@@ -481,9 +487,16 @@ class Suite:
         return out
 
 
-def _build(raw: Mapping[str, Any], *, source: str | None, is_quick: bool = False) -> Suite:
-    where = source or "suite"
-    _fail_keys(where, set(raw), _TOP_KEYS)
+def _check_identity(raw: Mapping[str, Any], where: str) -> tuple[str, int]:
+    """The suite's ``name`` and ``version``, checked.
+
+    Returns
+    -------
+    name : str
+        Non-empty.
+    version : int
+        At least 1.
+    """
     for key in ("name", "version"):
         if key not in raw:
             raise ValueError(f"{where}: missing required key {key!r}")
@@ -493,6 +506,27 @@ def _build(raw: Mapping[str, Any], *, source: str | None, is_quick: bool = False
     version = raw["version"]
     if not isinstance(version, int) or version < 1:
         raise ValueError(f"{where}: version must be an int >= 1, got {version!r}")
+    return name, version
+
+
+class _Process(NamedTuple):
+    """A suite's truth process and what its episodes record and hand the estimator."""
+
+    truth: str
+    bound: str
+    command: str
+    per_step: bool
+    time_budget_s: float
+
+
+def _check_process(raw: Mapping[str, Any], where: str) -> _Process:
+    """``truth``, ``bound``, ``command``, ``per_step`` and ``time_budget_s``, checked
+    alone and against each other (``withheld`` and ``per_step = false`` need eq. 9).
+
+    Returns
+    -------
+    _Process
+    """
     truth = raw.get("truth", "env")
     if truth not in _TRUTHS:
         raise ValueError(f"{where}: truth must be one of {_TRUTHS}, got {truth!r}")
@@ -524,6 +558,20 @@ def _build(raw: Mapping[str, Any], *, source: str | None, is_quick: bool = False
     budget = float(raw.get("time_budget_s", DEFAULT_TIME_BUDGET_S))
     if not budget > 0:
         raise ValueError(f"{where}: time_budget_s must be > 0, got {budget!r}")
+    return _Process(truth, bound, command, per_step, budget)
+
+
+def _check_grid(raw: Mapping[str, Any], where: str) -> tuple[dict[str, list[Any]], dict[str, Any]]:
+    """The ``[grid]`` (non-empty lists without duplicates) and the fixed ``[task]`` settings
+    (no key in both).
+
+    Returns
+    -------
+    grid : dict
+        Axis -> values.
+    task : dict
+        The settings of every episode.
+    """
     grid = dict(raw.get("grid", {}))
     for axis, values in grid.items():
         if not isinstance(values, list) or not values:
@@ -534,6 +582,21 @@ def _build(raw: Mapping[str, Any], *, source: str | None, is_quick: bool = False
     clash = sorted(set(task) & set(grid))
     if clash:
         raise ValueError(f"{where}: {clash} set in both [task] and [grid]")
+    return grid, task
+
+
+def _check_episodes(
+    raw: Mapping[str, Any], where: str, grid: Mapping[str, Any]
+) -> tuple[int, int, tuple[str, ...]]:
+    """The ``[episodes]`` table, checked.
+
+    Returns
+    -------
+    arrangements, replicates : int
+        At least 1 (default 1).
+    seed_axes : tuple of str
+        Grid axes (default: all of them).
+    """
     ep = dict(raw.get("episodes", {}))
     _fail_keys(f"{where} [episodes]", set(ep), _EPISODE_KEYS)
     arrangements = ep.get("arrangements", 1)
@@ -547,12 +610,36 @@ def _build(raw: Mapping[str, Any], *, source: str | None, is_quick: bool = False
         raise ValueError(
             f"{where}: episodes.seed_axes {unknown_axes} are not grid axes {list(grid)}"
         )
+    return arrangements, replicates, seed_axes
+
+
+def _check_reference(
+    raw: Mapping[str, Any], where: str, grid: Mapping[str, Any], task: Mapping[str, Any]
+) -> dict[str, Any] | None:
+    """The ``[reference]`` table (a copy), or None; it needs a noise setting to replace."""
     reference = raw.get("reference")
-    if reference is not None:
-        _fail_keys(f"{where} [reference]", set(reference), _REFERENCE_KEYS)
-        if "noise" not in grid and "noise" not in task:
-            raise ValueError(f"{where}: a [reference] needs a noise setting to replace")
-        reference = dict(reference)
+    if reference is None:
+        return None
+    _fail_keys(f"{where} [reference]", set(reference), _REFERENCE_KEYS)
+    if "noise" not in grid and "noise" not in task:
+        raise ValueError(f"{where}: a [reference] needs a noise setting to replace")
+    return dict(reference)
+
+
+def _check_quick(
+    raw: Mapping[str, Any],
+    where: str,
+    grid: Mapping[str, list[Any]],
+    arrangements: int,
+    replicates: int,
+) -> dict[str, Any]:
+    """The ``[quick]`` table, checked to be a subset of the full run.
+
+    Returns
+    -------
+    dict
+        The table as given (``episodes`` and ``grid`` overrides).
+    """
     quick = dict(raw.get("quick", {}))
     _fail_keys(f"{where} [quick]", set(quick), {"episodes", "grid"})
     q_ep = dict(quick.get("episodes", {}))
@@ -577,22 +664,49 @@ def _build(raw: Mapping[str, Any], *, source: str | None, is_quick: bool = False
                 f"{where}: quick.grid.{axis} values {extra} are not in grid.{axis} "
                 f"{full_values} (the quick run is a subset of the full one)"
             )
+    return quick
+
+
+def _check_metrics(raw: Mapping[str, Any], where: str) -> tuple[str, ...]:
+    """The board's ``metrics``, each one :func:`leaderboard.stats.lower_is_better` knows."""
     metrics = tuple(raw.get("metrics", ("dry", "kh", "collisions", "success")))
     for m in metrics:
         try:
             lower_is_better(m)
         except ValueError as exc:
             raise ValueError(f"{where}: metrics: {exc}") from None
+    return metrics
+
+
+def _build(raw: Mapping[str, Any], *, source: str | None, is_quick: bool = False) -> Suite:
+    """Check a parsed suite file and build its :class:`Suite`.
+
+    Raises
+    ------
+    ValueError
+        Naming the file (``source``) and the first problem found, in the order: unknown
+        keys, name/version, the truth process, grid/task, episodes, reference, quick,
+        metrics.
+    """
+    where = source or "suite"
+    _fail_keys(where, set(raw), _TOP_KEYS)
+    name, version = _check_identity(raw, where)
+    proc = _check_process(raw, where)
+    grid, task = _check_grid(raw, where)
+    arrangements, replicates, seed_axes = _check_episodes(raw, where, grid)
+    reference = _check_reference(raw, where, grid, task)
+    quick = _check_quick(raw, where, grid, arrangements, replicates)
+    metrics = _check_metrics(raw, where)
     return Suite(
         name=name,
         version=version,
         description=str(raw.get("description", "")),
-        truth=truth,
-        bound=bound,
-        time_budget_s=budget,
+        truth=proc.truth,
+        bound=proc.bound,
+        time_budget_s=proc.time_budget_s,
         metrics=metrics,
-        command=command,
-        per_step=per_step,
+        command=proc.command,
+        per_step=proc.per_step,
         task=task,
         grid=grid,
         arrangements=arrangements,
