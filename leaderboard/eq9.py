@@ -36,7 +36,8 @@ it used up its ``max_steps``.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -144,6 +145,274 @@ def _fd(ctrl: NavigationController, x: FloatArray, h: float = 1e-6) -> FloatArra
     return closed_loop_fd(ctrl.closed_loop_map, x, h)[1]
 
 
+def _check_eq9_args(task: Task, *, jacobian: str, command: str) -> None:
+    """Refuse a ``command`` other than ``withheld``, an unknown ``jacobian`` and non-Gaussian
+    noise (:func:`simulate_eq9`'s arguments)."""
+    if command != "withheld":
+        raise ValueError(
+            f"command must be 'withheld', got {command!r}: in the eq. 9 truth the command is "
+            "the control law at the true state, so no estimator may be handed it"
+        )
+    if jacobian not in ("analytic", "fd"):
+        raise ValueError(f"jacobian must be 'analytic' or 'fd', got {jacobian!r}")
+    if task.noise_model != "gaussian":
+        raise ValueError(
+            f"the eq. 9 study has Gaussian bounds only; noise_model={task.noise_model!r}"
+        )
+
+
+@dataclass
+class _World:
+    """The eq. 9 truth: robot pose ``x`` (3,), part centres ``b`` (p, 2) and the gripper."""
+
+    x: FloatArray
+    b: FloatArray
+    closed: bool = False
+    held: int | None = None
+    offset: FloatArray = field(default_factory=lambda: np.zeros(2))  # held part in the robot frame
+
+    def obs(self, task: Task, rng: np.random.Generator | None) -> dict[str, NDArray[np.float32]]:
+        """The observation of the current state (noisy given ``rng``; :func:`_obs`)."""
+        return _obs(task, self.x, self.b, self.closed, self.held, rng)
+
+    def move(
+        self,
+        action: NDArray[np.floating[Any]],
+        task: Task,
+        act_rng: np.random.Generator,
+        q_sd: FloatArray,
+    ) -> None:
+        """Apply the gripper command, move the robot by the command plus process noise (sd
+        ``q_sd``, (3,)) and carry the held part along."""
+        grip = bool(action[3] > 0)
+        if grip and not self.closed:
+            self.closed = True
+            self.held = grasp_candidate(self.x, self.b, task)
+            if self.held is not None:
+                self.offset = _rot(-self.x[2]) @ (self.b[self.held] - self.x[:2])
+        elif not grip and self.closed:
+            self.closed, self.held = False, None
+        x = self.x + command_displacement(action, task) + act_rng.standard_normal(3) * q_sd
+        x[2] = float(wrap_angle(x[2]))
+        self.x = x
+        if self.held is not None:
+            self.b[self.held] = x[:2] + _rot(x[2]) @ self.offset
+
+    def done(self, task: Task) -> bool:
+        """Whether every part is within ``goal_tol`` of its goal."""
+        return bool(np.all(np.hypot(*(self.b - task.goals_array).T) <= task.goal_tol))
+
+
+@dataclass
+class _Eq9Trace:
+    """What :func:`simulate_eq9` records per step (K steps: K + 1 estimates)."""
+
+    sq_err: list[float] = field(default_factory=list)  # squared robot position error, (K+1)
+    #: (robot error (3,), robot cov (3, 3), parts error (p, 2), parts cov (p, 2, 2)), (K+1)
+    nees_in: list[tuple[FloatArray, FloatArray, FloatArray, FloatArray]] = field(
+        default_factory=list
+    )
+    phase: list[str] = field(default_factory=lambda: ["engage"])  # (K+1)
+    jac: list[FloatArray] = field(default_factory=list)  # F̃ per step, (K) of (3, 3)
+    kurt: list[float] = field(default_factory=list)  # the particle cloud's excess kurtosis
+
+    def keep(self, est: Estimate, world: _World) -> None:
+        """Append the estimate's squared position error and its NEES inputs."""
+        self.sq_err.append(float(np.sum((np.asarray(est.robot_mean)[:2] - world.x[:2]) ** 2)))
+        e = np.asarray(est.robot_mean, dtype=float) - world.x
+        e[2] = float(wrap_angle(e[2]))
+        pe = np.asarray(est.parts_mean, dtype=float) - world.b
+        self.nees_in.append((e, np.asarray(est.robot_cov), pe, np.asarray(est.parts_cov)))
+
+
+@dataclass
+class _Eq9Run:
+    """One eq. 9 run in progress: the truth, both controllers, the filter and its trace."""
+
+    task: Task
+    world: _World
+    #: the truth's controller: moves the truth, gives the bound its Jacobians
+    ctrl: NavigationController
+    #: the belief's controller, run as run_episode runs the policy: it sees only what the
+    #: estimator has (its estimate, the noisy reading) and its action is discarded
+    belief_ctrl: NavigationController
+    estimator: Any
+    est: Estimate
+    obs: dict[str, NDArray[np.float32]]
+    meas_rng: np.random.Generator
+    act_rng: np.random.Generator
+    jacobian: str
+    q_sd: FloatArray  # (3,) process-noise standard deviations
+    trace: _Eq9Trace
+
+    def step(self) -> None:
+        """One step: both controllers plan, the truth moves, the filter updates on the new
+        noisy reading; the estimate, its errors, F̃ and the phase are recorded."""
+        task, world, trace = self.task, self.world, self.trace
+        # the policy acts on the previous step's estimate before the world steps; the filter's
+        # closed-loop map evaluates the subtask it chose, with the parts it acted on
+        self.belief_ctrl.act(self.est, self.obs)
+        obs_true = world.obs(task, None)
+        action = self.ctrl.act(_Truth(world.x.copy(), world.b.copy()), obs_true)
+        trace.jac.append(
+            self.ctrl.closed_loop_jacobian(world.x[None])[0]
+            if self.jacobian == "analytic"
+            else _fd(self.ctrl, world.x)
+        )
+        world.move(action, task, self.act_rng, self.q_sd)
+        self.obs = world.obs(task, self.meas_rng)
+        est = self.est = self.estimator.step(None, self.obs)
+        if est.particles is not None and est.weights is not None:
+            trace.kurt.append(excess_kurtosis(est.particles, est.weights))
+        trace.keep(est, world)
+        trace.phase.append("move" if world.held is not None else "engage")
+
+    def run(self, steps_max: int) -> bool:
+        """Step until every part is at its goal (True) or ``steps_max`` steps (False)."""
+        for _ in range(steps_max):
+            self.step()
+            if self.world.done(self.task):
+                return True
+        return False
+
+
+def _start_eq9(
+    task: Task,
+    robot: FloatArray,
+    parts: FloatArray,
+    estimator: Any,
+    controller: Callable[[], NavigationController],
+    *,
+    meas_rng: np.random.Generator,
+    act_rng: np.random.Generator,
+    estimator_rng: np.random.Generator,
+    jacobian: str,
+) -> _Eq9Run:
+    """Reset the truth's controller, the filter (on the first noisy reading) and the
+    belief's controller, binding a closed-loop filter to the latter's map.
+
+    Returns
+    -------
+    _Eq9Run
+        At step 0, the first estimate recorded.
+    """
+    world = _World(np.asarray(robot, dtype=float).copy(), np.asarray(parts, dtype=float).copy())
+    ctrl = controller()
+    ctrl.reset(world.obs(task, None), task)
+    obs = world.obs(task, meas_rng)
+    est: Estimate = estimator.reset(obs, task, rng=estimator_rng)
+    belief_ctrl = controller()
+    if getattr(estimator, "motion", None) == "closed-loop":
+        estimator.bind_closed_loop(belief_ctrl.closed_loop_map)
+    belief_ctrl.reset(obs, task)
+    run = _Eq9Run(
+        task=task,
+        world=world,
+        ctrl=ctrl,
+        belief_ctrl=belief_ctrl,
+        estimator=estimator,
+        est=est,
+        obs=obs,
+        meas_rng=meas_rng,
+        act_rng=act_rng,
+        jacobian=jacobian,
+        q_sd=np.sqrt(np.diag(task.proc_cov)),
+        trace=_Eq9Trace(),
+    )
+    run.trace.keep(est, world)
+    return run
+
+
+class _Bounds(NamedTuple):
+    """The position bounds along a run's true trajectory (K + 1 steps)."""
+
+    meas_cov: FloatArray  # (3, 3) the measurement covariance with the variance floor
+    full: FloatArray  # (K+1,) the full posterior bound
+    seed: FloatArray  # (K+1,) the seed's eq. 10
+    seed_ok: NDArray[np.bool_]  # (K+1,) eq. 10's information finite and invertible
+    seed_valid: NDArray[np.bool_]  # (K+1,) eq. 10 valid (F̃ regular) and seed_ok
+    singular: NDArray[np.bool_]  # (K+1,) F̃ singular or ill-conditioned
+
+
+def _eq9_bounds(task: Task, f: FloatArray) -> _Bounds:
+    """Both bounds from the Jacobians ``f`` (K, 3, 3) and the task's noise covariances."""
+    r = np.maximum(task.meas_cov, task.variance_floor * np.eye(3))
+    full = crlb.posterior_crlb(f, task.proc_cov, r)
+    seed = crlb.seed_crlb(f, r)
+    bound_seed, seed_ok = _position_bound(seed.J)
+    return _Bounds(
+        meas_cov=r,
+        full=crlb.crlb_position(full),
+        seed=bound_seed,
+        seed_ok=seed_ok,
+        seed_valid=np.asarray(seed.valid, dtype=bool) & seed_ok,
+        singular=~np.asarray(seed.valid, dtype=bool),
+    )
+
+
+def _eq9_summary(trace: _Eq9Trace, bd: _Bounds, success: bool) -> dict[str, Any]:
+    """The run's per-phase and whole-run metrics (JSON scalars)."""
+    err = np.sqrt(np.asarray(trace.sq_err))
+    outcome = episode_outcome(terminated=success, truncated=not success, policy_done=False)
+    nees = trace.nees_in
+    robot_nees = nees_metrics(np.array([t[0] for t in nees]), np.array([t[1] for t in nees]))
+    parts_nees = nees_metrics(np.array([t[2] for t in nees]), np.array([t[3] for t in nees]))
+    ph = np.array(trace.phase)
+
+    def rms(values: FloatArray, mask: NDArray[np.bool_]) -> float | None:
+        return float(np.sqrt(np.mean(values[mask]))) if mask.any() else None
+
+    sq = np.asarray(trace.sq_err)
+    full_sq = np.asarray(bd.full, dtype=float) ** 2
+    return {
+        "rmse_engage": rms(sq, ph == "engage"),
+        "rmse_move": rms(sq, ph == "move"),
+        "bound_full_engage": rms(full_sq, ph == "engage"),
+        "bound_full_move": rms(full_sq, ph == "move"),
+        "bound_seed_valid": rms(np.asarray(bd.seed, dtype=float) ** 2, bd.seed_valid),
+        # eq. 10's invalid steps by cause: F̃ singular or ill-conditioned (a pseudo-inverse),
+        # or the information overflowing / not invertible once the bound has decayed; and the
+        # valid steps whose bound has decayed below DECAYED_BOUND
+        "seed_singular_steps": int(bd.singular.sum()),
+        "seed_overflow_steps": int((~bd.singular & ~bd.seed_ok).sum()),
+        "seed_decayed_steps": int((bd.seed_valid & (np.asarray(bd.seed) < DECAYED_BOUND)).sum()),
+        "seed_valid_steps": int(bd.seed_valid.sum()),
+        "nees_robot": robot_nees["nees"],
+        "nees_robot_inside": robot_nees["inside"],
+        "nees_parts": parts_nees["nees"],
+        "nees_parts_inside": parts_nees["inside"],
+        "steps": len(trace.phase) - 1,
+        "success": success,
+        "outcome": outcome,
+        "rmse_robot": float(np.sqrt(np.mean(trace.sq_err))),
+        "crlb_gap": crlb.crlb_gap(err, bd.full),
+        "kurtosis_excess": float(np.nanmean(trace.kurt)) if trace.kurt else None,
+    }
+
+
+def _eq9_series(task: Task, trace: _Eq9Trace, bd: _Bounds, f: FloatArray) -> dict[str, Any]:
+    """The run's per-step series (:data:`PER_STEP_KEYS`), rounded for the records."""
+    return {
+        "sq_err": [round(v, 9) for v in trace.sq_err],
+        "bound_full_sq": [round(float(v) ** 2, 9) for v in bd.full],
+        "bound_seed_sq": [round(float(v) ** 2, 12) for v in bd.seed],
+        "seed_valid": [bool(v) for v in bd.seed_valid],
+        "phase": trace.phase,
+        # F̃ per step (row-major, 6 significant digits) and the noise covariances: the
+        # ensemble (expectation-form) bound over the runs of a suite (crlb.ensemble_crlb)
+        "jacobian": [[float(f"{v:.6g}") for v in fk.ravel()] for fk in f],
+        "proc_cov": np.asarray(task.proc_cov, dtype=float).tolist(),
+        "meas_cov": bd.meas_cov.tolist(),
+    }
+
+
+def _eq9_metrics(task: Task, trace: _Eq9Trace, success: bool) -> dict[str, Any]:
+    """The run's JSON metrics: :func:`_eq9_summary`, then :func:`_eq9_series`."""
+    f = np.array(trace.jac)
+    bd = _eq9_bounds(task, f)
+    return {**_eq9_summary(trace, bd, success), **_eq9_series(task, trace, bd, f)}
+
+
 def simulate_eq9(
     task: Task,
     robot: FloatArray,
@@ -195,132 +464,20 @@ def simulate_eq9(
         series of :data:`PER_STEP_KEYS` (each of length ``steps + 1``; ``jacobian`` has
         ``steps`` rows of 9 values).
     """
-    if command != "withheld":
-        raise ValueError(
-            f"command must be 'withheld', got {command!r}: in the eq. 9 truth the command is "
-            "the control law at the true state, so no estimator may be handed it"
-        )
-    if jacobian not in ("analytic", "fd"):
-        raise ValueError(f"jacobian must be 'analytic' or 'fd', got {jacobian!r}")
-    if task.noise_model != "gaussian":
-        raise ValueError(
-            f"the eq. 9 study has Gaussian bounds only; noise_model={task.noise_model!r}"
-        )
-    steps_max = int(max_steps or task.max_episode_steps)
-    x = np.asarray(robot, dtype=float).copy()
-    b = np.asarray(parts, dtype=float).copy()
-    closed, held = False, None
-    offset = np.zeros(2)
-    # the truth's controller: moves the truth, gives the bound its Jacobians
-    ctrl = controller()
-    ctrl.reset(_obs(task, x, b, closed, held, None), task)
-    obs = _obs(task, x, b, closed, held, meas_rng)
-    est: Estimate = estimator.reset(obs, task, rng=estimator_rng)
-    # the belief's controller, run as run_episode runs the policy: it sees only what the
-    # estimator has (its estimate, the noisy reading) and its action is discarded
-    belief_ctrl = controller()
-    if getattr(estimator, "motion", None) == "closed-loop":
-        estimator.bind_closed_loop(belief_ctrl.closed_loop_map)
-    belief_ctrl.reset(obs, task)
-    q_sd = np.sqrt(np.diag(task.proc_cov))
-    sq_err = [float(np.sum((np.asarray(est.robot_mean)[:2] - x[:2]) ** 2))]
-    nees_in: list[tuple[FloatArray, FloatArray, FloatArray, FloatArray]] = []
-
-    def keep(est: Estimate) -> None:
-        e = np.asarray(est.robot_mean, dtype=float) - x
-        e[2] = float(wrap_angle(e[2]))
-        pe = np.asarray(est.parts_mean, dtype=float) - b
-        nees_in.append((e, np.asarray(est.robot_cov), pe, np.asarray(est.parts_cov)))
-
-    keep(est)
-    phase = ["engage"]
-    jac: list[FloatArray] = []
-    kurt: list[float] = []
-    success = False
-    for _ in range(steps_max):
-        # the policy acts on the previous step's estimate before the world steps; the filter's
-        # closed-loop map evaluates the subtask it chose, with the parts it acted on
-        belief_ctrl.act(est, obs)
-        obs_true = _obs(task, x, b, closed, held, None)
-        action = ctrl.act(_Truth(x.copy(), b.copy()), obs_true)
-        jac.append(
-            ctrl.closed_loop_jacobian(x[None])[0] if jacobian == "analytic" else _fd(ctrl, x)
-        )
-        grip = bool(action[3] > 0)
-        if grip and not closed:
-            closed = True
-            held = grasp_candidate(x, b, task)
-            if held is not None:
-                offset = _rot(-x[2]) @ (b[held] - x[:2])
-        elif not grip and closed:
-            closed, held = False, None
-        x = x + command_displacement(action, task) + act_rng.standard_normal(3) * q_sd
-        x[2] = float(wrap_angle(x[2]))
-        if held is not None:
-            b[held] = x[:2] + _rot(x[2]) @ offset
-        obs = _obs(task, x, b, closed, held, meas_rng)
-        est = estimator.step(None, obs)
-        if est.particles is not None and est.weights is not None:
-            kurt.append(excess_kurtosis(est.particles, est.weights))
-        sq_err.append(float(np.sum((np.asarray(est.robot_mean)[:2] - x[:2]) ** 2)))
-        keep(est)
-        phase.append("move" if held is not None else "engage")
-        if bool(np.all(np.hypot(*(b - task.goals_array).T) <= task.goal_tol)):
-            success = True
-            break
-    f = np.array(jac)
-    r = np.maximum(task.meas_cov, task.variance_floor * np.eye(3))
-    full = crlb.posterior_crlb(f, task.proc_cov, r)
-    seed = crlb.seed_crlb(f, r)
-    bound_full = crlb.crlb_position(full)
-    bound_seed, seed_ok = _position_bound(seed.J)
-    seed_valid = np.asarray(seed.valid, dtype=bool) & seed_ok
-    singular = ~np.asarray(seed.valid, dtype=bool)
-    err = np.sqrt(np.asarray(sq_err))
-    outcome = episode_outcome(terminated=success, truncated=not success, policy_done=False)
-    robot_nees = nees_metrics(np.array([t[0] for t in nees_in]), np.array([t[1] for t in nees_in]))
-    parts_nees = nees_metrics(np.array([t[2] for t in nees_in]), np.array([t[3] for t in nees_in]))
-    ph = np.array(phase)
-
-    def rms(values: FloatArray, mask: NDArray[np.bool_]) -> float | None:
-        return float(np.sqrt(np.mean(values[mask]))) if mask.any() else None
-
-    sq = np.asarray(sq_err)
-    full_sq = np.asarray(bound_full, dtype=float) ** 2
-    return {
-        "rmse_engage": rms(sq, ph == "engage"),
-        "rmse_move": rms(sq, ph == "move"),
-        "bound_full_engage": rms(full_sq, ph == "engage"),
-        "bound_full_move": rms(full_sq, ph == "move"),
-        "bound_seed_valid": rms(np.asarray(bound_seed, dtype=float) ** 2, seed_valid),
-        # eq. 10's invalid steps by cause: F̃ singular or ill-conditioned (a pseudo-inverse),
-        # or the information overflowing / not invertible once the bound has decayed; and the
-        # valid steps whose bound has decayed below DECAYED_BOUND
-        "seed_singular_steps": int(singular.sum()),
-        "seed_overflow_steps": int((~singular & ~seed_ok).sum()),
-        "seed_decayed_steps": int((seed_valid & (np.asarray(bound_seed) < DECAYED_BOUND)).sum()),
-        "seed_valid_steps": int(seed_valid.sum()),
-        "nees_robot": robot_nees["nees"],
-        "nees_robot_inside": robot_nees["inside"],
-        "nees_parts": parts_nees["nees"],
-        "nees_parts_inside": parts_nees["inside"],
-        "steps": len(phase) - 1,
-        "success": success,
-        "outcome": outcome,
-        "rmse_robot": float(np.sqrt(np.mean(sq_err))),
-        "crlb_gap": crlb.crlb_gap(err, bound_full),
-        "kurtosis_excess": float(np.nanmean(kurt)) if kurt else None,
-        "sq_err": [round(v, 9) for v in sq_err],
-        "bound_full_sq": [round(float(v) ** 2, 9) for v in bound_full],
-        "bound_seed_sq": [round(float(v) ** 2, 12) for v in bound_seed],
-        "seed_valid": [bool(v) for v in seed_valid],
-        "phase": phase,
-        # F̃ per step (row-major, 6 significant digits) and the noise covariances: the
-        # ensemble (expectation-form) bound over the runs of a suite (crlb.ensemble_crlb)
-        "jacobian": [[float(f"{v:.6g}") for v in fk.ravel()] for fk in f],
-        "proc_cov": np.asarray(task.proc_cov, dtype=float).tolist(),
-        "meas_cov": r.tolist(),
-    }
+    _check_eq9_args(task, jacobian=jacobian, command=command)
+    run = _start_eq9(
+        task,
+        robot,
+        parts,
+        estimator,
+        controller,
+        meas_rng=meas_rng,
+        act_rng=act_rng,
+        estimator_rng=estimator_rng,
+        jacobian=jacobian,
+    )
+    success = run.run(int(max_steps or task.max_episode_steps))
+    return _eq9_metrics(task, run.trace, success)
 
 
 def evaluate_eq9(method: MethodSpec, episode: EpisodeSpec) -> dict[str, Any]:
