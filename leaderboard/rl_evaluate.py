@@ -16,7 +16,7 @@ import argparse
 import json
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -59,6 +59,102 @@ def _make_policy(policy: str, done_tol: float | None) -> tuple[Any, str, dict[st
     return pol, pol.estimator, dict(pol.estimator_kwargs)
 
 
+#: One episode to run: the env's cell (``gym.make`` kwargs), its reset seed and the
+#: estimator's stream.
+_Run = tuple[dict[str, Any], int, np.random.Generator]
+
+
+def _suite_runs(
+    suite: str, n_parts: int | None, est_name: str, est_kwargs: dict[str, Any]
+) -> tuple[list[_Run], dict[str, Any]]:
+    """The non-reference dev episodes of ``suite`` (those with ``n_parts`` parts if given).
+
+    Returns
+    -------
+    runs : list of (cell, env seed, estimator Generator)
+    est_kwargs : dict
+        The suite's ``[estimator_defaults]`` (without ``n_particles`` for ``raw``) updated
+        by ``est_kwargs``.
+    """
+    from leaderboard.suites import load_suite
+
+    s = load_suite(suite)
+    defaults = dict(s.estimator_defaults)
+    if est_name == "raw":
+        defaults.pop("n_particles", None)
+    runs: list[_Run] = []
+    for e in s.episodes("dev"):
+        if e.reference or (n_parts is not None and e.cell.get("n_parts") != n_parts):
+            continue
+        runs.append((dict(e.cell), e.env_seed, e.rng("estimator")))
+    return runs, {**defaults, **est_kwargs}
+
+
+def _seed_runs(
+    seeds: Sequence[int] | None, n_parts: int | None, env_kwargs: dict[str, Any] | None
+) -> list[_Run]:
+    """Plain reset seeds on one cell (``n_parts`` (default 1), medium noise, ``env_kwargs``);
+    the estimator's stream of seed ``sd`` is ``default_rng([sd, 1])``."""
+    if seeds is None:
+        raise ValueError("give a suite or seeds")
+    cell = {"n_parts": n_parts or 1, "noise": "medium", **(env_kwargs or {})}
+    return [(dict(cell), int(sd), np.random.default_rng([int(sd), 1])) for sd in seeds]
+
+
+def _run_all(
+    runs: Sequence[_Run], pol: Any, est_name: str, est_kwargs: Mapping[str, Any]
+) -> tuple[list[dict[str, Any]], float]:
+    """Run the policy on every episode (one env per distinct cell, a fresh estimator each).
+
+    Returns
+    -------
+    summaries : list of dict
+        :func:`leaderboard.episode.run_episode`'s ``summary`` per episode, in order.
+    cpu_s : float
+        Process CPU seconds of the episodes.
+    """
+    import gymnasium as gym
+
+    import parts_env  # noqa: F401
+    from estimators import make_estimator
+    from leaderboard.episode import run_episode
+
+    out: list[dict[str, Any]] = []
+    envs: dict[str, Any] = {}
+    t0 = time.process_time()
+    for cell, env_seed, rng in runs:
+        key = json.dumps(cell, sort_keys=True)
+        if key not in envs:
+            envs[key] = gym.make("PartsRearrange-v2", **cell)
+        est = make_estimator(est_name, **est_kwargs)
+        res = run_episode(envs[key], pol, est, seed=env_seed, estimator_rng=rng)
+        out.append(res.summary)
+    cpu = time.process_time() - t0
+    for env in envs.values():
+        env.close()
+    return out, cpu
+
+
+def _means(out: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Means of success, dry, kh, collisions, steps (and ``policy_done`` when the summaries
+    have it, else None) over the episodes, and the share of each outcome (nan when none)."""
+    from leaderboard.outcome import OUTCOMES, record_outcome
+
+    def mean(k: str) -> float:
+        return float(np.mean([float(r[k]) for r in out])) if out else float("nan")
+
+    ends = [record_outcome(r) for r in out]
+    return {
+        "success": mean("success"),
+        "dry": mean("dry"),
+        "kh": mean("kh"),
+        "collisions": mean("collisions"),
+        "steps": mean("steps"),
+        "policy_done": mean("policy_done") if out and "policy_done" in out[0] else None,
+        "outcomes": {o: (ends.count(o) / len(out) if out else float("nan")) for o in OUTCOMES},
+    }
+
+
 def evaluate(
     policy: str,
     *,
@@ -99,56 +195,16 @@ def evaluate(
         ``policy_stop``, ``give_up``, ``truncated``; :mod:`leaderboard.outcome`), and
         ``episodes`` (per-episode summaries, each with its ``outcome``).
     """
-    import gymnasium as gym
-
-    import parts_env  # noqa: F401
-    from estimators import make_estimator
-    from leaderboard.episode import run_episode
-    from leaderboard.outcome import OUTCOMES, record_outcome
-
     pol, est_name, est_kwargs = _make_policy(policy, done_tol)
     if estimator is not None:
         est_name, est_kwargs = estimator, dict(estimator_kwargs or {})
-    runs: list[tuple[dict[str, Any], int, np.random.Generator]] = []
     if suite is not None:
-        from leaderboard.suites import load_suite
-
-        s = load_suite(suite)
-        defaults = dict(s.estimator_defaults)
-        if est_name == "raw":
-            defaults.pop("n_particles", None)
-        est_kwargs = {**defaults, **est_kwargs}
-        for e in s.episodes("dev"):
-            if e.reference or (n_parts is not None and e.cell.get("n_parts") != n_parts):
-                continue
-            runs.append((dict(e.cell), e.env_seed, e.rng("estimator")))
+        runs, est_kwargs = _suite_runs(suite, n_parts, est_name, est_kwargs)
     else:
-        if seeds is None:
-            raise ValueError("give a suite or seeds")
-        cell = {"n_parts": n_parts or 1, "noise": "medium", **(env_kwargs or {})}
-        runs = [(dict(cell), int(sd), np.random.default_rng([int(sd), 1])) for sd in seeds]
+        runs = _seed_runs(seeds, n_parts, env_kwargs)
     if limit is not None:
         runs = runs[: int(limit)]
-    out: list[dict[str, Any]] = []
-    envs: dict[str, Any] = {}
-    t0 = time.process_time()
-    for cell, env_seed, rng in runs:
-        key = json.dumps(cell, sort_keys=True)
-        if key not in envs:
-            envs[key] = gym.make("PartsRearrange-v2", **cell)
-        est = make_estimator(est_name, **est_kwargs)
-        res = run_episode(envs[key], pol, est, seed=env_seed, estimator_rng=rng)
-        out.append(res.summary)
-    cpu = time.process_time() - t0
-    for env in envs.values():
-        env.close()
-
-    def mean(k: str) -> float:
-        return float(np.mean([float(r[k]) for r in out])) if out else float("nan")
-
-    ends = [record_outcome(r) for r in out]
-    outcomes = {o: (ends.count(o) / len(out) if out else float("nan")) for o in OUTCOMES}
-
+    out, cpu = _run_all(runs, pol, est_name, est_kwargs)
     return {
         "policy": policy,
         "label": getattr(pol, "label", "nav"),
@@ -157,13 +213,7 @@ def evaluate(
         "suite": suite,
         "n_parts": n_parts,
         "n": len(out),
-        "success": mean("success"),
-        "dry": mean("dry"),
-        "kh": mean("kh"),
-        "collisions": mean("collisions"),
-        "steps": mean("steps"),
-        "policy_done": mean("policy_done") if out and "policy_done" in out[0] else None,
-        "outcomes": outcomes,
+        **_means(out),  # success, dry, kh, collisions, steps, policy_done, outcomes
         "done_tol": done_tol,
         "cpu_s": round(cpu, 1),
         "episodes": out,
