@@ -36,19 +36,13 @@ speed around it. In move, ``log γ`` is singular at the goal (``||g|| ≈ 2k3/||
 the proportional zone there is the goal cap: the carried part covers at most the fraction
 ``f_g`` of its remaining distance per step and converges geometrically.
 
-*Singular cross-track eigenvalue.* Saturated at constant norm ``v`` towards a point target
-``e = x − x*``, the law is ``Δ = −v ê``; its Jacobian ``I + ∂Δ/∂x = I − (v/|e|)(I − êêᵀ)`` has
-along-track eigenvalue 1 and cross-track eigenvalue ``1 − v/|e|``, which reaches 0 at
-``|e| = v`` (the map folds; the seed-form bound needs ``F̃⁻¹`` and breaks there). For a pure
-translation the goal cap takes over at ``|e| = v/f_g > v``, which keeps that eigenvalue
-``≥ 1 − f_g``; the move law couples rotation, though, and its ``I + ∂Δ/∂x`` still comes
-arbitrarily close to singular within about one unit of the goal (measured: smallest
-``|eigenvalue|`` ≈ 0 for ``||q − g_i|| < 2``, largest ≈ 1.4). On the engage stand-off ring the
-proportional branch is radially unstable whenever ``κ·λ > 2`` (``λ`` the radial curvature of
-``log φ_i`` there: about 9 for ``k2 = 4``, 28 for ``k2 = 7``), so with the default ``κ = 0.5``
-the law chatters across the ring, its amplitude bounded by the clearance cap (no contact),
-and ``I + ∂Δ/∂x`` has eigenvalues of modulus up to ≈ 3.5 (``p = 3``) or ≈ 15 (``p = 6``)
-there. Bounds built on ``F̃`` must handle all of this, and the kinks at switching surfaces.
+*Where the map is not contracting.* Saturated at constant norm towards a point target the
+law's ``I + ∂Δ/∂x`` has a cross-track eigenvalue ``1 − v/|e|`` that folds to 0 at ``|e| = v``
+(the goal cap keeps a pure translation from it; the move law's rotation does not), and on
+the engage stand-off ring the proportional branch is radially unstable when ``κλ > 2``, so
+the law chatters across the ring (bounded by the clearance cap) with eigenvalues of modulus
+well above 1. Bounds built on ``F̃`` must handle both, and the kinks at switching surfaces
+(docs/MODEL.md §2.7, §6.3, with the measured eigenvalues).
 
 Move in metric coordinates
 --------------------------
@@ -386,11 +380,12 @@ def _law(poses: ArrayLike, parts: ArrayLike, task: Task, subtask: Subtask, jac: 
 
 # --------------------------------------------------------------------------- compiled path
 #: Batches up to this many poses run the displacement (no Jacobian) in one compiled numba
-#: loop when numba is installed: the numpy path costs ~50–120 µs per call at M = 100, mostly
-#: per-call overhead of ~150 small array operations (the loop: ~5–15 µs), and the loop is
-#: still 2–3x faster than numpy's blocked evaluation at M = 1e5, so by default every batch
-#: size uses it (one path for all M also keeps a batch bit-identical to its slices). Set to
-#: 0 to always use numpy (the reference; the two agree to ~1e-15, tests/test_perf_control.py).
+#: loop when numba is installed: at small M the numpy path is mostly the per-call overhead of
+#: ~150 small array operations, and at large M the loop still beats numpy's blocked
+#: evaluation (``benchmarks/bench_filters.py``, "numpy law" columns), so by default every
+#: batch size uses it (one path for all M also keeps a batch bit-identical to its slices).
+#: Set to 0 to always use numpy (the reference; the two agree to ~1e-15,
+#: tests/test_perf_control.py).
 NUMBA_MAX_M: int = sys.maxsize
 _NUMBA: Any = None  # None: not tried yet; False: numba unavailable; else the two kernels
 

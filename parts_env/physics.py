@@ -30,9 +30,8 @@ A control step of ``τ`` seconds runs :attr:`PhysicsParams.substeps` equal subst
 applied as the velocity ``v + η_xy/τ``, ``ω + η_θ/τ`` of the control body. When neither the robot
 nor its held part touches anything at the start of the step, the robot's velocity is also *set*
 to that value (and the held part's to the consistent rigid velocity ``v + ω × (b − r)``), so no
-joint force is needed and the realised displacement is ``τ u + η`` to solver precision (measured
-1e-13 units without a held part, 4e-4 units while turning with one at the full rate, against a
-full step of 0.6 units). Otherwise the drive joint accelerates the robot towards the command with
+joint force is needed and the realised displacement is ``τ u + η`` to solver precision
+(docs/MODEL.md §4.3). Otherwise the drive joint accelerates the robot towards the command with
 bounded force while contacts resolve.
 
 How the realised noise differs from the nominal one
@@ -62,46 +61,29 @@ Substeps and interpenetration
 ``collision_slop = 0.005`` (0.5 % of a unit radius). pymunk has no continuous collision
 detection, so the overlap at a contact onset is up to the closing speed times the substep;
 the worst case is a carried part swung at the full turn rate while the robot drives at full
-speed (closing speeds up to ~17 units/s with the actuation noise). Measured worst
-end-of-substep overlap with ``python benchmarks/bench_env.py --overlap`` (robot at full speed
-plus medium actuation noise pushing a row of parts into a wall, hitting walls, swinging a
-carried part into parts and walls, and random actions; 400-1200 control steps per scenario
-and seed), in % of a unit radius:
-
-========  =====  =====  =====  =====  =====  =====  =====  =====
-substeps  10     20     40     50     60     80     90     100
-worst     15.6   8.2    4.2    3.2    2.2    1.93   1.90   1.74
-========  =====  =====  =====  =====  =====  =====  =====  =====
-
-(10-40: 1 noise seed; 50-60: 3 seeds; 80-100: 5 seeds; 120 gives 1.25. Without a carried
-part the pushing and wall scenarios peak at 1.99 % with 60 substeps.) 80 is the smallest
-count under 2 %, but only by 3 % of the bound, which the scenario noise exceeds from seed to
-seed (60 and 70 fail, 80 and 90 are within 0.03 of each other), so the default is
-**100 substeps per 0.1 s control step (1 ms)**, worst 1.74 %. The fuzz test
-(``tests/test_physics.py``) checks the 2 % bound at the end of every control step
-over 1000 random configurations and action sequences. A substep costs about 3 µs here
-(chipmunk is called directly after the first substep of a step, see :meth:`World.step`).
-These are the dynamics of ``PartsRearrange-v1`` (``PhysicsParams(free_flight=False)``).
+speed. The substep count is chosen so that the worst end-of-substep overlap stays under 2 % of
+a radius over the ``python benchmarks/bench_env.py --overlap`` scenarios (pushing a row of
+parts into a wall, hitting walls, swinging a carried part into parts and walls, random
+actions); the fuzz test (``tests/test_physics.py``) checks the bound at the end of every
+control step over random configurations and action sequences. The measured overlaps per
+substep count, and why the default is **100 substeps per 0.1 s control step**, are in
+docs/MODEL.md §4.3. With ``PhysicsParams(free_flight=False)`` every substep runs in pymunk:
+the dynamics of ``PartsRearrange-v1``.
 
 Free flight (``PartsRearrange-v2``)
 -----------------------------------
-Most control steps have no body within reach of another. At the start of a step every body's
-speed over the step is bounded: the robot's by its command plus noise (and its current speed,
-in contact it only slows), the held part's by that plus ``|ω|`` times its arm, a free part's
-by its current speed (the floor only slows it; no elasticity, so a pushed part is no faster
-than its pusher). The step's substep count is the smallest that keeps the largest closing
-motion per substep at :data:`SUBSTEP_TRAVEL` = 0.008 units (at least :data:`MIN_SUBSTEPS`, at
-most ``substeps``). When nothing touches the robot or its held part and every free part is at
-rest, a mover cannot touch anything before its gap (less :data:`FREE_FLIGHT_MARGIN`) over its
-speed bound has passed: those leading substeps are *free flight*, advanced in closed form
-(``r ← r + (τu + η)·t/τ``, the held part turned rigidly about the robot, written to pymunk in
-one batched call, :mod:`pymunk.batch`); the rest run in pymunk. Free space is exact (the
-robot's displacement is ``τu + η`` to 1e-12 and a carried part's arm is constant to 1e-14;
-the 100-substep world's joint lets the arm drift by up to 2e-3 over 120 steps). Worst
-end-of-substep interpenetration over the ``--overlap`` scenarios (5 seeds): 1.38 % (push
-1.13, walls 1.00, swing 1.38, random 0.92). The env step costs 0.31-0.35 times the bare
-100-substep world (v1: 1.07-1.13; ``python benchmarks/bench_env.py``), most of it now the
-env's own Python.
+At the start of a step every body's speed over the step is bounded: the robot's by its
+command plus noise (and its current speed; in contact it only slows), the held part's by that
+plus ``|ω|`` times its arm, a free part's by its current speed (the floor only slows it; no
+elasticity, so a pushed part is no faster than its pusher). The step's substep count is the
+smallest that keeps the largest closing motion per substep at :data:`SUBSTEP_TRAVEL` (at least
+:data:`MIN_SUBSTEPS`, at most ``substeps``). When nothing touches the robot or its held part
+and every free part is at rest, a mover cannot touch anything before its gap (less
+:data:`FREE_FLIGHT_MARGIN`) over its speed bound has passed: those leading substeps are *free
+flight*, advanced in closed form (``r ← r + (τu + η)·t/τ``, the held part turned rigidly about
+the robot, written to pymunk in one batched call, :mod:`pymunk.batch`); the rest run in
+pymunk. Free space is then exact (``τu + η``, and a carried part's arm constant). The
+measured precision, interpenetration and cost are in docs/MODEL.md §4.3.
 """
 
 from __future__ import annotations

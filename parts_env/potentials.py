@@ -76,7 +76,7 @@ EPS_GAP: float = 1e-3
 #: Floor of the attractive ``γ`` so that ``log γ`` stays finite.
 GAMMA_FLOOR: float = 1e-12
 #: Rows per block in batched evaluations: the ``(p, block)`` temporaries then stay in cache
-#: (about 2.5x faster than one pass at M = 1e5, p = 6).
+#: (faster than one pass at large M: ``benchmarks/bench_filters.py``, the closed-loop table).
 CHUNK: int = 4096
 
 
