@@ -320,10 +320,18 @@ def test_task_after_reset_has_goals() -> None:
 
 
 def test_action_dtypes_accepted() -> None:
-    env = PartsRearrangeEnv(n_parts=1)
-    env.reset(seed=0)
-    for a in (np.zeros(4, np.float64), np.zeros(4, np.float16), [0.0, 0.5, -1.0, 1.0]):
-        env.step(a)
+    """float64, float16 and list actions act as the float32 action of the same values."""
+    values = [0.0, 0.5, -1.0, 1.0]
+
+    def first_obs(action: object) -> np.ndarray:
+        env = PartsRearrangeEnv(n_parts=1)
+        env.reset(seed=0)
+        obs, *_ = env.step(action)
+        return obs["observation"]
+
+    ref = first_obs(np.array(values, np.float32))
+    for a in (np.array(values, np.float64), np.array(values, np.float16), values):
+        np.testing.assert_array_equal(first_obs(a), ref)
 
 
 # ---------------------------------------------------------------- errors
