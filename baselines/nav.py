@@ -6,10 +6,12 @@ while turning the gripper towards it, close the gripper, *move* it in SE(2) by t
 ``log ψ_i``, release it at its goal, repeat. Every decision is taken on the *estimate* of the
 state (the raw observation, or a filter's output): the controller never sees the truth.
 
-Events (the seed leaves them unspecified: these are the project's; all tolerances live in
-the :class:`~parts_env.task.Task`):
+Events (the seed leaves them unspecified: these are the project's). The task's tolerances
+(``goal_tol``, the grasp rule) live in the :class:`~parts_env.task.Task`; the controller's own
+(``grasp_gap``, ``release_fraction``, ``unplace_tol``, ``stall_window``, ``stall_progress``,
+the placement probabilities) are its keyword arguments:
 
-* **grasp**: in engage, when the estimated gap ``||r̂ − b̂_i|| − c_ri <= engage_tol`` and the
+* **grasp**: in engage, when the estimated gap ``||r̂ − b̂_i|| − c_ri <= grasp_gap`` and the
   bearing error is within half of ``grasp_half_angle``, close the gripper. If the next
   observation shows nothing held (a failed grasp), reopen and keep approaching; the grasp is
   retried after ``GRASP_COOLDOWN`` steps.
@@ -35,7 +37,7 @@ the :class:`~parts_env.task.Task`):
   parts. A part released ``max_attempts`` times that is doubted again is given up. The
   controller is *done* when every part is placed or given up (``gave_up`` says which).
   ``placement="literal"`` is the seed's rule: placed when the estimate's mean is within
-  ``goal_tol``, with the hysteresis ``task.unplace_tol`` for released parts.
+  ``goal_tol``, with the hysteresis ``unplace_tol`` for released parts.
 * **stall**: progress (the gap in engage, ``||q̂ − g_i||`` in move) is averaged over windows
   of ``stall_window`` steps; if a window's mean is not below the previous window's mean by
   ``stall_progress``, the subtask is abandoned (in move the part is released where it is) and
@@ -127,7 +129,11 @@ class NavigationController:
         resolve_fraction: float = 1.0,
         max_attempts: int = 30,
         hold_gap: float = 1.5,
-        grasp_gap: float | None = None,
+        grasp_gap: float = 0.5,
+        release_fraction: float = 0.6,
+        unplace_tol: float = 1.0,
+        stall_window: int = 60,
+        stall_progress: float = 0.05,
     ) -> None:
         if placement not in PLACEMENT_RULES:
             raise ValueError(f"placement must be one of {PLACEMENT_RULES}, got {placement!r}")
@@ -149,9 +155,26 @@ class NavigationController:
         self.resolve_fraction = float(resolve_fraction)
         self.max_attempts = int(max_attempts)
         self.hold_gap = float(hold_gap)
-        if grasp_gap is not None and not (math.isfinite(grasp_gap) and grasp_gap >= 0):
-            raise ValueError(f"grasp_gap must be a finite float >= 0 or None, got {grasp_gap!r}")
-        self._grasp_gap = grasp_gap
+        if not (math.isfinite(grasp_gap) and grasp_gap >= 0):
+            raise ValueError(f"grasp_gap must be a finite float >= 0, got {grasp_gap!r}")
+        if not (0.0 < release_fraction <= 1.0):
+            raise ValueError(f"release_fraction must be in (0, 1], got {release_fraction!r}")
+        if not (math.isfinite(unplace_tol) and unplace_tol >= 0):
+            raise ValueError(f"unplace_tol must be a finite float >= 0, got {unplace_tol!r}")
+        if int(stall_window) != stall_window or stall_window < 2:
+            raise ValueError(f"stall_window must be an int >= 2, got {stall_window!r}")
+        if not (math.isfinite(stall_progress) and stall_progress >= 0):
+            raise ValueError(f"stall_progress must be a finite float >= 0, got {stall_progress!r}")
+        #: ``δ_e``: the estimated gap at which the gripper closes (the engage subtask ends)
+        self.grasp_gap = float(grasp_gap)
+        #: a carried part is released within ``release_fraction · goal_tol`` of its goal
+        self.release_fraction = float(release_fraction)
+        #: the literal rule's hysteresis: a released part stays placed until its estimate is
+        #: farther than this from its goal (at least ``goal_tol``, checked at reset)
+        self.unplace_tol = float(unplace_tol)
+        #: steps over which progress is averaged, and the least decrease between windows
+        self.stall_window = int(stall_window)
+        self.stall_progress = float(stall_progress)
         self._attempts: dict[int, int] = {}
         self._given_up: set[int] = set()
         self._todo: set[int] = set()
@@ -183,6 +206,11 @@ class NavigationController:
     def reset(self, obs: dict[str, NDArray[np.float32]], task: Task) -> None:
         """Start an episode on ``task`` (its goals must be set: ``env.unwrapped.task``)."""
         task.goals_array  # noqa: B018  (raises a clear error when the goals are missing)
+        if self.unplace_tol < task.goal_tol:
+            raise ValueError(
+                f"unplace_tol must be >= the task's goal_tol={task.goal_tol}, got "
+                f"{self.unplace_tol!r} (NavigationController(unplace_tol=...))"
+            )
         self._task = task
         self.phase = "select"
         self.target = None
@@ -208,12 +236,6 @@ class NavigationController:
         self._escapes = 0
         self.place_probs = None
         self._start_subtask()
-
-    @property
-    def grasp_gap(self) -> float:
-        """Estimated gap at which the controller closes the gripper (default the task's
-        ``engage_tol``)."""
-        return self.task.engage_tol if self._grasp_gap is None else float(self._grasp_gap)
 
     @property
     def gave_up(self) -> bool:
@@ -401,7 +423,7 @@ class NavigationController:
         gripper_pose = np.array([*(q - d * heading_vector(heading)), heading])
         goal = task.goals_array[held]
         dist = float(np.hypot(*(q - goal)))
-        if dist <= task.release_fraction * task.goal_tol or self._on_goal:
+        if dist <= self.release_fraction * task.goal_tol or self._on_goal:
             # released within the margin, or right after a step commanded onto the goal:
             # the belief of a carried part is no sharper than one step's actuation noise, so
             # hovering only adds noise; the static part's readings then verify the placement
@@ -564,7 +586,7 @@ class NavigationController:
         """Placed judgement on the estimate, with hysteresis for parts we released."""
         dist = float(np.hypot(*(parts[i] - self.task.goals_array[i])))
         if i in self._placed:
-            if dist <= self.task.unplace_tol:
+            if dist <= self.unplace_tol:
                 return True
             self._placed.discard(i)
         return dist <= self.task.goal_tol
@@ -657,7 +679,7 @@ class NavigationController:
     def _abandon(self, i: int, why: str) -> None:
         self._event(why, i)
         self._boost[i] = min(self._boost.get(i, 0) + 1, MAX_BOOST)
-        self._skip.append((self._step + self.task.stall_window, i))
+        self._skip.append((self._step + self.stall_window, i))
         self._release()
 
     def _start_subtask(self) -> None:
@@ -667,13 +689,13 @@ class NavigationController:
     def _stalled(self, metric: float) -> bool:
         """Window-mean progress test (robust to estimate noise)."""
         self._progress.append(metric)
-        w = int(self.task.stall_window)
+        w = self.stall_window
         if len(self._progress) < w:
             return False
         mean = float(np.mean(self._progress))
         self._progress = []
         prev, self._prev_window_mean = self._prev_window_mean, mean
-        return prev is not None and prev - mean < self.task.stall_progress
+        return prev is not None and prev - mean < self.stall_progress
 
     def _event(self, name: str, part: int) -> None:
         self.events.append((self._step, name, part))

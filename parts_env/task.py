@@ -189,24 +189,10 @@ class Task:
         Proportional gain of the engage heading law (per step).
     goal_tol : float
         ``ε_g``: a part is placed when within this distance of its goal.
-    release_fraction : float
-        The controller releases a carried part when its predicted position is within
-        ``release_fraction · goal_tol`` of the goal (a margin inside the success tolerance,
-        so that the settling of the released part cannot undo the placement).
-    unplace_tol : float
-        Hysteresis of the controller's "placed" judgement: a part it released at its goal
-        counts as placed until its estimate is farther than this from the goal (estimates of
-        a placed part jitter by the noise; without hysteresis ``h`` re-selects it forever).
-    engage_tol : float
-        ``δ_e``: the engage subtask ends when the gap to the part is at most this.
     grasp_reach : float
         ``δ_g``: the gripper takes a part whose gap is at most this.
     grasp_half_angle : float
         ``α`` in radians: the part's bearing must be within ``±α`` of the heading.
-    stall_window : int
-        Control steps over which the controller measures progress (stall detection).
-    stall_progress : float
-        Minimum decrease of the window-mean progress metric between two windows.
     variance_floor : float
         Variance used by filters in place of an exactly zero noise variance.
     """
@@ -239,13 +225,8 @@ class Task:
     goal_fraction: float = 0.5
     heading_gain: float = 0.5
     goal_tol: float = 0.25
-    release_fraction: float = 0.6
-    unplace_tol: float = 1.0
-    engage_tol: float = 0.5
     grasp_reach: float = 0.5
     grasp_half_angle: float = math.radians(30.0)
-    stall_window: int = 60
-    stall_progress: float = 0.05
     variance_floor: float = 1e-6
     _cache: dict[str, Any] = field(default_factory=dict, init=False, repr=False, compare=False)
 
@@ -344,21 +325,12 @@ class Task:
         for name in ("gain", "heading_gain"):
             v = getattr(self, name)
             _check(v > 0 and math.isfinite(v), f"{name} must be a finite float > 0, got {v!r}")
-        _check(
-            self.unplace_tol >= self.goal_tol,
-            f"unplace_tol must be >= goal_tol={self.goal_tol}, got {self.unplace_tol!r}",
-        )
-        for name in ("clearance_fraction", "goal_fraction", "release_fraction"):
+        for name in ("clearance_fraction", "goal_fraction"):
             v = getattr(self, name)
             _check(0 < v <= 1, f"{name} must be in (0, 1], got {v!r}")
-        _check(self.engage_tol >= 0, f"engage_tol must be >= 0, got {self.engage_tol!r}")
         _check(
             0 < self.grasp_half_angle <= math.pi,
             f"grasp_half_angle must be in (0, pi] radians, got {self.grasp_half_angle!r}",
-        )
-        _check(
-            int(self.stall_window) >= 2,
-            f"stall_window must be an int >= 2, got {self.stall_window!r}",
         )
         _check(self.variance_floor > 0, f"variance_floor must be > 0, got {self.variance_floor}")
 

@@ -331,12 +331,16 @@ def test_jacobian_move(turn_rate: float, offset: bool, boundary: bool) -> None:
 
 
 # ------------------------------------------------------------------ closed-loop descents
+#: The controller's default grasp gap (baselines.nav.NavigationController(grasp_gap=0.5)).
+GRASP_GAP = 0.5
+
+
 @pytest.mark.parametrize("name", ["A", "C"])
 def test_engage_descent_reaches_part_without_contact(name: str) -> None:
     task, parts = make(name)
     rng = np.random.default_rng(41)
     starts = random_poses(rng, 400, 1.0, 29.0)
-    starts = starts[gaps_robot(starts, parts, task).min(axis=1) > task.engage_tol + 0.2][:60]
+    starts = starts[gaps_robot(starts, parts, task).min(axis=1) > GRASP_GAP + 0.2][:60]
     for i in range(3):
         sub = Subtask("engage", i)
         x = starts.copy()
@@ -348,7 +352,7 @@ def test_engage_descent_reaches_part_without_contact(name: str) -> None:
             x[act] = closed_loop_map(x[act], parts, task, sub)
             gaps = gaps_robot(x[act], parts, task)
             assert gaps.min() > 0.0, "the robot touched a part"
-            done[act] = gaps[:, i] <= task.engage_tol
+            done[act] = gaps[:, i] <= GRASP_GAP
         assert done.all(), f"part {i}: {np.count_nonzero(~done)} of {len(x)} starts did not arrive"
 
 
