@@ -41,6 +41,7 @@ from typing import Any
 import numpy as np
 
 from leaderboard import stats
+from leaderboard.markdown import md_table
 from leaderboard.outcome import (
     OUTCOME_NAMES,
     OUTCOMES,
@@ -632,12 +633,7 @@ def _outcome_rows(entries: Sequence[Mapping[str, Any]]) -> tuple[list[str], list
 
 
 def _md_table(head: Sequence[str], body: Sequence[Sequence[str]]) -> str:
-    def esc(s: str) -> str:
-        return s.replace("|", "\\|")
-
-    lines = ["| " + " | ".join(esc(h) for h in head) + " |", "|" + "---|" * len(head)]
-    lines += ["| " + " | ".join(esc(c) for c in row) + " |" for row in body]
-    return "\n".join(lines)
+    return "\n".join(md_table(head, body))
 
 
 def _preamble(board: Board) -> list[str]:

@@ -58,6 +58,7 @@ from leaderboard.figures import (
     plot_task_figure,
     step_array,
 )
+from leaderboard.markdown import md_table
 from leaderboard.outcome import (
     OUTCOME_NAMES,
     OUTCOMES,
@@ -1049,16 +1050,6 @@ def _question(
 # tables
 
 
-def _md_table(head: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
-    def esc(s: str) -> str:
-        return s.replace("|", "\\|")
-
-    out = ["| " + " | ".join(esc(h) for h in head) + " |"]
-    out.append("|" + "|".join("---" for _ in head) + "|")
-    out += ["| " + " | ".join(esc(c) for c in row) + " |" for row in rows]
-    return out
-
-
 def _ci_of(recs: Iterable[Rec], metric: str) -> stats.CI:
     return stats.bootstrap_ci(np.array([_num(r["metrics"].get(metric)) for r in recs], float))
 
@@ -1115,7 +1106,7 @@ def _task_section(
                     [str(noise), dname, label, str(len(cell)), str(nf)]
                     + [cis[m].fmt() for m in _TABLE_METRICS]
                 )
-    out += _md_table(head, rows)
+    out += md_table(head, rows)
     if refs:
         out += ["", "Noise-free reference runs (the denominators):", ""]
         rrows = []
@@ -1132,7 +1123,7 @@ def _task_section(
                     _ci_of(sel, "steps").fmt(),
                 ]
             )
-        out += _md_table(["difficulty", "method", "n", "dry", "kh", "success", "steps"], rrows)
+        out += md_table(["difficulty", "method", "n", "dry", "kh", "success", "steps"], rrows)
     else:
         out += ["", "No noise-free reference records: the ratios could not be formed."]
     return out, series
@@ -1188,7 +1179,7 @@ def _ensemble_table(by_noise: Mapping[str, Sequence[Rec]]) -> list[str]:
         "(up to Monte-Carlo error): the share of steps below is where the bound fails or the "
         "sample is too small.",
         "",
-        *_md_table(head, rows),
+        *md_table(head, rows),
         "",
     ]
 
@@ -1265,7 +1256,7 @@ def _crlb_samples(curves: Mapping[str, CrlbCurves]) -> list[str]:
             continue
         pick = np.unique(np.linspace(alive[0], alive[-1], num=min(12, alive.size)).astype(int))
         out += ["", f"noise {noise}, against step:", ""]
-        out += _md_table(
+        out += md_table(
             ["step", "runs", "in move", "RMSE", "CRLB full", "CRLB seed"],
             [
                 [
@@ -1306,7 +1297,7 @@ def _crlb_table(curves: Mapping[str, CrlbCurves], recs: Mapping[str, Sequence[Re
         "seed invalid: move",
         "first invalid step (median)",
     ]
-    out += _md_table(head, [_crlb_row(noise, c, recs[noise]) for noise, c in curves.items()])
+    out += md_table(head, [_crlb_row(noise, c, recs[noise]) for noise, c in curves.items()])
     return out + _crlb_samples(curves)
 
 
@@ -1422,7 +1413,7 @@ def _outcome_table(cells: Mapping[CellKey, Mapping[str, int]], name: str) -> lis
         "`policy_done`; `fail` = error/timeout records (not in the shares). † = truncated "
         "episodes are more than half of the cell.",
         "",
-        *_md_table(head, rows),
+        *md_table(head, rows),
     ]
 
 
@@ -1485,7 +1476,7 @@ def _time_table(groups: Mapping[str, Sequence[Rec]]) -> list[str]:
             rows.append(
                 [name, label, str(len(rs)), f"{wt.mean():.3g}", f"{wt.sum():.4g}", _g(ms, 4)]
             )
-    return _md_table(
+    return md_table(
         ["records", "method", "episodes", "s / episode", "total episode-s", "mean steps"], rows
     )
 
@@ -1691,7 +1682,7 @@ def _withheld_bounds(by_label: Mapping[str, Mapping[int, Rec]], noises: Sequence
         "Both bounds along the true trajectories (RMS over the phase's steps; the seed's "
         "eq. 10 over its valid steps only, docs/MODEL.md §6.3):",
         "",
-        *_md_table(
+        *md_table(
             ["noise", "full bound, engage", "full bound, move", "eq. 10 (valid steps)"], brows
         ),
         "",
@@ -1715,7 +1706,7 @@ def _withheld_section(recs: Sequence[Rec], name: str | None, known: str) -> list
     noises = [str(n) for n in _levels(ok, "noise", NOISE_LEVELS)]
     md += [_withheld_records_note(ok, name, noises), ""]
     rows, verdicts, rels = _withheld_rows(by_label, labels, noises)
-    md += _md_table(
+    md += md_table(
         [
             "noise",
             "method",
@@ -1777,7 +1768,7 @@ def _consistency_section(paper: Sequence[Rec]) -> list[str]:
                     _ci_of(rs, "nees_parts_inside").fmt(),
                 ]
             )
-    md += _md_table(
+    md += md_table(
         ["method", "noise", "n", "NEES robot / 3", "inside", "NEES parts / 2", "inside"], rows
     )
     return [*md, ""]
@@ -2030,7 +2021,7 @@ def _kurtosis_section(paper: Sequence[Rec], crlb_ok: Sequence[Rec]) -> tuple[lis
         "before they are recorded, so the table is over episodes.",
         "",
     ]
-    md += _md_table(
+    md += md_table(
         [
             "records",
             "noise",
@@ -2096,7 +2087,7 @@ def _claims(
 def _claims_section(claims: Sequence[tuple[str, Verdict]]) -> list[str]:
     """The claims' verdict table, then each claim's evidence (markdown lines)."""
     md = ["## The paper's claims (docs/MODEL.md §8)", ""]
-    md += _md_table(
+    md += md_table(
         ["claim", "verdict", "caveat"],
         [
             [text, f"**{v.status}**", "rests on truncated episodes (below)" if v.caveat else "–"]
