@@ -91,6 +91,30 @@ PLACEMENT_RULES: tuple[str, ...] = ("belief", "literal")
 class NavigationController:
     """Event-driven navigation-function controller (implements :class:`baselines.Policy`).
 
+    Parameters
+    ----------
+    placement : {"belief", "literal"}
+        The placement rule (module docstring).
+    place_prob, doubt_prob, keep_prob : float
+        The belief rule's thresholds on ``P(part within goal_tol)``: placed at or above
+        ``place_prob``; taken again at or below ``doubt_prob``, or below ``keep_prob`` once
+        the belief is sharp enough to decide (``0 < doubt <= keep <= place < 1``).
+    resolve_fraction : float
+        "Sharp" is a belief sd at most this fraction of the sd that can confirm a placement.
+    max_attempts : int
+        Releases of one part before a further doubt gives it up.
+    hold_gap : float
+        Gap kept from the nearest part while only pending placements are left.
+    grasp_gap : float
+        ``δ_e``: the estimated gap at which the gripper closes.
+    release_fraction : float
+        A carried part is released within ``release_fraction · goal_tol`` of its goal.
+    unplace_tol : float
+        The literal rule's hysteresis (``>= goal_tol``).
+    stall_window, stall_progress : int, float
+        Progress is averaged over windows of ``stall_window`` steps; a window whose mean is
+        not ``stall_progress`` below the previous one's is a stall.
+
     Attributes
     ----------
     phase : {"select", "engage", "move", "wait", "done"}
