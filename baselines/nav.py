@@ -88,6 +88,42 @@ Placement = Literal["belief", "literal"]
 PLACEMENT_RULES: tuple[str, ...] = ("belief", "literal")
 
 
+def _check_arguments(
+    *,
+    placement: str,
+    place_prob: float,
+    doubt_prob: float,
+    keep_prob: float,
+    resolve_fraction: float,
+    max_attempts: int,
+    release_fraction: float,
+    stall_window: int,
+    nonnegative: dict[str, float],
+) -> None:
+    """Raise ``ValueError`` naming the argument of :class:`NavigationController` that is out
+    of range, its value and the range."""
+    if placement not in PLACEMENT_RULES:
+        raise ValueError(f"placement must be one of {PLACEMENT_RULES}, got {placement!r}")
+    if not (0.0 < doubt_prob <= keep_prob <= place_prob < 1.0):
+        raise ValueError(
+            "need 0 < doubt_prob <= keep_prob <= place_prob < 1, got "
+            f"doubt_prob={doubt_prob!r}, keep_prob={keep_prob!r}, place_prob={place_prob!r}"
+        )
+    for name, frac in (
+        ("resolve_fraction", resolve_fraction),
+        ("release_fraction", release_fraction),
+    ):
+        if not (0.0 < frac <= 1.0):
+            raise ValueError(f"{name} must be in (0, 1], got {frac!r}")
+    if int(max_attempts) != max_attempts or max_attempts < 1:
+        raise ValueError(f"max_attempts must be an int >= 1, got {max_attempts!r}")
+    if int(stall_window) != stall_window or stall_window < 2:
+        raise ValueError(f"stall_window must be an int >= 2, got {stall_window!r}")
+    for name, value in nonnegative.items():
+        if not (math.isfinite(value) and value >= 0):
+            raise ValueError(f"{name} must be a finite float >= 0, got {value!r}")
+
+
 class NavigationController:
     """Event-driven navigation-function controller (implements :class:`baselines.Policy`).
 
@@ -159,19 +195,13 @@ class NavigationController:
         stall_window: int = 60,
         stall_progress: float = 0.05,
     ) -> None:
-        if placement not in PLACEMENT_RULES:
-            raise ValueError(f"placement must be one of {PLACEMENT_RULES}, got {placement!r}")
-        if not (0.0 < doubt_prob <= keep_prob <= place_prob < 1.0):
-            raise ValueError(
-                "need 0 < doubt_prob <= keep_prob <= place_prob < 1, got "
-                f"doubt_prob={doubt_prob!r}, keep_prob={keep_prob!r}, place_prob={place_prob!r}"
-            )
-        if not (0.0 < resolve_fraction <= 1.0):
-            raise ValueError(f"resolve_fraction must be in (0, 1], got {resolve_fraction!r}")
-        if int(max_attempts) != max_attempts or max_attempts < 1:
-            raise ValueError(f"max_attempts must be an int >= 1, got {max_attempts!r}")
-        if not (math.isfinite(hold_gap) and hold_gap >= 0):
-            raise ValueError(f"hold_gap must be a finite float >= 0, got {hold_gap!r}")
+        _check_arguments(
+            placement=placement, place_prob=place_prob, doubt_prob=doubt_prob,
+            keep_prob=keep_prob, resolve_fraction=resolve_fraction, max_attempts=max_attempts,
+            release_fraction=release_fraction, stall_window=stall_window,
+            nonnegative={"hold_gap": hold_gap, "grasp_gap": grasp_gap,
+                         "unplace_tol": unplace_tol, "stall_progress": stall_progress},
+        )  # fmt: skip
         self.placement: Placement = placement
         self.place_prob = float(place_prob)
         self.doubt_prob = float(doubt_prob)
@@ -179,16 +209,6 @@ class NavigationController:
         self.resolve_fraction = float(resolve_fraction)
         self.max_attempts = int(max_attempts)
         self.hold_gap = float(hold_gap)
-        if not (math.isfinite(grasp_gap) and grasp_gap >= 0):
-            raise ValueError(f"grasp_gap must be a finite float >= 0, got {grasp_gap!r}")
-        if not (0.0 < release_fraction <= 1.0):
-            raise ValueError(f"release_fraction must be in (0, 1], got {release_fraction!r}")
-        if not (math.isfinite(unplace_tol) and unplace_tol >= 0):
-            raise ValueError(f"unplace_tol must be a finite float >= 0, got {unplace_tol!r}")
-        if int(stall_window) != stall_window or stall_window < 2:
-            raise ValueError(f"stall_window must be an int >= 2, got {stall_window!r}")
-        if not (math.isfinite(stall_progress) and stall_progress >= 0):
-            raise ValueError(f"stall_progress must be a finite float >= 0, got {stall_progress!r}")
         #: ``δ_e``: the estimated gap at which the gripper closes (the engage subtask ends)
         self.grasp_gap = float(grasp_gap)
         #: a carried part is released within ``release_fraction · goal_tol`` of its goal
