@@ -46,8 +46,8 @@ import importlib.util
 import math
 import sys
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
-from typing import Any, Literal
+from dataclasses import dataclass, field, replace
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -75,6 +75,8 @@ __all__ = [
 ]
 
 FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
 ClosedLoopMap = Callable[[FloatArray], FloatArray]
 _TWO_PI = 2.0 * math.pi
 _LOG2PI = math.log(_TWO_PI)
@@ -307,37 +309,389 @@ def _kernels() -> Any:
     return _kernels
 
 
-class _BufferPool:
-    """Reuse large step arrays once nothing outside the pool references them.
+class _KernelProposal(NamedTuple):
+    """The proposal's constants as the compiled kernels take them (the arguments ``optimal``
+    to ``log_norm`` of :func:`estimators._kernels.propose` and :func:`~estimators._kernels.step`).
 
-    A fresh multi-megabyte array costs a page fault per 4 KiB page on first touch (about
-    0.5 ms for the ``(1, 3, 10⁵)`` particle array on a VM), more than the whole filter
-    arithmetic. A pooled array is handed out again only when ``sys.getrefcount`` shows the
-    pool holds the sole reference (no earlier ``FilterStep``, ``Estimate`` or view of it is
-    alive), so nothing a caller holds is ever overwritten. Small arrays bypass the pool.
+    Attributes
+    ----------
+    optimal : bool
+        The optimal proposal (else bootstrap).
+    diag : bool
+        Whether ``gain``, ``chol`` and ``prec`` are all diagonal.
+    gain : (3, 3) ndarray
+        ``Σ_k Σ_ν⁻¹`` (optimal; the identity, unused, for bootstrap).
+    chol : (3, 3) ndarray
+        Cholesky factor of the proposal's covariance.
+    prec : (3, 3) ndarray
+        Precision of the weight's Gaussian (``(Σ_η + Σ_ν)⁻¹`` optimal, ``Σ_ν⁻¹`` bootstrap).
+    log_norm : float
+        Its log normalising constant.
     """
 
-    MIN_SIZE = 8192  # elements
+    optimal: bool
+    diag: bool
+    gain: NDArray[np.floating]
+    chol: NDArray[np.floating]
+    prec: NDArray[np.floating]
+    log_norm: float
+
+    @classmethod
+    def of(cls, prop: BootstrapProposal | OptimalGaussianProposal) -> _KernelProposal:
+        """The constants of ``prop``."""
+        if isinstance(prop, OptimalGaussianProposal):
+            gain, prec = prop.gain, prop.pred_prec
+        else:
+            gain, prec = np.eye(3), prop.prec
+        diag = all(_is_diag(m) for m in (gain, prop.chol, prec))
+        return cls(isinstance(prop, OptimalGaussianProposal), diag, gain, prop.chol, prec,
+                   float(prop.log_norm))  # fmt: skip
+
+
+@dataclass
+class _TrackLoss:
+    """The outlier model's track-loss test (module docstring, Recovery) and its state.
+
+    Attributes
+    ----------
+    lost_after : int
+        Consecutive unexplained, mutually agreeing readings that make a filter lost.
+    prec : (3, 3) ndarray
+        ``(Σ_η + Σ_ν)⁻¹``.
+    q_lost : float
+        Squared distance beyond which even the best particle's odds of an inlier are below
+        1:1000.
+    jump2 : float
+        Squared reach (``max_step`` plus 4σ) within which two readings agree.
+    count : (B,) int64 ndarray
+        Each filter's count of consecutive unexplained, agreeing readings.
+    z_last : (B, 3) ndarray
+        Each filter's previous reading.
+    """
+
+    lost_after: int
+    prec: NDArray[np.floating]
+    q_lost: float
+    jump2: float
+    count: IntArray = field(default_factory=lambda: np.zeros(0, np.int64))
+    z_last: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
+
+    @classmethod
+    def build(cls, noise: PoseNoise, lost_after: int, max_step: float | None) -> _TrackLoss | None:
+        """The test for ``noise`` (None unless outlier noise with ``lost_after > 0``)."""
+        if not (noise.kind == "outliers" and noise.outlier_prob > 0 and lost_after > 0):
+            return None
+        log_in, log_out = noise.outlier_log_terms
+        pair = 2.0 * noise.meas_cov[:2, :2] + noise.proc_cov[:2, :2]
+        reach = (math.inf if max_step is None else float(max_step)) + 4.0 * math.sqrt(
+            float(np.linalg.eigvalsh(pair)[-1])
+        )
+        return cls(
+            lost_after=int(lost_after),
+            prec=np.linalg.inv(noise.proc_cov + noise.meas_cov),
+            q_lost=2.0 * (log_in - log_out) + 2.0 * math.log(1000.0),
+            jump2=reach * reach,
+        )
+
+    def start(self, z: FloatArray) -> None:
+        """Start ``B`` filters at their first readings ``z`` (B, 3)."""
+        self.count = np.zeros(z.shape[0], np.int64)
+        self.z_last = z.copy()
+
+    def update(self, z: FloatArray, f: FloatArray) -> BoolArray:
+        """Count this step's readings ``z`` (B, 3) against the predicted particles ``f``
+        (B, 3, N); returns the ``(B,)`` mask of the filters that reach ``lost_after`` (their
+        count restarts)."""
+        e = z[:, :, None] - f
+        _wrap_inplace(e[:, 2])
+        unexplained = _min(quad_form(e, self.prec), axis=-1) > self.q_lost
+        d = z[:, :2] - self.z_last[:, :2]
+        with np.errstate(over="ignore"):  # a reading ~1e154 away: inf, does not agree
+            agree = (d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]) <= self.jump2
+        c = np.where(unexplained, np.where(agree & (self.count > 0), self.count + 1, 1), 0)
+        lost = c >= self.lost_after
+        c[lost] = 0
+        self.count = c
+        self.z_last = z.copy()
+        return lost
+
+
+@dataclass
+class _Recovery:
+    """When a filter has lost track, and how it starts again (module docstring, Recovery).
+
+    Attributes
+    ----------
+    rec2 : float
+        ``recovery_sigma²`` (``inf``: no Mahalanobis test).
+    chol : (3, 3) ndarray
+        Cholesky factor of ``Σ_ν``: a filter (re)starts from ``N(z, Σ_ν)``.
+    track : _TrackLoss or None
+        The outlier model's test of consecutive readings (None: off).
+    """
+
+    rec2: float
+    chol: NDArray[np.floating]
+    track: _TrackLoss | None
+
+    def draw(
+        self,
+        rngs: Sequence[np.random.Generator],
+        rows: NDArray[np.intp],
+        z: FloatArray,
+        target: FloatArray,
+    ) -> None:
+        """``target[rows] ~ N(z[rows], Σ_ν)``, drawn from ``rngs[b]`` for each ``b`` in ``rows``.
+
+        Parameters
+        ----------
+        rngs : sequence of B Generators
+        rows : (R,) intp ndarray
+        z : (B, 3) ndarray
+            Readings.
+        target : (B, 3, N) ndarray
+            Written in place (rows ``rows`` only).
+        """
+        eps = np.empty((len(rows), 3, target.shape[2]))
+        for k, b in enumerate(rows):
+            rngs[b].standard_normal(out=eps[k])
+        x = mat_apply(self.chol, eps, diag_or_none(self.chol))
+        x += z[rows][:, :, None]
+        _wrap_inplace(x[:, 2])
+        target[rows] = x
+
+
+class _BufferPool:
+    """Arrays of the given shapes for :class:`FilterStep` to hand out, reused once nothing
+    outside the pool references them.
+
+    Used for the two large arrays a compiled step hands out (its particles and weights);
+    everything else a step needs is either small or owned by the filter (:class:`_Work`).
+    A fresh multi-megabyte array costs a page fault per 4 KiB page on first touch, more than
+    the filter's arithmetic (numbers: :class:`ParticleFilter`). An array handed out before
+    is handed out again only when ``sys.getrefcount`` shows that the pool holds the sole
+    reference (no earlier ``FilterStep``, ``Estimate`` or view of it is alive), so nothing
+    a caller holds is ever overwritten.
+    """
+
+    #: elements (float64); smaller arrays are not pooled
+    MIN_SIZE = 8192
 
     def __init__(self) -> None:
-        self._free: dict[tuple[tuple[int, ...], str], list[NDArray[Any]]] = {}
+        self._free: dict[tuple[int, ...], list[FloatArray]] = {}
 
-    def empty(self, shape: tuple[int, ...], dtype: Any = np.float64) -> NDArray[Any]:
+    def empty(self, shape: tuple[int, ...]) -> FloatArray:
+        """An uninitialised float64 array of ``shape`` that no one else references."""
         if math.prod(shape) < self.MIN_SIZE:
-            return np.empty(shape, dtype)
-        key = (shape, np.dtype(dtype).str)
-        bufs = self._free.setdefault(key, [])
+            return np.empty(shape)
+        bufs = self._free.setdefault(shape, [])
         for i in range(len(bufs)):
             if sys.getrefcount(bufs[i]) == 2:  # the list's reference and the argument's
                 return bufs[i]
-        a = np.empty(shape, dtype)
+        a = np.empty(shape)
         if len(bufs) < 6:
             bufs.append(a)
         return a
 
 
+@dataclass
+class _Work:
+    """Per-batch arrays the filter owns and reuses at every step (never handed out), the
+    handles that draw into them, and the pool of the large arrays a step hands out.
+
+    Arrays a configuration does not use (the kernels' with the numpy backend, say) are
+    empty. Built by :meth:`ParticleFilter.reset`.
+
+    Attributes
+    ----------
+    eps : (B, 3, N) ndarray
+        The proposal's standard normals.
+    u : (B, N) ndarray or None
+        The proposal's uniforms (outlier mixture only).
+    fills : list of callables
+        One bound ``standard_normal(out=eps[b])`` per filter (numpy draws).
+    gens : numba.typed.List or None
+        The generators for :func:`estimators._kernels.draw_normals` (numba draws).
+    q : (B, N) ndarray
+        Squared Mahalanobis distances (compiled proposal's scratch).
+    mx : (B,) ndarray
+        Each filter's largest log-weight (kernels).
+    kmax : (B,) int64 ndarray
+        Its particle (kernels).
+    qmin : (B,) ndarray
+        Each filter's smallest squared Mahalanobis distance (kernels).
+    spare_lw : (B, N) ndarray
+        The compiled proposal's log-weight output, swapped with ``ParticleFilter.logw`` at
+        each step.
+    spare_x : (B, 3, N) ndarray
+        The compiled systematic resampler's output, the filter's ``x`` after a resampling
+        step (written again only once the next step has proposed from it).
+    uniforms : (B,) ndarray
+        The systematic resampler's draws.
+    thr_n : (1,) ndarray
+        ``threshold · N``, the ESS below which a filter resamples (numpy compares an array
+        with it faster than with a Python float).
+    zero_d : (B, 3) ndarray
+        Zeros: the kernels' displacement under the closed-loop model.
+    all_rows : (B,) bool ndarray
+        True.
+    one_row : (1,) intp ndarray
+        ``[0]``: the rows to resample of a single filter.
+    marks : (N + 1,) int64 ndarray
+        Scratch of :func:`estimators._kernels.resample_systematic`.
+    pool : _BufferPool or None
+        The compiled step's handed-out particles and weights when ``3·B·N`` reaches
+        ``_BufferPool.MIN_SIZE`` (else None: new arrays).
+    """
+
+    eps: FloatArray
+    u: FloatArray | None
+    q: FloatArray
+    mx: FloatArray
+    kmax: IntArray
+    qmin: FloatArray
+    spare_lw: FloatArray
+    spare_x: FloatArray
+    uniforms: FloatArray
+    thr_n: FloatArray
+    zero_d: FloatArray
+    all_rows: BoolArray
+    one_row: NDArray[np.intp]
+    marks: IntArray
+    pool: _BufferPool | None
+    fills: list[Callable[[], Any]] = field(default_factory=list)
+    gens: Any = None
+
+    @classmethod
+    def empty(cls, pf: ParticleFilter, b: int) -> _Work:
+        """Arrays for ``b`` filters like ``pf`` (the draws not yet bound)."""
+        n = pf.n
+        compiled = pf._kprop is not None  # the compiled proposal
+        ksys = pf._k is not None and pf.resampler.name == "systematic"
+        bk, bn = (b if pf._k is not None else 0), (b if compiled else 0)
+        return cls(
+            eps=np.empty((b, 3, n)),
+            u=np.empty((b, n)) if pf.proposal.n_uniforms else None,
+            q=np.empty((bn, n)),
+            mx=np.empty(bk),
+            kmax=np.empty(bk, np.int64),
+            qmin=np.empty(bk),
+            spare_lw=np.empty((bn, n)),
+            spare_x=np.empty((b if ksys else 0, 3, n)),
+            uniforms=np.empty(b if ksys else 0),
+            thr_n=np.array([pf.threshold * n]),
+            zero_d=np.zeros((bn, 3)),
+            all_rows=np.ones(bk, np.bool_),
+            one_row=np.zeros(1, np.intp),
+            marks=np.empty(n + 1 if ksys else 0, np.int64),
+            pool=_BufferPool() if compiled and 3 * b * n >= _BufferPool.MIN_SIZE else None,
+        )
+
+    def bind(self, rngs: Sequence[np.random.Generator], k: Any) -> None:
+        """Bind the proposal's normals to the generators ``rngs``: one bound
+        ``standard_normal`` per filter (numpy, ``k`` None), or numba's typed list of them for
+        one kernel call (the same draws from the same generators; :mod:`estimators._kernels`)."""
+        if k is None:
+            self.fills = [
+                functools.partial(g.standard_normal, out=self.eps[i]) for i, g in enumerate(rngs)
+            ]
+        else:
+            self.gens = k.generator_list(rngs)
+
+    def unbound(self) -> _Work:
+        """A copy without the handles bound to the generators, and with an empty pool (for
+        copy / pickle)."""
+        return replace(self, fills=[], gens=None, pool=None if self.pool is None else _BufferPool())
+
+
+class _Step:
+    """One step's arrays as the stages of :meth:`ParticleFilter.step` fill them in.
+
+    Attributes
+    ----------
+    x : (B, 3, N) ndarray
+        The proposed particles (heading wrapped); re-initialised rows for lost filters.
+    lw : (B, N) ndarray
+        Log-weights: the previous ones plus the increment (``weight``), normalised by
+        ``moments``; the filter's new ``logw``.
+    inc : (B, N) ndarray or None
+        The log-weight increments (numpy proposal; the kernels add them themselves).
+    q : (B, N) ndarray or None
+        Squared Mahalanobis distances of the reading (numpy proposal, Gaussian noise).
+    fused : bool
+        The fused kernel (:func:`estimators._kernels.step`) already did the weight and
+        moments stages of every filter that did not lose track.
+    mx : (B,) ndarray
+        Largest log-weight per filter (0 for a re-initialised filter).
+    kmax : (B,) int64 ndarray or None
+        Its particle (the kernels' reference heading; numpy backend: None).
+    lost : (B,) bool ndarray
+        The filters that lost track (re-initialised).
+    n_lost : int
+        Their number.
+    w, mean, cov, ess : (B, N), (B, 3), (B, 3, 3), (B,) ndarrays
+        Normalised weights and the moments (handed out in :class:`FilterStep`).
+    """
+
+    __slots__ = ("cov", "ess", "fused", "inc", "kmax", "lost", "lw", "mean", "mx", "n_lost", "q",
+                 "w", "x")  # fmt: skip
+    x: FloatArray
+    lw: FloatArray
+    inc: FloatArray | None
+    q: FloatArray | None
+    fused: bool
+    mx: FloatArray
+    kmax: IntArray | None
+    lost: BoolArray
+    n_lost: int
+    w: FloatArray
+    mean: FloatArray
+    cov: FloatArray
+    ess: FloatArray
+
+    def __init__(
+        self,
+        x: FloatArray,
+        lw: FloatArray,
+        inc: FloatArray | None = None,
+        q: FloatArray | None = None,
+        fused: bool = False,
+    ) -> None:
+        self.x = x
+        self.lw = lw
+        self.inc = inc
+        self.q = q
+        self.fused = fused
+        self.kmax = None
+
+
 class ParticleFilter:
     """``B`` robot-pose particle filters stepped as one ``(B, 3, N)`` computation.
+
+    :meth:`step` runs six named stages, in this order, for every backend and batch size:
+    :meth:`_predict` (the motion model), :meth:`_propose` (the proposal's draws, samples and
+    log-weight increments), :meth:`_weight` (the log-weights, their maximum and the
+    lost-track test), :meth:`_recover` (re-initialise the lost filters), :meth:`_moments`
+    (normalised weights, ESS, mean and covariance) and :meth:`_resample`. A stage runs
+    either the numpy reference or the compiled kernels (:mod:`estimators._kernels`); with
+    the numba backend, Gaussian noise and ``N <= FUSED_MAX_N``, one kernel call
+    (:func:`estimators._kernels.step`) does the propose, weight and moments stages of every
+    filter that did not lose track, and the later stages do only what it left.
+
+    Arrays: the arrays of the :class:`FilterStep` a step returns are the caller's to keep (no
+    later step writes into one while anything references it). ``x`` and ``logw`` are the
+    filter's state: read them between steps and copy what you keep (``logw`` is updated in
+    place, or alternates between two buffers; ``x`` is replaced, after resampling by a
+    buffer the filter reuses). Everything else a step needs (the proposal's draws, the
+    kernels' reductions, the resampler's draws and output) is allocated by :meth:`reset`
+    and reused by every step (``_Work``).
+
+    One exception to plain ownership, kept for speed: the compiled step's two large
+    handed-out arrays (particles and weights, ``3·B·N >= 8192``) come from a pool that hands
+    an array out again once ``sys.getrefcount`` shows no one else references it
+    (``_BufferPool``). Without it, at ``N = 10⁵`` (numba, ``B = 1``) every step page-faults
+    its fresh 2.4 + 0.8 MB (~300 faults per step) and took 19-25 % longer (5.87 vs 4.87 ms
+    per step, median of 9 interleaved runs on the 2-core development VM); with it, none.
 
     Parameters
     ----------
@@ -367,7 +721,20 @@ class ParticleFilter:
         to ~1e-12, batched still equals one-by-one bit for bit); ``auto`` (default) picks
         ``numba`` when it is installed. Under non-Gaussian noise the numba backend uses the
         numpy proposal and compiles the rest.
+
+    Attributes
+    ----------
+    x : (B, 3, N) ndarray
+        The particles after the last step (after resampling).
+    logw : (B, N) ndarray
+        Their normalised log-weights.
+    rngs : list of B Generators
+        One per filter (RNG contract: module docstring).
     """
+
+    #: numba backend: up to this N one fused kernel call per step (``math.exp``); above,
+    #: propose / numpy ``exp`` / moments (numpy's SIMD exp is ~5x faster than libm's)
+    FUSED_MAX_N = 2048
 
     def __init__(
         self,
@@ -384,104 +751,46 @@ class ParticleFilter:
         backend: str = "auto",
     ) -> None:
         self.n = _check_positive_int("n_particles", n_particles)
-        if isinstance(lost_after, bool) or not isinstance(lost_after, int | np.integer):
-            raise TypeError(f"lost_after must be an int >= 0, got {lost_after!r}")
-        if lost_after < 0:
-            raise ValueError(f"lost_after must be >= 0 (0 disables), got {lost_after}")
-        if max_step is not None and not (max_step >= 0):
-            raise ValueError(f"max_step must be >= 0 or None, got {max_step!r}")
-        if proposal not in PROPOSALS:
-            raise ValueError(f"proposal must be one of {sorted(PROPOSALS)}, got {proposal!r}")
-        if motion not in MOTION_MODELS:
-            raise ValueError(f"motion must be one of {list(MOTION_MODELS)}, got {motion!r}")
-        thr = float(threshold)
-        if not (0.0 <= thr <= 1.0):
-            raise ValueError(f"threshold must be in [0, 1] (a fraction of N), got {threshold!r}")
-        if recovery_sigma is not None and not (recovery_sigma > 0):
-            raise ValueError(f"recovery_sigma must be > 0 or None, got {recovery_sigma!r}")
+        _check_options(proposal, motion, threshold, recovery_sigma, lost_after, max_step)
         self.backend = resolve_backend(backend)
         self.noise = noise
         self.proposal = PROPOSALS[proposal](noise)
         self.motion = motion
         self.resampler: Resampler = get_resampler(resampler)
-        self.threshold = thr
+        self.threshold = float(threshold)
         self.recovery_sigma = recovery_sigma
-        self._rec2 = math.inf if recovery_sigma is None else float(recovery_sigma) ** 2
         self.lost_after = int(lost_after)
         self.max_step = max_step
-        self._track_loss = noise.kind == "outliers" and noise.outlier_prob > 0 and lost_after > 0
-        if self._track_loss:
-            self._loss_prec = np.linalg.inv(noise.proc_cov + noise.meas_cov)
-            log_in, log_out = noise.outlier_log_terms
-            # q beyond which even the best particle's odds of an inlier are below 1:1000
-            self._q_lost = 2.0 * (log_in - log_out) + 2.0 * math.log(1000.0)
-            pair = 2.0 * noise.meas_cov[:2, :2] + noise.proc_cov[:2, :2]
-            reach = (math.inf if max_step is None else float(max_step)) + 4.0 * math.sqrt(
-                float(np.linalg.eigvalsh(pair)[-1])
-            )
-            self._jump2 = reach * reach
-        self._unexplained = np.zeros(0, np.int64)
-        self._z_last = np.zeros((0, 3))
-        self._init_chol = np.linalg.cholesky(noise.meas_cov)
-        self._init_chol_d = diag_or_none(self._init_chol)
+        self._recovery = _Recovery(
+            rec2=math.inf if recovery_sigma is None else float(recovery_sigma) ** 2,
+            chol=np.linalg.cholesky(noise.meas_cov),
+            track=_TrackLoss.build(noise, self.lost_after, max_step),
+        )
         self._maps: list[ClosedLoopMap | None] = []
         self.x = np.zeros((0, 3, self.n))
         self.logw = np.zeros((0, self.n))
         self.rngs: list[np.random.Generator] = []
-        self._k: Any = None
-        if self.backend == "numba":
-            self._k = _kernels()
-            prop = self.proposal
-            self._kgain = prop.gain if isinstance(prop, OptimalGaussianProposal) else np.eye(3)
-            self._kprec = prop.pred_prec if isinstance(prop, OptimalGaussianProposal) else prop.prec
-            self._kdiag = all(_is_diag(m) for m in (self._kgain, prop.chol, self._kprec))
-            self._kopt = isinstance(prop, OptimalGaussianProposal)
-            self._klog_norm = float(prop.log_norm)
-        self._thr_n = self.threshold * self.n
-        self._eps = np.empty((0, 3, self.n))
-        self._u: FloatArray | None = None  # the proposal's uniforms (outlier mixture)
-        self._eps_fill: list[Callable[[], Any]] = []
-        self._gens: Any = None  # numba.typed.List of self.rngs (numba backend)
-        self._lnn = -math.log(self.n)
-        self._pool = _BufferPool()
-        self._marks = np.empty(self.n + 1, np.int64)  # resampling scratch (numba)
-        self._one = False  # set by reset()
+        #: the kernels module (numba backend), else None
+        self._k: Any = _kernels() if self.backend == "numba" else None
+        #: the compiled proposal's constants (numba backend, Gaussian noise), else None
+        self._kprop = (
+            _KernelProposal.of(self.proposal)
+            if self._k is not None and noise.kind == "gaussian"
+            else None
+        )
+        self._work = _Work.empty(self, 0)
 
     def __getstate__(self) -> dict[str, Any]:
         # copy / pickle: the kernels module and the per-generator handles (bound methods,
         # numba's typed list) are rebuilt around the copied generators, never shared
-        return {**self.__dict__, "_k": None, "_gens": None, "_eps_fill": []}
+        return {**self.__dict__, "_k": None, "_work": self._work.unbound()}
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
         if self.backend == "numba":
             self._k = _kernels()
         if self.rngs:
-            self._bind_draws()
-
-    def _draw_proposal(self) -> None:
-        """The proposal's draws of this step, in the RNG contract's order per filter:
-        ``(3, N)`` normals into ``self._eps``, then ``(N,)`` uniforms into ``self._u`` when
-        the proposal picks mixture components."""
-        if self._gens is not None:
-            self._k.draw_normals(self._gens, self._eps)
-        else:
-            for fill in self._eps_fill:
-                fill()
-        if self._u is not None:
-            for g, row in zip(self.rngs, self._u, strict=True):
-                g.random(out=row)
-
-    def _bind_draws(self) -> None:
-        """The proposal's normals for ``self._eps``: one bound ``standard_normal`` per
-        filter (numpy), or numba's typed list of the generators (one kernel call)."""
-        if self._k is None:
-            self._eps_fill = [
-                functools.partial(g.standard_normal, out=self._eps[i])
-                for i, g in enumerate(self.rngs)
-            ]
-        else:  # the same draws from the same generators, in one kernel call (_kernels)
-            self._gens = self._k.generator_list(self.rngs)
+            self._work.bind(self.rngs, self._k)
 
     @property
     def batch(self) -> int:
@@ -508,94 +817,87 @@ class ParticleFilter:
             First observations.
         rngs : sequence of B Generators
             One per filter; owned by the filter from now on.
+
+        Returns
+        -------
+        FilterStep
+            The initial cloud (uniform weights, ``ess = N``).
         """
         z = self._check_z(z0)
         if len(rngs) != z.shape[0]:
             raise ValueError(f"need one generator per filter: B={z.shape[0]}, got {len(rngs)}")
         self.rngs = list(rngs)
-        b = z.shape[0]
-        # reused buffer of the proposal's normals and one bound fill per filter
-        self._eps = np.empty((b, 3, self.n))
-        self._u = np.empty((b, self.n)) if self.proposal.n_uniforms else None
-        self._bind_draws()
-        self._pooled = 3 * b * self.n >= _BufferPool.MIN_SIZE
-        self._scratch = (np.empty((b, self.n)), np.empty(b), np.empty(b, np.int64), np.empty(b))
-        self._all_rows = np.ones(b, np.bool_)
-        self._one_row = np.zeros(1, np.intp)
-        # one filter, small N, Gaussian noise, numba: the lean path of step() (_step_one)
-        self._one = (
-            b == 1
-            and self._k is not None
-            and self.noise.kind == "gaussian"
-            and self.n <= self.FUSED_MAX_N
-            and not self._pooled
-        )
-        if self._one:
-            prop = self.proposal
-            self._kc = (
-                self._eps, self._kopt, self._kdiag, self._kgain, prop.chol, self._kprec,
-                self._klog_norm, self._rec2,
-            )  # fmt: skip
-            self._zero_d = np.zeros((1, 3))
-            self._one_sys = self.resampler.name == "systematic"
-        self._unexplained = np.zeros(b, np.int64)
-        self._z_last = z.copy()
-        self.x = np.empty((b, 3, self.n))
-        self._init_rows(np.arange(b), z, self.x)
-        self.logw = np.full((b, self.n), self._lnn)
-        w = np.full((b, self.n), 1.0 / self.n)
-        mean, cov = self._moments(self.x, w)
-        return FilterStep(
-            mean, cov, self.x, w, np.full(b, float(self.n)), np.zeros(b, bool), np.zeros(b, bool)
-        )
+        b, n = z.shape[0], self.n
+        self._work = _Work.empty(self, b)
+        self._work.bind(self.rngs, self._k)
+        if self._recovery.track is not None:
+            self._recovery.track.start(z)
+        self.x = np.empty((b, 3, n))
+        self._recovery.draw(self.rngs, np.arange(b), z, self.x)
+        self.logw = np.full((b, n), -math.log(n))
+        w = np.full((b, n), 1.0 / n)
+        mean, cov = _weighted_moments(self.x, w)
+        return FilterStep(mean, cov, self.x, w, np.full(b, float(n)), np.zeros(b, bool),
+                          np.zeros(b, bool))  # fmt: skip
 
-    def _init_rows(self, rows: NDArray[np.intp], z: FloatArray, target: FloatArray) -> None:
-        eps = np.empty((len(rows), 3, self.n))
-        for k, b in enumerate(rows):
-            self.rngs[b].standard_normal(out=eps[k])
-        x = mat_apply(self._init_chol, eps, self._init_chol_d)
-        x += z[rows][:, :, None]
-        _wrap_inplace(x[:, 2])
-        target[rows] = x
+    def step(self, z: NDArray[np.floating], delta: NDArray[np.floating] | None) -> FilterStep:
+        """One predict / propose / weight / recover / moments / resample step of all ``B``
+        filters (the class docstring).
 
-    def _lost_track(self, z: FloatArray, f: FloatArray) -> NDArray[np.bool_]:
-        """The outlier model's track-loss test (module docstring): update each filter's
-        count of consecutive unexplained, mutually agreeing readings; rows that reach
-        ``lost_after`` (their count restarts)."""
-        e = z[:, :, None] - f
-        _wrap_inplace(e[:, 2])
-        unexplained = _min(quad_form(e, self._loss_prec), axis=-1) > self._q_lost
-        d = z[:, :2] - self._z_last[:, :2]
-        with np.errstate(over="ignore"):  # a reading ~1e154 away: inf, does not agree
-            agree = (d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]) <= self._jump2
-        c = np.where(unexplained, np.where(agree & (self._unexplained > 0),
-                                           self._unexplained + 1, 1), 0)  # fmt: skip
-        lost = c >= self.lost_after
-        c[lost] = 0
-        self._unexplained = c
-        self._z_last = z.copy()
-        return lost
+        Parameters
+        ----------
+        z : (B, 3) array_like
+            Observations ``[x, y, θ]``.
+        delta : (B, 3) array_like or None
+            Command displacements ``τ·u_k`` (control-input model; ignored by closed-loop).
 
-    def _check_z(self, z: NDArray[np.floating]) -> FloatArray:
-        zz = np.asarray(z, dtype=float)
-        if zz.ndim != 2 or zz.shape[1] != 3:
-            raise ValueError(f"observations must have shape (B, 3) [x, y, θ], got {zz.shape}")
-        # a finite sum proves every entry finite (NaN / inf propagate); else check each
-        if not math.isfinite(_sum(zz, axis=None)) and not np.isfinite(zz).all():
-            raise ValueError(f"observation must be finite, got {zz.tolist()}")
-        return zz
+        Returns
+        -------
+        FilterStep
+            The estimate before resampling; its arrays are new (the caller's).
+        """
+        zz = self._observations(z)
+        f, d = self._predict(delta)
+        s = self._propose(zz, f, d)
+        if not s.fused:  # (the fused kernel weighs, and forms the moments where not lost)
+            self._weight(zz, f, s)
+        if s.n_lost:
+            self._recover(zz, s)
+        if s.n_lost or not s.fused:
+            self._moments(s)
+        return self._resample(s)
 
-    def _delta(self, delta: NDArray[np.floating] | None) -> FloatArray:
-        if delta is None:
-            raise ValueError("the control-input motion model needs the command displacement")
-        d = np.asarray(delta, dtype=float)
-        if d.shape != (self.batch, 3):
-            raise ValueError(f"delta must have shape ({self.batch}, 3), got {d.shape}")
-        return d
+    # -------------------------------------------------------------------- the stages
+    def _predict(self, delta: NDArray[np.floating] | None) -> tuple[FloatArray, FloatArray | None]:
+        """Stage 1, the motion model ``f = f(x_{k−1})`` (validated before any draw).
 
-    def _predict(self, delta: NDArray[np.floating] | None) -> FloatArray:
+        Parameters
+        ----------
+        delta : (B, 3) array_like or None
+            Command displacements (control-input model).
+
+        Returns
+        -------
+        f : (B, 3, N) ndarray
+            The predicted particles; or, for the compiled proposal under the control-input
+            model, ``x`` itself, the kernel adding ``d``.
+        d : (B, 3) ndarray or None
+            The displacement left to the kernel (else None).
+        """
         if self.motion == "control-input":
-            return self.x + self._delta(delta)[:, :, None]
+            if delta is None:
+                raise ValueError("the control-input motion model needs the command displacement")
+            d = np.asarray(delta, dtype=float)
+            if d.shape != (self.x.shape[0], 3):
+                raise ValueError(f"delta must have shape ({self.batch}, 3), got {d.shape}")
+            if self._kprop is not None:
+                return self.x, d
+            return self.x + d[:, :, None], None
+        return self._closed_loop(), None
+
+    def _closed_loop(self) -> FloatArray:
+        """The closed-loop model's predicted particles ``x + τ·u(x)`` (B, 3, N) from the
+        bound maps (validated)."""
         if len(self._maps) != self.batch or any(m is None for m in self._maps):
             raise RuntimeError(
                 "motion='closed-loop' needs the controller's closed-loop map: call "
@@ -614,232 +916,220 @@ class ParticleFilter:
             f[b] = out.T
         return f
 
-    def _step_compiled(self, zz: FloatArray, delta: NDArray[np.floating] | None) -> FilterStep:
-        """:meth:`step` under Gaussian noise with the numba backend (same draws, same
-        order; see :mod:`estimators._kernels`)."""
-        bsz, n, k = zz.shape[0], self.n, self._k
-        # predict (and validate) before drawing, as the numpy path does
-        if self.motion == "control-input":
-            d, f, use_f = self._delta(delta), self.x, False
-        else:
-            d, f, use_f = np.zeros((bsz, 3)), self._predict(delta), True
-        self._draw_proposal()
-        prop = self.proposal
-        new = self._pool.empty if self._pooled else np.empty
-        x = new((bsz, 3, n))
-        lw = new((bsz, n))  # a separate buffer from logw keeps the loops vectorised
-        w = new((bsz, n))
-        q, mx, kmax, qmin = self._scratch
-        lost = np.empty(bsz, np.bool_)
-        mean = np.empty((bsz, 3))
-        cov = np.empty((bsz, 3, 3))
-        ess = np.empty(bsz)
-        common = (
-            self.x, f, d, use_f, zz, self._eps, self._kopt, self._kdiag, self._kgain,
-            prop.chol, self._kprec, self._klog_norm,
-        )  # fmt: skip
-        if n <= self.FUSED_MAX_N:
-            n_lost = k.step(*common, self._rec2, self.logw, x, lw, q, w, mx, kmax, qmin, lost,
-                            mean, cov, ess)  # fmt: skip
-        else:
-            # large N: numpy's SIMD exp beats the kernel's scalar math.exp
-            k.propose(*common, self.logw, x, lw, q, mx, kmax, qmin)
-            np.isfinite(mx, out=lost)
-            if self._rec2 < math.inf:
-                lost &= qmin <= self._rec2
-            np.logical_not(lost, out=lost)
-            n_lost = int(np.count_nonzero(lost))
-        if n_lost:
-            # recovery: re-initialise around the reading with uniform weights (lw = mx = 0)
-            rows = np.flatnonzero(lost)
-            self._init_rows(rows, zz, x)
-            lw[rows] = 0.0
-            mx[rows] = 0.0
-            kmax[rows] = 0
-        if n > self.FUSED_MAX_N:
-            np.subtract(lw, mx[:, None], out=w)
-            np.exp(w, out=w)
-            k.moments(x, w, lw, mx, kmax, self._all_rows, mean, cov, ess)
-        elif n_lost:
-            w[rows] = 1.0  # exp(0 - 0)
-            k.moments(x, w, lw, mx, kmax, lost, mean, cov, ess)
-        resampled = ess < self._thr_n
-        if n_lost:
-            resampled &= ~lost
-        self.x = x
-        self.logw = lw
-        if bsz == 1:
-            if resampled[0]:
-                self._resample_rows(x, w, lw, resampled, self._one_row)
-        elif np.count_nonzero(resampled):
-            self._resample_rows(x, w, lw, resampled, np.flatnonzero(resampled))
-        return FilterStep(mean, cov, x, w, ess, resampled, lost)
-
-    def _step_one(self, zz: FloatArray, delta: NDArray[np.floating] | None) -> FilterStep:
-        """:meth:`_step_compiled` for ``B = 1``, ``N <= FUSED_MAX_N`` with fewer Python
-        operations: the same kernel call on the same arguments (bit-identical results)."""
-        n = self.n
-        if self.motion == "control-input":
-            d, f, use_f = self._delta(delta), self.x, False
-        else:
-            d, f, use_f = self._zero_d, self._predict(delta), True
-        self._draw_proposal()
-        x = np.empty((1, 3, n))
-        lw = np.empty((1, n))
-        w = np.empty((1, n))
-        q, mx, kmax, qmin = self._scratch
-        lost = np.empty(1, np.bool_)
-        mean = np.empty((1, 3))
-        cov = np.empty((1, 3, 3))
-        ess = np.empty(1)
-        eps, kopt, kdiag, kgain, chol, kprec, lnorm, rec2 = self._kc
-        n_lost = self._k.step(self.x, f, d, use_f, zz, eps, kopt, kdiag, kgain, chol, kprec,
-                              lnorm, rec2, self.logw, x, lw, q, w, mx, kmax, qmin, lost, mean,
-                              cov, ess)  # fmt: skip
-        if n_lost:
-            # recovery, as in _step_compiled
-            rows = self._one_row
-            self._init_rows(rows, zz, x)
-            lw[rows] = 0.0
-            mx[rows] = 0.0
-            kmax[rows] = 0
-            w[rows] = 1.0
-            self._k.moments(x, w, lw, mx, kmax, lost, mean, cov, ess)
-            resampled = np.zeros(1, np.bool_)
-        else:
-            resampled = ess < self._thr_n
-        self.x = x
-        self.logw = lw
-        if resampled[0]:
-            if self._one_sys:  # _resample_rows for one row, fewer operations, same result
-                u = np.empty(1)
-                u[0] = self.rngs[0].random()
-                self.x = np.empty((1, 3, n))
-                self._k.resample_systematic(x, w, u, resampled, self.x, self._marks)
-                lw.fill(self._lnn)
-            else:
-                self._resample_rows(x, w, lw, resampled, self._one_row)
-        return FilterStep(mean, cov, x, w, ess, resampled, lost)
-
-    def _resample_rows(
-        self,
-        x: FloatArray,
-        w: FloatArray,
-        lw: FloatArray,
-        which: NDArray[np.bool_],
-        rows: NDArray[np.intp],
-    ) -> None:
-        """Resample rows ``rows`` (mask ``which``) of the step's particles into ``self.x``."""
-        bsz, n = x.shape[0], self.n
-        k = self._k
-        if k is not None and self.resampler.name == "systematic":
-            u = np.zeros(bsz)
-            k.draw_uniforms(self._gens, rows, u)  # u[b] = rngs[b].random(), the scheme's draw
-            self.x = self._pool.empty((bsz, 3, n)) if self._pooled else np.empty_like(x)
-            k.resample_systematic(x, w, u, which, self.x, self._marks)
-        else:
-            draws = np.stack([self.resampler.draw(self.rngs[b], n) for b in rows])
-            idx = counts_to_indices(self.resampler.counts(w[rows], draws))
-            self.x = _gather(x, rows, idx)
-        lw[rows] = self._lnn
-
-    #: numba backend: up to this N one fused kernel call per step (``math.exp``); above,
-    #: propose / numpy ``exp`` / moments (numpy's SIMD exp is ~5x faster than libm's)
-    FUSED_MAX_N = 2048
-
-    def step(self, z: NDArray[np.floating], delta: NDArray[np.floating] | None) -> FilterStep:
-        """One predict / weight / estimate / resample step of all ``B`` filters.
+    def _propose(self, zz: FloatArray, f: FloatArray, d: FloatArray | None) -> _Step:
+        """Stage 2: the proposal's draws (RNG contract), new particles and, in numpy, the
+        log-weight increments; the compiled proposal writes the log-weights, their maximum
+        and the least Mahalanobis distance, and (``N <= FUSED_MAX_N``) goes on through the
+        weight and moments stages of the filters that keep track.
 
         Parameters
         ----------
-        z : (B, 3) array_like
-            Observations ``[x, y, θ]``.
-        delta : (B, 3) array_like or None
-            Command displacements ``τ·u_k`` (control-input model; ignored by closed-loop).
+        zz : (B, 3) ndarray
+            Observations.
+        f, d : see :meth:`_predict`
         """
-        if self._one:
-            zz = np.asarray(z, dtype=float)
-            if zz.shape == (1, 3):
-                a, b, c = zz.tolist()[0]
-                if math.isfinite(a + b + c):  # a finite sum proves each finite
-                    return self._step_one(zz, delta)
-        if self.batch == 0:
-            raise RuntimeError("call reset(z0, rngs) before step()")
-        zz = self._check_z(z)
-        if zz.shape[0] != self.batch:
-            raise ValueError(f"observations must have shape ({self.batch}, 3), got {zz.shape}")
-        bsz = self.batch
-        k = self._k
-        if k is not None and self.noise.kind == "gaussian":
-            return self._step_compiled(zz, delta)
-        f = self._predict(delta)
-        self._draw_proposal()
-        x, inc, mahal2 = self.proposal.propose(f, zz, self._eps, self._u)
-        _wrap_inplace(x[:, 2])
-        lw = self.logw
-        lw += inc
-        if k is not None:
-            kmax = np.argmax(lw, axis=-1)
-            mx = lw[np.arange(bsz), kmax]
+        work, k = self._work, self._k
+        if work.gens is not None:
+            k.draw_normals(work.gens, work.eps)
         else:
-            mx = _max(lw, axis=-1)
-        lost = ~np.isfinite(mx)
-        if mahal2 is not None and self._rec2 < math.inf:
-            lost |= _min(mahal2, axis=-1) > self._rec2
-        if self._track_loss:
-            lost |= self._lost_track(zz, f)
-        any_lost = bool(np.count_nonzero(lost))
-        if any_lost:
-            # recovery: re-initialise around the reading with uniform weights (lw = mx = 0)
-            rows = np.flatnonzero(lost)
-            self._init_rows(rows, zz, x)
-            lw[rows] = 0.0
-            mx = np.where(lost, 0.0, mx)
-            if k is not None:
-                kmax[rows] = 0
-        w = np.subtract(lw, mx[:, None])
+            for fill in work.fills:
+                fill()
+        if work.u is not None:
+            for g, row in zip(self.rngs, work.u, strict=True):
+                g.random(out=row)
+        kp = self._kprop
+        if kp is None:
+            x, inc, q = self.proposal.propose(f, zz, work.eps, work.u)
+            _wrap_inplace(x[:, 2])
+            return _Step(x, self.logw, inc, q)
+        bsz, n = zz.shape[0], self.n
+        new = np.empty if work.pool is None else work.pool.empty  # (handed out)
+        s = _Step(new((bsz, 3, n)), work.spare_lw, None, None, n <= self.FUSED_MAX_N)
+        work.spare_lw = self.logw  # the kernels read the old log-weights, write the new
+        s.mx, s.kmax, s.lost = work.mx, work.kmax, np.empty(bsz, np.bool_)
+        s.w, s.mean, s.cov = new((bsz, n)), np.empty((bsz, 3)), np.empty((bsz, 3, 3))
+        s.ess = np.empty(bsz)
+        use_f = d is None
+        if use_f:
+            d = work.zero_d
+        if s.fused:
+            s.n_lost = k.step(self.x, f, d, use_f, zz, work.eps, *kp, self._recovery.rec2,
+                              self.logw, s.x, s.lw, work.q, s.w, s.mx, s.kmax, work.qmin, s.lost,
+                              s.mean, s.cov, s.ess)  # fmt: skip
+        else:
+            k.propose(self.x, f, d, use_f, zz, work.eps, *kp, self.logw, s.x, s.lw, work.q,
+                      s.mx, s.kmax, work.qmin)  # fmt: skip
+        return s
+
+    def _weight(self, zz: FloatArray, f: FloatArray, s: _Step) -> None:
+        """Stage 3: add the increments to the log-weights, take each filter's largest, and
+        find the filters that lost track (``s.lost``, ``s.n_lost``): an all-zero or
+        non-finite likelihood, no particle within ``recovery_sigma`` (Gaussian noise), or
+        the outlier model's test of consecutive readings.
+
+        Parameters
+        ----------
+        zz : (B, 3) ndarray
+        f : (B, 3, N) ndarray
+            The predicted particles (outlier test; see :meth:`_predict`).
+        s : _Step
+            From :meth:`_propose`; updated in place.
+        """
+        rec2 = self._recovery.rec2
+        if s.inc is None:  # compiled: the kernel wrote the log-weights, mx and qmin
+            lost = np.isfinite(s.mx, out=s.lost)
+            if rec2 < math.inf:
+                lost &= self._work.qmin <= rec2
+            np.logical_not(lost, out=lost)
+        else:
+            lw = s.lw
+            lw += s.inc
+            if self._k is not None:  # the kernels' moments take the heaviest particle
+                s.kmax = np.argmax(lw, axis=-1)
+                s.mx = lw[np.arange(zz.shape[0]), s.kmax]
+            else:
+                s.mx = _max(lw, axis=-1)
+            lost = ~np.isfinite(s.mx)
+            if s.q is not None and rec2 < math.inf:
+                lost |= _min(s.q, axis=-1) > rec2
+            track = self._recovery.track
+            if track is not None:
+                lost |= track.update(zz, f)
+            s.lost = lost
+        s.n_lost = int(np.count_nonzero(lost))
+
+    def _recover(self, zz: FloatArray, s: _Step) -> None:
+        """Stage 4: re-initialise the lost filters around their readings, ``N(z, Σ_ν)``, with
+        uniform weights (log-weights and their maximum 0).
+
+        Parameters
+        ----------
+        zz : (B, 3) ndarray
+        s : _Step
+            Updated in place (``x``, ``lw``, ``mx``, ``kmax`` of the lost rows).
+        """
+        rows = np.flatnonzero(s.lost)
+        self._recovery.draw(self.rngs, rows, zz, s.x)
+        s.lw[rows] = 0.0
+        s.mx[rows] = 0.0
+        if s.kmax is not None:
+            s.kmax[rows] = 0
+
+    def _moments(self, s: _Step) -> None:
+        """Stage 5: normalised weights ``w = exp(lw − mx) / Σ``, normalised log-weights,
+        ``ESS = 1/Σw²``, the weighted mean (circular heading) and covariance.
+
+        Parameters
+        ----------
+        s : _Step
+            Updated in place (``w``, ``lw``, ``mean``, ``cov``, ``ess``).
+        """
+        k = self._k
+        if s.fused:  # only the re-initialised filters are left: w = exp(0 − 0)
+            if s.n_lost:
+                s.w[s.lost] = 1.0
+                k.moments(s.x, s.w, s.lw, s.mx, s.kmax, s.lost, s.mean, s.cov, s.ess)
+            return
+        if self._kprop is None:  # numpy proposal: new arrays
+            w = s.w = np.subtract(s.lw, s.mx[:, None])
+        else:  # compiled proposal: into the step's arrays
+            w = np.subtract(s.lw, s.mx[:, None], out=s.w)
         np.exp(w, out=w)
         if k is not None:
-            mean = np.empty((bsz, 3))
-            cov = np.empty((bsz, 3, 3))
-            ess = np.empty(bsz)
-            k.moments(x, w, lw, mx, kmax, self._all_rows, mean, cov, ess)
-        else:
-            s = _sum(w, axis=-1)[:, None]
-            w /= s
-            np.log(s, out=s)
-            s += mx[:, None]
-            lw -= s
-            ess = 1.0 / np.einsum("bn,bn->b", w, w)
-            mean, cov = self._moments(x, w)
-        resampled = ess < self._thr_n
-        if any_lost:
-            resampled &= ~lost
-        self.x = x
-        self.logw = lw
-        if np.count_nonzero(resampled):
-            self._resample_rows(x, w, lw, resampled, np.flatnonzero(resampled))
-        return FilterStep(mean, cov, x, w, ess, resampled, lost)
+            if self._kprop is None:
+                bsz = w.shape[0]
+                s.mean, s.cov, s.ess = np.empty((bsz, 3)), np.empty((bsz, 3, 3)), np.empty(bsz)
+            k.moments(s.x, w, s.lw, s.mx, s.kmax, self._work.all_rows, s.mean, s.cov, s.ess)
+            return
+        t = _sum(w, axis=-1)[:, None]
+        w /= t
+        np.log(t, out=t)
+        t += s.mx[:, None]
+        s.lw -= t
+        s.ess = 1.0 / np.einsum("bn,bn->b", w, w)
+        s.mean, s.cov = _weighted_moments(s.x, w)
 
-    @staticmethod
-    def _moments(x: FloatArray, w: FloatArray) -> tuple[FloatArray, FloatArray]:
-        # element-wise products and sums along the particle axis only (bit-stable rows)
-        # positions relative to the first particle (as the kernels): exact deviations for a
-        # cloud far from the origin
-        ref = x[:, :, 0].copy()
-        ref[:, 2] = 0.0
-        mean = np.einsum("bn,bin->bi", w, x - ref[:, :, None]) + ref
-        th = x[:, 2]
-        mean[:, 2] = np.arctan2(
-            np.einsum("bn,bn->b", w, np.sin(th)), np.einsum("bn,bn->b", w, np.cos(th))
-        )
-        d = x - mean[:, :, None]
-        _wrap_inplace(d[:, 2])
-        wd = d * w[:, None, :]
-        cov = np.einsum("bin,bjn->bij", wd, d)
-        cov += cov.transpose(0, 2, 1)
-        cov *= 0.5
-        return mean, cov
+    def _resample(self, s: _Step) -> FilterStep:
+        """Stage 6: keep the step's particles and log-weights as the filter's state, and
+        resample the filters whose ``ESS < threshold · N`` (not those just re-initialised).
+
+        Parameters
+        ----------
+        s : _Step
+            The completed step.
+
+        Returns
+        -------
+        FilterStep
+            The step's estimate (before resampling).
+        """
+        resampled = s.ess < self._work.thr_n
+        if s.n_lost:
+            resampled &= ~s.lost
+        self.x = s.x
+        self.logw = s.lw
+        if resampled.shape[0] == 1:
+            if resampled[0]:
+                self._resample_rows(s, resampled, None)
+        elif np.count_nonzero(resampled):
+            self._resample_rows(s, resampled, np.flatnonzero(resampled))
+        return FilterStep(s.mean, s.cov, s.x, s.w, s.ess, resampled, s.lost)
+
+    def _resample_rows(self, s: _Step, which: BoolArray, rows: NDArray[np.intp] | None) -> None:
+        """Resample the filters ``which`` of the step ``s`` into a new ``self.x``; their
+        log-weights ``s.lw`` become ``−log N``.
+
+        Parameters
+        ----------
+        s : _Step
+            The step's particles ``x`` (B, 3, N), weights ``w`` (B, N), log-weights ``lw``.
+        which : (B,) bool ndarray
+        rows : (R,) intp ndarray or None
+            ``flatnonzero(which)``; None for the one filter of ``B = 1``.
+        """
+        k, n, work = self._k, self.n, self._work
+        if k is not None and self.resampler.name == "systematic":
+            u = work.uniforms  # u[b] = rngs[b].random(), read where which[b]
+            if rows is None:  # numpy's draw: the same value, cheaper than a kernel call
+                u[0] = self.rngs[0].random()
+            else:  # numba's Generator.random on the same generators (_kernels)
+                k.draw_uniforms(work.gens, rows, u)
+            self.x = work.spare_x
+            k.resample_systematic(s.x, s.w, u, which, self.x, work.marks)
+        else:
+            r = work.one_row if rows is None else rows
+            draws = np.stack([self.resampler.draw(self.rngs[b], n) for b in r])
+            idx = counts_to_indices(self.resampler.counts(s.w[r], draws))
+            self.x = _gather(s.x, r, idx)
+        if rows is None:
+            s.lw.fill(-math.log(n))
+        else:
+            s.lw[rows] = -math.log(n)
+
+    # -------------------------------------------------------------------- validation
+    def _observations(self, z: NDArray[np.floating]) -> FloatArray:
+        """``z`` as a validated ``(B, 3)`` float array (after :meth:`reset`)."""
+        zz = np.asarray(z, dtype=float)
+        bsz = self.x.shape[0]
+        if bsz == 1 and zz.shape == (1, 3):  # one filter: test the reading as Python floats
+            a, b, c = zz.tolist()[0]
+            if math.isfinite(a + b + c):  # a finite sum proves each finite
+                return zz
+        if bsz == 0:
+            raise RuntimeError("call reset(z0, rngs) before step()")
+        zz = self._check_z(zz)
+        if zz.shape[0] != bsz:
+            raise ValueError(f"observations must have shape ({bsz}, 3), got {zz.shape}")
+        return zz
+
+    def _check_z(self, z: NDArray[np.floating]) -> FloatArray:
+        zz = np.asarray(z, dtype=float)
+        if zz.ndim != 2 or zz.shape[1] != 3:
+            raise ValueError(f"observations must have shape (B, 3) [x, y, θ], got {zz.shape}")
+        # a finite sum proves every entry finite (NaN / inf propagate); else check each
+        if not math.isfinite(_sum(zz, axis=None)) and not np.isfinite(zz).all():
+            raise ValueError(f"observation must be finite, got {zz.tolist()}")
+        return zz
 
     @property
     def particles(self) -> FloatArray:
@@ -850,6 +1140,65 @@ class ParticleFilter:
     def weights(self) -> FloatArray:
         """Current normalised weights ``(B, N)``."""
         return np.exp(self.logw)
+
+
+def _check_options(
+    proposal: str,
+    motion: str,
+    threshold: float,
+    recovery_sigma: float | None,
+    lost_after: int,
+    max_step: float | None,
+) -> None:
+    """Validate :class:`ParticleFilter`'s options (``TypeError`` / ``ValueError``)."""
+    if isinstance(lost_after, bool) or not isinstance(lost_after, int | np.integer):
+        raise TypeError(f"lost_after must be an int >= 0, got {lost_after!r}")
+    if lost_after < 0:
+        raise ValueError(f"lost_after must be >= 0 (0 disables), got {lost_after}")
+    if max_step is not None and not (max_step >= 0):
+        raise ValueError(f"max_step must be >= 0 or None, got {max_step!r}")
+    if proposal not in PROPOSALS:
+        raise ValueError(f"proposal must be one of {sorted(PROPOSALS)}, got {proposal!r}")
+    if motion not in MOTION_MODELS:
+        raise ValueError(f"motion must be one of {list(MOTION_MODELS)}, got {motion!r}")
+    if not (0.0 <= float(threshold) <= 1.0):
+        raise ValueError(f"threshold must be in [0, 1] (a fraction of N), got {threshold!r}")
+    if recovery_sigma is not None and not (recovery_sigma > 0):
+        raise ValueError(f"recovery_sigma must be > 0 or None, got {recovery_sigma!r}")
+
+
+def _weighted_moments(x: FloatArray, w: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Weighted mean (circular heading) and covariance (wrapped heading residuals), numpy.
+
+    Element-wise products and sums along the particle axis only (bit-stable rows);
+    positions relative to the first particle (as the kernels): exact deviations for a cloud
+    far from the origin.
+
+    Parameters
+    ----------
+    x : (B, 3, N) ndarray
+    w : (B, N) ndarray
+        Normalised weights.
+
+    Returns
+    -------
+    mean : (B, 3) ndarray
+    cov : (B, 3, 3) ndarray
+    """
+    ref = x[:, :, 0].copy()
+    ref[:, 2] = 0.0
+    mean = np.einsum("bn,bin->bi", w, x - ref[:, :, None]) + ref
+    th = x[:, 2]
+    mean[:, 2] = np.arctan2(
+        np.einsum("bn,bn->b", w, np.sin(th)), np.einsum("bn,bn->b", w, np.cos(th))
+    )
+    d = x - mean[:, :, None]
+    _wrap_inplace(d[:, 2])
+    wd = d * w[:, None, :]
+    cov = np.einsum("bin,bjn->bij", wd, d)
+    cov += cov.transpose(0, 2, 1)
+    cov *= 0.5
+    return mean, cov
 
 
 def _gather(x: FloatArray, rows: NDArray[np.intp], idx: NDArray[np.int64]) -> FloatArray:

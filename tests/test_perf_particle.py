@@ -1,4 +1,5 @@
-"""The lean single-filter step (numba, B = 1) equals the general compiled step bit for bit."""
+"""A single filter (numba, B = 1: the cheapest Python path of each stage) equals its row of a
+batched run bit for bit, and nothing a step returns is overwritten by a later step."""
 
 from __future__ import annotations
 
@@ -12,19 +13,23 @@ from parts_env.task import make_task
 pytest.importorskip("numba")
 
 TASK = make_task(6, noise="medium")
+FIELDS = ("mean", "cov", "particles", "weights", "ess", "resampled", "recovered")
 
 
-def _run(lean: bool, proposal: str, resampler: str, motion: str) -> list:
+def _run(b: int, proposal: str, resampler: str, motion: str) -> list:
+    """``b`` filters; row 0 sees the same readings, commands, map and generator whatever
+    ``b`` is (the other rows their own)."""
     pf = ParticleFilter(
         100, PoseNoise.from_task(TASK), proposal=proposal, resampler=resampler, motion=motion,
         backend="numba",
     )  # fmt: skip
     if motion == "closed-loop":
-        pf.bind_closed_loop(lambda p: p + np.array([0.1, -0.05, 0.02]))
+        pf.bind_closed_loop(
+            [lambda p, i=i: p + np.array([0.1, -0.05, 0.02]) * (1 + i) for i in range(b)]
+        )
     rng = np.random.default_rng(7)
-    pf.reset(np.array([[15.0, 15.0, 0.1]]), [np.random.default_rng(3)])
-    assert pf._one
-    pf._one = lean
+    gens = [np.random.default_rng(3)] + [np.random.default_rng(40 + i) for i in range(b - 1)]
+    pf.reset(np.tile([15.0, 15.0, 0.1], (b, 1)), gens)
     outs, copies = [], []
     truth = np.array([15.0, 15.0, 0.1])
     for k in range(60):
@@ -32,16 +37,16 @@ def _run(lean: bool, proposal: str, resampler: str, motion: str) -> list:
         truth = truth + delta
         z = truth + rng.normal(size=3) * 0.5
         if k == 30:
-            z = z + 1e6  # lost track: recovery around the reading
-        r = pf.step(z[None].astype(np.float32 if k % 7 == 0 else float), delta[None])
+            z = z + 1e6  # lost track: recovery around the reading (row 0 only)
+        zs = np.vstack([z] + [z + 0.3 * (i + 1) for i in range(b - 1)])
+        ds = np.vstack([delta] * b)
+        r = pf.step(zs.astype(np.float32 if k % 7 == 0 else float), ds)
         outs.append(r)
-        copies.append([np.copy(a) for a in (r.mean, r.cov, r.particles, r.weights, r.ess,
-                                            r.resampled, r.recovered)])  # fmt: skip
+        copies.append([np.copy(getattr(r, f)) for f in FIELDS])
     # nothing returned earlier was overwritten later
     for r, c in zip(outs, copies, strict=True):
-        for a, b in zip((r.mean, r.cov, r.particles, r.weights, r.ess, r.resampled, r.recovered),
-                        c, strict=True):  # fmt: skip
-            assert np.array_equal(a, b)
+        for f, a in zip(FIELDS, c, strict=True):
+            assert np.array_equal(getattr(r, f), a)
     assert any(bool(r.resampled[0]) for r in outs) and any(bool(r.recovered[0]) for r in outs)
     return [*copies, [pf.x.copy(), pf.logw.copy()]]
 
@@ -49,15 +54,17 @@ def _run(lean: bool, proposal: str, resampler: str, motion: str) -> list:
 @pytest.mark.parametrize("proposal", ["optimal", "bootstrap"])
 @pytest.mark.parametrize("resampler", ["systematic", "residual"])
 @pytest.mark.parametrize("motion", ["control-input", "closed-loop"])
-def test_lean_single_step_is_bit_identical(proposal: str, resampler: str, motion: str) -> None:
-    a = _run(True, proposal, resampler, motion)
-    b = _run(False, proposal, resampler, motion)
-    for ra, rb in zip(a, b, strict=True):
+def test_single_filter_equals_its_row_of_a_batch(
+    proposal: str, resampler: str, motion: str
+) -> None:
+    one = _run(1, proposal, resampler, motion)
+    batch = _run(3, proposal, resampler, motion)
+    for ra, rb in zip(one, batch, strict=True):
         for x, y in zip(ra, rb, strict=True):
-            assert x.dtype == y.dtype and np.array_equal(x, y)
+            assert x.dtype == y.dtype and np.array_equal(x[0], y[0])
 
 
-def test_lean_path_still_validates() -> None:
+def test_single_filter_step_still_validates() -> None:
     pf = ParticleFilter(50, PoseNoise.from_task(TASK), backend="numba")
     pf.reset(np.array([[15.0, 15.0, 0.0]]), [np.random.default_rng(0)])
     with pytest.raises(ValueError, match="finite"):
