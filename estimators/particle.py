@@ -304,6 +304,7 @@ def resolve_backend(backend: str) -> str:
 
 
 def _kernels() -> Any:
+    """The compiled kernels' module (imported on first use: it imports numba)."""
     from estimators import _kernels
 
     return _kernels
@@ -1123,6 +1124,8 @@ class ParticleFilter:
         return zz
 
     def _check_z(self, z: NDArray[np.floating]) -> FloatArray:
+        """``z`` as a ``(B, 3)`` float array; ``ValueError`` for another shape or a
+        non-finite entry."""
         zz = np.asarray(z, dtype=float)
         if zz.ndim != 2 or zz.shape[1] != 3:
             raise ValueError(f"observations must have shape (B, 3) [x, y, θ], got {zz.shape}")
