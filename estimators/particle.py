@@ -909,7 +909,7 @@ class ParticleFilter:
         for b, fn in enumerate(self._maps):
             assert fn is not None
             out = np.asarray(fn(self.x[b].T), dtype=float)
-            if out.shape != (self.n, 3) or not np.all(np.isfinite(out)):
+            if out.shape != (self.n, 3) or not np.isfinite(out).all():
                 raise ValueError(
                     f"closed-loop map must return finite poses of shape ({self.n}, 3), "
                     f"got {out.shape}"

@@ -268,6 +268,23 @@ def test_closed_loop_needs_a_bound_map_and_uses_it():
     assert np.array_equal(a.mean, b.mean) and np.array_equal(pf.x, ref.x)
 
 
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_closed_loop_map_output_is_validated(bad):
+    pn = PoseNoise.from_task(make_task(1, noise="medium"))
+    pf = ParticleFilter(50, pn, motion="closed-loop", backend="numpy")
+    pf.reset(np.array([[5.0, 5.0, 0.0]]), gens(0, 1))
+
+    def broken(poses):
+        out = poses.copy()
+        out[7, 1] = bad
+        return out
+
+    for fn in (broken, lambda poses: poses[:10]):
+        pf.bind_closed_loop(fn)
+        with pytest.raises(ValueError, match="closed-loop map must return finite poses"):
+            pf.step(np.array([[5.0, 5.0, 0.0]]), None)
+
+
 # ------------------------------------------------------------------ robustness
 PARTS = [[3.0, 3.0], [20.0, 20.0]]
 
