@@ -23,6 +23,7 @@ from parts_env.geometry import wrap_angle
 from parts_env.task import Task
 
 __all__ = [
+    "MAX_TARGETED_PARTS",
     "Layout",
     "LayoutSettings",
     "difficulty",
@@ -66,6 +67,13 @@ class LayoutSettings:
 DEFAULT_SETTINGS = LayoutSettings()
 #: Failed goal draws after which :func:`sample_goals` checks that the target is reachable.
 EARLY_CHECK = 100
+#: Most parts for which :func:`sample_goals` draws goals that hit a difficulty target. Goal
+#: shapes are rejection-sampled (no pair much closer than typical); the acceptance rate
+#: falls about tenfold per extra part (0.16 at p = 6, 2.5e-4 at p = 11), so p = 12 takes
+#: seconds and p = 13 would take hours. Beyond it, pass fixed goals or ``difficulty=None``.
+MAX_TARGETED_PARTS = 12
+#: Draws after which :func:`_random_shape` gives up (a safety net below the limit above).
+MAX_SHAPE_DRAWS = 2_000_000
 
 
 @dataclass(frozen=True, eq=False)
@@ -166,8 +174,14 @@ def _scale_for(shape: FloatArray, radii: FloatArray, target: float) -> float | N
 
 
 def _random_shape(p: int, rng: np.random.Generator) -> FloatArray:
-    """``p`` points in the unit disk, centred, with no pair much closer than typical."""
-    while True:
+    """``p`` points in the unit disk, centred, with no pair much closer than typical.
+
+    Raises
+    ------
+    ValueError
+        After :data:`MAX_SHAPE_DRAWS` rejected draws.
+    """
+    for _ in range(MAX_SHAPE_DRAWS):
         rad = np.sqrt(rng.random(p))
         ang = rng.random(p) * 2 * np.pi
         pts = np.stack([rad * np.cos(ang), rad * np.sin(ang)], axis=1)
@@ -177,6 +191,10 @@ def _random_shape(p: int, rng: np.random.Generator) -> FloatArray:
         d = np.sqrt(_pair_terms(pts, np.zeros(p))[0])
         if d.min() >= 0.4 * np.median(d):
             return pts
+    raise ValueError(
+        f"no goal shape for n_parts={p} passed the spacing test in {MAX_SHAPE_DRAWS} draws; "
+        "pass fixed goals (goals=...)"
+    )
 
 
 def _goal_box(task: Task, settings: LayoutSettings) -> tuple[FloatArray, FloatArray]:
@@ -217,13 +235,20 @@ def sample_goals(
     Raises
     ------
     ValueError
-        If the target cannot be reached for this ``p`` and workspace; the message gives the
-        reachable range estimated by :func:`difficulty_range`.
+        If the target cannot be reached for this ``p`` and workspace (the message gives the
+        reachable range estimated by :func:`difficulty_range`), or ``p`` exceeds
+        :data:`MAX_TARGETED_PARTS`.
     """
     p = task.n_parts
     lo, hi = _goal_box(task, settings)
     centre = 0.5 * (lo + hi)
     target = task.difficulty
+    if target is not None and p > MAX_TARGETED_PARTS:
+        raise ValueError(
+            f"goals that hit a difficulty target can be drawn for at most "
+            f"{MAX_TARGETED_PARTS} parts (MAX_TARGETED_PARTS), got n_parts={p}; pass fixed "
+            "goals for more parts (PartsRearrangeEnv(n_parts=p, goals=...) or Task(goals=...))"
+        )
     for attempt in range(settings.max_tries):
         if target is not None and attempt == EARLY_CHECK:
             # many misses: give up early if the target lies outside the reachable range

@@ -297,14 +297,19 @@ class Task:
             f"noise_model must be one of {NOISE_MODELS}, got {self.noise_model!r}",
         )
         _check(
-            self.student_t_dof > 2,
-            f"student_t_dof must be > 2 (finite variance), got {self.student_t_dof!r}",
+            math.isfinite(float(self.student_t_dof)) and self.student_t_dof > 2,
+            f"student_t_dof must be a finite float > 2 (finite variance), got "
+            f"{self.student_t_dof!r}; for the infinite-dof limit use noise_model='gaussian'",
         )
         _check(
             0.0 <= self.outlier_prob <= 1.0,
             f"outlier_prob must be in [0, 1], got {self.outlier_prob!r}",
         )
-        _check(self.sensor_margin >= 0, f"sensor_margin must be >= 0, got {self.sensor_margin}")
+        _check(
+            math.isfinite(float(self.sensor_margin)) and self.sensor_margin >= 0,
+            f"sensor_margin must be a finite float >= 0 (the sensor's range is bounded: "
+            f"outliers are drawn uniformly over it), got {self.sensor_margin!r}",
+        )
 
     def _check_law(self) -> None:
         """The potentials' exponents and the controller's gains and tolerances."""

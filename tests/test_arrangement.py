@@ -107,3 +107,20 @@ def test_validate_layout_errors() -> None:
         validate_layout(task, {**good, "walls": []})
     with pytest.raises(ValueError, match="must be finite"):
         validate_layout(task, {"robot": [np.nan, 5.0], "parts": good["parts"]})
+
+
+def test_targeted_goals_have_a_documented_part_limit() -> None:
+    """p > MAX_TARGETED_PARTS fails at once with the limit and the fix (it used to hang in
+    the shape sampler); p = 13 with fixed goals still runs."""
+    from parts_env.arrangement import MAX_TARGETED_PARTS
+    from parts_env.env import PartsRearrangeEnv
+
+    assert MAX_TARGETED_PARTS == 12
+    with pytest.raises(ValueError, match=r"at most 12 parts.*n_parts=13.*goals="):
+        sample_goals(make_task(13, difficulty=26.0), np.random.default_rng(0))
+    with pytest.raises(ValueError, match=r"at most 12 parts.*n_parts=50"):
+        PartsRearrangeEnv(n_parts=50)
+    goals = tuple((3.0 + 4.0 * (i % 5), 5.0 + 5.0 * (i // 5)) for i in range(13))
+    env = PartsRearrangeEnv(n_parts=13, goals=goals, noise="none")
+    obs, _ = env.reset(seed=1)
+    assert obs["desired_goal"].shape == (26,)
