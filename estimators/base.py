@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import difflib
 import inspect
+import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
@@ -72,7 +73,7 @@ class Estimate:
     recovered: bool = False
 
     def validate(self, n_parts: int) -> Estimate:
-        """Check shapes and finiteness; return ``self``.
+        """Check shapes, finiteness and that the covariances are symmetric PSD; return ``self``.
 
         Parameters
         ----------
@@ -82,8 +83,9 @@ class Estimate:
         Raises
         ------
         ValueError
-            Naming the field, its actual shape and the expected one, or the non-finite
-            entry.
+            Naming the field, its actual shape and the expected one, the non-finite entry,
+            or the covariance that is not symmetric positive semi-definite (within
+            :data:`COV_TOL` of its scale).
         """
         expected: dict[str, tuple[int, ...]] = {
             "robot_mean": (3,),
@@ -91,8 +93,12 @@ class Estimate:
             "parts_mean": (n_parts, 2),
             "parts_cov": (n_parts, 2, 2),
         }
-        for name, shape in expected.items():
-            _check_array(name, getattr(self, name), shape)
+        arrays = {name: np.asarray(getattr(self, name)) for name in expected}
+        if not _core_ok(arrays, expected):  # the precise check, only for a suspect estimate
+            for name, shape in expected.items():
+                _check_array(name, arrays[name], shape)
+            _check_covariance("robot_cov", arrays["robot_cov"].astype(float)[None])
+            _check_covariance("parts_cov", arrays["parts_cov"].astype(float))
         if (self.particles is None) != (self.weights is None):
             raise ValueError(
                 "Estimate.particles and Estimate.weights must both be set or both be None, "
@@ -130,6 +136,88 @@ def _check_array(name: str, value: Any, shape: tuple[int, ...]) -> None:
         raise ValueError(f"Estimate.{name} has a non-finite entry at index {bad}: {arr[bad]!r}")
 
 
+#: Relative tolerance of the symmetry and PSD checks (round-off of a covariance built from
+#: weighted outer products is ~1e-16 of its scale).
+COV_TOL = 1e-9
+
+
+def _psd_2x2_bad(cov: FloatArray) -> NDArray[np.bool_]:
+    """Which matrices of ``cov`` ``(m, 2, 2)`` are not symmetric PSD within :data:`COV_TOL`
+    of their largest absolute entry ``s``: ``|b - c| <= t s``, the diagonal ``>= -t s`` and
+    the determinant ``>= -t s²`` (for a symmetric 2×2 matrix, PSD exactly when its
+    principal minors are non-negative). NaN entries count as bad."""
+    a, b, c, d = cov[:, 0, 0], cov[:, 0, 1], cov[:, 1, 0], cov[:, 1, 1]
+    ts = COV_TOL * np.maximum(np.maximum(np.abs(a), np.abs(d)), np.maximum(np.abs(b), np.abs(c)))
+    good = (np.abs(b - c) <= ts) & (a >= -ts) & (d >= -ts) & (a * d - b * c >= -ts * ts / COV_TOL)
+    return ~good
+
+
+def _psd_3x3_ok(cov: FloatArray) -> bool:
+    """Whether ``cov`` ``(3, 3)`` is finite, symmetric and PSD within :data:`COV_TOL` of its
+    largest absolute entry (every principal minor of order k at least ``-t s^k``)."""
+    (a, b, c), (d, e, f), (g, h, i) = cov.tolist()
+    s = max(abs(a), abs(b), abs(c), abs(d), abs(e), abs(f), abs(g), abs(h), abs(i))
+    ts = COV_TOL * s
+    if not (abs(b - d) <= ts and abs(c - g) <= ts and abs(f - h) <= ts):
+        return False
+    minors1 = (a, e, i)
+    minors2 = (a * e - b * d, a * i - c * g, e * i - f * h)
+    det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+    return (
+        all(m >= -ts for m in minors1)
+        and all(m >= -ts * s for m in minors2)
+        and det >= -ts * s * s
+        and math.isfinite(s)
+    )
+
+
+def _core_ok(arrays: dict[str, NDArray[Any]], expected: dict[str, tuple[int, ...]]) -> bool:
+    """The cheap screen of :meth:`Estimate.validate` (a few µs): True only when every core
+    field has its shape, a real dtype and finite values and both covariances pass the
+    minors test. False sends the estimate to the precise checks, which name the problem."""
+    for name, shape in expected.items():
+        arr = arrays[name]
+        if arr.shape != shape or arr.dtype.kind not in "fiu":
+            return False
+    total = sum(float(arr.sum()) for arr in arrays.values())
+    if not math.isfinite(total):  # a non-finite entry (or an overflowing sum: re-checked)
+        return False
+    if not _psd_3x3_ok(arrays["robot_cov"]):
+        return False
+    parts_cov = arrays["parts_cov"]
+    if len(parts_cov) > 16:
+        return not _psd_2x2_bad(parts_cov).any()
+    for (a, b), (c, d) in parts_cov.tolist():  # the same test in floats: cheaper for small p
+        ts = COV_TOL * max(abs(a), abs(b), abs(c), abs(d))
+        if not (abs(b - c) <= ts and a >= -ts and d >= -ts and a * d - b * c >= -ts * ts / COV_TOL):
+            return False
+    return True
+
+
+def _check_covariance(name: str, cov: FloatArray) -> None:
+    """Raise ``ValueError`` naming the first matrix of ``cov`` ``(m, n, n)`` (finite) that is
+    not symmetric, or not PSD, within :data:`COV_TOL` times its largest absolute entry."""
+    scale = np.max(np.abs(cov), axis=(1, 2))
+    asym = np.max(np.abs(cov - np.swapaxes(cov, 1, 2)), axis=(1, 2))
+    where = (lambda i: "") if name == "robot_cov" else (lambda i: f"[{i}]")
+    bad = np.flatnonzero(asym > COV_TOL * scale)
+    if bad.size:
+        i = int(bad[0])
+        raise ValueError(
+            f"Estimate.{name}{where(i)} is not symmetric: |C - C^T| = {asym[i]:.3g} for "
+            f"entries of size {scale[i]:.3g}; got {cov[i].tolist()}"
+        )
+    bad_psd = _psd_2x2_bad(cov) if cov.shape[1] == 2 else np.array([not _psd_3x3_ok(cov[0])])
+    bad = np.flatnonzero(bad_psd)
+    if bad.size:
+        i = int(bad[0])
+        low = float(np.linalg.eigvalsh(0.5 * (cov[i] + cov[i].T))[0])
+        raise ValueError(
+            f"Estimate.{name}{where(i)} is not positive semi-definite: smallest eigenvalue "
+            f"{low:.3g}; got {cov[i].tolist()}"
+        )
+
+
 def validate_estimate(estimate: Any, n_parts: int) -> Estimate:
     """Check that a (possibly third-party) estimator returned a valid :class:`Estimate`.
 
@@ -138,7 +226,8 @@ def validate_estimate(estimate: Any, n_parts: int) -> Estimate:
     TypeError
         If ``estimate`` is not an :class:`Estimate`.
     ValueError
-        If a field has the wrong shape or is not finite (see :meth:`Estimate.validate`).
+        If a field has the wrong shape or is not finite, or a covariance is not symmetric
+        PSD (see :meth:`Estimate.validate`).
     """
     if not isinstance(estimate, Estimate):
         raise TypeError(

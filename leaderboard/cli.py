@@ -225,6 +225,15 @@ def _cmd_run(args: argparse.Namespace) -> int:
         print(f"parts-bench: {exc}; rerun the same command to resume", file=sys.stderr)
         return 1
     print(json.dumps(dataclasses.asdict(summary), default=str))
+    failed = summary.error + summary.timeout
+    if failed:
+        ran = summary.ok + failed
+        print(
+            f"parts-bench: {failed} of {ran} episodes failed ({summary.error} errors, "
+            f"{summary.timeout} timeouts); their messages are in {summary.path}",
+            file=sys.stderr,
+        )
+        return 1
     return 0
 
 

@@ -9,6 +9,7 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
+from estimators.base import validate_estimate
 from leaderboard.outcome import episode_outcome
 from parts_env import metrics
 from parts_env.arrangement import difficulty
@@ -88,6 +89,15 @@ class _Ending(NamedTuple):
     gave_up: bool
 
 
+def _checked(est: Any, n_parts: int, k: int) -> None:
+    """Validate the estimator's output at step ``k`` (:func:`estimators.base.validate_estimate`:
+    shapes, finite values, symmetric PSD covariances); the error names the step and field."""
+    try:
+        validate_estimate(est, n_parts)
+    except (TypeError, ValueError) as exc:
+        raise type(exc)(f"the estimator's output at step {k}: {exc}") from exc
+
+
 def _start(
     policy: Any,
     estimator: Any,
@@ -115,6 +125,7 @@ def _start(
         if estimator_rng is None:
             raise ValueError("an estimator needs estimator_rng= (its own random stream)")
         est = estimator.reset(obs, task, rng=estimator_rng)
+        _checked(est, task.n_parts, 0)
         trace.keep(est)
         if on_estimate is not None:
             on_estimate(0, est)
@@ -174,6 +185,7 @@ def _loop(
         trace.truth.append(base.true_state())
         if estimator is not None:
             est = estimator.step(action, obs)
+            _checked(est, base.task.n_parts, k)
             trace.keep(est)
             if on_estimate is not None:
                 on_estimate(k, est)

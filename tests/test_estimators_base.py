@@ -63,6 +63,70 @@ def test_nan_and_particle_errors():
         validate_estimate({"robot_mean": 0}, 2)
 
 
+def _random_cov(rng: np.random.Generator, n: int, kind: str) -> np.ndarray:
+    """A random symmetric matrix whose smallest eigenvalue is clearly >= 0 (``psd``, rank
+    deficient allowed) or clearly < 0 (``indefinite``), or an asymmetric one."""
+    q, _ = np.linalg.qr(rng.normal(size=(n, n)))
+    lam = rng.uniform(0.1, 10.0, n) * 10.0 ** rng.integers(-4, 4)
+    if kind == "psd":
+        lam[rng.random(n) < 0.3] = 0.0
+    elif kind == "indefinite":
+        lam[0] = -lam[0] * rng.uniform(1e-3, 1.0)
+    cov = (q * lam) @ q.T
+    cov = 0.5 * (cov + cov.T)
+    if kind == "asymmetric":
+        cov[0, 1] += 1e-3 * np.max(np.abs(cov))
+    return cov
+
+
+@pytest.mark.parametrize("n", [2, 3])
+def test_covariance_screen_agrees_with_the_eigen_decomposition(n: int) -> None:
+    """The validation's minors test against numpy's eigenvalues on 3,000 random matrices
+    (PSD incl. rank-deficient, indefinite, asymmetric): it accepts exactly the symmetric
+    matrices whose smallest eigenvalue is >= 0 (none here is within the tolerance)."""
+    rng = np.random.default_rng(11)
+    for trial in range(3000):
+        kind = ("psd", "indefinite", "asymmetric")[trial % 3]
+        cov = _random_cov(rng, n, kind)
+        symmetric = np.array_equal(cov, cov.T)
+        reference = symmetric and np.linalg.eigvalsh(cov)[0] >= -1e-12 * np.max(np.abs(cov))
+        e = good_estimate(2)
+        if n == 3:
+            e.robot_cov = cov
+        else:
+            e.parts_cov = np.stack([np.eye(2), cov])
+        try:
+            e.validate(2)
+            accepted = True
+        except ValueError as exc:
+            accepted = False
+            assert ("not symmetric" in str(exc)) != symmetric, str(exc)
+        assert accepted == reference, (kind, cov)
+
+
+def test_covariance_errors_name_the_matrix_and_eigenvalue() -> None:
+    e = good_estimate(3)
+    e.parts_cov = e.parts_cov.copy()
+    e.parts_cov[2] = [[1.0, 2.0], [2.0, 1.0]]
+    with pytest.raises(ValueError, match=r"parts_cov\[2\] is not positive semi-definite: "
+                       r"smallest eigenvalue -1"):  # fmt: skip
+        e.validate(3)
+    e = good_estimate(3)
+    e.robot_cov = np.diag([1.0, 1.0, -0.5])
+    with pytest.raises(ValueError, match=r"robot_cov is not positive semi-definite"):
+        e.validate(3)
+    e.robot_cov = np.array([[1.0, 0.2, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    with pytest.raises(ValueError, match=r"robot_cov is not symmetric: \|C - C\^T\| = 0.2"):
+        e.validate(3)
+    e = good_estimate(40)  # the vectorised screen (p > 16)
+    e.parts_cov = e.parts_cov.copy()
+    e.parts_cov[33, 1, 1] = -1e-3
+    with pytest.raises(ValueError, match=r"parts_cov\[33\] is not positive"):
+        e.validate(40)
+    e.parts_cov[33, 1, 1] = 0.0
+    assert e.validate(40) is e
+
+
 THIRD_PARTY = textwrap.dedent(
     """
     import numpy as np

@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import re
 import textwrap
 from pathlib import Path
 
@@ -82,6 +83,33 @@ class MeanFilter:
         self.parts = (1 - a) * self.parts + a * o.parts
         SEEN.append(("step", obs, action))
         return self._estimate()
+
+
+class Corrupt(MeanFilter):
+    """From step 4 on, one field of the estimate is wrong in the way ``kind`` names."""
+
+    def __init__(self, kind: str = "inf_cov") -> None:
+        super().__init__()
+        self.kind, self.k = kind, 0
+
+    def _estimate(self):
+        e = super()._estimate()
+        self.k += 1
+        if self.k < 5:
+            return e
+        if self.kind == "inf_cov":
+            e.robot_cov = np.diag([1.0, np.inf, 1.0])
+        elif self.kind == "non_psd":
+            e.parts_cov = e.parts_cov.copy()
+            e.parts_cov[0] = [[1.0, 2.0], [2.0, 1.0]]
+        elif self.kind == "asymmetric":
+            e.parts_cov = e.parts_cov.copy()
+            e.parts_cov[0] = [[1.0, 0.5], [0.0, 1.0]]
+        elif self.kind == "nan_mean":
+            e.robot_mean = np.array([np.nan, 0.0, 0.0])
+        elif self.kind == "shape":
+            e.parts_cov = np.ones((self.n, 2))
+        return e
 
 
 class Boom(MeanFilter):
@@ -268,3 +296,42 @@ def test_suite_defaults_reach_only_the_constructors_that_take_them() -> None:
     assert est.inflate == 3.0
     pf = _PFVariant(**_accepted(_PFVariant, defaults, {}))
     assert pf.n_particles == 100
+
+
+@pytest.mark.parametrize(
+    "kind,match",
+    [
+        ("inf_cov", r"step 4: Estimate.robot_cov has a non-finite entry at index \(1, 1\)"),
+        ("non_psd", r"step 4: Estimate.parts_cov\[0\] is not positive semi-definite"),
+        ("asymmetric", r"step 4: Estimate.parts_cov\[0\] is not symmetric"),
+        ("nan_mean", r"step 4: Estimate.robot_mean has a non-finite entry at index \(0,\)"),
+        ("shape", r"step 4: Estimate.parts_cov has shape \(1, 2\), expected \(1, 2, 2\)"),
+    ],
+)
+def test_invalid_estimates_give_error_records_and_run_exits_nonzero(
+    workspace: Path, kind: str, match: str
+) -> None:
+    """Every estimate the harness receives is validated: a bad one is an error record naming
+    the step and field (an inf or non-PSD covariance used to give an ok record, a NaN mean
+    an ok record with ``rmse_robot: null``), and ``parts-bench run`` exits 1."""
+    out = io.StringIO()
+    err = io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = main(
+            [
+                "run",
+                "--suite",
+                str(workspace / "tiny-v1.toml"),
+                "--estimator",
+                f"{workspace / 'my_filters.py'}:Corrupt",
+                "--estimator-kwargs",
+                json.dumps({"kind": kind}),
+                "--out",
+                str(workspace / "res"),
+                "--no-progress",
+            ]
+        )
+    recs = read_records(workspace / "res").records
+    assert len(recs) == 3 and all(r["status"] == "error" for r in recs)
+    assert all(re.search(match, r["message"]) for r in recs), recs[0]["message"]
+    assert rc == 1 and "3 of 3 episodes failed" in err.getvalue()
