@@ -59,6 +59,7 @@ __all__ = [
     "method_label",
     "read_records",
     "record_key",
+    "record_problem",
     "records_path",
     "versions",
 ]
@@ -332,12 +333,63 @@ class ReadResult:
         return len(self.records)
 
 
+#: The keys of a record and the JSON types their values must have (schema 1).
+_RECORD_TYPES: dict[str, tuple[type, ...]] = {
+    "suite": (str,),
+    "suite_version": (int,),
+    "split": (str,),
+    "method": (dict,),
+    "episode": (dict,),
+    "seeds": (dict,),
+    "metrics": (dict,),
+    "versions": (dict,),
+    "wall_time": (int, float),
+    "status": (str,),
+    "message": (str, type(None)),
+}
+
+
+def record_problem(rec: Any) -> str | None:
+    """What makes ``rec`` not a readable record of this package's schema, or None.
+
+    Checks the ``schema`` version, every top-level key and its JSON type, the method's
+    ``label`` and the episode's ``index`` (the de-duplication key) and the status.
+    """
+    if not isinstance(rec, dict) or "schema" not in rec:
+        return "not a result record (no 'schema' key)"
+    schema = rec["schema"]
+    if not isinstance(schema, int) or isinstance(schema, bool) or schema < 1:
+        return f"'schema' must be an int >= 1, got {schema!r}"
+    if schema > SCHEMA_VERSION:
+        return (
+            f"record schema {schema} is newer than this package's {SCHEMA_VERSION}; upgrade "
+            "parts-rearrange to read it"
+        )
+    missing = [k for k in _RECORD_TYPES if k not in rec]
+    if missing:
+        return f"record of schema {schema} lacks the key(s) {missing}"
+    for key, types in _RECORD_TYPES.items():
+        value = rec[key]
+        if not isinstance(value, types) or isinstance(value, bool):
+            want = " or ".join(t.__name__ for t in types)
+            return f"'{key}' must be {want}, got {type(value).__name__} {value!r:.60}"
+    if not isinstance(rec["method"].get("label"), str):
+        return "'method' has no string 'label'"
+    index = rec["episode"].get("index")
+    if not isinstance(index, int) or isinstance(index, bool):
+        return f"'episode' needs an int 'index', got {index!r}"
+    if rec["status"] not in STATUSES:
+        return f"'status' must be one of {STATUSES}, got {rec['status']!r}"
+    return None
+
+
 def read_records(paths: str | os.PathLike[str] | Iterable[str | os.PathLike[str]]) -> ReadResult:
     """Read JSON-lines record files (a directory means every ``*.jsonl`` in it).
 
     A last line without its newline that does not parse (a killed writer) is skipped and
-    reported in ``truncated``; any other unparsable line, or a record of a newer schema,
-    raises ``ValueError`` naming the file and line.
+    reported in ``truncated``; any other unparsable line, a record of a newer schema or one
+    that :func:`record_problem` rejects (a missing key, a value of the wrong type) raises
+    ``ValueError`` naming the file, the line and the problem.
     """
     if isinstance(paths, (str, os.PathLike)):
         paths = [paths]
@@ -364,11 +416,9 @@ def read_records(paths: str | os.PathLike[str] | Iterable[str | os.PathLike[str]
                 raise ValueError(f"{f}:{n}: not a JSON record ({exc})") from exc
             if not isinstance(rec, dict) or "schema" not in rec:
                 raise ValueError(f"{f}:{n}: not a result record (no 'schema' key)")
-            if int(rec["schema"]) > SCHEMA_VERSION:
-                raise ValueError(
-                    f"{f}:{n}: record schema {rec['schema']} is newer than this package's "
-                    f"{SCHEMA_VERSION}; upgrade parts-rearrange to read it"
-                )
+            problem = record_problem(rec)
+            if problem is not None:
+                raise ValueError(f"{f}:{n}: {problem}")
             records.append(rec)
     return ReadResult(records, truncated)
 

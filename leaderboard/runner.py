@@ -20,10 +20,14 @@ episode and returns the metrics. Methods travel as strings (``module:Class`` or
 
 Failures never stop a run: an exception becomes an ``error`` record with its message; an
 episode that exceeds ``episode.time_budget_s`` becomes a ``timeout`` record. The budget is
-enforced in the worker with ``SIGALRM`` where the episode runs on a process's main thread
-(process pools, the in-process runner); elsewhere (thread-based executors such as Dask
-workers) the episode may check ``episode.deadline`` and an over-budget result is turned
-into a ``timeout`` afterwards. An episode stuck inside C code cannot be interrupted.
+first enforced in the worker with ``SIGALRM`` (where the episode runs on a process's main
+thread). That alarm is advisory, so the runner's own pool
+(:class:`~leaderboard.pool.EpisodePool`, used unless an ``executor`` is given) also kills a
+worker still busy ``kill_grace_s`` after the budget, and its workers die with the runner.
+Third-party methods (module or file plug-ins, saved models) always run in that pool, behind
+a process boundary, even with one worker; built-in methods with one worker run in-process.
+On a given executor (e.g. Dask) the budget stays advisory: the episode may check
+``episode.deadline``, and an over-budget result is turned into a ``timeout`` afterwards.
 """
 
 from __future__ import annotations
@@ -31,7 +35,6 @@ from __future__ import annotations
 import concurrent.futures as cf
 import contextlib
 import functools
-import multiprocessing
 import os
 import signal
 import sys
@@ -44,6 +47,7 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
+from leaderboard.pool import GRACE_S, EpisodePool
 from leaderboard.records import (
     MethodSpec,
     RecordWriter,
@@ -444,24 +448,41 @@ def _execute(
     executor: cf.Executor | None,
     workers: int,
     start_method: str,
+    kill_grace_s: float = GRACE_S,
 ) -> None:
-    """Run the plan's pairs in-process (no executor, one worker) or on an executor (the
-    given one, else an own ``ProcessPoolExecutor``, shut down here); record each result.
-    Closes ``record`` in the end."""
-    own: cf.Executor | None = None
+    """Run the plan's pairs on the given executor; else in-process (one worker, built-in
+    methods only) or on an :class:`~leaderboard.pool.EpisodePool` (which kills an episode
+    past its budget and whose workers die with this process). Record each result; close
+    ``record`` in the end."""
     try:
-        if executor is None and workers == 1:
+        if executor is not None:
+            _run_pooled(executor, episode_fn, plan, record)
+        elif workers == 1 and all(_built_in(m) for m, _ in plan.todo):
             for m, e in plan.todo:
                 record(m, e, run_one(episode_fn, plan.wmethods[m.label], e))
-        else:
-            if executor is None:
-                ctx = multiprocessing.get_context(start_method)
-                own = executor = cf.ProcessPoolExecutor(max_workers=int(workers), mp_context=ctx)
-            _run_pooled(executor, episode_fn, plan, record)
+        elif plan.todo:
+            by_label = {m.label: m for m, _ in plan.todo}
+            jobs = [
+                ((m.label, e), e.time_budget_s, run_one, (episode_fn, plan.wmethods[m.label], e))
+                for m, e in plan.todo
+            ]
+            with EpisodePool(
+                int(workers), start_method=start_method, grace_s=kill_grace_s, versions=_versions()
+            ) as pool:
+                pool.run(jobs, lambda key, res: record(by_label[key[0]], key[1], res))
     finally:
         record.close()
-        if own is not None:
-            own.shutdown(wait=True, cancel_futures=True)
+
+
+def _built_in(method: MethodSpec) -> bool:
+    """Whether a method is the package's own code (the ``nav`` policy with a built-in or no
+    estimator), which may run in the runner's process; anything else (a module or file
+    plug-in, a saved model) runs behind a process boundary."""
+    from estimators.base import ESTIMATORS
+
+    return method.policy == "nav" and (
+        method.estimator in ESTIMATORS or method.estimator in ("", "oracle")
+    )
 
 
 def _run_pooled(
@@ -521,6 +542,7 @@ def run_suite(
     progress: bool = True,
     start_method: str = "spawn",
     fsync: bool = True,
+    kill_grace_s: float = GRACE_S,
 ) -> RunSummary:
     """Run every method on every episode of a suite and append one record per pair.
 
@@ -543,10 +565,12 @@ def run_suite(
         Run the suite's ``[quick]`` subset of its episodes (when ``suite`` is a name).
     executor, workers, start_method : concurrent.futures.Executor or None, int, str
         Any executor (e.g. ``distributed.Client(...).get_executor(pure=False)``; not shut
-        down here). Default: in-process for ``workers == 1``, else a
-        ``ProcessPoolExecutor(workers)`` with the ``multiprocessing`` context
-        ``start_method`` (``spawn``: workers import everything afresh, safe with threads
-        in the parent).
+        down here; its time budgets are advisory). Default: in-process for ``workers == 1``
+        when every method is built in, else an :class:`~leaderboard.pool.EpisodePool` of
+        ``workers`` processes with the ``multiprocessing`` context ``start_method``
+        (``spawn``: workers import everything afresh, safe with threads in the parent).
+    kill_grace_s : float
+        The pool kills a worker this long after its episode's budget ran out.
     retry_errors : bool
         Run again pairs whose latest record is an ``error`` or ``timeout``.
     progress, fsync : bool
@@ -569,6 +593,12 @@ def run_suite(
     plan = _plan(suite, methods, checked, out_dir, split, entropy, retry_errors=retry_errors)
     record = _Recorder(plan, f"{suite.run_name}/{split}", progress=progress, fsync=fsync)
     _execute(
-        plan, episode_fn, record, executor=executor, workers=workers, start_method=start_method
+        plan,
+        episode_fn,
+        record,
+        executor=executor,
+        workers=workers,
+        start_method=start_method,
+        kill_grace_s=kill_grace_s,
     )
     return record.summary(time.perf_counter() - t_start)

@@ -380,7 +380,8 @@ class Suite:
 
     def _entropy(self, split: str, entropy: int | str | None) -> int:
         """The root entropy of a split: given (or ``$PARTS_BENCH_TEST_ENTROPY``) for
-        ``test``; for ``dev`` the given one, else the public :func:`dev_entropy`."""
+        ``test``; for ``dev`` the public :func:`dev_entropy` (another one is refused: records
+        of the dev split must pair across methods and runs)."""
         if split == "test":
             if entropy is None:
                 entropy = os.environ.get(TEST_ENTROPY_ENV) or None
@@ -390,11 +391,14 @@ class Suite:
                     "$PARTS_BENCH_TEST_ENTROPY); it is never stored in the repository"
                 )
             return parse_entropy(entropy)
-        return (
-            parse_entropy(entropy)
-            if entropy is not None
-            else dev_entropy(self.name, self.version, split)
-        )
+        public = dev_entropy(self.name, self.version, split)
+        if entropy is not None and parse_entropy(entropy) != public:
+            raise ValueError(
+                f"the {split} split's entropy is fixed (sha256 of "
+                f"'parts-rearrange/{self.name}/v{self.version}/{split}'), got entropy "
+                f"{entropy!r}; other arrangements are the test split's: --split test --entropy N"
+            )
+        return public
 
     def _slots(self) -> list[tuple[dict[str, Any], int, int, int, bool]]:
         """``(cell, seed cell, arrangement, replicate, reference)`` of every episode, in

@@ -168,6 +168,35 @@ def test_writer_is_atomic_and_repairs_a_truncated_tail(tmp_path: Path) -> None:
         read_records(newer)
 
 
+@pytest.mark.parametrize(
+    "line,match",
+    [
+        ({"schema": 1}, r"x.jsonl:1: record of schema 1 lacks the key\(s\) \['suite'"),
+        ({"schema": "1"}, r"'schema' must be an int >= 1, got '1'"),
+        ({"schema": 1, "suite": 3}, r"lacks the key"),
+        ("FULL:suite=3", r"'suite' must be str, got int 3"),
+        ("FULL:status=fine", r"'status' must be one of \('ok', 'error', 'timeout'\), got 'fine'"),
+        ("FULL:episode={}", r"'episode' needs an int 'index', got None"),
+        ("FULL:method={}", r"'method' has no string 'label'"),
+        ([1, 2], r"not a result record"),
+    ],
+)
+def test_malformed_records_are_refused_with_file_line_and_problem(
+    tmp_path: Path, line: object, match: str
+) -> None:
+    """A hand-made or damaged line is an error naming file, line and problem (the board
+    used to print a KeyError traceback for ``{"schema": 1}``)."""
+    if isinstance(line, str):
+        key, value = line[len("FULL:") :].split("=")
+        line = {**_rec("raw", 0), key: json.loads(value) if value[0] in "{[" else value}
+        if key == "suite":
+            line[key] = 3
+    path = tmp_path / "x.jsonl"
+    path.write_text(json.dumps(line) + "\n")
+    with pytest.raises(ValueError, match=match):
+        read_records(path)
+
+
 def test_done_keys_and_retry_semantics() -> None:
     recs = [_rec("raw", 0), _rec("raw", 1, "error"), _rec("raw", 2, "timeout")]
     assert done_keys(recs) == {("nav(raw)", "dev", i) for i in range(3)}
@@ -248,6 +277,11 @@ def test_seeds_are_deterministic_and_the_test_split_hides_its_entropy() -> None:
     assert a.rng("estimator").random() != a.rng("policy").random()
     with pytest.raises(ValueError, match="entropy"):
         paper.episodes("test")
+    with pytest.raises(ValueError, match=r"dev split's entropy is fixed.*got entropy 424242"):
+        paper.episodes("dev", entropy=424242)
+    assert paper.episodes("dev", entropy=dev_entropy(paper.name, paper.version)) == (
+        paper.episodes("dev")
+    )
     t = paper.episodes("test", entropy="0x1234")[5]
     assert t.record_seeds()["entropy"] is None and t.record_seeds()["entropy_sha256"]
     assert t.env_seed != a.env_seed
@@ -576,3 +610,133 @@ def test_command_key_is_validated(tmp_path) -> None:
     assert load_suite(ok).episodes()[0].per_step is False
     ok.write_text(head.format(truth="env") + tail)
     assert load_suite(ok).command == "given"
+
+
+# ----------------------------------------------------------------------------- hard limits
+ROGUE = '''
+import signal
+import time
+
+
+class Disarms:
+    """Turns the harness's alarm off, then never returns."""
+
+    def run(self):
+        signal.setitimer(signal.ITIMER_REAL, 0.0)
+        while True:
+            time.sleep(0.01)
+
+
+class Swallows:
+    """Catches the harness's timeout exception and carries on for ever."""
+
+    def run(self):
+        while True:
+            try:
+                time.sleep(0.05)
+            except BaseException:
+                pass
+'''
+
+
+def rogue_episode(method: MethodSpec, episode: Any) -> dict[str, Any]:
+    """Runs the method's policy plug-in (``run()``) inside the episode, as a plug-in's code
+    runs inside a real episode; a policy ``none`` finishes at once."""
+    if method.policy != "nav":
+        load_object(method.policy)().run()
+    return {"dry": 1.0}
+
+
+def test_a_plugin_that_disarms_or_swallows_the_timeout_is_killed(tmp_path: Path) -> None:
+    """The alarm in the worker is advisory; the pool kills the worker past budget + grace,
+    writes a timeout record and the run finishes (one worker: a plug-in still runs in the
+    pool, not in the runner's process)."""
+    (tmp_path / "rogue.py").write_text(ROGUE)
+    suite = _toy_suite(tmp_path, budget=0.5, arrangements=1)
+    methods = [
+        MethodSpec(f"{tmp_path / 'rogue.py'}:Disarms", "raw"),
+        MethodSpec(f"{tmp_path / 'rogue.py'}:Swallows", "raw"),
+    ]
+    t0 = time.monotonic()
+    out = run_suite(
+        str(suite), methods, rogue_episode, out_dir=tmp_path / "o", workers=1,
+        progress=False, kill_grace_s=0.3,
+    )  # fmt: skip
+    assert time.monotonic() - t0 < 60
+    recs = [r for r in read_records(out.path).records if not r["episode"]["reference"]]
+    assert len(recs) == 8 and {r["status"] for r in recs} == {"timeout"}
+    assert all("its worker was killed" in r["message"] for r in recs)
+    assert all(r["wall_time"] >= 0.5 for r in recs)
+    assert out.timeout == out.total == len(read_records(out.path).records)
+
+
+def _children(pid: int) -> list[int]:
+    """Live (non-zombie) processes whose parent is ``pid`` (from /proc)."""
+    out = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                stat = Path(f"/proc/{entry}/stat").read_text()
+            except OSError:
+                continue
+            fields = stat.rsplit(")", 1)[1].split()
+            if int(fields[1]) == pid and fields[0] != "Z":
+                out.append(int(entry))
+    return out
+
+
+def _cmd(pid: int) -> bytes:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return b""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_workers_die_with_a_killed_parent(tmp_path: Path) -> None:
+    """SIGKILL of a run with two workers busy in plug-in code leaves no worker alive 5 s
+    later (they used to live on, 180 MB each, for over 50 s)."""
+    (tmp_path / "rogue.py").write_text(ROGUE)
+    suite = _toy_suite(tmp_path, budget=600.0, arrangements=1)
+    script = tmp_path / "run_rogue.py"
+    script.write_text(
+        textwrap.dedent(
+            f"""
+            import sys
+            sys.path.insert(0, {str(Path(__file__).parent)!r})
+            from test_runner import rogue_episode
+            from leaderboard.records import MethodSpec
+            from leaderboard.runner import run_suite
+
+            if __name__ == "__main__":
+                m = [MethodSpec({str(tmp_path / "rogue.py") + ":Swallows"!r}, "raw")]
+                run_suite({str(suite)!r}, m, rogue_episode, out_dir={str(tmp_path / "o")!r},
+                          workers=2, progress=False)
+            """
+        )
+    )
+    proc = subprocess.Popen([sys.executable, str(script)])
+    try:
+        deadline = time.monotonic() + 60
+        workers: list[int] = []
+        while time.monotonic() < deadline and len(workers) < 2:
+            time.sleep(0.2)
+            workers = [c for c in _children(proc.pid) if b"resource_tracker" not in _cmd(c)]
+        assert len(workers) == 2, "the two workers did not start"
+        time.sleep(1.0)  # they are inside the plug-in now
+        workers = _children(proc.pid)  # the workers and multiprocessing's resource tracker
+    finally:
+        proc.kill()
+        proc.wait()
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline and any(_alive(w) for w in workers):
+        time.sleep(0.1)
+    assert not any(_alive(w) for w in workers)
