@@ -7,8 +7,9 @@ with exactly the operations it would see alone: **batched stepping equals one-by
 stepping bit for bit** given the same per-filter generators. RNG: filter ``b`` owns
 ``rngs[b]`` and draws, per step and in this order, ``(3, N)`` standard normals for the
 proposal, ``(N,)`` uniforms if the proposal picks mixture components (the optimal proposal
-under the outlier model), ``(3, N)`` more normals if it re-initialises (recovery), then its
-resampler's block (:mod:`estimators.resampling`) if it resamples.
+under the outlier model), ``(3, N)`` standard gammas if it draws latent precisions (the
+optimal proposal under Student-t noise), ``(3, N)`` more normals if it re-initialises
+(recovery), then its resampler's block (:mod:`estimators.resampling`) if it resamples.
 
 Per step (docs/MODEL.md §5.3, seed Table 1):
 
@@ -21,7 +22,9 @@ Per step (docs/MODEL.md §5.3, seed Table 1):
    ``Δlog w = log N(e; 0, Σ_η + Σ_ν)`` (seed eq. 4-5 with the ``Σ_k`` correction). Under
    the outlier model the optimal density is a two-component mixture, sampled exactly, with
    ``Δlog w = log p(z | x')`` (:class:`OptimalGaussianProposal`); under Student-t noise the
-   Gaussian proposal is used with the exact weight ``p(z|x) p(x|x') / q(x|x', z)``.
+   t is a Gaussian scale mixture: latent precisions are drawn first, then the Gaussian
+   optimal proposal given them, with the exact weight of the pair (an outlier reading
+   cannot pull the cloud).
 3. Normalise with log-sum-exp; ``ESS = 1/Σ w²`` (eq. 6).
 4. Estimate *before* resampling: weighted mean (heading: circular mean
    ``atan2(Σ w sin θ, Σ w cos θ)``), weighted covariance with wrapped heading residuals.
@@ -108,6 +111,8 @@ class BootstrapProposal:
     name = "bootstrap"
     #: uniforms per particle and step the proposal draws (besides its 3 normals)
     n_uniforms = 0
+    #: shape of the ``(3,)`` standard-gamma draws per particle and step (None: none drawn)
+    gamma_shape: float | None = None
 
     def __init__(self, noise: PoseNoise) -> None:
         self.noise = noise
@@ -117,7 +122,12 @@ class BootstrapProposal:
         self._chol_d = diag_or_none(self.chol)
 
     def propose(
-        self, f: FloatArray, z: FloatArray, eps: FloatArray, u: FloatArray | None = None
+        self,
+        f: FloatArray,
+        z: FloatArray,
+        eps: FloatArray,
+        u: FloatArray | None = None,
+        g: FloatArray | None = None,
     ) -> tuple[FloatArray, FloatArray, FloatArray | None]:
         """Sample and weight.
 
@@ -131,6 +141,9 @@ class BootstrapProposal:
             Standard normals.
         u : (B, N) ndarray or None
             Uniforms on [0, 1), needed when :attr:`n_uniforms` is 1 (unused here).
+        g : (B, 3, N) ndarray or None
+            Standard-gamma draws of shape :attr:`gamma_shape`, needed when it is set
+            (unused here).
 
         Returns
         -------
@@ -168,8 +181,21 @@ class OptimalGaussianProposal:
     particle thus leaves the particles where the motion model put them, instead of pulling
     them a fraction ``Σ_k Σ_ν⁻¹`` of the way towards an outlier.
 
-    Student-t noise (no closed form): the Gaussian ``N(m, Σ_k)`` with the exact weight
-    ``p(z | x) p(x | x') / q(x | x', z)``.
+    Student-t noise (each axis ``a`` of ``ν`` a Student-t with ``dof`` degrees of freedom
+    and scale ``s_a² = σ_a² (dof − 2) / dof``): the t as a Gaussian scale mixture,
+    ``ν_a | λ_a ~ N(0, s_a² / λ_a)``, ``λ_a ~ Gamma(dof/2, rate dof/2)``. Each particle
+    draws its latent precisions from ``q(λ_a) = Gamma((dof + 1)/2, rate dof/2 + e_a²/(2 s_a²))``
+    (``e = z − f``; the exact posterior of ``λ_a`` when ``Σ_η = 0``), then ``x`` from the
+    Gaussian optimal proposal given ``λ`` (per axis: variance ``q_a r_a / (q_a + r_a)``,
+    gain ``q_a / (q_a + r_a)``, ``r_a = s_a² / λ_a``), and carries the exact importance
+    weight of the pair ``(x, λ)``::
+
+        Δlog w = Σ_a log N(e_a; 0, q_a + r_a) + log p(λ_a) − log q(λ_a).
+
+    A far reading makes ``λ`` small, so it barely moves the particles (a Gaussian proposal
+    is pulled a fraction ``Σ_k Σ_ν⁻¹`` of the way to it); with ``Σ_η = 0`` the weight is the
+    Student-t density itself. Needs diagonal ``Σ_η`` and ``Σ_ν`` (a task's always are); draws
+    ``(3,)`` standard gammas per particle and step (:attr:`gamma_shape`).
     """
 
     name = "optimal"
@@ -179,6 +205,10 @@ class OptimalGaussianProposal:
         self.mixture = noise.kind == "outliers" and noise.outlier_prob > 0
         #: uniforms per particle and step (the mixture's component choice), besides 3 normals
         self.n_uniforms = 1 if self.mixture else 0
+        #: shape of the standard gammas per particle, axis and step (Student-t noise only)
+        self.gamma_shape: float | None = None
+        if noise.kind == "student_t":
+            self._init_scale_mixture(noise)
         q, r = noise.proc_cov, noise.meas_cov
         qi, ri = np.linalg.inv(q), np.linalg.inv(r)
         self.post_cov = np.linalg.inv(qi + ri)  # Σ_k
@@ -198,13 +228,67 @@ class OptimalGaussianProposal:
         if self.mixture:
             self._log_inlier, self._log_outlier = noise.outlier_log_terms
 
+    def _init_scale_mixture(self, noise: PoseNoise) -> None:
+        """Constants of the Student-t scale-mixture proposal (class docstring)."""
+        if not noise.diagonal:
+            raise ValueError(
+                "the Student-t scale-mixture proposal needs diagonal process and measurement "
+                f"covariances, got proc_cov={noise.proc_cov.tolist()}, "
+                f"meas_cov={noise.meas_cov.tolist()}"
+            )
+        nu = float(noise.dof)
+        self.gamma_shape = 0.5 * (nu + 1.0)
+        #: (3, 1) per-axis constants: process variance, t scale², prior rate
+        self._t_q = np.diag(noise.proc_cov).copy()[:, None]
+        self._t_s2 = (np.diag(noise.meas_cov) * (nu - 2.0) / nu)[:, None]
+        self._t_rate0 = 0.5 * nu
+        # c of log p(λ) − log q(λ) = c − α' log β' − ½ log λ + λ e²/(2 s²) (the gamma terms)
+        alpha, alpha1 = 0.5 * nu, self.gamma_shape
+        self._t_const = 3 * (
+            alpha * math.log(self._t_rate0) - math.lgamma(alpha) + math.lgamma(alpha1)
+        )
+
+    def _propose_scale_mixture(
+        self, f: FloatArray, e: FloatArray, eps: FloatArray, g: FloatArray | None
+    ) -> tuple[FloatArray, FloatArray, FloatArray | None]:
+        """The Student-t proposal (class docstring); ``e = z − f`` wrapped, ``g`` the
+        ``(B, 3, N)`` standard gammas of shape :attr:`gamma_shape`."""
+        if g is None or g.shape != e.shape:
+            raise ValueError(
+                f"the Student-t scale-mixture proposal needs standard gammas g of shape "
+                f"{e.shape}, got {None if g is None else g.shape}"
+            )
+        q, s2, rate0 = self._t_q, self._t_s2, self._t_rate0
+        # In terms of the gamma draws g (λ = g / β'), with den = q λ + s² (= λ (q + r)):
+        #   log N(e; 0, q + r) + log p(λ) − log q(λ)
+        #     = c − ½ log 2π − ½ log den − α' log β' + λ (e²/2s²) (q λ / den),
+        # and λ e²/(2 s²) = g (1 − β₀/β'): finite, and −inf for an absurd reading (recovery).
+        with np.errstate(over="ignore", divide="ignore"):
+            rate = rate0 + 0.5 * e * e / s2  # β' (inf when e² overflows)
+            lam = g / rate
+            ql = q * lam
+            den = ql + s2
+            x = f + (ql / den) * e + np.sqrt(q * s2 / den) * eps
+            terms = g * (1.0 - rate0 / rate) * (ql / den)
+            terms -= 0.5 * np.log(den) + self.gamma_shape * np.log(rate)
+        inc = self._t_const - 1.5 * _LOG2PI + terms.sum(axis=1)
+        return x, inc, None
+
     def propose(
-        self, f: FloatArray, z: FloatArray, eps: FloatArray, u: FloatArray | None = None
+        self,
+        f: FloatArray,
+        z: FloatArray,
+        eps: FloatArray,
+        u: FloatArray | None = None,
+        g: FloatArray | None = None,
     ) -> tuple[FloatArray, FloatArray, FloatArray | None]:
         """Sample and weight; same contract as :meth:`BootstrapProposal.propose` (``u``:
-        ``(B, N)`` uniforms, required under the outlier model)."""
+        ``(B, N)`` uniforms, required under the outlier model; ``g``: ``(B, 3, N)``
+        standard gammas, required under Student-t noise)."""
         e = z[:, :, None] - f
         _wrap_inplace(e[:, 2])
+        if self.gamma_shape is not None:
+            return self._propose_scale_mixture(f, e, eps, g)
         x = mat_apply(self.gain, e, self._gain_d)
         x += f
         x += mat_apply(self.chol, eps, self._chol_d)
@@ -226,7 +310,7 @@ class OptimalGaussianProposal:
                 prior += f
                 np.copyto(x, prior, where=outlier[:, None, :])
             return x, inc, None
-        # exact importance weight p(z|x) p(x|x') / q(x|x', z)
+        # (outlier model with outlier_prob 0) exact importance weight p(z|x) p(x|x') / q(x|x', z)
         r = z[:, :, None] - x
         _wrap_inplace(r[:, 2])
         dx = x - f
@@ -509,6 +593,8 @@ class _Work:
         The proposal's standard normals.
     u : (B, N) ndarray or None
         The proposal's uniforms (outlier mixture only).
+    g : (B, 3, N) ndarray or None
+        The proposal's standard gammas (Student-t scale mixture only).
     fills : list of callables
         One bound ``standard_normal(out=eps[b])`` per filter (numpy draws).
     gens : numba.typed.List or None
@@ -547,6 +633,7 @@ class _Work:
 
     eps: FloatArray
     u: FloatArray | None
+    g: FloatArray | None
     q: FloatArray
     mx: FloatArray
     kmax: IntArray
@@ -573,6 +660,7 @@ class _Work:
         return cls(
             eps=np.empty((b, 3, n)),
             u=np.empty((b, n)) if pf.proposal.n_uniforms else None,
+            g=np.empty((b, 3, n)) if pf.proposal.gamma_shape is not None else None,
             q=np.empty((bn, n)),
             mx=np.empty(bk),
             kmax=np.empty(bk, np.int64),
@@ -938,9 +1026,14 @@ class ParticleFilter:
         if work.u is not None:
             for g, row in zip(self.rngs, work.u, strict=True):
                 g.random(out=row)
+        if work.g is not None:
+            shape = self.proposal.gamma_shape
+            assert shape is not None  # work.g exists only for a gamma-drawing proposal
+            for g, block in zip(self.rngs, work.g, strict=True):
+                g.standard_gamma(shape, out=block)
         kp = self._kprop
         if kp is None:
-            x, inc, q = self.proposal.propose(f, zz, work.eps, work.u)
+            x, inc, q = self.proposal.propose(f, zz, work.eps, work.u, work.g)
             _wrap_inplace(x[:, 2])
             return _Step(x, self.logw, inc, q)
         bsz, n = zz.shape[0], self.n

@@ -138,9 +138,10 @@ def test_exact_importance_weight_under_heavy_tails(kind, proposal, seed):
     pn, f, z = _case(rng, kind)
     m = 400_000
     prop = proposal(pn)
+    gam = None if prop.gamma_shape is None else rng.standard_gamma(prop.gamma_shape, (1, 3, m))
     _, inc, _ = prop.propose(
         np.tile(f[None, :, None], (1, 1, m)), z[None], rng.normal(size=(1, 3, m)),
-        rng.random((1, m)),
+        rng.random((1, m)), gam,
     )  # fmt: skip
     w = np.exp(inc[0])
     ref, se_ref = brute_force_evidence(pn, f, z, rng, m)
@@ -196,6 +197,74 @@ def test_outlier_optimal_proposal_samples_the_exact_posterior(where):
     assert np.ptp(inc) == 0.0  # the weight p(z | x') does not depend on the sample
     if where == "outlier":
         np.testing.assert_allclose(mean, f, atol=6 * np.max(se))
+
+
+@pytest.mark.parametrize("where", ["inlier", "tail", "far"])
+def test_student_t_scale_mixture_samples_the_posterior(where):
+    """Under Student-t noise the weighted samples of the scale-mixture proposal have the
+    brute-force posterior's mean and covariance (self-normalised importance sampling from
+    the prior), for a typical reading, one 4 scales off and one 1e4 off (then the cloud
+    stays at the prediction: the outlier does not pull it)."""
+    task = make_task(1, noise="medium", noise_model="student_t")
+    pn = PoseNoise.from_task(task)
+    prop = OptimalGaussianProposal(pn)
+    assert prop.gamma_shape == 2.0  # (dof + 1) / 2 with dof = 3
+    f = np.array([12.0, 15.0, 0.4])
+    scale = np.sqrt(np.diag(pn.meas_cov) / 3.0)
+    shift = {"inlier": 0.7, "tail": 4.0, "far": 1e4}[where] * scale[0]
+    z = f + np.array([shift, -0.5 * scale[1], 0.3 * scale[2]])
+    rng = np.random.default_rng(17)
+    m = 400_000
+    x, inc, _ = prop.propose(
+        np.tile(f[None, :, None], (1, 1, m)), z[None], rng.normal(size=(1, 3, m)),
+        None, rng.standard_gamma(prop.gamma_shape, (1, 3, m)),
+    )  # fmt: skip
+    w = np.exp(inc[0] - inc[0].max())
+    w /= w.sum()
+    ess = 1.0 / np.sum(w * w)
+    assert ess > 0.3 * m  # the latent draws are close to their posterior: weights even
+    mean = x[0] @ w
+    d = x[0] - mean[:, None]
+    cov = (d * w) @ d.T
+    ref_mean, ref_cov, ref_ess = _brute_force_posterior(pn, f, z, rng)
+    se = np.sqrt(np.diag(ref_cov) / min(ess, ref_ess))
+    assert np.all(np.abs(mean - ref_mean) <= 6 * se), (mean, ref_mean, se)
+    np.testing.assert_allclose(cov, ref_cov, rtol=0.05, atol=0.03 * np.max(np.diag(ref_cov)))
+    if where == "far":
+        assert abs(mean[0] - f[0]) < 1e-3  # not pulled ~1e4 · Σ_k Σ_ν⁻¹ towards the reading
+
+
+def test_student_t_outlier_does_not_capture_opt_pf():
+    """Issue 13, acceptance 5: opt-pf at medium noise under Student-t, one robot reading
+    1e4 off: over the 50 steps after it the estimate is within 3 units of the truth in all
+    100 seeds, and the truth inside the estimate's 3σ ellipse in >= 97 % of seed-steps.
+    (The Gaussian proposal sent the mean ~800 units away with sd 0.0014.)"""
+    from estimators import OptimalParticleEstimator
+    from parts_env.env import PartsRearrangeEnv
+
+    inside = total = 0
+    worst = 0.0
+    for seed in range(100):
+        env = PartsRearrangeEnv(n_parts=1, noise="medium", noise_model="student_t")
+        obs, _ = env.reset(seed=seed)
+        est = OptimalParticleEstimator(n_particles=100)
+        est.reset(obs, env.task, rng=np.random.default_rng(seed))
+        rng = np.random.default_rng(1000 + seed)
+        for k in range(60):
+            action = np.concatenate([rng.uniform(-0.5, 0.5, 3), [-1.0]]).astype(np.float32)
+            obs, *_ = env.step(action)
+            if k == 9:
+                obs = {**obs, "observation": obs["observation"].copy()}
+                obs["observation"][0] += 1e4  # one reading 1e4 off (beyond the sensor range)
+            e = est.step(action, obs)
+            if k < 10:
+                continue
+            err = e.robot_mean[:2] - env.true_state().robot[:2]
+            worst = max(worst, float(np.hypot(*err)))
+            total += 1
+            inside += float(err @ np.linalg.solve(e.robot_cov[:2, :2], err)) <= 9.0
+    assert worst < 3.0, worst
+    assert inside / total >= 0.97, inside / total
 
 
 def test_outlier_mixture_proposal_requires_uniforms():
