@@ -24,6 +24,7 @@ from estimators.base import Estimate
 from leaderboard import crlb
 from leaderboard.consistency import excess_kurtosis, nees_metrics
 from leaderboard.episode import EpisodeResult, run_episode
+from leaderboard.isolation import is_remote
 from leaderboard.methods import OracleEstimator, build_estimator, build_policy
 from leaderboard.records import MethodSpec
 from leaderboard.suites import EpisodeSpec
@@ -219,6 +220,8 @@ def evaluate_episode(method: MethodSpec, episode: EpisodeSpec) -> dict[str, Any]
         extra: dict[str, Any] = {}
         if kurt:
             extra["kurtosis_excess"] = float(np.nanmean(kurt))
+        if is_remote(policy) or is_remote(estimator):
+            extra["isolation"] = "process"  # a plug-in ran in its own process
         return score(
             result,
             env.task,

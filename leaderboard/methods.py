@@ -13,10 +13,10 @@ import numpy as np
 
 from estimators.base import (
     Estimate,
-    accepted_keywords,
     make_estimator,
     resolve_estimator_class,
 )
+from leaderboard.isolation import accepted_kwargs, is_plugin, remote
 from leaderboard.runner import load_object
 from parts_env.task import Task
 
@@ -48,47 +48,57 @@ class OracleEstimator:
         return self._estimate()
 
 
-def _accepted(cls: Any, kwargs: dict[str, Any], explicit: dict[str, Any]) -> dict[str, Any]:
-    """Suite defaults the class accepts (:func:`estimators.base.accepted_keywords`), plus
-    every explicit (method) keyword: a method's own typo fails loudly, a suite default never
-    breaks an estimator that has no use for it."""
-    names = accepted_keywords(cls)
-    kept = kwargs if names is None else {k: v for k, v in kwargs.items() if k in names}
-    return {**kept, **explicit}
-
-
 def build_estimator(
-    spec: str, kwargs: dict[str, Any], env: Any, defaults: dict[str, Any] | None = None
+    spec: str,
+    kwargs: dict[str, Any],
+    env: Any,
+    defaults: dict[str, Any] | None = None,
+    *,
+    isolate: bool = True,
 ) -> Any:
     """The estimator of a method (``raw`` and the built-ins, third-party specs, ``oracle``).
 
     ``defaults`` (suite settings such as ``n_particles``) are passed only where the class
-    accepts them; ``kwargs`` (the method's own) always are, so a typo fails loudly.
+    accepts them; ``kwargs`` (the method's own) always are, so a typo fails loudly. A
+    third-party spec is built in its own process (:mod:`leaderboard.isolation`) unless
+    ``isolate`` is False; this process then never imports it.
     """
+    if isolate and is_plugin(spec):
+        return remote("estimator", spec, dict(kwargs), defaults)
     if spec == "oracle":
         return OracleEstimator(env)
     cls = resolve_estimator_class(spec)
-    return make_estimator(spec, **_accepted(cls, dict(defaults or {}), dict(kwargs)))
+    return make_estimator(spec, **accepted_kwargs(cls, dict(defaults or {}), dict(kwargs)))
 
 
 def build_policy(
-    spec: str, kwargs: dict[str, Any] | None = None, defaults: dict[str, Any] | None = None
+    spec: str,
+    kwargs: dict[str, Any] | None = None,
+    defaults: dict[str, Any] | None = None,
+    *,
+    isolate: bool = True,
 ) -> Any:
     """The policy of a method: ``nav``, ``module:Class``, ``path.py:Class`` or an SB3 model.
 
     ``defaults`` (a suite's ``[policy_defaults]``, e.g. the controller's ``placement`` rule)
-    go to a policy class that accepts them; ``kwargs`` (the method's own) always do.
+    go to a policy class that accepts them; ``kwargs`` (the method's own) always do. A
+    third-party class is built in its own process (:mod:`leaderboard.isolation`) unless
+    ``isolate`` is False.
     """
     kwargs = dict(kwargs or {})
+    if isolate and is_plugin(spec):
+        return remote("policy", spec, kwargs, defaults)
     if spec == "nav":
         from baselines.nav import NavigationController
 
-        return NavigationController(**_accepted(NavigationController, dict(defaults or {}), kwargs))
+        return NavigationController(
+            **accepted_kwargs(NavigationController, dict(defaults or {}), kwargs)
+        )
     if spec.endswith(".zip") or (":" not in spec):
         from baselines.rl.policy import load_policy  # optional extra
 
         return load_policy(spec, **kwargs)
     obj = load_object(spec)
     if isinstance(obj, type):
-        return obj(**_accepted(obj, dict(defaults or {}), kwargs))
+        return obj(**accepted_kwargs(obj, dict(defaults or {}), kwargs))
     return obj

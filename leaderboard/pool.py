@@ -31,7 +31,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["GRACE_S", "EpisodePool"]
+__all__ = ["GRACE_S", "EpisodePool", "die_with_parent"]
 
 #: Seconds past an episode's budget before its worker is killed (the in-process alarm gets
 #: this long to end the episode cleanly first).
@@ -45,7 +45,7 @@ Job = tuple[Any, float, Callable[..., Any], tuple[Any, ...]]
 Result = dict[str, Any]
 
 
-def _die_with_parent(parent: int) -> None:
+def die_with_parent(parent: int) -> None:
     """Make this process exit when ``parent`` does (PDEATHSIG on Linux, plus a watchdog)."""
     if sys.platform.startswith("linux"):
         with contextlib.suppress(OSError, AttributeError):
@@ -66,7 +66,7 @@ def _die_with_parent(parent: int) -> None:
 def _worker_main(conn: mpc.Connection, parent: int) -> None:
     """A worker's loop: receive ``(fn, args)``, send ``fn(*args)`` back; exit on ``None`` or
     when the parent's end of the pipe closes."""
-    _die_with_parent(parent)
+    die_with_parent(parent)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides what Ctrl-C stops
     while True:
         try:
@@ -148,7 +148,11 @@ class EpisodePool:
     def _spawn(self) -> _Worker:
         parent_end, child_end = self._ctx.Pipe(duplex=True)
         proc = self._ctx.Process(
-            target=_worker_main, args=(child_end, os.getpid()), daemon=True, name="episode-worker"
+            # not daemonic: a worker starts its plug-ins' servers (leaderboard.isolation)
+            target=_worker_main,
+            args=(child_end, os.getpid()),
+            daemon=False,
+            name="episode-worker",
         )
         proc.start()
         child_end.close()
