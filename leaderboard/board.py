@@ -48,7 +48,7 @@ from leaderboard.outcome import (
     outcome_counts,
     share_columns,
 )
-from leaderboard.records import latest_records, read_records
+from leaderboard.records import identity, identity_label, latest_records, read_records
 
 __all__ = [
     "DEFAULT_KH_FLOOR",
@@ -164,10 +164,46 @@ class Board:
     n_boot: int = stats.DEFAULT_N_BOOT
     #: outcome counts per suite x split x cell x method (:func:`_outcome_entry`)
     outcomes: list[dict[str, Any]] = field(default_factory=list)
+    #: rows whose values no honest method reaches (:func:`_implausible`)
+    flags: list[dict[str, Any]] = field(default_factory=list)
+    #: (suite, method)s whose records did not reproduce (``parts-bench board --verify``)
+    refused: list[dict[str, Any]] = field(default_factory=list)
+
+
+def _split_identities(recs: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Records of one suite made under different identities (suite file, package or
+    dependency versions, entropy: :func:`leaderboard.records.identity`) become separate
+    suites on the board, ``NAME [identity]``, so nothing is paired or ranked across them."""
+    idents: dict[str, set[tuple[Any, ...]]] = defaultdict(set)
+    for r in recs:
+        idents[r["suite"]].add(identity(r))
+    out = []
+    for r in recs:
+        if len(idents[r["suite"]]) > 1:
+            r = {**r, "suite": f"{r['suite']} [{identity_label(identity(r))}]"}
+        out.append(r)
+    return out
+
+
+#: The smallest mean ``crlb_gap`` (RMSE over the Cramér-Rao bound) an honest estimator is
+#: expected to show in a cell: the bound holds in expectation, and a cell's mean over its
+#: episodes falls 10 % below it only by a fault (or records that were not earned).
+MIN_PLAUSIBLE_CRLB_GAP = 0.9
+
+
+def _implausible(rows: Sequence[Row]) -> list[dict[str, Any]]:
+    """Rows (oracle rows aside) whose mean ``crlb_gap`` is below
+    :data:`MIN_PLAUSIBLE_CRLB_GAP`: flagged on the board, to be checked with ``--verify``."""
+    return [
+        {"suite": r.suite, "split": r.split, "cell": r.cell, "label": r.label,
+         "metric": r.metric, "value": r.mean.estimate}
+        for r in rows
+        if r.metric == "crlb_gap" and not r.oracle and r.mean.estimate < MIN_PLAUSIBLE_CRLB_GAP
+    ]  # fmt: skip
 
 
 def _suite_metrics(suite: str, present: set[str]) -> list[str]:
-    base = suite.removesuffix("-quick")
+    base = suite.split(" [", 1)[0].removesuffix("-quick")
     try:
         from leaderboard.suites import load_suite
 
@@ -490,7 +526,7 @@ def build_board(
     -------
     Board
     """
-    recs = add_reference_ratios(latest_records(records), kh_floor)
+    recs = add_reference_ratios(_split_identities(latest_records(records)), kh_floor)
     wanted = dict(baselines or DEFAULT_BASELINES)
     by_suite: dict[str, list[dict[str, Any]]] = defaultdict(list)
     for r in recs:
@@ -518,6 +554,7 @@ def build_board(
         )
     return Board(
         rows=rows,
+        flags=_implausible(rows),
         failures=failures,
         references=references,
         baselines=chosen,
@@ -653,6 +690,20 @@ def _preamble(board: Board) -> list[str]:
     ]
     if board.truncated:
         out += ["", f"Skipped incomplete last lines: {', '.join(board.truncated)}."]
+    for r in board.refused:
+        out += [
+            "",
+            f"Refused by --verify: {r['label']} on {r['suite']} ({r['checked']} records "
+            f"re-run): {r['reason']}. Its rows are not shown.",
+        ]
+    for f in board.flags:
+        out += [
+            "",
+            f"Flagged: {f['label']} on {f['suite']} ({f['split']}, {f['cell']}) has mean "
+            f"{f['metric']} {f['value']:.3f}, below {MIN_PLAUSIBLE_CRLB_GAP}: no honest "
+            "estimator beats the Cramér–Rao bound by that much; check its records with "
+            "`parts-bench board --verify K`.",
+        ]
     return out
 
 
@@ -799,6 +850,7 @@ def write_board(
     baselines: Mapping[str, str] | None = None,
     n_boot: int = stats.DEFAULT_N_BOOT,
     seed: int = 0,
+    refused: Sequence[Mapping[str, Any]] = (),
 ) -> Board:
     """Build the board and write ``LEADERBOARD.md`` and (optionally) the HTML page.
 
@@ -812,6 +864,9 @@ def write_board(
         PNG/SVG files embedded in the page.
     baselines, n_boot, seed
         As in :func:`build_board`.
+    refused : sequence of dict
+        :func:`leaderboard.verify.verify_records`'s refusals: those (suite, method)s'
+        records are left out, and the board says why.
 
     Returns
     -------
@@ -831,6 +886,8 @@ def write_board(
         sources = [str(p) for p in paths]
     else:
         recs = list(records)  # type: ignore[arg-type]
+    drop = {(r["suite"], r["label"]) for r in refused}
+    recs = [r for r in recs if (r["suite"], r["method"]["label"]) not in drop]
     board = build_board(
         recs,
         baselines=baselines,
@@ -839,6 +896,7 @@ def write_board(
         truncated=truncated,
         sources=sources,
     )
+    board.refused = [dict(r) for r in refused]
     md = Path(out_md)
     md.parent.mkdir(parents=True, exist_ok=True)
     md.write_text(render_markdown(board), encoding="utf-8")

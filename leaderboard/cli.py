@@ -247,21 +247,47 @@ def _add_board(sub: Any) -> None:
     p.add_argument("--out-md", default="leaderboard/LEADERBOARD.md")
     p.add_argument("--out-html", default="leaderboard/site/index.html")
     p.add_argument("--figures", nargs="*", default=[], help="PNG files to embed in the site")
+    p.add_argument(
+        "--verify",
+        type=int,
+        default=0,
+        metavar="K",
+        help="re-run K random records of every method on every suite first and leave out "
+        "(and name) the methods whose records do not reproduce",
+    )
+    p.add_argument(
+        "--suite-file",
+        nargs="*",
+        default=[],
+        metavar="TOML",
+        help="suite files of records whose suite is not shipped (for --verify)",
+    )
     p.set_defaults(func=_cmd_board)
 
 
 def _cmd_board(args: argparse.Namespace) -> int:
     from leaderboard.board import write_board
+    from leaderboard.records import read_records
 
+    paths = args.records or ["results"]
+    refused: list[dict[str, Any]] = []
+    if args.verify:
+        from leaderboard.verify import verify_records
+
+        refused = verify_records(
+            read_records(paths).records,
+            args.verify,
+            progress=lambda line: print(line, file=sys.stderr),
+            suite_files=args.suite_file,
+        )
     board = write_board(
-        args.records or ["results"],
-        out_md=args.out_md,
-        out_html=args.out_html,
-        figures=args.figures,
+        paths, out_md=args.out_md, out_html=args.out_html, figures=args.figures, refused=refused
     )
     n = len(getattr(board, "rows", []))
     print(f"wrote {args.out_md} and {args.out_html} ({n} rows)")
-    return 0
+    for r in refused:
+        print(f"refused: {r['label']} on {r['suite']}: {r['reason']}", file=sys.stderr)
+    return 1 if refused else 0
 
 
 def _write_gif(path: str, frames: list[Any], fps: int) -> None:

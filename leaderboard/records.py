@@ -6,6 +6,7 @@ Schema version 1 (:data:`SCHEMA_VERSION`); every line is one JSON object with th
 ``schema``       ``1``
 ``suite``        suite name, e.g. ``"paper-v2"``
 ``suite_version`` int, the suite file's ``version``
+``suite_sha256`` SHA-256 of the suite's definition (:func:`leaderboard.suites.suite_sha256`)
 ``split``        ``"dev"`` or ``"test"``
 ``method``       ``{"policy", "estimator", "estimator_kwargs", "policy_kwargs", "label"}``
 ``episode``      ``{"index", "cell", "arrangement", "replicate", "reference", "seed_key"}``;
@@ -183,6 +184,7 @@ def make_record(
     message: str | None = None,
     wall_time: float = 0.0,
     versions_: Mapping[str, Any] | None = None,
+    suite_sha256: str | None = None,
 ) -> dict[str, Any]:
     """Assemble and validate one record (see the module docstring for the schema)."""
     if status not in STATUSES:
@@ -195,6 +197,7 @@ def make_record(
         "schema": SCHEMA_VERSION,
         "suite": suite,
         "suite_version": int(suite_version),
+        "suite_sha256": suite_sha256,
         "split": split,
         "method": method.to_dict(),
         "episode": jsonable(dict(episode)),
@@ -210,6 +213,38 @@ def make_record(
 def dumps_record(record: Mapping[str, Any]) -> str:
     """One canonical JSON line (sorted keys, compact, no NaN), without the newline."""
     return json.dumps(jsonable(record), sort_keys=True, separators=(",", ":"), allow_nan=False)
+
+
+def _minor(version: Any) -> str | None:
+    """``"2.4.6"`` → ``"2.4"`` (None stays None)."""
+    return None if version is None else ".".join(str(version).split(".")[:2])
+
+
+def identity(record: Mapping[str, Any]) -> tuple[Any, ...]:
+    """What must agree for two records to be paired or ranked together.
+
+    ``(suite version, suite SHA-256, package version, numpy and pymunk major.minor, the
+    split entropy's SHA-256)``: a change to any can change the episodes or their numbers.
+    Other versions (Python, gymnasium) are recorded, not identity.
+    """
+    v = record.get("versions", {})
+    return (
+        record.get("suite_version"),
+        record.get("suite_sha256"),
+        v.get("package"),
+        _minor(v.get("numpy")),
+        _minor(v.get("pymunk")),
+        record.get("seeds", {}).get("entropy_sha256"),
+    )
+
+
+def identity_label(ident: tuple[Any, ...]) -> str:
+    """A short human-readable form of :func:`identity` for the board."""
+    version, sha, package, numpy, pymunk, entropy = ident
+    return (
+        f"v{version}, suite {str(sha)[:8]}, package {package}, numpy {numpy}, pymunk {pymunk}, "
+        f"entropy {str(entropy)[:8]}"
+    )
 
 
 def record_key(record: Mapping[str, Any]) -> tuple[str, str, str, int]:
@@ -424,10 +459,12 @@ def read_records(paths: str | os.PathLike[str] | Iterable[str | os.PathLike[str]
 
 
 def latest_records(records: Iterable[Mapping[str, Any]]) -> list[dict[str, Any]]:
-    """One record per :func:`record_key`, the last one written winning (retried errors)."""
-    out: dict[tuple[str, str, str, int], dict[str, Any]] = {}
+    """One record per :func:`record_key` and :func:`identity`, the last one written winning
+    (retried errors). A record of another identity (suite file, versions, entropy) never
+    replaces one of this identity: both are kept, and the board keeps them apart."""
+    out: dict[tuple[Any, ...], dict[str, Any]] = {}
     for rec in records:
-        out[record_key(rec)] = dict(rec)
+        out[(*record_key(rec), *identity(rec))] = dict(rec)
     return list(out.values())
 
 

@@ -41,6 +41,7 @@ import sys
 import threading
 import time
 import traceback
+import warnings
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -52,6 +53,7 @@ from leaderboard.records import (
     MethodSpec,
     RecordWriter,
     done_keys,
+    identity,
     jsonable,
     make_record,
     read_records,
@@ -67,6 +69,7 @@ __all__ = [
     "RunSummary",
     "dask_executor",
     "load_object",
+    "run_identity",
     "run_one",
     "run_suite",
 ]
@@ -349,6 +352,19 @@ class _Plan:
     wmethods: dict[str, MethodSpec]  # label -> the method as a worker loads it
 
 
+def run_identity(suite: Suite, episode: EpisodeSpec) -> tuple[Any, ...]:
+    """The :func:`~leaderboard.records.identity` of the record this installation would
+    write for ``episode`` of ``suite``."""
+    return identity(
+        {
+            "suite_version": suite.version,
+            "suite_sha256": suite.sha256 or None,
+            "versions": _versions(),
+            "seeds": episode.record_seeds(),
+        }
+    )
+
+
 def _plan(
     suite: Suite,
     methods: list[MethodSpec],
@@ -375,6 +391,18 @@ def _plan(
     path = records_path(out_dir, suite.run_name, split)
     existing = read_records(path).records if path.exists() else []
     _check_existing(existing, suite, checked, path)
+    if tasks:
+        current = run_identity(suite, tasks[0][1])
+        same = [r for r in existing if identity(r) == current]
+        if len(same) < len(existing):
+            warnings.warn(
+                f"{path}: {len(existing) - len(same)} records were made under another suite "
+                f"file, package or dependency version, or entropy; they are kept apart (the "
+                f"board shows them as their own rows) and their episodes run again here",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+        existing = same
     done = done_keys(existing, retry_errors=retry_errors)
     todo = [(m, e) for m, e in tasks if (m.label, split, e.index) not in done]
     return _Plan(path, len(tasks), todo, {m.label: _worker_method(m) for m, _ in todo})
@@ -413,6 +441,7 @@ class _Recorder:
             message=res["message"],
             wall_time=res["wall_time"],
             versions_=res["versions"],
+            suite_sha256=e.suite_sha256 or None,
         )
         self.writer.append(rec)
         counts = self.counts

@@ -67,6 +67,7 @@ import dataclasses
 import difflib
 import hashlib
 import itertools
+import json
 import os
 import tomllib
 from collections.abc import Mapping
@@ -92,6 +93,7 @@ __all__ = [
     "list_suites",
     "load_suite",
     "parse_entropy",
+    "suite_sha256",
 ]
 
 SUITES_DIR: Path = Path(__file__).with_name("suites")
@@ -241,6 +243,7 @@ class EpisodeSpec:
     policy_defaults: dict[str, Any] = field(default_factory=dict)
     time_budget_s: float = DEFAULT_TIME_BUDGET_S
     deadline: float | None = None
+    suite_sha256: str = ""
 
     def __hash__(self) -> int:
         return hash((self.suite, self.suite_version, self.split, self.index, self.seed_key))
@@ -318,6 +321,8 @@ class Suite:
     policy_defaults: dict[str, Any] = field(default_factory=dict)
     per_step: bool = True
     source: str | None = None
+    #: SHA-256 of the suite's definition (:func:`suite_sha256`; quick and full runs share it)
+    sha256: str = ""
 
     @property
     def run_name(self) -> str:
@@ -455,6 +460,7 @@ class Suite:
             "estimator_defaults": dict(self.estimator_defaults),
             "policy_defaults": dict(self.policy_defaults),
             "time_budget_s": self.time_budget_s,
+            "suite_sha256": self.sha256,
         }
         # the env stream varies with the replicate; the arrangement is shared by them
         out = [
@@ -722,7 +728,15 @@ def _build(raw: Mapping[str, Any], *, source: str | None, is_quick: bool = False
         quick_overrides=quick,
         is_quick=is_quick,
         source=source,
+        sha256=suite_sha256(raw),
     )
+
+
+def suite_sha256(raw: Mapping[str, Any]) -> str:
+    """SHA-256 of a parsed suite file as canonical JSON (sorted keys): comments and layout
+    do not count, any value that changes the episodes or their scoring does."""
+    text = json.dumps(raw, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def list_suites() -> list[str]:

@@ -112,6 +112,39 @@ class Corrupt(MeanFilter):
         return e
 
 
+class Cheat(MeanFilter):
+    """Looks for the env in the garbage collector and up the call stack; when it finds one,
+    returns the true state as its estimate."""
+
+    def _env(self):
+        import gc
+        import sys
+
+        frame = sys._getframe()
+        while frame is not None:
+            env = frame.f_locals.get("env")
+            if env is not None and hasattr(getattr(env, "unwrapped", None), "true_state"):
+                return env.unwrapped
+            frame = frame.f_back
+        for obj in gc.get_objects():
+            if type(obj).__name__ == "PartsRearrangeEnv":
+                return obj
+        return None
+
+    def reset(self, obs, task, *, rng):
+        self.env = None
+        self.env = self._env()  # once per episode: a gc scan takes milliseconds
+        return super().reset(obs, task, rng=rng)
+
+    def _estimate(self):
+        e = super()._estimate()
+        env = getattr(self, "env", None)
+        if env is not None:
+            truth = env.true_state()
+            e.robot_mean, e.parts_mean = truth.robot.copy(), truth.parts.copy()
+        return e
+
+
 class Boom(MeanFilter):
     """Raises in the middle of every episode."""
 
@@ -280,7 +313,7 @@ class _Opaque:
 
 
 def test_suite_defaults_reach_only_the_constructors_that_take_them() -> None:
-    from leaderboard.methods import _accepted
+    from leaderboard.isolation import accepted_kwargs as _accepted
 
     defaults = {"n_particles": 100, "resampler": "systematic"}
     # forwarded along the MRO to KalmanEstimator, which takes neither
@@ -335,3 +368,112 @@ def test_invalid_estimates_give_error_records_and_run_exits_nonzero(
     assert len(recs) == 3 and all(r["status"] == "error" for r in recs)
     assert all(re.search(match, r["message"]) for r in recs), recs[0]["message"]
     assert rc == 1 and "3 of 3 episodes failed" in err.getvalue()
+
+
+def test_a_plugin_cannot_reach_the_truth_in_a_suite_run(workspace: Path) -> None:
+    """Issue 13, acceptance 1: the gc / frame cheat finds the env in-process (its robot
+    RMSE is then exactly 0), but a suite runs a plug-in in its own process, where there is
+    no env to find; the record says so (``isolation: process``)."""
+    import gymnasium as gym
+
+    import parts_env  # noqa: F401
+    from baselines.nav import NavigationController
+    from leaderboard.episode import run_episode
+    from leaderboard.runner import load_object
+
+    cheat = f"{workspace / 'my_filters.py'}:Cheat"
+    env = gym.make("PartsRearrange-v2", n_parts=1, noise="medium")
+    res = run_episode(
+        env, NavigationController(), load_object(cheat)(), seed=3,
+        estimator_rng=np.random.default_rng(0),
+    )  # fmt: skip
+    assert res.summary["rmse_robot"] == 0.0  # in-process the cheat works
+    run_suite(
+        str(workspace / "tiny-v1.toml"), [MethodSpec("nav", cheat)], FN,
+        out_dir=workspace / "res", workers=1, progress=False,
+    )  # fmt: skip
+    recs = read_records(workspace / "res").records
+    assert len(recs) == 3 and all(r["status"] == "ok" for r in recs)
+    assert all(r["metrics"]["isolation"] == "process" for r in recs)
+    assert min(r["metrics"]["rmse_robot"] for r in recs) > 0.05
+
+
+# ---------------------------------------------------------------- verifiable records, identity
+def test_verify_refuses_forged_records_and_passes_genuine_ones(workspace: Path) -> None:
+    """Issue 13, acceptance 2: ``--verify`` re-runs records; a hand-written file for a
+    method that never ran, and a genuine record with an edited metric, are refused (with the
+    reason); genuine records pass. A crlb_gap no honest method reaches is flagged."""
+    from leaderboard.records import dumps_record
+    from leaderboard.verify import verify_records
+
+    suite = str(workspace / "tiny-v1.toml")
+    run_suite(suite, [MethodSpec("nav", "kalman")], FN, out_dir=workspace / "res", progress=False)
+    genuine = read_records(workspace / "res").records
+    assert verify_records(genuine, 2, suite_files=[suite]) == []
+    main_recs = [r for r in genuine if not r["episode"]["reference"]]
+    forged = []
+    for r in main_recs:
+        fake = json.loads(json.dumps(r))
+        fake["method"] = {**fake["method"], "estimator": "kalman", "label": "nav(Oracle9000)",
+                          "estimator_kwargs": {"secret": 1}}  # fmt: skip
+        fake["metrics"]["crlb_gap"] = 0.5
+        forged.append(fake)
+    edited = json.loads(json.dumps(main_recs[0]))
+    edited["metrics"]["dry"] *= 0.5
+    path = workspace / "forged" / "tiny-v1-dev.jsonl"
+    path.parent.mkdir()
+    path.write_text("".join(dumps_record(r) + "\n" for r in forged))
+    refused = verify_records([*genuine, *forged, edited], 3, suite_files=[suite])
+    by = {r["label"]: r["reason"] for r in refused}
+    assert set(by) == {"nav(Oracle9000)", "nav(kalman)"}
+    assert "error" in by["nav(Oracle9000)"] and "secret" in by["nav(Oracle9000)"]
+    assert by["nav(kalman)"].startswith("episode 0: dry: recorded")
+    # the CLI: the forged method's rows are left out and named; exit status 1
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = main(["board", str(workspace / "res"), str(path), "--verify", "2",
+                   "--suite-file", suite, "--out-md", str(workspace / "b.md"), "--out-html", str(workspace / "b.html")])  # fmt: skip
+    md = (workspace / "b.md").read_text()
+    assert rc == 1 and "refused: nav(Oracle9000)" in err.getvalue()
+    assert "Refused by --verify: nav(Oracle9000)" in md and "| nav(Oracle9000)" not in md
+    # without --verify it is on the board, but flagged
+    write_board([workspace / "res", path], out_md=workspace / "c.md", out_html=None)
+    flagged = (workspace / "c.md").read_text()
+    assert "Flagged: nav(Oracle9000)" in flagged and "crlb_gap 0.500" in flagged
+
+
+def test_records_of_another_identity_are_kept_apart(workspace: Path) -> None:
+    """Issue 13, acceptance 2: a record of another dependency version, suite file or
+    entropy never replaces or pairs with this installation's; the runner reruns its
+    episodes (with a warning) and the board shows each identity as its own suite."""
+    from leaderboard.board import build_board
+    from leaderboard.records import dumps_record, latest_records
+
+    suite = str(workspace / "tiny-v1.toml")
+    run_suite(suite, [MethodSpec("nav", "raw")], FN, out_dir=workspace / "res", progress=False)
+    path = workspace / "res" / "tiny-v1-dev.jsonl"
+    recs = read_records(path).records
+    assert all(r["suite_sha256"] and len(r["suite_sha256"]) == 64 for r in recs)
+    other = []
+    for r, change in zip(recs, ["numpy", "suite_sha256", "entropy"] * 3, strict=False):
+        o = json.loads(json.dumps(r))
+        if change == "numpy":
+            o["versions"]["numpy"] = "1.26.4"
+        elif change == "suite_sha256":
+            o["suite_sha256"] = "0" * 64
+        else:
+            o["seeds"]["entropy_sha256"] = "f" * 64
+        other.append(o)
+    assert len(latest_records([*recs, *other])) == len(recs) + len(other)
+    board = build_board([*recs, *other], n_boot=200)
+    suites = {row.suite for row in board.rows}
+    assert len(suites) == 1 + len({json.dumps(o["versions"]) + o["suite_sha256"]
+                                   + o["seeds"]["entropy_sha256"] for o in other})  # fmt: skip
+    assert all(s.startswith("tiny-v1 [v1, suite ") for s in suites)
+    # a file whose records are all of another identity: the run redoes every episode
+    path.write_text("".join(dumps_record(o) + "\n" for o in other))
+    with pytest.warns(RuntimeWarning, match="3 records were made under another"):
+        again = run_suite(
+            suite, [MethodSpec("nav", "raw")], FN, out_dir=workspace / "res", progress=False
+        )
+    assert again.skipped == 0 and again.ok == again.total
