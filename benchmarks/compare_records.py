@@ -24,18 +24,21 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 
-def _load(path: str) -> dict[tuple[str, str], dict[int, dict]]:
+def _load(path: str) -> dict[tuple[str, str], dict[tuple[int, int], dict]]:
     from leaderboard.outcome import record_outcome
     from leaderboard.records import latest_records, read_records
 
-    out: dict[tuple[str, str], dict[int, dict]] = defaultdict(dict)
+    out: dict[tuple[str, str], dict[tuple[int, int], dict]] = defaultdict(dict)
     for r in latest_records(read_records(path).records):
         if r.get("status") != "ok" or r["episode"].get("reference"):
             continue
-        cell = json.dumps({k: v for k, v in sorted(r["episode"]["cell"].items()) if k == "noise"})
+        ep = r["episode"]
+        # the whole cell (every grid axis: noise, difficulty, noise model, ...), and the
+        # episode within it (arrangement, replicate): only the same episode is paired
+        cell = json.dumps(dict(sorted(ep["cell"].items())))
         m = dict(r["metrics"])
         m["outcome"] = record_outcome(r["metrics"])
-        out[(r["method"]["label"], cell)][int(r["episode"]["arrangement"])] = m
+        out[(r["method"]["label"], cell)][(int(ep["arrangement"]), int(ep["replicate"]))] = m
     return out
 
 
