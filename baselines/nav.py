@@ -9,7 +9,8 @@ state (the raw observation, or a filter's output): the controller never sees the
 Events (the seed leaves them unspecified: these are the project's). The task's tolerances
 (``goal_tol``, the grasp rule) live in the :class:`~parts_env.task.Task`; the controller's own
 (``grasp_gap``, ``release_fraction``, ``unplace_tol``, ``stall_window``, ``stall_progress``,
-the placement probabilities) are its keyword arguments:
+the placement probabilities, and the navigation law's exponents and gains, ``law``, a
+:class:`~parts_env.law.LawParams`) are its keyword arguments:
 
 * **grasp**: in engage, when the estimated gap ``||r̂ − b̂_i|| − c_ri <= grasp_gap`` and the
   bearing error is within half of ``grasp_half_angle``, close the gripper. If the next
@@ -45,7 +46,8 @@ the placement probabilities) are its keyword arguments:
   long compared with the estimate noise keeps the rule working under noise.
 * **escape** (ours; the seed's potentials have spurious minima behind clusters of placed parts
   and next to walls): every stall on part ``i`` doubles the exponents ``k2, k3`` of part
-  ``i``'s subtasks, up to ``2**MAX_BOOST`` times. By Rimon & Koditschek (1992) a large enough
+  ``i``'s subtasks (a boosted copy of the controller's ``LawParams``; the task is never
+  copied), up to ``2**MAX_BOOST`` times. By Rimon & Koditschek (1992) a large enough
   exponent removes the spurious minima of ``γ^k/β``; the boost is reset when ``i`` is placed.
 
 The controller holding a part it did not target (a grasp that took a neighbour) simply moves
@@ -56,6 +58,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Mapping
 from typing import Any, Literal
 
 import numpy as np
@@ -65,6 +68,7 @@ from estimators.belief import prob_within_disk, resolution_sd
 from parts_env import control
 from parts_env.control import Subtask
 from parts_env.geometry import heading_vector, wrap_angle
+from parts_env.law import LAW_FIELDS, LawParams
 from parts_env.potentials import next_part
 from parts_env.spaces import split_observation
 from parts_env.task import Task
@@ -124,6 +128,22 @@ def _check_arguments(
             raise ValueError(f"{name} must be a finite float >= 0, got {value!r}")
 
 
+def _law_argument(law: LawParams | Mapping[str, Any] | None) -> LawParams | None:
+    """The ``law`` argument of :class:`NavigationController` as a :class:`LawParams` (a
+    mapping, e.g. from a method's JSON ``policy_kwargs``, gives its fields)."""
+    if law is None or isinstance(law, LawParams):
+        return law
+    if not isinstance(law, Mapping):
+        raise TypeError(
+            f"law must be a parts_env.law.LawParams, a mapping of its fields or None, got "
+            f"{type(law).__name__}"
+        )
+    unknown = sorted(set(law) - set(LAW_FIELDS))
+    if unknown:
+        raise TypeError(f"unknown LawParams field(s) {unknown} in law; valid: {list(LAW_FIELDS)}")
+    return LawParams(**law)
+
+
 class NavigationController:
     """Event-driven navigation-function controller (implements :class:`baselines.Policy`).
 
@@ -150,9 +170,16 @@ class NavigationController:
     stall_window, stall_progress : int, float
         Progress is averaged over windows of ``stall_window`` steps; a window whose mean is
         not ``stall_progress`` below the previous one's is a stall.
+    law : LawParams, mapping or None
+        The navigation law's exponents, gains and options (a mapping gives
+        :class:`~parts_env.law.LawParams` fields); ``k2``/``k3`` left ``None`` take the
+        defaults for the task's number of parts at :meth:`reset`. None: the defaults.
 
     Attributes
     ----------
+    law : LawParams or None
+        The law of the episode (resolved for its task at :meth:`reset`; before the first
+        reset, the ``law`` argument); the escape rule boosts copies of it, never it.
     phase : {"select", "engage", "move", "wait", "done"}
         Current phase ("wait": only parts whose placement is still being verified are left;
         "done": every part is placed, or given up, by the placement rule).
@@ -194,6 +221,7 @@ class NavigationController:
         unplace_tol: float = 1.0,
         stall_window: int = 60,
         stall_progress: float = 0.05,
+        law: LawParams | Mapping[str, Any] | None = None,
     ) -> None:
         _check_arguments(
             placement=placement, place_prob=place_prob, doubt_prob=doubt_prob,
@@ -219,6 +247,8 @@ class NavigationController:
         #: steps over which progress is averaged, and the least decrease between windows
         self.stall_window = int(stall_window)
         self.stall_progress = float(stall_progress)
+        self._law_arg = _law_argument(law)
+        self.law: LawParams | None = self._law_arg
         self._attempts: dict[int, int] = {}
         self._given_up: set[int] = set()
         self._todo: set[int] = set()
@@ -238,8 +268,8 @@ class NavigationController:
         self._grasp_offset = 0.0
         self._placed: set[int] = set()
         self._boost: dict[int, int] = {}
-        self._law_tasks: dict[int, Task] = {}
-        self._law_task: Task | None = None
+        self._laws: dict[int, LawParams] = {}  # the law per boost level (0: self.law)
+        self._law_now: LawParams | None = None
         self._cooldown = 0
         self._step = 0
         self._progress: list[float] = []
@@ -255,7 +285,10 @@ class NavigationController:
                 f"unplace_tol must be >= the task's goal_tol={task.goal_tol}, got "
                 f"{self.unplace_tol!r} (NavigationController(unplace_tol=...))"
             )
+        arg = self._law_arg
+        base = arg.resolved(task.n_parts) if arg is not None else LawParams.for_task(task)
         self._task = task
+        self.law = base
         self.phase = "select"
         self.target = None
         self.subtask = None
@@ -265,8 +298,8 @@ class NavigationController:
         self._grasp_offset = 0.0
         self._placed = set()
         self._boost = {}
-        self._law_tasks = {0: task}
-        self._law_task = task
+        self._laws = {0: base}
+        self._law_now = base
         self._cooldown = 0
         self._step = 0
         self._skip.clear()
@@ -379,7 +412,7 @@ class NavigationController:
             return poses.copy()
         b = self._parts if parts is None else np.asarray(parts, dtype=float)
         shift = self._frame_shift()
-        out = control.closed_loop_map(poses + shift, b, self._law(), self.subtask)
+        out = control.closed_loop_map(poses + shift, b, self.task, self._law(), self.subtask)
         out[:, 2] = wrap_angle(out[:, 2] - shift[2])
         return out
 
@@ -393,7 +426,9 @@ class NavigationController:
             return eye
         b = self._parts if parts is None else np.asarray(parts, dtype=float)
         shift = self._frame_shift()
-        jac = control.nav_displacement_jacobian(poses + shift, b, self._law(), self.subtask)
+        jac = control.nav_displacement_jacobian(
+            poses + shift, b, self.task, self._law(), self.subtask
+        )
         return eye + jac
 
     def _frame_shift(self) -> NDArray[np.float64]:
@@ -421,8 +456,8 @@ class NavigationController:
         i = self.target
         self.phase = "engage"
         self.subtask = Subtask("engage", i)
-        self._law_task = self._boosted(i)
-        delta = control.nav_displacement(pose[None, :], parts, self._law_task, self.subtask)[0]
+        self._law_now = self._boosted(i)
+        delta = control.nav_displacement(pose[None, :], parts, task, self._law_now, self.subtask)[0]
         offset = parts[i] - pose[:2]
         gap = float(np.hypot(*offset)) - float(task.robot_part_contact[i])
         bearing_err = float(wrap_angle(math.atan2(offset[1], offset[0]) - pose[2]))
@@ -499,9 +534,9 @@ class NavigationController:
         if onto is not None:
             return onto
         self.subtask = Subtask("move", held, d)
-        self._law_task = self._boosted(held)
+        self._law_now = self._boosted(held)
         delta = control.nav_displacement(
-            gripper_pose[None, :], parts, self._law_task, self.subtask
+            gripper_pose[None, :], parts, task, self._law_now, self.subtask
         )[0]
         return self._action(delta, grip=True)
 
@@ -689,10 +724,10 @@ class NavigationController:
             dist = [float(np.hypot(*(parts[j] - pose[:2]))) for j in again]
             i: int | None = again[int(np.argmin(dist))]
         else:
-            i = next_part(parts, self.task, exclude=skipped, candidates=todo)
+            i = next_part(parts, self.task, self._law_at(0), exclude=skipped, candidates=todo)
         if i is None and self._skip and todo:
             self._skip.clear()
-            i = next_part(parts, self.task, candidates=todo)
+            i = next_part(parts, self.task, self._law_at(0), candidates=todo)
         if i != self.target:
             self._start_subtask()
         self.target = i
@@ -705,19 +740,24 @@ class NavigationController:
         self._grasp_distance = None
         self._start_subtask()
 
-    def _law(self) -> Task:
-        """The task (with boosted exponents) of the law that produced the last action."""
-        return self._law_task if self._law_task is not None else self.task
+    def _law(self) -> LawParams:
+        """The law (with boosted exponents) that produced the last action."""
+        return self._law_now if self._law_now is not None else self._law_at(0)
 
-    def _boosted(self, i: int) -> Task:
-        """The task whose exponents the escape rule uses for part ``i``."""
-        n = self._boost.get(i, 0)
-        law = self._law_tasks.get(n)
+    def _boosted(self, i: int) -> LawParams:
+        """The law whose exponents the escape rule uses for part ``i``."""
+        return self._law_at(self._boost.get(i, 0))
+
+    def _law_at(self, n: int) -> LawParams:
+        """The episode's law with ``k2, k3`` doubled ``n`` times (made once per level)."""
+        law = self._laws.get(n)
         if law is None:
-            base = self.task
+            base = self._laws.get(0)
+            if base is None:
+                raise RuntimeError("call reset(obs, task) before act()")
             assert base.k2 is not None and base.k3 is not None
             law = base.replace(k2=base.k2 * 2**n, k3=base.k3 * 2**n)
-            self._law_tasks[n] = law
+            self._laws[n] = law
         return law
 
     def _abandon(self, i: int, why: str) -> None:

@@ -11,10 +11,10 @@ move: ``ψ_i`` of the pose, :mod:`parts_env.potentials`) the displacement per co
 ``Δ(x) = τ·u(x)``, the direction of ``−∇ log Φ`` with a capped norm::
 
     g = ∇ log Φ(x)                            (engage: ∂/∂(x, y); move: ∂/∂(x, y, s))
-    S = min( κ·||g||,                          proportional zone (task.gain)
+    S = min( κ·||g||,                          proportional zone (law.gain)
              τ·v_max,                          speed limit (task.step_length)
-             f_c·clearance(x),                 clearance cap (task.clearance_fraction)
-             f_g·||q − g_i|| )                 move only (task.goal_fraction)
+             f_c·clearance(x),                 clearance cap (law.clearance_fraction)
+             f_g·||q − g_i|| )                 move only (law.goal_fraction)
     Δ = −S · g / ||g||                         (Δ = 0 where g = 0)
 
 *Why saturate.* ``|∇φ|`` spans 10⁹–10¹⁹ over the workspace (docs/MODEL.md §2.6): any
@@ -54,7 +54,7 @@ is scaled by ``τ·ω_max / |Δθ|`` (direction kept).
 Engage heading law
 ------------------
 In engage the gripper turns towards the part:
-``Δθ = clip(k_h · wrap(atan2(b_i − r) − θ), ±τ·ω_max)`` (``k_h`` = ``task.heading_gain``); the
+``Δθ = clip(k_h · wrap(atan2(b_i − r) − θ), ±τ·ω_max)`` (``k_h`` = ``law.heading_gain``); the
 potential does not depend on ``θ``, so nothing else enters ``Δθ``.
 
 Jacobian
@@ -70,6 +70,13 @@ then the turn-rate rescale ``Δ ← cΔ`` (``c = τω_max/|Δθ|``), whose deriv
 ``c (I − Δ e_θᵀ/Δθ) ∂Δ``, and the heading law. The law is continuous but only piecewise
 smooth: on the switching surfaces (two caps equal, two obstacles equally close, the heading
 clip, the ``±π`` cut of ``wrap``) the Jacobian is one-sided.
+
+Law parameters
+--------------
+The exponents, gains and options (``κ``, ``f_c``, ``f_g``, ``k_h``, the walls) are the
+:class:`~parts_env.law.LawParams` passed beside the task (``LawParams.for_task(task)`` for
+the defaults); the task supplies the geometry, the goals and the limits ``τ``, ``v_max``,
+``ω_max``.
 """
 
 from __future__ import annotations
@@ -77,16 +84,18 @@ from __future__ import annotations
 import math
 import sys
 from dataclasses import dataclass
-from typing import Any, Literal, NamedTuple
+from typing import Any, Literal, NamedTuple, TypeAlias
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from parts_env.geometry import wrap_angle, wrap_angle_scalar
+from parts_env.law import LawParams
 from parts_env.potentials import (
     EPS_GAP,
     GAMMA_FLOOR,
     WALL_NORMALS,
+    _checked_law,
     _engage_eval,
     _in_chunks,
     _index,
@@ -160,22 +169,24 @@ class _Law(NamedTuple):
     jac: FloatArray | None  # (M, 3, 3)
 
 
-def _engage_law(poses: FloatArray, parts: FloatArray, task: Task, i: int, jac: bool) -> _Law:
+def _engage_law(
+    poses: FloatArray, parts: FloatArray, task: Task, law: LawParams, i: int, jac: bool
+) -> _Law:
     m = poses.shape[0]
     r = poses[:, :2]
-    ev = _engage_eval(r, parts, i, task, order=2 if jac else 1, value=False)
+    ev = _engage_eval(r, parts, i, task, law, order=2 if jac else 1, value=False)
     assert ev.grad is not None
     gx, gy = ev.grad[:, 0], ev.grad[:, 1]
     ng = np.sqrt(gx * gx + gy * gy)
     p = task.n_parts
     gaps = np.sqrt(ev.fac.n2) - task.robot_part_contact[:, None]  # (p, M)
-    if task.workspace_boundary:  # then the wall gaps, rows p..p+3
+    if law.workspace_boundary:  # then the wall gaps, rows p..p+3
         gaps = np.concatenate([gaps, wall_gaps(r[:, 0], r[:, 1], task.robot_radius, task)])
     gmin = gaps.min(axis=0)
     caps = np.empty((4, m))
-    caps[_PROP] = task.gain * ng
+    caps[_PROP] = law.gain * ng
     caps[_SPEED] = task.step_length
-    caps[_CLEAR] = task.clearance_fraction * np.maximum(gmin, EPS_GAP)
+    caps[_CLEAR] = law.clearance_fraction * np.maximum(gmin, EPS_GAP)
     caps[_GOAL] = np.inf
     s = np.minimum(np.minimum(caps[_PROP], caps[_SPEED]), caps[_CLEAR])
     ngs = np.maximum(ng, _TINY)
@@ -186,7 +197,7 @@ def _engage_law(poses: FloatArray, parts: FloatArray, task: Task, i: int, jac: b
     delta[:, 1] = -alpha * gy
     vx = parts[i, 0] - r[:, 0]
     vy = parts[i, 1] - r[:, 1]
-    raw = task.heading_gain * wrap_angle(np.arctan2(vy, vx) - poses[:, 2])
+    raw = law.heading_gain * wrap_angle(np.arctan2(vy, vx) - poses[:, 2])
     delta[:, 2] = np.clip(raw, -turn, turn)
     if not jac:
         return _Law(delta, None)
@@ -203,22 +214,22 @@ def _engage_law(poses: FloatArray, parts: FloatArray, task: Task, i: int, jac: b
     ejx, ejy = ev.fac.ex[jp, rows], ev.fac.ey[jp, rows]
     dj = np.maximum(np.sqrt(ejx * ejx + ejy * ejy), _TINY)
     nx, ny = ejx / dj, ejy / dj  # ∇ of the gap to the nearest part
-    if task.workspace_boundary:
+    if law.workspace_boundary:
         wall = np.where(part, 0, jmin - p)
         nx = np.where(part, nx, WALL_NORMALS[wall, 0])
         ny = np.where(part, ny, WALL_NORMALS[wall, 1])
     on = (active == _CLEAR) & (gmin > EPS_GAP)
-    grad_s[on, 0] = task.clearance_fraction * nx[on]
-    grad_s[on, 1] = task.clearance_fraction * ny[on]
+    grad_s[on, 0] = law.clearance_fraction * nx[on]
+    grad_s[on, 1] = law.clearance_fraction * ny[on]
     proj = np.eye(2) - n[:, :, None] * n[:, None, :]
     j2 = -n[:, :, None] * grad_s[:, None, :] - alpha[:, None, None] * (proj @ h)
     prop = active == _PROP
-    j2[prop] = -task.gain * h[prop]
+    j2[prop] = -law.gain * h[prop]
     out = np.zeros((m, 3, 3))
     out[:, :2, :2] = j2
     free = np.abs(raw) < turn
     v2 = np.maximum(vx * vx + vy * vy, _TINY)
-    hg = task.heading_gain
+    hg = law.heading_gain
     out[:, 2, 0] = np.where(free, hg * vy / v2, 0.0)
     out[:, 2, 1] = np.where(free, -hg * vx / v2, 0.0)
     out[:, 2, 2] = np.where(free, -hg, 0.0)
@@ -226,27 +237,33 @@ def _engage_law(poses: FloatArray, parts: FloatArray, task: Task, i: int, jac: b
 
 
 def _move_law(
-    poses: FloatArray, parts: FloatArray, task: Task, i: int, d: float, jac: bool
+    poses: FloatArray,
+    parts: FloatArray,
+    task: Task,
+    law: LawParams,
+    i: int,
+    d: float,
+    jac: bool,
 ) -> _Law:
     m = poses.shape[0]
-    ev = _move_eval(poses, parts, i, d, task, order=2 if jac else 1, value=False)
+    ev = _move_eval(poses, parts, i, d, task, law, order=2 if jac else 1, value=False)
     assert ev.grad is not None
     gx, gy, gs = ev.grad[:, 0], ev.grad[:, 1], ev.grad[:, 2] / d
     ng = np.sqrt(gx * gx + gy * gy + gs * gs)
     dist = np.sqrt(ev.egx * ev.egx + ev.egy * ev.egy)
     caps = np.empty((4, m))
-    caps[_PROP] = task.gain * ng
+    caps[_PROP] = law.gain * ng
     caps[_SPEED] = task.step_length
-    caps[_GOAL] = task.goal_fraction * dist
+    caps[_GOAL] = law.goal_fraction * dist
     k = ev.fr.n2.shape[0]
-    others = _others(task, i)
+    others = _others(task.n_parts, i)
     rows_list = []
     if k:
         rows_list += [
             np.sqrt(ev.fr.n2) - task.robot_part_contact[others, None],
             np.sqrt(ev.fq.n2) - task.part_part_contact[i, others, None],
         ]  # (2(p − 1), M): robot gaps, then carried-part gaps
-    if task.workspace_boundary:  # then robot wall gaps (4), carried-part wall gaps (4)
+    if law.workspace_boundary:  # then robot wall gaps (4), carried-part wall gaps (4)
         qx, qy = poses[:, 0] + d * ev.cos, poses[:, 1] + d * ev.sin
         rows_list += [
             wall_gaps(poses[:, 0], poses[:, 1], task.robot_radius, task),
@@ -255,7 +272,7 @@ def _move_law(
     if rows_list:
         gaps = np.concatenate(rows_list, axis=0)
         gmin = gaps.min(axis=0)
-        caps[_CLEAR] = task.clearance_fraction * np.maximum(gmin, EPS_GAP)
+        caps[_CLEAR] = law.clearance_fraction * np.maximum(gmin, EPS_GAP)
     else:
         caps[_CLEAR] = np.inf
     s = np.minimum(np.minimum(caps[0], caps[1]), np.minimum(caps[2], caps[3]))
@@ -274,7 +291,7 @@ def _move_law(
     if not jac:
         return _Law(delta, None)
     step = _MoveStep(ev, gx, gy, gs, ngs, dist, caps, alpha, k, gaps if rows_list else None, pre)
-    return _Law(delta, _move_jacobian(task, d, step, over, scale))
+    return _Law(delta, _move_jacobian(law, d, step, over, scale))
 
 
 class _MoveStep(NamedTuple):
@@ -294,7 +311,7 @@ class _MoveStep(NamedTuple):
 
 
 def _move_jacobian(
-    task: Task, d: float, st: _MoveStep, over: NDArray[np.bool_], scale: FloatArray
+    law: LawParams, d: float, st: _MoveStep, over: NDArray[np.bool_], scale: FloatArray
 ) -> FloatArray:
     """``∂Δ/∂x`` of the move law (module docstring, "Jacobian"), shape ``(M, 3, 3)``."""
     ev, gx, gy, gs, ngs, dist, caps, alpha, k = (
@@ -331,28 +348,28 @@ def _move_jacobian(
             nx = np.where(obst, ex / dj, 0.0)
             ny = np.where(obst, ey / dj, 0.0)
             on_part = obst & ~robot
-        if task.workspace_boundary:
+        if law.workspace_boundary:
             w = jmin - 2 * k  # 0..3 robot walls, 4..7 carried-part walls
             is_wall = w >= 0
             wn = WALL_NORMALS[np.where(is_wall, w % 4, 0)]
             nx = np.where(is_wall, wn[:, 0], nx)
             ny = np.where(is_wall, wn[:, 1], ny)
             on_part = on_part | (w >= 4)
-        fc = task.clearance_fraction
+        fc = law.clearance_fraction
         grad_s[on, 0] = fc * nx[on]
         grad_s[on, 1] = fc * ny[on]
         carried = on & on_part
         grad_s[carried, 2] = fc * (nx * ux + ny * uy)[carried]
     goal = active == _GOAL
     dg = np.maximum(dist, _TINY)
-    fg = task.goal_fraction
+    fg = law.goal_fraction
     grad_s[goal, 0] = fg * ev.egx[goal] / dg[goal]
     grad_s[goal, 1] = fg * ev.egy[goal] / dg[goal]
     grad_s[goal, 2] = fg * (ev.egx * ux + ev.egy * uy)[goal] / dg[goal]
     proj = np.eye(3) - n[:, :, None] * n[:, None, :]
     jm = -n[:, :, None] * grad_s[:, None, :] - alpha[:, None, None] * (proj @ hm)
     prop = active == _PROP
-    jm[prop] = -task.gain * hm[prop]
+    jm[prop] = -law.gain * hm[prop]
     # Back to pose coordinates: ∂Δ/∂x = D⁻¹ Jm D.
     jm[:, 2, :] /= d
     jm[:, :, 2] *= d
@@ -364,16 +381,18 @@ def _move_jacobian(
     return jm
 
 
-def _law(poses: ArrayLike, parts: ArrayLike, task: Task, subtask: Subtask, jac: bool) -> _Law:
+def _law(
+    poses: ArrayLike, parts: ArrayLike, task: Task, law: LawParams, subtask: Subtask, jac: bool
+) -> _Law:
     x = _points(poses, 3, "poses")
     b = _parts(parts, task)
     i = _index(subtask.part, task)
     if subtask.phase == "engage":
-        delta, jm = _in_chunks(lambda z: _engage_law(z, b, task, i, jac), x)
+        delta, jm = _in_chunks(lambda z: _engage_law(z, b, task, law, i, jac), x)
     else:
         d = subtask.grasp_distance
         assert d is not None
-        delta, jm = _in_chunks(lambda z: _move_law(z, b, task, i, d, jac), x)
+        delta, jm = _in_chunks(lambda z: _move_law(z, b, task, law, i, d, jac), x)
     assert delta is not None
     return _Law(delta, jm)
 
@@ -605,14 +624,14 @@ def _walls_bounds(task: Task, radius: float) -> list[float]:
     return [xmin + radius, xmax - radius, ymin + radius, ymax - radius]
 
 
-def _engage_params(task: Task, i: int) -> tuple[FloatArray, FloatArray]:
+def _engage_params(task: Task, law: LawParams, i: int) -> _Packed:
     c = task.robot_part_contact
     consts = np.ascontiguousarray(np.stack([c, obstacle_floor(c)]), dtype=np.float64)
     prm = np.array(
         [
-            float(i), float(task.k2), task.gain, task.step_length,  # type: ignore[arg-type]
-            task.clearance_fraction, task.heading_gain, task.tau * task.max_turn_rate,
-            1.0 if task.workspace_boundary else 0.0,
+            float(i), float(law.k2), law.gain, task.step_length,  # type: ignore[arg-type]
+            law.clearance_fraction, law.heading_gain, task.tau * task.max_turn_rate,
+            1.0 if law.workspace_boundary else 0.0,
             *_walls_bounds(task, task.robot_radius),
         ],
         dtype=np.float64,
@@ -620,8 +639,8 @@ def _engage_params(task: Task, i: int) -> tuple[FloatArray, FloatArray]:
     return consts, prm
 
 
-def _move_params(task: Task, i: int, d: float) -> tuple[FloatArray, FloatArray]:
-    others = _others(task, i)
+def _move_params(task: Task, law: LawParams, i: int, d: float) -> _Packed:
+    others = _others(task.n_parts, i)
     cr = task.robot_part_contact[others]
     cq = task.part_part_contact[i, others]
     consts = np.ascontiguousarray(
@@ -630,9 +649,9 @@ def _move_params(task: Task, i: int, d: float) -> tuple[FloatArray, FloatArray]:
     goal = task.goals_array[i]
     prm = np.array(
         [
-            goal[0], goal[1], d, float(task.k3), task.gain,  # type: ignore[arg-type]
-            task.step_length, task.clearance_fraction, task.goal_fraction,
-            task.tau * task.max_turn_rate, 1.0 if task.workspace_boundary else 0.0,
+            goal[0], goal[1], d, float(law.k3), law.gain,  # type: ignore[arg-type]
+            task.step_length, law.clearance_fraction, law.goal_fraction,
+            task.tau * task.max_turn_rate, 1.0 if law.workspace_boundary else 0.0,
             *_walls_bounds(task, task.robot_radius),
             *_walls_bounds(task, float(task.radii[i])),
         ],
@@ -641,12 +660,40 @@ def _move_params(task: Task, i: int, d: float) -> tuple[FloatArray, FloatArray]:
     return consts, prm
 
 
+#: The kernels' constants of one (task, law, subtask): ``(consts, prm)`` of
+#: :func:`_engage_params` or :func:`_move_params`.
+_Packed: TypeAlias = tuple[FloatArray, FloatArray]
+#: Packed constants per ``(id(task), id(law), subtask)``; each entry holds its task and law,
+#: so an id is never reused while its entry lives, and the hit is checked by identity
+#: (hashing a Task field by field would cost more than the packing saves).
+_PACKED: dict[tuple[int, int, Subtask], tuple[Task, LawParams, _Packed]] = {}
+#: Entries before :data:`_PACKED` is cleared (one per grasp distance of each task and law).
+_PACKED_MAX: int = 256
+
+
+def _packed(task: Task, law: LawParams, subtask: Subtask) -> _Packed:
+    """The kernels' constants of ``(task, law, subtask)``, packed once (:data:`_PACKED`)."""
+    key = (id(task), id(law), subtask)
+    hit = _PACKED.get(key)
+    if hit is not None and hit[0] is task and hit[1] is law:
+        return hit[2]
+    if len(_PACKED) >= _PACKED_MAX:  # keep the cache bounded
+        _PACKED.clear()
+    if subtask.phase == "engage":
+        packed = _engage_params(task, law, _index(subtask.part, task))
+    else:
+        assert subtask.grasp_distance is not None
+        packed = _move_params(task, law, _index(subtask.part, task), subtask.grasp_distance)
+    _PACKED[key] = (task, law, packed)
+    return packed
+
+
 def _law_compiled(
-    x: FloatArray, parts: ArrayLike, task: Task, subtask: Subtask, add: bool
+    x: FloatArray, parts: ArrayLike, task: Task, law: LawParams, subtask: Subtask, add: bool
 ) -> FloatArray | None:
     """``Δ`` (or ``x + Δ`` wrapped, with ``add``) from the numba kernels; None when they do
-    not apply (numba missing, or a batch longer than :data:`NUMBA_MAX_M`). The task's
-    constants are packed once per (task, subtask) in ``task._cache``."""
+    not apply (numba missing, or a batch longer than :data:`NUMBA_MAX_M`). The constants are
+    packed once per (task, law, subtask) (:func:`_packed`)."""
     if x.shape[0] > NUMBA_MAX_M:
         return None
     kern = _numba_kernels()
@@ -658,34 +705,22 @@ def _law_compiled(
     if not x.flags.c_contiguous:
         x = np.ascontiguousarray(x)
     out = np.empty((x.shape[0], 3))
-    laws = task._cache.get("control.law")
-    if laws is None:
-        laws = task._cache["control.law"] = {}
-    packed = laws.get(subtask)
-    if packed is None:
-        if len(laws) >= 64:  # one entry per grasp distance: keep the cache bounded
-            laws.clear()
-        if subtask.phase == "engage":
-            packed = _engage_params(task, _index(subtask.part, task))
-        else:
-            assert subtask.grasp_distance is not None
-            packed = _move_params(task, _index(subtask.part, task), subtask.grasp_distance)
-        laws[subtask] = packed
+    packed = _packed(task, law, subtask)
     if subtask.phase == "engage":
         kern[0](x, b, packed[0], packed[1], add, out)
         return out
     i = subtask.part
-    others = _others(task, i)
+    others = _others(task.n_parts, i)
     bo = b[others]
     offset = 0.0
-    if task.move_gamma_offset and others.size:
+    if law.move_gamma_offset and others.size:
         offset = float(np.sum((bo - task.goals_array[others]) ** 2))
     kern[1](x, bo, packed[0], packed[1], offset, add, out)
     return out
 
 
 def nav_displacement(
-    poses: ArrayLike, parts: ArrayLike, task: Task, subtask: Subtask
+    poses: ArrayLike, parts: ArrayLike, task: Task, law: LawParams, subtask: Subtask
 ) -> FloatArray:
     """Displacement per control step ``Δ = τ·u(x)`` of the saturated log-gradient law.
 
@@ -696,6 +731,9 @@ def nav_displacement(
     parts : (p, 2) array_like
         Part centres (estimates); in move, row ``subtask.part`` is ignored.
     task : Task
+    law : LawParams
+        The law's exponents, gains and options, resolved for the task
+        (``LawParams.for_task(task)``).
     subtask : Subtask
 
     Returns
@@ -705,14 +743,15 @@ def nav_displacement(
         ``|Δθ| ≤ τ · max_turn_rate``.
     """
     x = _points(poses, 3, "poses")
-    fast = _law_compiled(x, parts, task, subtask, add=False)
+    law = _checked_law(law, task)
+    fast = _law_compiled(x, parts, task, law, subtask, add=False)
     if fast is not None:
         return fast
-    return _law(x, parts, task, subtask, jac=False).delta
+    return _law(x, parts, task, law, subtask, jac=False).delta
 
 
 def nav_displacement_jacobian(
-    poses: ArrayLike, parts: ArrayLike, task: Task, subtask: Subtask
+    poses: ArrayLike, parts: ArrayLike, task: Task, law: LawParams, subtask: Subtask
 ) -> FloatArray:
     """Analytic Jacobian ``∂Δ/∂x`` of :func:`nav_displacement` (module docstring).
 
@@ -723,18 +762,21 @@ def nav_displacement_jacobian(
     (M, 3, 3) ndarray
         ``J[m, a, b] = ∂Δ_a / ∂x_b`` with rows and columns in ``(x, y, θ)`` order.
     """
-    jac = _law(poses, parts, task, subtask, jac=True).jac
+    jac = _law(poses, parts, task, _checked_law(law, task), subtask, jac=True).jac
     assert jac is not None
     return jac
 
 
-def closed_loop_map(poses: ArrayLike, parts: ArrayLike, task: Task, subtask: Subtask) -> FloatArray:
+def closed_loop_map(
+    poses: ArrayLike, parts: ArrayLike, task: Task, law: LawParams, subtask: Subtask
+) -> FloatArray:
     """``f(x) = x + Δ(x)`` with the heading wrapped to ``(−π, π]``; ``(M, 3)``."""
     x = _points(poses, 3, "poses")
-    fast = _law_compiled(x, parts, task, subtask, add=True)
+    law = _checked_law(law, task)
+    fast = _law_compiled(x, parts, task, law, subtask, add=True)
     if fast is not None:
         return fast
-    out = x + _law(x, parts, task, subtask, jac=False).delta
+    out = x + _law(x, parts, task, law, subtask, jac=False).delta
     out[:, 2] = wrap_angle(out[:, 2])
     return out
 

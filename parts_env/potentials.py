@@ -19,12 +19,12 @@ Move part ``i`` (pose ``(x, y, θ)``; the part rides at ``q = r + d·u(θ)``,
 ``u(θ) = (cos θ, sin θ)``)::
 
     log ψ_i = k3 · log γ − Σ_{j≠i} [ log β_rj(r) + log(||q − b_j||² − c_ij²) ],
-    γ = ||q − g_i||² + C_i,   C_i = Σ_{j≠i} ||b_j − g_j||²  (task.move_gamma_offset) or 0
+    γ = ||q − g_i||² + C_i,   C_i = Σ_{j≠i} ||b_j − g_j||²  (law.move_gamma_offset) or 0
 
 Global (next-part selection, never descended)::
 
     log ϕ(b) = k1 · log Σ_i ||b_i − g_i||² − Σ_{i<j} log(||b_i − b_j||² − c_ij²)
-    h(b) = argmax_i ||∂ log ϕ / ∂b_i||   over unfinished parts (task.h_skip_finished)
+    h(b) = argmax_i ||∂ log ϕ / ∂b_i||   over unfinished parts (law.h_skip_finished)
 
 Since ``ϕ > 0`` scales every block of ``∇ϕ = ϕ ∇ log ϕ`` equally, the argmax of the block
 norms is the same on ``log ϕ``.
@@ -45,16 +45,25 @@ floor, and the Hessian returned (``2I/β_floor`` for that factor) is the exact H
 extended value, so values, gradients and Hessians stay mutually consistent everywhere. The
 attractive ``γ`` is floored at :data:`GAMMA_FLOOR` (``1e-12``) so ``log`` never sees 0; below
 the floor the ``γ`` term is constant (zero gradient and Hessian).
+
+Parameters
+----------
+Every potential takes the :class:`~parts_env.task.Task` (geometry, goals) and, beside it, the
+navigation law's :class:`~parts_env.law.LawParams` (the exponents ``k1, k2, k3`` and the
+options ``move_gamma_offset``, ``h_skip_finished``, ``workspace_boundary``), resolved for the
+task's number of parts (``LawParams.for_task(task)``).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable
+from functools import lru_cache
 from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from parts_env.law import LawParams
 from parts_env.task import Task
 
 __all__ = [
@@ -110,6 +119,16 @@ def _index(i: int, task: Task) -> int:
     return int(i)
 
 
+def _checked_law(law: LawParams, task: Task) -> LawParams:
+    """``law`` if it is a :class:`LawParams` resolved for ``task``, else raise naming the fix."""
+    if not isinstance(law, LawParams):
+        raise TypeError(
+            f"law must be a parts_env.law.LawParams (the navigation law's parameters, passed "
+            f"beside the task: LawParams.for_task(task)), got {type(law).__name__}"
+        )
+    return law.check(task)
+
+
 def _order(order: int) -> int:
     if order not in (0, 1, 2):
         raise ValueError(f"order must be 0 (value), 1 (+gradient) or 2 (+Hessian), got {order!r}")
@@ -136,13 +155,11 @@ def _in_chunks(
     return tuple(outs)
 
 
-def _others(task: Task, i: int) -> NDArray[np.intp]:
-    key = f"potentials.others.{i}"
-    idx = task._cache.get(key)
-    if idx is None:
-        idx = np.array([j for j in range(task.n_parts) if j != i], dtype=np.intp)
-        idx.setflags(write=False)
-        task._cache[key] = idx
+@lru_cache(maxsize=1024)
+def _others(n_parts: int, i: int) -> NDArray[np.intp]:
+    """``(p − 1,)`` the part indices other than ``i`` (read-only; cached per ``(p, i)``)."""
+    idx = np.array([j for j in range(n_parts) if j != i], dtype=np.intp)
+    idx.setflags(write=False)
     return idx
 
 
@@ -220,7 +237,7 @@ class _Walls(NamedTuple):
 
 
 def _walls(px: FloatArray, py: FloatArray, radius: float, task: Task) -> _Walls:
-    """Boundary factors (``task.workspace_boundary``): each wall gap ``w`` enters as a factor
+    """Boundary factors (``law.workspace_boundary``): each wall gap ``w`` enters as a factor
     of ``β``, with the same linear extension ``L`` below :data:`EPS_GAP` as the obstacles."""
     w = wall_gaps(px, py, radius, task)
     wc = np.maximum(w, EPS_GAP)
@@ -238,13 +255,19 @@ class _EngageEval(NamedTuple):
 
 
 def _engage_eval(
-    r: FloatArray, parts: FloatArray, i: int, task: Task, order: int, value: bool = True
+    r: FloatArray,
+    parts: FloatArray,
+    i: int,
+    task: Task,
+    law: LawParams,
+    order: int,
+    value: bool = True,
 ) -> _EngageEval:
-    k = float(task.k2)  # type: ignore[arg-type]
+    k = float(law.k2)  # type: ignore[arg-type]
     fac = _factors(r[:, 0], r[:, 1], parts, task.robot_part_contact)
     gam = fac.n2[i]
     gc = np.maximum(gam, GAMMA_FLOOR)
-    walls = _walls(r[:, 0], r[:, 1], task.robot_radius, task) if task.workspace_boundary else None
+    walls = _walls(r[:, 0], r[:, 1], task.robot_radius, task) if law.workspace_boundary else None
     logv = k * np.log(gc) - _sum_log(fac) if value else None
     if logv is not None and walls is not None:
         logv = logv + walls.value
@@ -273,7 +296,7 @@ def _engage_eval(
 
 
 def engage_log_potential(
-    r: ArrayLike, parts: ArrayLike, i: int, task: Task, order: int = 2
+    r: ArrayLike, parts: ArrayLike, i: int, task: Task, law: LawParams, order: int = 2
 ) -> tuple[FloatArray, FloatArray | None, FloatArray | None]:
     """Engage potential ``log φ_i`` of the robot centre, with gradient and Hessian.
 
@@ -289,7 +312,9 @@ def engage_log_potential(
     i : int
         Target part.
     task : Task
-        Supplies ``k2`` and the contact distances.
+        Supplies the contact distances (and the walls).
+    law : LawParams
+        Supplies ``k2`` and ``workspace_boundary`` (resolved for the task).
     order : {0, 1, 2}
         0: value only; 1: and the gradient; 2: and the Hessian.
 
@@ -304,8 +329,9 @@ def engage_log_potential(
     Examples
     --------
     >>> from parts_env.task import make_task
-    >>> task = make_task(1, noise="none", workspace_boundary=False)  # the seed's form
-    >>> lv, g, _ = engage_log_potential([[3.0, 0.0]], [[0.0, 0.0]], 0, task, order=1)
+    >>> task = make_task(1, noise="none")
+    >>> law = LawParams.for_task(task, workspace_boundary=False)  # the seed's form
+    >>> lv, g, _ = engage_log_potential([[3.0, 0.0]], [[0.0, 0.0]], 0, task, law, order=1)
     >>> round(float(lv[0]), 6), g.round(6).tolist()  # 2·log 9 − log 5; 4·3/9 − 2·3/5
     (2.785011, [[0.133333, 0.0]])
     """
@@ -313,7 +339,8 @@ def engage_log_potential(
     rr = _points(r, 2, "r")
     b = _parts(parts, task)
     i = _index(i, task)
-    logv, grad, hess = _in_chunks(lambda x: _engage_eval(x, b, i, task, order)[:3], rr)
+    law = _checked_law(law, task)
+    logv, grad, hess = _in_chunks(lambda x: _engage_eval(x, b, i, task, law, order)[:3], rr)
     assert logv is not None
     return logv, grad, hess
 
@@ -336,11 +363,12 @@ def _move_eval(
     i: int,
     d: float,
     task: Task,
+    law: LawParams,
     order: int,
     value: bool = True,
 ) -> _MoveEval:
-    k = float(task.k3)  # type: ignore[arg-type]
-    others = _others(task, i)
+    k = float(law.k3)  # type: ignore[arg-type]
+    others = _others(task.n_parts, i)
     bo = parts[others]
     x, y = pose[:, 0], pose[:, 1]
     ct, st = np.cos(pose[:, 2]), np.sin(pose[:, 2])
@@ -349,14 +377,14 @@ def _move_eval(
     goal = task.goals_array[i]
     egx, egy = qx - goal[0], qy - goal[1]
     offset = 0.0
-    if task.move_gamma_offset and others.size:
+    if law.move_gamma_offset and others.size:
         offset = float(np.sum((bo - task.goals_array[others]) ** 2))
     gam = egx * egx + egy * egy + offset
     gc = np.maximum(gam, GAMMA_FLOOR)
     fr = _factors(x, y, bo, task.robot_part_contact[others])
     fq = _factors(qx, qy, bo, task.part_part_contact[i, others])
     wr = wq = None
-    if task.workspace_boundary:
+    if law.workspace_boundary:
         wr = _walls(x, y, task.robot_radius, task)
         wq = _walls(qx, qy, float(task.radii[i]), task)
     logv = k * np.log(gc) - _sum_log(fr) - _sum_log(fq) if value else None
@@ -404,7 +432,13 @@ def _move_eval(
 
 
 def move_log_potential(
-    pose: ArrayLike, parts: ArrayLike, i: int, d: float, task: Task, order: int = 2
+    pose: ArrayLike,
+    parts: ArrayLike,
+    i: int,
+    d: float,
+    task: Task,
+    law: LawParams,
+    order: int = 2,
 ) -> tuple[FloatArray, FloatArray | None, FloatArray | None]:
     """Move potential ``log ψ_i`` of the robot pose while it carries part ``i``.
 
@@ -423,7 +457,10 @@ def move_log_potential(
     d : float
         Grasp distance ``||r − b_i||`` at the grasp (> 0).
     task : Task
-        Supplies ``k3``, the goals, contact distances and ``move_gamma_offset``.
+        Supplies the goals and the contact distances (and the walls).
+    law : LawParams
+        Supplies ``k3``, ``move_gamma_offset`` and ``workspace_boundary`` (resolved for the
+        task).
     order : {0, 1, 2}
         0: value only; 1: and the gradient; 2: and the Hessian.
 
@@ -442,12 +479,13 @@ def move_log_potential(
     d = float(d)
     if not (np.isfinite(d) and d > 0):
         raise ValueError(f"grasp distance d must be a finite float > 0, got {d!r}")
-    logv, grad, hess = _in_chunks(lambda x: _move_eval(x, b, i, d, task, order)[:3], pp)
+    law = _checked_law(law, task)
+    logv, grad, hess = _in_chunks(lambda x: _move_eval(x, b, i, d, task, law, order)[:3], pp)
     assert logv is not None
     return logv, grad, hess
 
 
-def global_log_potential(parts: ArrayLike, task: Task) -> tuple[float, FloatArray]:
+def global_log_potential(parts: ArrayLike, task: Task, law: LawParams) -> tuple[float, FloatArray]:
     """Global potential ``log ϕ`` of the part configuration and its per-part gradient blocks.
 
     ``log ϕ = k1 log Σ_i ||b_i − g_i||² − Σ_{i<j} L(||b_i − b_j||² − c_ij²)``.
@@ -457,7 +495,9 @@ def global_log_potential(parts: ArrayLike, task: Task) -> tuple[float, FloatArra
     parts : (p, 2) array_like
         Part centres (estimates).
     task : Task
-        Supplies ``k1``, the goals and the contact distances.
+        Supplies the goals and the contact distances.
+    law : LawParams
+        Supplies ``k1``.
 
     Returns
     -------
@@ -466,8 +506,9 @@ def global_log_potential(parts: ArrayLike, task: Task) -> tuple[float, FloatArra
         ``blocks[i] = ∂ log ϕ / ∂b_i``.
     """
     b = _parts(parts, task)
+    law = _checked_law(law, task)
     p = task.n_parts
-    k = float(task.k1)
+    k = float(law.k1)
     e = b - task.goals_array
     gam = float(np.sum(e * e))
     gc = max(gam, GAMMA_FLOOR)
@@ -499,12 +540,13 @@ def unfinished_mask(parts: ArrayLike, task: Task) -> NDArray[np.bool_]:
 def next_part(
     parts: ArrayLike,
     task: Task,
+    law: LawParams,
     exclude: Iterable[int] = (),
     candidates: Iterable[int] | None = None,
 ) -> int | None:
     """Next part to work on: ``h(b) = argmax_i ||∂ log ϕ / ∂b_i||`` (seed §2.3).
 
-    Candidates are the parts not in ``exclude`` and, with ``task.h_skip_finished`` (the
+    Candidates are the parts not in ``exclude`` and, with ``law.h_skip_finished`` (the
     default), not within ``task.goal_tol`` of their goals (the literal argmax over
     all parts re-selects finished parts and livelocks). Ties go to the lowest index.
 
@@ -513,10 +555,12 @@ def next_part(
     parts : (p, 2) array_like
         Part centres (estimates).
     task : Task
+    law : LawParams
+        Supplies ``k1`` (of ``log ϕ``) and ``h_skip_finished``.
     exclude : iterable of int
         Parts never to select (e.g. one that just stalled).
     candidates : iterable of int, optional
-        The parts to choose among (then ``task.h_skip_finished`` is not applied: the caller
+        The parts to choose among (then ``law.h_skip_finished`` is not applied: the caller
         has decided which parts are unfinished, e.g. from its belief); ``exclude`` still
         applies.
 
@@ -526,13 +570,13 @@ def next_part(
         The selected part, or None when no candidate is left.
     """
     b = _parts(parts, task)
-    _, blocks = global_log_potential(b, task)
+    _, blocks = global_log_potential(b, task, law)
     norms = np.hypot(blocks[:, 0], blocks[:, 1])
     if candidates is not None:
         cand = np.zeros(task.n_parts, bool)
         for j in candidates:
             cand[_index(j, task)] = True
-    elif task.h_skip_finished:
+    elif law.h_skip_finished:
         cand = unfinished_mask(b, task)
     else:
         cand = np.ones(task.n_parts, bool)

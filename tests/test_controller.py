@@ -69,7 +69,8 @@ def test_protocol_and_closed_loop_map() -> None:
             # the map is the law the action came from: at the observed pose it reproduces it
             if sub.phase == "engage":
                 parts = obs["observation"][7:].reshape(3, 2).astype(float)
-                ref = control.closed_loop_map(pose[None], parts, env.unwrapped.task, sub)[0]
+                task = env.unwrapped.task
+                ref = control.closed_loop_map(pose[None], parts, task, ctrl.law, sub)[0]
                 np.testing.assert_allclose(ctrl.closed_loop_map(pose[None])[0], ref)
             # its Jacobian against central differences
             jac = ctrl.closed_loop_jacobian(poses)

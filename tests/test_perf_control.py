@@ -7,16 +7,17 @@ import pytest
 
 from parts_env import control
 from parts_env.control import Subtask, _law
-from parts_env.task import make_task
+from parts_env.law import LawParams
+from parts_env.task import Task, make_task
 
 pytest.importorskip("numba")
 
 GOALS = ((6.0, 24.0), (12.0, 24.0), (18.0, 24.0), (24.0, 24.0), (6.0, 6.0), (24.0, 6.0))
 
 
-def _task(boundary: bool, offset: bool = False):
+def _task(boundary: bool, offset: bool = False) -> tuple[Task, LawParams]:
     t = make_task(6, noise="medium").replace(goals=GOALS)
-    return t.replace(workspace_boundary=boundary, move_gamma_offset=offset)
+    return t, LawParams.for_task(t, workspace_boundary=boundary, move_gamma_offset=offset)
 
 
 def _poses(rng: np.random.Generator, parts: np.ndarray, task, i: int, d: float) -> np.ndarray:
@@ -45,18 +46,18 @@ def _poses(rng: np.random.Generator, parts: np.ndarray, task, i: int, d: float) 
 @pytest.mark.parametrize("offset", [False, True])
 def test_compiled_law_matches_numpy(boundary: bool, phase: str, offset: bool) -> None:
     rng = np.random.default_rng(hash((boundary, phase, offset)) % 2**32)
-    task = _task(boundary, offset)
+    task, law = _task(boundary, offset)
     parts = rng.uniform(3.0, 27.0, size=(6, 2))
     i = 2
     d = float(task.robot_part_contact[i]) + 0.1
     sub = Subtask(phase, i, grasp_distance=d if phase == "move" else None)  # type: ignore[arg-type]
     x = _poses(rng, parts, task, i, d)
     assert x.shape[0] <= control.NUMBA_MAX_M
-    ref = _law(x, parts, task, sub, jac=False).delta
-    fast = control.nav_displacement(x, parts, task, sub)
+    ref = _law(x, parts, task, law, sub, jac=False).delta
+    fast = control.nav_displacement(x, parts, task, law, sub)
     assert control._NUMBA  # the compiled path ran
     np.testing.assert_allclose(fast, ref, rtol=0, atol=1e-12)
-    mapped = control.closed_loop_map(x, parts, task, sub)
+    mapped = control.closed_loop_map(x, parts, task, law, sub)
     want = x + ref
     want[:, 2] = control.wrap_angle(want[:, 2])
     dth = (mapped[:, 2] - want[:, 2] + np.pi) % (2 * np.pi) - np.pi
@@ -66,11 +67,11 @@ def test_compiled_law_matches_numpy(boundary: bool, phase: str, offset: bool) ->
 
 
 def test_threshold_falls_back_to_numpy(monkeypatch: pytest.MonkeyPatch) -> None:
-    task = _task(True)
+    task, law = _task(True)
     rng = np.random.default_rng(1)
     parts = rng.uniform(3.0, 27.0, size=(6, 2))
     x = np.c_[rng.uniform(1, 29, (50, 2)), rng.uniform(-3, 3, 50)]
     sub = Subtask("engage", 0)
     monkeypatch.setattr(control, "NUMBA_MAX_M", 0)
-    ref = _law(x, parts, task, sub, jac=False).delta
-    assert np.array_equal(control.nav_displacement(x, parts, task, sub), ref)
+    ref = _law(x, parts, task, law, sub, jac=False).delta
+    assert np.array_equal(control.nav_displacement(x, parts, task, law, sub), ref)
