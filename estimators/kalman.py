@@ -19,6 +19,7 @@ from numpy.typing import NDArray
 from estimators.base import Estimate
 from estimators.model import (
     FD_STEP,
+    VARIANCE_FLOOR,
     closed_loop_fd,
     command_displacement,
     floored_cov,
@@ -48,7 +49,7 @@ def random_walk_cov(task: Task) -> FloatArray:
     s = task.step_length
     turn = task.tau * task.max_turn_rate
     extra = np.diag([0.5 * s * s, 0.5 * s * s, turn * turn / 3.0])
-    return floored_cov(task.proc_cov + extra, task.variance_floor)
+    return floored_cov(task.proc_cov + extra, VARIANCE_FLOOR)
 
 
 def kf_predict(
@@ -148,8 +149,9 @@ class KalmanEstimator:
     Robot: ``x_{k+1} = x_k + τ·u_k + η``, ``η ~ N(0, Σ_η)`` with ``u_k`` decoded from the
     commanded action as the environment does (:func:`estimators.model.command_displacement`),
     ``z_k = x_k + ν``, ``ν ~ N(0, Σ_ν)``; the heading innovation is wrapped. Initialised at
-    ``N(z_0, Σ_ν)``. Both covariances are floored at ``task.variance_floor`` on the diagonal,
-    so the filter is defined at noise ``none``. Under heavy-tailed noise models the filter
+    ``N(z_0, Σ_ν)``. Both covariances are floored at
+    :data:`~estimators.model.VARIANCE_FLOOR` on the diagonal, so the filter is defined at
+    noise ``none``. Under heavy-tailed noise models the filter
     uses the same variances (it is then the best linear filter, not the optimal one).
 
     Parameters
@@ -198,9 +200,9 @@ class KalmanEstimator:
         self._q = (
             random_walk_cov(task)
             if self.motion == "random-walk"
-            else floored_cov(task.proc_cov, task.variance_floor)
+            else floored_cov(task.proc_cov, VARIANCE_FLOOR)
         )
-        self._r = floored_cov(task.meas_cov, task.variance_floor)
+        self._r = floored_cov(task.meas_cov, VARIANCE_FLOOR)
         o = parse_observation(obs, task.n_parts)
         self._mean = o.robot.copy()
         self._mean[2] = float(wrap_angle(self._mean[2]))

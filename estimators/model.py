@@ -21,6 +21,7 @@ from parts_env.task import Task
 
 __all__ = [
     "FD_STEP",
+    "VARIANCE_FLOOR",
     "closed_loop_fd",
     "command_displacement",
     "floored_cov",
@@ -28,6 +29,10 @@ __all__ = [
 ]
 
 FloatArray = NDArray[np.float64]
+
+#: Variance the filters use in place of an exactly zero noise variance (noise ``none``): every
+#: built-in estimator floors the diagonals of its covariances here (:func:`floored_cov`).
+VARIANCE_FLOOR: float = 1e-6
 
 
 def command_displacement(action: NDArray[np.floating], task: Task) -> FloatArray:

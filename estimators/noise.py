@@ -5,7 +5,7 @@ Student-t with ``task.student_t_dof`` degrees of freedom scaled to the variance 
 diagonal of ``Σ_ν`` (the env's construction; docs/MODEL.md §4.4). ``outliers``: with probability
 ``task.outlier_prob`` the whole pose reading is replaced by a uniform draw over the sensor
 range (position) and the circle (heading), otherwise Gaussian. All covariances are floored
-on the diagonal at ``task.variance_floor``.
+on the diagonal at :data:`estimators.model.VARIANCE_FLOOR`.
 
 Every log-likelihood here is fully normalised (the constants matter in the outlier mixture
 and in the brute-force checks of the importance weights).
@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from estimators.model import floored_cov
+from estimators.model import VARIANCE_FLOOR, floored_cov
 from parts_env.task import Task
 
 __all__ = ["PoseNoise"]
@@ -62,8 +62,8 @@ class PoseNoise:
         lo, hi = task.sensor_low, task.sensor_high
         area = float(np.prod(hi - lo)) * 2.0 * math.pi
         return cls(
-            proc_cov=floored_cov(task.proc_cov, task.variance_floor),
-            meas_cov=floored_cov(task.meas_cov, task.variance_floor),
+            proc_cov=floored_cov(task.proc_cov, VARIANCE_FLOOR),
+            meas_cov=floored_cov(task.meas_cov, VARIANCE_FLOOR),
             kind=task.noise_model,
             dof=float(task.student_t_dof),
             outlier_prob=float(task.outlier_prob) if task.noise_model == "outliers" else 0.0,

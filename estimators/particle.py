@@ -53,7 +53,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from estimators.base import Estimate
-from estimators.model import command_displacement, floored_cov, parse_observation
+from estimators.model import (
+    VARIANCE_FLOOR,
+    command_displacement,
+    floored_cov,
+    parse_observation,
+)
 from estimators.noise import PoseNoise, _is_diag, diag_or_none, mat_apply, quad_form
 from estimators.parts import PartsTracker
 from estimators.resampling import Resampler, counts_to_indices, get_resampler
@@ -1252,8 +1257,8 @@ class ParticleEstimator:
 
     Notes
     -----
-    The returned covariance's diagonal is floored at ``task.variance_floor`` (a one-particle
-    filter has zero spread).
+    The returned covariance's diagonal is floored at
+    :data:`~estimators.model.VARIANCE_FLOOR` (a one-particle filter has zero spread).
     """
 
     proposal_name: str = "optimal"
@@ -1352,7 +1357,7 @@ class ParticleEstimator:
 
     def _floor(self, cov: FloatArray) -> FloatArray:
         assert self._task is not None
-        return floored_cov(cov, self._task.variance_floor)
+        return floored_cov(cov, VARIANCE_FLOOR)
 
     def _estimate(
         self, res: FilterStep, cov: FloatArray, pm: FloatArray, pc: FloatArray

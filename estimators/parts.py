@@ -58,7 +58,7 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-from estimators.model import floored_cov
+from estimators.model import VARIANCE_FLOOR, floored_cov
 from parts_env.geometry import wrap_angle
 from parts_env.spaces import ObservationParts
 from parts_env.task import Task
@@ -180,6 +180,9 @@ class PartsTracker:
         ``task.proc_var`` for ``random-walk``.
     lost_after : int
         The lost-track window is ``lost_after + 2`` readings (``0`` disables the rule).
+    variance_floor : float
+        Variance used in place of an exactly zero noise variance (> 0; default
+        :data:`~estimators.model.VARIANCE_FLOOR`).
 
     Attributes
     ----------
@@ -196,8 +199,12 @@ class PartsTracker:
         model: str = "static",
         part_process_var: float | None = None,
         lost_after: int = 3,
+        variance_floor: float = VARIANCE_FLOOR,
     ) -> None:
         self.check_arguments(model, part_process_var, lost_after)
+        if not (math.isfinite(variance_floor) and variance_floor > 0):
+            raise ValueError(f"variance_floor must be a finite float > 0, got {variance_floor!r}")
+        self.variance_floor = float(variance_floor)
         self.task = task
         self.model = model
         default_q = 0.0 if model == "static" else task.proc_var
@@ -205,8 +212,8 @@ class PartsTracker:
         self.q_free = q * np.eye(2)
         self.push = model == "static"
         self.lost_after = int(lost_after)
-        self.r = floored_cov(task.part_meas_cov, task.variance_floor)
-        self.q_pose = floored_cov(task.proc_cov, task.variance_floor)
+        self.r = floored_cov(task.part_meas_cov, self.variance_floor)
+        self.q_pose = floored_cov(task.proc_cov, self.variance_floor)
         self.radii = np.asarray(task.radii, dtype=float)
         self.kind = task.noise_model
         lo, hi = task.sensor_low, task.sensor_high
@@ -342,7 +349,7 @@ class PartsTracker:
         contact = radius + self.radii[idx]
         n = np.where(dist[:, None] > 1e-12, off / np.maximum(dist, 1e-12)[:, None], [1.0, 0.0])
         var_b = np.einsum("ni,nij,nj->n", n, self.cov[idx], n)
-        var_p = np.einsum("ni,ij,nj->n", n, cov_x, n) + self.task.variance_floor
+        var_p = np.einsum("ni,ij,nj->n", n, cov_x, n) + self.variance_floor
         s = np.sqrt(var_b + var_p)
         near = (dist - contact) < 6.0 * s  # Φ(−6) ≈ 1e-9
         if not np.any(near):

@@ -8,7 +8,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from estimators.base import Estimate
-from estimators.model import command_displacement, floored_cov, parse_observation
+from estimators.model import (
+    VARIANCE_FLOOR,
+    command_displacement,
+    floored_cov,
+    parse_observation,
+)
 from parts_env.geometry import wrap_angle
 from parts_env.task import Task
 
@@ -25,8 +30,8 @@ class RawEstimator:
         """Start an episode (``rng`` unused)."""
         del rng
         self._task = task
-        self._r = floored_cov(task.meas_cov, task.variance_floor)
-        self._rb = floored_cov(task.part_meas_cov, task.variance_floor)
+        self._r = floored_cov(task.meas_cov, VARIANCE_FLOOR)
+        self._rb = floored_cov(task.part_meas_cov, VARIANCE_FLOOR)
         return self._estimate(obs)
 
     def step(self, action: NDArray[np.floating] | None, obs: dict[str, Any]) -> Estimate:

@@ -21,6 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from estimators.base import Estimate
+from estimators.model import VARIANCE_FLOOR
 from leaderboard import crlb
 from leaderboard.consistency import excess_kurtosis, nees_metrics
 from leaderboard.episode import EpisodeResult, run_episode
@@ -51,7 +52,7 @@ def env_bound(task: Task, steps: int) -> NDArray[np.float64]:
     """
     eye = np.broadcast_to(np.eye(2), (steps, 2, 2))
     q = task.proc_cov[:2, :2]
-    r = np.maximum(task.meas_cov[:2, :2], task.variance_floor * np.eye(2))
+    r = np.maximum(task.meas_cov[:2, :2], VARIANCE_FLOOR * np.eye(2))
     j = crlb.posterior_crlb(eye, q, r)
     return crlb.crlb_position(j)
 
@@ -99,7 +100,7 @@ def parts_bound_gap(result: EpisodeResult, task: Task) -> float | None:
             end[j] = min(end[j], k)
         if info.get("grasped") is not None:
             end[int(info["grasped"])] = min(end[int(info["grasped"])], k)
-    var = max(float(task.meas_var), float(task.variance_floor))
+    var = max(float(task.meas_var), float(VARIANCE_FLOOR))
     err2: list[float] = []
     bound2: list[float] = []
     for j in range(p):

@@ -17,6 +17,7 @@ from estimators.base import (
     make_estimator,
     resolve_estimator_class,
 )
+from estimators.model import VARIANCE_FLOOR
 from leaderboard.runner import load_object
 from parts_env.task import Task
 
@@ -32,7 +33,7 @@ class OracleEstimator:
     def _estimate(self) -> Estimate:
         st = self._env.true_state()
         task: Task = self._env.task
-        floor = task.variance_floor
+        floor = VARIANCE_FLOOR
         p = task.n_parts
         return Estimate(
             robot_mean=np.asarray(st.robot, dtype=float),

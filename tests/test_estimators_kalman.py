@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from estimators import KalmanEstimator, kf_predict, kf_update
-from estimators.model import command_displacement, floored_cov
+from estimators.model import VARIANCE_FLOOR, command_displacement, floored_cov
 from parts_env.task import make_task
 
 
@@ -192,7 +192,7 @@ def test_carried_part_moves_rigidly_with_the_command_and_is_static_after_release
     est = KalmanEstimator()
     parts = np.array([[16.0, 10.0], [25.0, 25.0]])
     e = est.reset(make_obs([10.0, 10.0, 0.0], parts), task, rng=np.random.default_rng(0))
-    q = floored_cov(task.proc_cov, task.variance_floor)
+    q = floored_cov(task.proc_cov, VARIANCE_FLOOR)
     plan = [  # (action, robot reading, part 0 reading, held)
         (np.array([0.0, 0.0, 0.0, 1.0]), [10.0, 10.0, 0.0], [16.1, 9.9], 0),  # grasp, still
         (np.array([1.0, 0.0, 0.0, 1.0]), [10.6, 10.0, 0.0], [16.5, 10.1], 0),  # carry forward

@@ -192,10 +192,10 @@ def test_carried_part_under_rotation_equals_the_exact_linearised_model():
 
 
 # ------------------------------------------------------------------ c. pushes
-def push_task(variance_floor=1e-6):
+def push_task():
     # a reading variance of 1e12 makes the update negligible (gain ~1e-12): the step's result
     # is the pushed prior; proc_var = 0 removes the slip term of a push
-    return Task(n_parts=1, meas_var=1e12, proc_var=0.0, variance_floor=variance_floor)
+    return Task(n_parts=1, meas_var=1e12, proc_var=0.0)
 
 
 @pytest.mark.parametrize(
@@ -236,12 +236,13 @@ def test_push_moves_the_part_by_the_moments_of_the_maximum(overlap, robot_cov):
 
 @pytest.mark.parametrize("phi", [0.0, 1.1, -2.5])
 def test_noise_free_push_moves_the_part_by_the_overlap(phi):
-    task = push_task(variance_floor=1e-14)  # the pusher's variance is floored at this
+    task = push_task()
     m0 = np.array([15.0, 15.0])
     n = np.array([math.cos(phi), math.sin(phi)])
     c = task.robot_radius + task.radii[0]
     x = m0 - (c - 0.37) * n
-    tr = tracker_with_prior(task, [m0], [1e-14 * np.eye(2)])
+    # the pusher's variance is floored at 1e-14
+    tr = tracker_with_prior(task, [m0], [1e-14 * np.eye(2)], variance_floor=1e-14)
     m, cov = tr.step(ob([m0]), np.r_[x, 0.3], ZERO3)
     np.testing.assert_allclose(m[0], x + c * n, atol=1e-6, rtol=0)
     np.testing.assert_allclose(np.linalg.norm(m[0] - m0), 0.37, atol=1e-6)

@@ -25,7 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from estimators import Estimate, kf_predict, kf_update
-from estimators.model import command_displacement, floored_cov, parse_observation
+from estimators.model import VARIANCE_FLOOR, command_displacement, floored_cov, parse_observation
 from estimators.parts import PartsTracker
 from parts_env.geometry import wrap_angle
 from parts_env.task import Task
@@ -63,8 +63,8 @@ class GatedKalman:
         """Start at ``N(z_0, Σ_ν)`` (``rng`` unused: the filter is deterministic)."""
         del rng
         self._task = task
-        self._q = floored_cov(task.proc_cov, task.variance_floor)
-        self._r = floored_cov(task.meas_cov, task.variance_floor)
+        self._q = floored_cov(task.proc_cov, VARIANCE_FLOOR)
+        self._r = floored_cov(task.meas_cov, VARIANCE_FLOOR)
         pair = 2.0 * self._r[:2, :2] + self._q[:2, :2]
         reach = task.step_length + 4.0 * math.sqrt(float(np.linalg.eigvalsh(pair)[-1]))
         self._reach2 = reach * reach
