@@ -42,6 +42,7 @@ from estimators.noise import PoseNoise
 from estimators.particle import numba_available
 from parts_env import control
 from parts_env.control import Subtask
+from parts_env.law import LawParams
 from parts_env.task import make_task
 
 TASK = make_task(6, noise="medium")
@@ -116,7 +117,8 @@ def closed_loop_maps(phase: str) -> Callable[[np.ndarray], np.ndarray]:
         sub = Subtask("engage", 0)
     else:
         sub = Subtask("move", 0, grasp_distance=float(task.robot_part_contact[0]))
-    return lambda poses: control.closed_loop_map(poses, parts, task, sub)
+    law = LawParams.for_task(task)
+    return lambda poses: control.closed_loop_map(poses, parts, task, law, sub)
 
 
 def _obs(robot: np.ndarray, parts: np.ndarray) -> dict[str, np.ndarray]:
