@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping
 from typing import Any, NamedTuple, SupportsFloat
@@ -15,7 +16,7 @@ from parts_env.geometry import wrap_angle, wrap_angle_scalar
 from parts_env.metrics import success
 from parts_env.physics import CONTACT_KINDS, PhysicsParams, StepEvents, World
 from parts_env.spaces import action_space, make_observation_space
-from parts_env.task import Task, make_task
+from parts_env.task import MOVED_FIELDS, Task, make_task, unknown_fields_error
 
 __all__ = [
     "ENV_STREAMS",
@@ -225,8 +226,10 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
         **task_overrides: Any,
     ) -> None:
         if task is None:
-            fields = set(Task.__dataclass_fields__) - {"_cache"}
+            fields = {f.name for f in dataclasses.fields(Task) if f.init}
             unknown = sorted(set(task_overrides) - fields)
+            if set(unknown) & set(MOVED_FIELDS):
+                raise unknown_fields_error(unknown, sorted(fields))
             if unknown:
                 raise TypeError(
                     f"PartsRearrangeEnv got unknown keyword argument(s) {unknown}; valid are "

@@ -1,10 +1,12 @@
 """The task model: everything the robot knows a priori and the simulator needs.
 
 One frozen :class:`Task` describes an episode's constants (docs/MODEL.md §1-4, §11):
-geometry, radii, goals, control period, speed limits, noise covariances, potential exponents
-and tolerances.
+geometry, radii, goals, control period, speed limits, noise covariances and tolerances.
 The environment, the analytic controller, the estimators and the Cramér-Rao bounds all read
-the same object; nothing re-derives a constant.
+the same object; nothing re-derives a constant. What is not known a priori but chosen lives
+with its owner: the navigation law's exponents and gains in
+:class:`parts_env.law.LawParams` (the controller's), the filters' variance floor in
+:data:`estimators.model.VARIANCE_FLOOR`.
 
 A task built by :func:`make_task` has ``goals=None``; the environment fills in the goals of
 each episode at ``reset`` (``env.unwrapped.task``).
@@ -14,7 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import cached_property
 from typing import Any, Literal
 
@@ -23,6 +25,7 @@ from numpy.typing import NDArray
 
 __all__ = [
     "DIFFICULTY_LEVELS",
+    "MOVED_FIELDS",
     "NOISE_LEVELS",
     "NOISE_MODELS",
     "PROCESS_VARIANCE",
@@ -32,6 +35,7 @@ __all__ = [
     "parse_noise",
     "resolve_difficulty",
     "resolve_noise",
+    "unknown_fields_error",
 ]
 
 #: Measurement position variance per named noise level (seed §5; "değişinti" = variance).
@@ -44,6 +48,37 @@ DIFFICULTY_LEVELS: dict[str, float] = {"easy": 23.0, "medium": 26.0, "hard": 30.
 NOISE_MODELS: tuple[str, ...] = ("gaussian", "student_t", "outliers")
 
 FloatArray = NDArray[np.float64]
+
+_LAW_NAMES: tuple[str, ...] = (
+    "k1", "k2", "k3", "move_gamma_offset", "h_skip_finished", "workspace_boundary",
+    "gain", "clearance_fraction", "goal_fraction", "heading_gain",
+)  # fmt: skip
+#: Former :class:`Task` fields and how to set them now (for the errors that name the move).
+MOVED_FIELDS: dict[str, str] = {
+    **{
+        name: (
+            f"a navigation-law parameter, now parts_env.law.LawParams.{name}: pass "
+            f"NavigationController(law=LawParams({name}=...)) (a method's policy_kwargs: "
+            f'{{"law": {{"{name}": ...}}}}), or the law argument of parts_env.control and '
+            f"parts_env.potentials"
+        )
+        for name in _LAW_NAMES
+    },
+    "variance_floor": (
+        "an estimator constant, now estimators.model.VARIANCE_FLOOR "
+        "(PartsTracker(variance_floor=...) for another floor)"
+    ),
+}
+
+
+def unknown_fields_error(unknown: list[str], valid: list[str]) -> TypeError:
+    """The ``TypeError`` for keyword arguments that are not :class:`Task` fields, saying for
+    each one that used to be where it lives now (:data:`MOVED_FIELDS`)."""
+    moved = [name for name in unknown if name in MOVED_FIELDS]
+    if moved:
+        where = "; ".join(f"{name} is {MOVED_FIELDS[name]}" for name in moved)
+        return TypeError(f"{moved} are no longer Task fields: {where}. Valid Task fields: {valid}")
+    return TypeError(f"unknown Task field(s) {unknown}; valid fields: {valid}")
 
 
 def _check(cond: bool, message: str) -> None:
@@ -126,6 +161,13 @@ def resolve_difficulty(difficulty: str | float | None, n_parts: int) -> float | 
     return value
 
 
+def _frozen(values: Any) -> FloatArray:
+    """``values`` as a read-only float array (a derived constant of a :class:`Task`)."""
+    arr = np.asarray(values, dtype=float)
+    arr.setflags(write=False)
+    return arr
+
+
 @dataclass(frozen=True)
 class Task:
     """Constants of one rearrangement task (docs/MODEL.md §1-4). Units: workspace units, seconds.
@@ -166,35 +208,18 @@ class Task:
     sensor_margin : float
         The sensor reads positions in the workspace grown by this margin; beyond it a reading
         saturates (counted in ``info["saturated"]``).
-    k1, k2, k3 : float
-        Exponents of the global, engage and move potentials (defaults: ``2``, ``p + 1``,
-        ``2(p - 1) + 1``; docs/MODEL.md §2.5).
-    move_gamma_offset : bool
-        Use the literal move ``γ = ||q - g_i||² + C_i`` (True) or the decoupled ``C_i = 0``.
-    h_skip_finished : bool
-        Take the next-part argmax over unfinished parts only (docs/MODEL.md §2.3).
-    workspace_boundary : bool
-        Add the four wall gaps of the robot (and of the carried part) as factors of the
-        engage and move potentials' ``β`` (Rimon-Koditschek's boundary term for a rectangle;
-        not in the seed, which has no walls in its model). Without it the move law can swing
-        the robot into a wall and stall there (docs/MODEL.md §2.4; README, "The controller").
-    gain : float
-        ``κ`` of the control law ``u = sat(-κ ∇ log Φ)`` (units² per step).
-    clearance_fraction : float
-        The step is at most this fraction of the current clearance.
-    goal_fraction : float
-        In move, the step is at most this fraction of the carried part's distance to its
-        goal (the proportional zone that stops the law chattering at the goal).
-    heading_gain : float
-        Proportional gain of the engage heading law (per step).
     goal_tol : float
         ``ε_g``: a part is placed when within this distance of its goal.
     grasp_reach : float
         ``δ_g``: the gripper takes a part whose gap is at most this.
     grasp_half_angle : float
         ``α`` in radians: the part's bearing must be within ``±α`` of the heading.
-    variance_floor : float
-        Variance used by filters in place of an exactly zero noise variance.
+
+    Notes
+    -----
+    The navigation law's exponents and gains (``k1``, ``k2``, ``k3``, ``gain`` ...) are
+    :class:`parts_env.law.LawParams`, the controller's; the filters' variance floor is
+    :data:`estimators.model.VARIANCE_FLOOR` (:data:`MOVED_FIELDS`).
     """
 
     n_parts: int = 6
@@ -214,21 +239,9 @@ class Task:
     student_t_dof: float = 3.0
     outlier_prob: float = 0.05
     sensor_margin: float = 25.0
-    k1: float = 2.0
-    k2: float | None = None
-    k3: float | None = None
-    move_gamma_offset: bool = False
-    h_skip_finished: bool = True
-    workspace_boundary: bool = True
-    gain: float = 5.0
-    clearance_fraction: float = 0.3
-    goal_fraction: float = 0.5
-    heading_gain: float = 0.5
     goal_tol: float = 0.25
     grasp_reach: float = 0.5
     grasp_half_angle: float = math.radians(30.0)
-    variance_floor: float = 1e-6
-    _cache: dict[str, Any] = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -240,7 +253,6 @@ class Task:
         set_(self, "n_parts", int(self.n_parts))
         self._check_geometry()
         self._check_noise()
-        self._check_law()
         self._check_goals()
 
     def _check_geometry(self) -> None:
@@ -275,6 +287,10 @@ class Task:
             f"{2 * (self.robot_radius + max(radii))}",
         )
         set_(self, "workspace", ws)
+        _check(
+            0 < self.grasp_half_angle <= math.pi,
+            f"grasp_half_angle must be in (0, pi] radians, got {self.grasp_half_angle!r}",
+        )
 
     def _check_noise(self) -> None:
         """The noise variances (the heading's default from the position's) and model."""
@@ -305,34 +321,6 @@ class Task:
             f"outlier_prob must be in [0, 1], got {self.outlier_prob!r}",
         )
         _check(self.sensor_margin >= 0, f"sensor_margin must be >= 0, got {self.sensor_margin}")
-
-    def _check_law(self) -> None:
-        """The potentials' exponents and the controller's gains and tolerances."""
-        set_ = object.__setattr__
-        p = self.n_parts
-        if self.k2 is None:
-            set_(self, "k2", float(p + 1))
-        if self.k3 is None:
-            set_(self, "k3", float(2 * (p - 1) + 1))
-        for name, lo in (("k1", 0.0), ("k2", float(p)), ("k3", float(2 * (p - 1)))):
-            v = float(getattr(self, name))
-            _check(
-                math.isfinite(v) and v > lo,
-                f"{name} must be > {lo:g} for n_parts={p} (more than the number of obstacle "
-                f"factors, docs/MODEL.md §2.5), got {v!r}",
-            )
-            set_(self, name, v)
-        for name in ("gain", "heading_gain"):
-            v = getattr(self, name)
-            _check(v > 0 and math.isfinite(v), f"{name} must be a finite float > 0, got {v!r}")
-        for name in ("clearance_fraction", "goal_fraction"):
-            v = getattr(self, name)
-            _check(0 < v <= 1, f"{name} must be in (0, 1], got {v!r}")
-        _check(
-            0 < self.grasp_half_angle <= math.pi,
-            f"grasp_half_angle must be in (0, pi] radians, got {self.grasp_half_angle!r}",
-        )
-        _check(self.variance_floor > 0, f"variance_floor must be > 0, got {self.variance_floor}")
 
     def _check_goals(self) -> None:
         """The difficulty and the goals (inside the workspace, not overlapping)."""
@@ -369,27 +357,27 @@ class Task:
             set_(self, "goals", tuple((float(x), float(y)) for x, y in g))
 
     # ----------------------------------------------------------------- derived constants
-    @property
+    @cached_property
     def radii(self) -> FloatArray:
         """``(p,)`` part radii as an array (read-only)."""
-        return self._array("radii", lambda: np.asarray(self.part_radii, dtype=float))
+        return _frozen(self.part_radii)
 
     @property
     def contact_distance(self) -> float:
         """``d̄ = ρ_r + mean ρ_i``: the robot-part contact distance used for heading noise."""
         return float(self.robot_radius + np.mean(self.part_radii))
 
-    @property
+    @cached_property
     def robot_part_contact(self) -> FloatArray:
         """``(p,)`` contact distances ``c_rj = ρ_r + ρ_j``."""
-        return self._array("crj", lambda: self.robot_radius + self.radii)
+        return _frozen(self.robot_radius + self.radii)
 
-    @property
+    @cached_property
     def part_part_contact(self) -> FloatArray:
         """``(p, p)`` contact distances ``c_ij = ρ_i + ρ_j``."""
-        return self._array("cij", lambda: self.radii[:, None] + self.radii[None, :])
+        return _frozen(self.radii[:, None] + self.radii[None, :])
 
-    @property
+    @cached_property
     def goals_array(self) -> FloatArray:
         """``(p, 2)`` goals as an array (read-only); raises if the goals are not set."""
         if self.goals is None:
@@ -397,44 +385,44 @@ class Task:
                 "this task has no goals yet; they are drawn at env.reset() "
                 "(use env.unwrapped.task after reset, or Task(..., goals=...))"
             )
-        return self._array("goals", lambda: np.asarray(self.goals, dtype=float))
+        return _frozen(self.goals)
 
     @property
     def step_length(self) -> float:
         """Length of a full-speed control step, ``τ · max_speed``."""
         return self.tau * self.max_speed
 
-    @property
+    @cached_property
     def meas_cov(self) -> FloatArray:
         """``(3, 3)`` robot pose measurement covariance ``Σ_ν`` (x, y, θ)."""
         h = float(self.meas_var_heading or 0.0)
-        return self._array("R", lambda: np.diag(np.array([self.meas_var, self.meas_var, h])))
+        return _frozen(np.diag(np.array([self.meas_var, self.meas_var, h])))
 
-    @property
+    @cached_property
     def proc_cov(self) -> FloatArray:
         """``(3, 3)`` robot pose process covariance ``Σ_η`` per control step."""
         h = float(self.proc_var_heading or 0.0)
-        return self._array("Q", lambda: np.diag(np.array([self.proc_var, self.proc_var, h])))
+        return _frozen(np.diag(np.array([self.proc_var, self.proc_var, h])))
 
-    @property
+    @cached_property
     def part_meas_cov(self) -> FloatArray:
         """``(2, 2)`` part position measurement covariance."""
-        return self._array("Rb", lambda: self.meas_var * np.eye(2))
+        return _frozen(self.meas_var * np.eye(2))
 
-    @property
+    @cached_property
     def part_proc_cov(self) -> FloatArray:
         """``(2, 2)`` part process covariance of the filters' static model (seed §3.2)."""
-        return self._array("Qb", lambda: self.proc_var * np.eye(2))
+        return _frozen(self.proc_var * np.eye(2))
 
-    @property
+    @cached_property
     def sensor_low(self) -> FloatArray:
         """``(2,)`` lower corner of the sensor range."""
-        return self._array("slo", lambda: np.array(self.workspace[:2]) - self.sensor_margin)
+        return _frozen(np.array(self.workspace[:2]) - self.sensor_margin)
 
-    @property
+    @cached_property
     def sensor_high(self) -> FloatArray:
         """``(2,)`` upper corner of the sensor range."""
-        return self._array("shi", lambda: np.array(self.workspace[2:]) + self.sensor_margin)
+        return _frozen(np.array(self.workspace[2:]) + self.sensor_margin)
 
     @property
     def noise_free(self) -> bool:
@@ -446,21 +434,13 @@ class Task:
         """The environment's own step limit: ``800 + 500 · p`` control steps."""
         return 800 + 500 * self.n_parts
 
-    def _array(self, key: str, make: Any) -> FloatArray:
-        arr = self._cache.get(key)
-        if arr is None:
-            arr = np.asarray(make(), dtype=float)
-            arr.setflags(write=False)
-            self._cache[key] = arr
-        return arr
-
     # ----------------------------------------------------------------- conversion
     def replace(self, **changes: Any) -> Task:
         """A copy with some fields changed (validated like the constructor)."""
         names = {f.name for f in dataclasses.fields(self) if f.init}
         unknown = sorted(set(changes) - names)
         if unknown:
-            raise TypeError(f"unknown Task field(s) {unknown}; valid fields: {sorted(names)}")
+            raise unknown_fields_error(unknown, sorted(names))
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict[str, Any]:
@@ -479,6 +459,10 @@ class Task:
     def from_dict(cls, data: dict[str, Any]) -> Task:
         """Inverse of :meth:`to_dict`."""
         data = dict(data)
+        names = {f.name for f in dataclasses.fields(cls) if f.init}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise unknown_fields_error(unknown, sorted(names))
         for key in ("part_radii", "workspace"):
             if isinstance(data.get(key), list):
                 data[key] = tuple(data[key])
@@ -513,8 +497,8 @@ def make_task(
     Examples
     --------
     >>> task = make_task(3, noise="high", difficulty="hard")
-    >>> task.meas_var, task.proc_var, task.difficulty, task.k2
-    (5.0, 0.06, 30.0, 4.0)
+    >>> task.meas_var, task.proc_var, task.difficulty, task.goal_tol
+    (5.0, 0.06, 30.0, 0.25)
     """
     meas_var = resolve_noise(noise)
     if isinstance(noise, str) and noise == "none":
@@ -525,7 +509,7 @@ def make_task(
     names = {f.name for f in dataclasses.fields(Task) if f.init}
     unknown = sorted(set(overrides) - names)
     if unknown:
-        raise TypeError(f"unknown Task field(s) {unknown}; valid fields: {sorted(names)}")
+        raise unknown_fields_error(unknown, sorted(names))
     return Task(
         n_parts=n_parts,
         meas_var=meas_var,

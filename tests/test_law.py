@@ -7,6 +7,7 @@ escape rule boosts copies of its LawParams instead of copying the Task.
 from __future__ import annotations
 
 import dataclasses
+from functools import cached_property
 from typing import Any
 
 import gymnasium as gym
@@ -98,6 +99,21 @@ def test_potentials_and_control_check_the_law_argument() -> None:
     a = nav_displacement(poses, parts, task, law, Subtask("engage", 0))
     b = nav_displacement(poses, parts, task, weak, Subtask("engage", 0))
     assert not np.array_equal(a, b)
+
+
+def test_control_caches_do_not_write_into_the_task() -> None:
+    task = make_task(3, noise="none").replace(goals=((8.0, 8.0), (15.0, 15.0), (22.0, 22.0)))
+    parts = np.array([[5.0, 5.0], [25.0, 5.0], [15.0, 25.0]])
+    law = LawParams.for_task(task)
+    before = dict(vars(task))
+    poses = np.array([[15.0, 10.0, 0.0], [12.0, 18.0, 1.0]])
+    for sub in (Subtask("engage", 1), Subtask("move", 0, 2.2)):
+        control.closed_loop_map(poses, parts, task, law, sub)
+        control.nav_displacement_jacobian(poses, parts, task, law, sub)
+    added = set(vars(task)) - set(before)
+    # only the task's own derived constants (its cached properties) may appear
+    assert all(isinstance(Task.__dict__.get(name), cached_property) for name in added), added
+    assert not hasattr(task, "_cache")
 
 
 def _episode(p: int = 3, seed: int = 4) -> tuple[Any, dict[str, Any]]:

@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import pickle
 
 import numpy as np
 import pytest
 
+from parts_env.env import PartsRearrangeEnv
 from parts_env.task import (
     DIFFICULTY_LEVELS,
+    MOVED_FIELDS,
     NOISE_LEVELS,
     Task,
     make_task,
@@ -29,14 +32,27 @@ def test_noise_presets(level: str, var: float) -> None:
     assert task.noise_free == (level == "none")
 
 
-@pytest.mark.parametrize("p", [1, 2, 3, 6])
-def test_exponent_defaults_exceed_factor_counts(p: int) -> None:
-    task = make_task(p)
-    assert task.k2 == p + 1 and task.k3 == 2 * (p - 1) + 1
-    with pytest.raises(ValueError, match=r"k2 must be > "):
-        make_task(p, k2=float(p))
-    with pytest.raises(ValueError, match=r"k3 must be > "):
-        make_task(p, k3=float(2 * (p - 1)))
+def test_task_has_at_most_20_fields() -> None:
+    """Issue 12: the Task holds what the robot knows a priori and the simulator needs."""
+    names = [f.name for f in dataclasses.fields(Task)]
+    assert len(names) <= 20, names
+    assert not set(names) & set(MOVED_FIELDS)
+
+
+@pytest.mark.parametrize("name", sorted(MOVED_FIELDS))
+def test_moved_fields_name_their_new_home(name: str) -> None:
+    """The law's parameters and the variance floor are no longer Task fields: every way of
+    setting them on a task says where they live now."""
+    home = "LawParams" if name != "variance_floor" else "VARIANCE_FLOOR"
+    value = 1e-6 if name == "variance_floor" else 5.0
+    with pytest.raises(TypeError, match=rf"no longer Task fields: {name} is .*{home}"):
+        make_task(3, **{name: value})
+    with pytest.raises(TypeError, match=rf"no longer Task fields: {name} is .*{home}"):
+        make_task(3).replace(**{name: value})
+    with pytest.raises(TypeError, match=rf"no longer Task fields: {name} is .*{home}"):
+        Task.from_dict({**make_task(3).to_dict(), name: value})
+    with pytest.raises(TypeError, match=rf"no longer Task fields: {name} is .*{home}"):
+        PartsRearrangeEnv(n_parts=3, **{name: value})
 
 
 def test_difficulty_presets_and_p1() -> None:
@@ -65,7 +81,6 @@ def test_difficulty_presets_and_p1() -> None:
         ({"noise_model": "cauchy"}, "noise_model must be one of"),
         ({"student_t_dof": 2.0}, "student_t_dof must be > 2"),
         ({"outlier_prob": 1.5}, "outlier_prob must be in"),
-        ({"goal_fraction": 0.0}, "goal_fraction must be in"),
     ],
 )
 def test_invalid_values_name_value_and_range(kwargs: dict, match: str) -> None:
