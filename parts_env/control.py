@@ -619,6 +619,11 @@ def _numba_kernels() -> Any:
     return _NUMBA or None
 
 
+#: The kernels' constants of one (task, law, subtask): ``(consts, prm)`` of
+#: :func:`_engage_params` or :func:`_move_params`.
+_Packed: TypeAlias = tuple[FloatArray, FloatArray]
+
+
 def _walls_bounds(task: Task, radius: float) -> list[float]:
     xmin, ymin, xmax, ymax = task.workspace
     return [xmin + radius, xmax - radius, ymin + radius, ymax - radius]
@@ -660,9 +665,6 @@ def _move_params(task: Task, law: LawParams, i: int, d: float) -> _Packed:
     return consts, prm
 
 
-#: The kernels' constants of one (task, law, subtask): ``(consts, prm)`` of
-#: :func:`_engage_params` or :func:`_move_params`.
-_Packed: TypeAlias = tuple[FloatArray, FloatArray]
 #: Packed constants per ``(id(task), id(law), subtask)``; each entry holds its task and law,
 #: so an id is never reused while its entry lives, and the hit is checked by identity
 #: (hashing a Task field by field would cost more than the packing saves).

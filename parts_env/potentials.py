@@ -46,8 +46,8 @@ extended value, so values, gradients and Hessians stay mutually consistent every
 attractive ``γ`` is floored at :data:`GAMMA_FLOOR` (``1e-12``) so ``log`` never sees 0; below
 the floor the ``γ`` term is constant (zero gradient and Hessian).
 
-Parameters
-----------
+Law parameters
+--------------
 Every potential takes the :class:`~parts_env.task.Task` (geometry, goals) and, beside it, the
 navigation law's :class:`~parts_env.law.LawParams` (the exponents ``k1, k2, k3`` and the
 options ``move_gamma_offset``, ``h_skip_finished``, ``workspace_boundary``), resolved for the
