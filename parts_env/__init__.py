@@ -11,9 +11,11 @@ import gymnasium
 
 from parts_env.arrangement import Layout, sample_layout
 from parts_env.env import PartsRearrangeEnv, TrueState
+from parts_env.law import LawParams
 from parts_env.task import Task, make_task
 
 __all__ = [
+    "LawParams",
     "Layout",
     "PartsRearrangeEnv",
     "Task",
