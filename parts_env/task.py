@@ -75,10 +75,14 @@ def unknown_fields_error(unknown: list[str], valid: list[str]) -> TypeError:
     """The ``TypeError`` for keyword arguments that are not :class:`Task` fields, saying for
     each one that used to be where it lives now (:data:`MOVED_FIELDS`)."""
     moved = [name for name in unknown if name in MOVED_FIELDS]
-    if moved:
-        where = "; ".join(f"{name} is {MOVED_FIELDS[name]}" for name in moved)
-        return TypeError(f"{moved} are no longer Task fields: {where}. Valid Task fields: {valid}")
-    return TypeError(f"unknown Task field(s) {unknown}; valid fields: {valid}")
+    if not moved:
+        return TypeError(f"unknown Task field(s) {unknown}; valid fields: {valid}")
+    where = "; ".join(f"{name} is {MOVED_FIELDS[name]}" for name in moved)
+    others = [name for name in unknown if name not in MOVED_FIELDS]
+    also = f"; unknown Task field(s) {others}" if others else ""
+    return TypeError(
+        f"{moved} are no longer Task fields: {where}{also}. Valid Task fields: {valid}"
+    )
 
 
 def _check(cond: bool, message: str) -> None:

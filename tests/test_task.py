@@ -55,6 +55,11 @@ def test_moved_fields_name_their_new_home(name: str) -> None:
         PartsRearrangeEnv(n_parts=3, **{name: value})
 
 
+def test_moved_and_unknown_fields_are_both_named() -> None:
+    with pytest.raises(TypeError, match=r"k2 is .*LawParams.*unknown Task field\(s\) \['speed'\]"):
+        make_task(3, k2=5.0, speed=1.0)
+
+
 def test_difficulty_presets_and_p1() -> None:
     for name, value in DIFFICULTY_LEVELS.items():
         assert make_task(6, difficulty=name).difficulty == value
