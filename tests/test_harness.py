@@ -431,8 +431,13 @@ def test_verify_refuses_forged_records_and_passes_genuine_ones(workspace: Path) 
     # the CLI: the forged method's rows are left out and named; exit status 1
     out, err = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        rc = main(["board", str(workspace / "res"), str(path), "--verify", "2",
-                   "--suite-file", suite, "--out-md", str(workspace / "b.md"), "--out-html", str(workspace / "b.html")])  # fmt: skip
+        rc = main(
+            [
+                *("board", str(workspace / "res"), str(path), "--verify", "2"),
+                *("--suite-file", suite, "--out-md", str(workspace / "b.md")),
+                *("--out-html", str(workspace / "b.html")),
+            ]
+        )
     md = (workspace / "b.md").read_text()
     assert rc == 1 and "refused: nav(Oracle9000)" in err.getvalue()
     assert "Refused by --verify: nav(Oracle9000)" in md and "| nav(Oracle9000)" not in md
