@@ -38,6 +38,10 @@ __all__ = ["GRACE_S", "EpisodePool", "die_with_parent"]
 GRACE_S = 5.0
 #: How often (s) the parent checks deadlines and a worker's watchdog checks its parent.
 POLL_S = 0.2
+#: A worker's message that it has begun its job (its deadline counts from here).
+STARTED = "started"
+#: Seconds a worker may take to start up (import the package) before its first job begins.
+START_S = 120.0
 
 #: ``(key, budget_s, fn, args)``: ``fn(*args)`` runs in a worker (``fn`` a picklable
 #: top-level function that never raises, e.g. :func:`leaderboard.runner.run_one`)
@@ -64,8 +68,10 @@ def die_with_parent(parent: int) -> None:
 
 
 def _worker_main(conn: mpc.Connection, parent: int) -> None:
-    """A worker's loop: receive ``(fn, args)``, send ``fn(*args)`` back; exit on ``None`` or
-    when the parent's end of the pipe closes."""
+    """A worker's loop: receive ``(fn, args)``, say ``STARTED``, send ``fn(*args)`` back;
+    exit on ``None`` or when the parent's end of the pipe closes. (The job's clock starts
+    at ``STARTED``: a fresh worker's own start-up, seconds on a loaded machine, is not the
+    episode's.)"""
     die_with_parent(parent)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides what Ctrl-C stops
     while True:
@@ -76,6 +82,7 @@ def _worker_main(conn: mpc.Connection, parent: int) -> None:
         if job is None:
             return
         fn, args = job
+        conn.send(STARTED)
         try:
             res = fn(*args)
         except Exception as exc:  # fn should not raise; if it does, say so
@@ -95,6 +102,7 @@ class _Worker:
     process: Any
     conn: mpc.Connection
     key: Any = None
+    budget: float = 0.0
     started: float = 0.0
     limit: float = 0.0
 
@@ -193,7 +201,7 @@ class EpisodePool:
                         idle.extend(self._collect(w, on_result, respawn=bool(todo)))
                 now = time.monotonic()
                 for w in [w for w in self._workers if w.key is not None and now > w.limit]:
-                    key, budget = w.key, w.limit - w.started - self.grace_s
+                    key, budget = w.key, w.budget
                     self._retire(w, kill=True)
                     on_result(key, self._made(
                         "timeout",
@@ -212,7 +220,9 @@ class EpisodePool:
         worker.conn.send((fn, args))
         worker.key = key
         worker.started = time.monotonic()
-        worker.limit = worker.started + float(budget_s) + self.grace_s
+        worker.budget = float(budget_s)
+        # until the worker says it has started the job, allow for its start-up too
+        worker.limit = worker.started + START_S + worker.budget + self.grace_s
 
     def _collect(
         self, worker: _Worker, on_result: Callable[[Any, Result], None], *, respawn: bool
@@ -222,6 +232,10 @@ class EpisodePool:
         key = worker.key
         try:
             res = worker.conn.recv()
+            if res == STARTED:
+                worker.started = time.monotonic()
+                worker.limit = worker.started + worker.budget + self.grace_s
+                return []
         except (EOFError, OSError):
             wall = time.monotonic() - worker.started
             self._retire(worker, kill=True)

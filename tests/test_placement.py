@@ -152,8 +152,11 @@ def test_suite_policy_defaults_reach_the_controller():
     assert ctrl.placement == "literal"
     ctrl = build_policy("nav", {"placement": "belief"}, defaults={"placement": "literal"})
     assert ctrl.placement == "belief"
-    obj = build_policy("tests.test_placement:NoKeywords", {}, defaults={"placement": "literal"})
+    spec = "tests.test_placement:NoKeywords"
+    obj = build_policy(spec, {}, defaults={"placement": "literal"}, isolate=False)
     assert type(obj).__name__ == "NoKeywords"  # built without the suite's default
+    remote = build_policy(spec, {}, defaults={"placement": "literal"})  # in its own process
+    assert type(remote).__name__ == "RemotePolicy"  # built there, again without the default
 
 
 class NoKeywords:

@@ -667,7 +667,7 @@ def test_a_plugin_that_disarms_or_swallows_the_timeout_is_killed(tmp_path: Path)
     assert len(recs) == 8 and {r["status"] for r in recs} == {"timeout"}
     assert all("its worker was killed" in r["message"] for r in recs)
     assert all(r["wall_time"] >= 0.5 for r in recs)
-    assert out.timeout == out.total == len(read_records(out.path).records)
+    assert (out.timeout, out.ok) == (8, 2)  # the reference runs (built-in nav) finish
 
 
 def _children(pid: int) -> list[int]:
