@@ -35,6 +35,7 @@ from __future__ import annotations
 import concurrent.futures as cf
 import contextlib
 import functools
+import hashlib
 import os
 import signal
 import sys
@@ -69,6 +70,7 @@ __all__ = [
     "RunSummary",
     "dask_executor",
     "load_object",
+    "plugin_code_sha256",
     "run_identity",
     "run_one",
     "run_suite",
@@ -352,6 +354,17 @@ class _Plan:
     wmethods: dict[str, MethodSpec]  # label -> the method as a worker loads it
 
 
+def plugin_code_sha256(method: MethodSpec) -> dict[str, str]:
+    """SHA-256 of the files of a method's file plug-ins (``path/to/file.py:Class``), by
+    role (``policy``, ``estimator``); empty for built-in and importable-module specs."""
+    out = {}
+    for role, spec in (("policy", method.policy), ("estimator", method.estimator)):
+        mod, _, _ = spec.rpartition(":")
+        if mod and is_path_spec(mod) and Path(mod).expanduser().is_file():
+            out[role] = hashlib.sha256(Path(mod).expanduser().read_bytes()).hexdigest()
+    return out
+
+
 def run_identity(suite: Suite, episode: EpisodeSpec) -> tuple[Any, ...]:
     """The :func:`~leaderboard.records.identity` of the record this installation would
     write for ``episode`` of ``suite``."""
@@ -443,6 +456,9 @@ class _Recorder:
             versions_=res["versions"],
             suite_sha256=e.suite_sha256 or None,
         )
+        code = plugin_code_sha256(m)
+        if code:
+            rec["code_sha256"] = code
         self.writer.append(rec)
         counts = self.counts
         counts[res["status"]] += 1

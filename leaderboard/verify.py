@@ -20,7 +20,7 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any
 
 from leaderboard.records import MethodSpec, identity, jsonable, latest_records
-from leaderboard.runner import run_identity, run_one
+from leaderboard.runner import plugin_code_sha256, run_identity, run_one
 from leaderboard.suites import Suite, load_suite
 
 __all__ = ["verify_records"]
@@ -49,7 +49,10 @@ def _check_one(rec: Mapping[str, Any], suite: Suite, episode_fn: Any) -> str | N
     spec = episodes[index]
     if run_identity(suite, spec) != identity(rec):
         return "made under another suite file, package or dependency version, or entropy"
-    res = run_one(episode_fn, MethodSpec.from_dict(rec["method"]), spec)
+    method = MethodSpec.from_dict(rec["method"])
+    if plugin_code_sha256(method) != rec.get("code_sha256", {}):
+        return "the plug-in's code is not the code the record was made with (code_sha256)"
+    res = run_one(episode_fn, method, spec)
     if res["status"] != "ok":
         return f"the re-run ended with {res['status']}: {res['message']}"
     if _canonical(res["metrics"]) != _canonical(rec["metrics"]):

@@ -396,6 +396,18 @@ def test_a_plugin_cannot_reach_the_truth_in_a_suite_run(workspace: Path) -> None
     assert len(recs) == 3 and all(r["status"] == "ok" for r in recs)
     assert all(r["metrics"]["isolation"] == "process" for r in recs)
     assert min(r["metrics"]["rmse_robot"] for r in recs) > 0.05
+    # file plug-ins' records carry their code's hash; --verify re-runs them (isolated too)
+    # and refuses them once the file has changed
+    from leaderboard.verify import verify_records
+
+    plugin = workspace / "my_filters.py"
+    assert all(len(r["code_sha256"]["estimator"]) == 64 for r in recs)
+    assert verify_records(recs, 1, suite_files=[workspace / "tiny-v1.toml"]) == []
+    plugin.write_text(plugin.read_text() + "\n# edited\n")
+    refused = verify_records(recs, 1, suite_files=[workspace / "tiny-v1.toml"])
+    assert [r["reason"] for r in refused] == [
+        "the plug-in's code is not the code the record was made with (code_sha256)"
+    ]
 
 
 # ---------------------------------------------------------------- verifiable records, identity
