@@ -17,6 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from estimators.base import Estimate
+from estimators.kf import kf_predict, kf_update
 from estimators.model import (
     FD_STEP,
     VARIANCE_FLOOR,
@@ -50,97 +51,6 @@ def random_walk_cov(task: Task) -> FloatArray:
     turn = task.tau * task.max_turn_rate
     extra = np.diag([0.5 * s * s, 0.5 * s * s, turn * turn / 3.0])
     return floored_cov(task.proc_cov + extra, VARIANCE_FLOOR)
-
-
-def kf_predict(
-    mean: NDArray[np.floating],
-    cov: NDArray[np.floating],
-    process_cov: NDArray[np.floating],
-    *,
-    transition: NDArray[np.floating] | None = None,
-    control: NDArray[np.floating] | None = None,
-) -> tuple[FloatArray, FloatArray]:
-    """Kalman prediction ``x⁻ = F x + u``, ``P⁻ = F P Fᵀ + Q``.
-
-    Parameters
-    ----------
-    mean : (..., d) array_like
-    cov : (..., d, d) array_like
-    process_cov : (..., d, d) array_like
-        ``Q``; broadcast against ``cov``.
-    transition : (..., d, d) array_like, optional
-        ``F`` (identity when omitted).
-    control : (..., d) array_like, optional
-        Additive known input ``u`` (zero when omitted).
-
-    Returns
-    -------
-    mean : (..., d) ndarray
-    cov : (..., d, d) ndarray
-    """
-    m = np.asarray(mean, dtype=float)
-    p = np.asarray(cov, dtype=float)
-    if transition is not None:
-        f = np.asarray(transition, dtype=float)
-        m = np.einsum("...ij,...j->...i", f, m)
-        p = f @ p @ np.swapaxes(f, -1, -2)
-    m = m + (0.0 if control is None else np.asarray(control, dtype=float))
-    p = p + np.asarray(process_cov, dtype=float)
-    return m, 0.5 * (p + np.swapaxes(p, -1, -2))
-
-
-def kf_update(
-    mean: NDArray[np.floating],
-    cov: NDArray[np.floating],
-    z: NDArray[np.floating],
-    meas_cov: NDArray[np.floating],
-    *,
-    observation: NDArray[np.floating] | None = None,
-    angle_index: int | None = None,
-) -> tuple[FloatArray, FloatArray]:
-    """Kalman measurement update for ``z = H x + ν``, ``ν ~ N(0, R)`` (Joseph form).
-
-    Parameters
-    ----------
-    mean : (..., d) array_like
-    cov : (..., d, d) array_like
-    z : (..., m) array_like
-    meas_cov : (..., m, m) array_like
-        ``R``.
-    observation : (..., m, d) array_like, optional
-        ``H`` (identity when omitted, then ``m = d``).
-    angle_index : int, optional
-        Component of the innovation that is an angle: it is wrapped to ``(-π, π]`` and the
-        same component of the updated mean is wrapped too (only with ``H = I``).
-
-    Returns
-    -------
-    mean : (..., d) ndarray
-    cov : (..., d, d) ndarray
-    """
-    m = np.asarray(mean, dtype=float)
-    p = np.asarray(cov, dtype=float)
-    zz = np.asarray(z, dtype=float)
-    r = np.asarray(meas_cov, dtype=float)
-    d = m.shape[-1]
-    h = np.eye(d) if observation is None else np.asarray(observation, dtype=float)
-    innov = zz - np.einsum("...ij,...j->...i", h, m)
-    if angle_index is not None:
-        innov = innov.copy()
-        innov[..., angle_index] = wrap_angle(innov[..., angle_index])
-    ht = np.swapaxes(h, -1, -2)
-    s = h @ p @ ht + r
-    s = 0.5 * (s + np.swapaxes(s, -1, -2))
-    # K = P Hᵀ S⁻¹  ⇔  Kᵀ = S⁻¹ H P (S, P symmetric)
-    gain = np.swapaxes(np.linalg.solve(s, h @ p), -1, -2)
-    m_new = m + np.einsum("...ij,...j->...i", gain, innov)
-    a = np.eye(d) - gain @ h
-    p_new = a @ p @ np.swapaxes(a, -1, -2) + gain @ r @ np.swapaxes(gain, -1, -2)
-    p_new = 0.5 * (p_new + np.swapaxes(p_new, -1, -2))
-    if angle_index is not None:
-        m_new = m_new.copy()
-        m_new[..., angle_index] = wrap_angle(m_new[..., angle_index])
-    return m_new, p_new
 
 
 class KalmanEstimator:

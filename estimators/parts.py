@@ -58,6 +58,7 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
+from estimators.kf import kf_update
 from estimators.model import VARIANCE_FLOOR, floored_cov
 from parts_env.geometry import wrap_angle
 from parts_env.spaces import ObservationParts
@@ -69,7 +70,6 @@ __all__ = [
     "T_ITERATIONS",
     "PartsTracker",
     "clark_max_moments",
-    "kf_update_2d",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -134,31 +134,6 @@ def clark_max_moments(
     mean = mu_a * pa + mu_b * pb + theta * ph
     second = (mu_a**2 + var_a) * pa + (mu_b**2 + var_b) * pb + (mu_a + mu_b) * theta * ph
     return mean, np.maximum(second - mean**2, 0.0), pb
-
-
-def kf_update_2d(
-    mean: FloatArray, cov: FloatArray, z: FloatArray, r: FloatArray
-) -> tuple[FloatArray, FloatArray]:
-    """Kalman update of ``n`` 2-D beliefs with ``z = b + ν``, ``ν ~ N(0, r)`` (Joseph form).
-
-    Parameters
-    ----------
-    mean : (n, 2) ndarray
-    cov : (n, 2, 2) ndarray
-    z : (n, 2) ndarray
-    r : (n, 2, 2) or (2, 2) ndarray
-
-    Returns
-    -------
-    mean : (n, 2) ndarray
-    cov : (n, 2, 2) ndarray
-    """
-    s = cov + r
-    gain = np.swapaxes(np.linalg.solve(s, cov), -1, -2)  # K = P S⁻¹ (P, S symmetric)
-    m = mean + np.einsum("nij,nj->ni", gain, z - mean)
-    a = np.eye(2) - gain
-    p = a @ cov @ np.swapaxes(a, -1, -2) + gain @ r @ np.swapaxes(gain, -1, -2)
-    return m, 0.5 * (p + np.swapaxes(p, -1, -2))
 
 
 def _mahalanobis2(v: FloatArray, cov: FloatArray) -> FloatArray:
@@ -384,7 +359,7 @@ class PartsTracker:
         elif self.kind == "outliers" and self._eps > 0:
             new_m, new_c = self._update_outliers(z)
         else:
-            new_m, new_c = kf_update_2d(m, c, z, r)
+            new_m, new_c = kf_update(m, c, z, r)
         self.mean, self.cov = new_m, new_c
         if self.lost_after:
             self._lost_track(z)
@@ -401,7 +376,7 @@ class PartsTracker:
         )
         log_out = math.log(self._eps) + self._log_u
         pi_in = 1.0 / (1.0 + np.exp(np.clip(log_out - log_in, -700.0, 700.0)))
-        um, uc = kf_update_2d(m, c, z, r)
+        um, uc = kf_update(m, c, z, r)
         w = pi_in[:, None]
         mean = w * um + (1.0 - w) * m
         du, dm = um - mean, m - mean
@@ -418,7 +393,7 @@ class PartsTracker:
         m, c = self.mean, self.cov
         for _ in range(T_ITERATIONS):
             r_eff = scale[None] / w[:, None, None]
-            um, uc = kf_update_2d(m, c, z, r_eff)
+            um, uc = kf_update(m, c, z, r_eff)
             e = z - um
             d2 = np.einsum("ni,ij,nj->n", e, inv_scale, e) + np.einsum("ij,nji->n", inv_scale, uc)
             w = (nu + 2.0) / (nu + d2)

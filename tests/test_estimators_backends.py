@@ -12,14 +12,12 @@ import pytest
 from estimators import (
     OptimalParticleEstimator,
     ParticleFilter,
-    kf_predict,
     kf_update,
     make_estimator,
 )
 from estimators.model import command_displacement
 from estimators.noise import PoseNoise
 from estimators.particle import BACKENDS, numba_available, resolve_backend
-from estimators.parts import kf_update_2d
 from parts_env.geometry import wrap_angle
 from parts_env.task import make_task
 
@@ -280,24 +278,28 @@ def test_circular_mean_about_a_reference_is_an_identity(spread):
         assert abs(wrap_angle(resid_mean - circ)) > 1e-4  # a different estimator
 
 
-def test_batched_part_update_equals_the_general_kalman_update():
-    """The parts tracker's batched 2-D update (numpy) against the general Kalman functions."""
+def test_kalman_update_equals_the_information_form():
+    """``kf_update`` (Joseph form, batched as the parts tracker calls it: ``(p, 2)`` beliefs,
+    one or ``p`` reading covariances; and ``H``-less 3-D) against the information form
+    ``P⁺ = (P⁻¹ + R⁻¹)⁻¹``, ``x⁺ = P⁺ (P⁻¹ x + R⁻¹ z)``, a different route to the posterior."""
     rng = np.random.default_rng(3)
-    p = 7
-    a = rng.normal(size=(p, 2, 2))
-    cov = a @ a.transpose(0, 2, 1) + 0.1 * np.eye(2)
-    mean, z = rng.normal(size=(p, 2)), rng.normal(size=(p, 2)) * 3
-    b = rng.normal(size=(2, 2))
-    q, r = 0.06 * np.eye(2), b @ b.T + 0.2 * np.eye(2)
-    ref_m, ref_c = kf_update(*kf_predict(mean, cov, q), z, r)
-    m, c = kf_update_2d(mean, cov + q, z, r)
-    np.testing.assert_allclose(m, ref_m, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(c, ref_c, rtol=0, atol=1e-12)
-    rs = np.stack([r * (1 + i) for i in range(p)])  # a per-part reading covariance
-    ref_m, ref_c = kf_update(mean, cov, z, rs)
-    m, c = kf_update_2d(mean, cov, z, rs)
-    np.testing.assert_allclose(m, ref_m, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(c, ref_c, rtol=0, atol=1e-12)
+    for d, p in ((2, 7), (3, 1), (2, 1)):
+        a = rng.normal(size=(p, d, d))
+        cov = a @ a.transpose(0, 2, 1) + 0.1 * np.eye(d)
+        cov = 0.5 * (cov + cov.transpose(0, 2, 1))
+        mean, z = rng.normal(size=(p, d)), rng.normal(size=(p, d)) * 3
+        b = rng.normal(size=(d, d))
+        r = b @ b.T + 0.2 * np.eye(d)
+        for rr in (r, np.stack([r * (1 + i) for i in range(p)])):
+            rb = np.broadcast_to(rr, (p, d, d))
+            info = np.linalg.inv(cov) + np.linalg.inv(rb)
+            ref_c = np.linalg.inv(info)
+            ref_m = np.einsum("nij,nj->ni", ref_c, np.einsum("nij,nj->ni", np.linalg.inv(cov), mean)
+                              + np.einsum("nij,nj->ni", np.linalg.inv(rb), z))  # fmt: skip
+            m, c = kf_update(mean, cov, z, rr)
+            np.testing.assert_allclose(m, ref_m, rtol=1e-9, atol=1e-10)
+            np.testing.assert_allclose(c, ref_c, rtol=1e-9, atol=1e-10)
+            assert np.array_equal(c, np.swapaxes(c, -1, -2))
 
 
 def test_scalar_command_displacement_equals_the_batched_one():
