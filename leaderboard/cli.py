@@ -22,6 +22,7 @@ import json
 import os
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -170,11 +171,13 @@ def _cmd_episode(args: argparse.Namespace) -> int:
 
 
 def _add_run(sub: Any) -> None:
+    from leaderboard.suites import list_suites
+
     p = sub.add_parser(
         "run",
         help="run a method on a benchmark suite, appending one JSON record per episode",
-        description="Run one method on every episode of a suite (paper-v2, crlb-v3, "
-        "withheld-v2, robust-v2, rl-v1 or a TOML path). Records are appended atomically to "
+        description="Run one method on every episode of a suite (a shipped one: "
+        f"{', '.join(list_suites())}; or a TOML path). Records are appended atomically to "
         "OUT/SUITE-SPLIT.jsonl; a killed run resumes where it stopped.",
     )
     p.add_argument("--suite", required=True, help="suite name or TOML path")
@@ -244,8 +247,15 @@ def _add_board(sub: Any) -> None:
         description="Build LEADERBOARD.md and site/index.html from the records only.",
     )
     p.add_argument("records", nargs="*", default=["results"], help="record files or folders")
-    p.add_argument("--out-md", default="leaderboard/LEADERBOARD.md")
-    p.add_argument("--out-html", default="leaderboard/site/index.html")
+    p.add_argument(
+        "--out",
+        default=None,
+        metavar="DIR",
+        help="write DIR/LEADERBOARD.md and DIR/site/index.html (default: next to the first "
+        "records folder, or the folder of the first records file)",
+    )
+    p.add_argument("--out-md", default=None, help="the markdown file (overrides --out)")
+    p.add_argument("--out-html", default=None, help="the page (overrides --out)")
     p.add_argument("--figures", nargs="*", default=[], help="PNG files to embed in the site")
     p.add_argument(
         "--verify",
@@ -270,6 +280,10 @@ def _cmd_board(args: argparse.Namespace) -> int:
     from leaderboard.records import read_records
 
     paths = args.records or ["results"]
+    first = Path(paths[0])
+    out = Path(args.out) if args.out else (first if first.is_dir() else first.parent)
+    out_md = args.out_md or str(out / "LEADERBOARD.md")
+    out_html = args.out_html or str(out / "site" / "index.html")
     refused: list[dict[str, Any]] = []
     if args.verify:
         from leaderboard.verify import verify_records
@@ -281,10 +295,10 @@ def _cmd_board(args: argparse.Namespace) -> int:
             suite_files=args.suite_file,
         )
     board = write_board(
-        paths, out_md=args.out_md, out_html=args.out_html, figures=args.figures, refused=refused
+        paths, out_md=out_md, out_html=out_html, figures=args.figures, refused=refused
     )
     n = len(getattr(board, "rows", []))
-    print(f"wrote {args.out_md} and {args.out_html} ({n} rows)")
+    print(f"wrote {out_md} and {out_html} ({n} rows)")
     for r in refused:
         print(f"refused: {r['label']} on {r['suite']}: {r['reason']}", file=sys.stderr)
     return 1 if refused else 0

@@ -494,3 +494,31 @@ def test_records_of_another_identity_are_kept_apart(workspace: Path) -> None:
             suite, [MethodSpec("nav", "raw")], FN, out_dir=workspace / "res", progress=False
         )
     assert again.skipped == 0 and again.ok == again.total
+
+
+def test_board_writes_next_to_the_records_not_over_the_committed_board(
+    workspace: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Issue 14, acceptance 3: ``parts-bench board my-results`` run from the repository root
+    writes ``my-results/LEADERBOARD.md`` and ``my-results/site/index.html`` and leaves the
+    committed ``leaderboard/`` files untouched (it used to overwrite them)."""
+    import hashlib
+
+    root = Path(__file__).resolve().parents[1]
+    committed = [
+        root / "leaderboard" / "LEADERBOARD.md",
+        root / "leaderboard" / "site" / "index.html",
+    ]
+    before = [hashlib.sha256(p.read_bytes()).hexdigest() for p in committed]
+    suite = str(workspace / "tiny-v1.toml")
+    res = workspace / "my-results"
+    run_suite(suite, [MethodSpec("nav", "raw")], FN, out_dir=res, progress=False)
+    monkeypatch.chdir(root)
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert main(["board", str(res)]) == 0
+    assert [hashlib.sha256(p.read_bytes()).hexdigest() for p in committed] == before
+    assert "nav(raw)" in (res / "LEADERBOARD.md").read_text()
+    assert (res / "site" / "index.html").is_file()
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert main(["board", str(res), "--out", str(workspace / "elsewhere")]) == 0
+    assert (workspace / "elsewhere" / "LEADERBOARD.md").is_file()
