@@ -83,6 +83,7 @@ from __future__ import annotations
 
 import math
 import sys
+import typing
 from dataclasses import dataclass
 from typing import Any, Literal, NamedTuple, TypeAlias
 
@@ -432,13 +433,15 @@ def _wall_push(x: float, y: float, wall: Any) -> tuple[float, float, float]:
 def _engage_rows(poses: Any, parts: Any, c: Any, prm: Any, add: bool, out: Any) -> None:
     """:func:`_engage_law` (``jac=False``) one pose at a time; ``out = x + Δ`` if ``add``.
 
-    ``c``: (2, p) contact distances and obstacle floors; ``prm``: the scalars of
-    :func:`_engage_params`.
+    ``c``: (2, p) contact distances and obstacle floors; ``prm``: the one-record array of an
+    :class:`EngageKernelParams` (:func:`_record`), read by field name.
     """
-    i = int(prm[0])
-    k, gain, speed, fc, hg, turn = prm[1], prm[2], prm[3], prm[4], prm[5], prm[6]
-    boundary = prm[7] != 0.0
-    wall = prm[8:12]
+    q = prm[0]
+    i = q.part
+    k, gain, speed, fc = q.k2, q.gain, q.step_length, q.clearance_fraction
+    hg, turn = q.heading_gain, q.max_turn
+    boundary = q.workspace_boundary
+    wall = q.walls
     contact = c[0]
     floor = c[1]
     m = poses.shape[0]
@@ -533,13 +536,16 @@ def _move_rows(poses: Any, bo: Any, c: Any, prm: Any, offset: float, add: bool, 
     """:func:`_move_law` (``jac=False``) one pose at a time; ``out = x + Δ`` if ``add``.
 
     ``bo``: (p − 1, 2) the other parts; ``c``: (4, p − 1) robot contacts and floors, carried
-    part contacts and floors; ``prm``: the scalars of :func:`_move_params`.
+    part contacts and floors; ``prm``: the one-record array of a :class:`MoveKernelParams`
+    (:func:`_record`), read by field name; ``offset``: the move ``γ``'s ``C_i``.
     """
-    goal_x, goal_y, d, k, gain, speed = prm[0], prm[1], prm[2], prm[3], prm[4], prm[5]
-    fc, fg, turn = prm[6], prm[7], prm[8]
-    boundary = prm[9] != 0.0
-    wall_r = prm[10:14]
-    wall_q = prm[14:18]
+    q = prm[0]
+    goal_x, goal_y, d = q.goal_x, q.goal_y, q.grasp_distance
+    k, gain, speed = q.k3, q.gain, q.step_length
+    fc, fg, turn = q.clearance_fraction, q.goal_fraction, q.max_turn
+    boundary = q.workspace_boundary
+    wall_r = q.robot_walls
+    wall_q = q.part_walls
     cr, fr, cq, fq = c[0], c[1], c[2], c[3]
     m = poses.shape[0]
     has_clear = bo.shape[0] > 0 or boundary
@@ -619,32 +625,136 @@ def _numba_kernels() -> Any:
     return _NUMBA or None
 
 
-#: The kernels' constants of one (task, law, subtask): ``(consts, prm)`` of
-#: :func:`_engage_params` or :func:`_move_params`.
-_Packed: TypeAlias = tuple[FloatArray, FloatArray]
+Walls: TypeAlias = tuple[float, float, float, float]
 
 
-def _walls_bounds(task: Task, radius: float) -> list[float]:
+class EngageKernelParams(NamedTuple):
+    """The scalars of the engage kernel (:func:`_engage_rows`), by name (docs/MODEL.md §2.6).
+
+    Built from the task and the law by :func:`_engage_params`; the kernel receives them as
+    one numpy record (:func:`_record`) and reads each field by its name.
+    """
+
+    #: ``i``, the index of the part to engage.
+    part: int
+    #: ``k2``, the engage potential's exponent (``law.k2``, doubled by the escape rule).
+    k2: float
+    #: ``κ``, the proportional gain of ``u = sat(−κ ∇ log Φ)`` (``law.gain``).
+    gain: float
+    #: ``τ·v_max``, the speed cap per step (``task.step_length``).
+    step_length: float
+    #: ``f_c``, the clearance cap's fraction (``law.clearance_fraction``).
+    clearance_fraction: float
+    #: ``k_h``, the heading law's gain (``law.heading_gain``).
+    heading_gain: float
+    #: ``τ·ω_max``, the turn cap per step (``task.tau * task.max_turn_rate``).
+    max_turn: float
+    #: Whether the robot's four wall gaps enter ``β`` (``law.workspace_boundary``).
+    workspace_boundary: bool
+    #: ``(x_min, x_max, y_min, y_max)`` of the robot centre: ``task.workspace`` moved in by
+    #: ``task.robot_radius``.
+    walls: Walls
+
+
+class MoveKernelParams(NamedTuple):
+    """The scalars of the move kernel (:func:`_move_rows`), by name (docs/MODEL.md §2.6).
+
+    Built from the task and the law by :func:`_move_params`; the kernel receives them as one
+    numpy record (:func:`_record`) and reads each field by its name.
+    """
+
+    #: ``g_i``, the carried part's goal (``task.goals_array[i]``).
+    goal_x: float
+    goal_y: float
+    #: ``d = ||r − b_i||`` at the grasp (``subtask.grasp_distance``).
+    grasp_distance: float
+    #: ``k3``, the move potential's exponent (``law.k3``, doubled by the escape rule).
+    k3: float
+    #: ``κ``, the proportional gain (``law.gain``).
+    gain: float
+    #: ``τ·v_max``, the speed cap per step (``task.step_length``).
+    step_length: float
+    #: ``f_c``, the clearance cap's fraction (``law.clearance_fraction``).
+    clearance_fraction: float
+    #: ``f_g``, the goal cap's fraction (``law.goal_fraction``).
+    goal_fraction: float
+    #: ``τ·ω_max``, the turn cap per step (``task.tau * task.max_turn_rate``).
+    max_turn: float
+    #: Whether the wall gaps of the robot and of the carried part enter ``β``
+    #: (``law.workspace_boundary``).
+    workspace_boundary: bool
+    #: ``(x_min, x_max, y_min, y_max)`` of the robot centre (``task.workspace`` moved in by
+    #: ``task.robot_radius``).
+    robot_walls: Walls
+    #: The same for the carried part's centre (moved in by ``task.radii[i]``).
+    part_walls: Walls
+
+
+#: numpy's type of each field type of the kernel parameters (:func:`_record_dtype`).
+_FIELD_DTYPES: dict[Any, Any] = {int: np.int64, float: np.float64, bool: np.bool_}
+
+
+def _record_dtype(cls: type) -> np.dtype[np.void]:
+    """The numpy record type of the NamedTuple ``cls``: one field per field, of the same
+    name (``int``: int64, ``float``: float64, ``bool``: bool, :data:`Walls`: four float64)."""
+    fields: list[Any] = []
+    for name, hint in typing.get_type_hints(cls).items():
+        if hint == Walls:
+            fields.append((name, np.float64, (4,)))
+        else:
+            fields.append((name, _FIELD_DTYPES[hint]))
+    return np.dtype(fields)
+
+
+#: The record type of each parameter set (:func:`_record_dtype`).
+_RECORD_DTYPES: dict[type, np.dtype[np.void]] = {
+    cls: _record_dtype(cls) for cls in (EngageKernelParams, MoveKernelParams)
+}
+
+
+def _record(params: EngageKernelParams | MoveKernelParams) -> NDArray[np.void]:
+    """``params`` as a one-element numpy record array, the kernels' argument: numba reads its
+    fields by name (``prm[0].gain``) and types it at each call ~0.2 µs slower than a plain
+    float vector, where a (named) tuple argument costs ~2 µs; every value is stored exactly
+    (float64, int64, bool)."""
+    return np.array([tuple(params)], dtype=_RECORD_DTYPES[type(params)])
+
+
+#: The kernels' constants of one (task, law, subtask): ``(consts, prm)``, the contact
+#: distances and floors of :func:`_engage_params` or :func:`_move_params` and the
+#: :func:`_record` of their :class:`EngageKernelParams` or :class:`MoveKernelParams`.
+_Packed: TypeAlias = tuple[FloatArray, NDArray[np.void]]
+
+
+def _walls_bounds(task: Task, radius: float) -> Walls:
     xmin, ymin, xmax, ymax = task.workspace
-    return [xmin + radius, xmax - radius, ymin + radius, ymax - radius]
+    return (xmin + radius, xmax - radius, ymin + radius, ymax - radius)
 
 
-def _engage_params(task: Task, law: LawParams, i: int) -> _Packed:
+def _engage_params(task: Task, law: LawParams, i: int) -> tuple[FloatArray, EngageKernelParams]:
+    """The engage kernel's contacts and floors ``(2, p)`` and its scalars, for part ``i``."""
     c = task.robot_part_contact
     consts = np.ascontiguousarray(np.stack([c, obstacle_floor(c)]), dtype=np.float64)
-    prm = np.array(
-        [
-            float(i), float(law.k2), law.gain, task.step_length,  # type: ignore[arg-type]
-            law.clearance_fraction, law.heading_gain, task.tau * task.max_turn_rate,
-            1.0 if law.workspace_boundary else 0.0,
-            *_walls_bounds(task, task.robot_radius),
-        ],
-        dtype=np.float64,
-    )  # fmt: skip
-    return consts, prm
+    assert law.k2 is not None  # resolved (_checked_law)
+    params = EngageKernelParams(
+        part=i,
+        k2=float(law.k2),
+        gain=law.gain,
+        step_length=task.step_length,
+        clearance_fraction=law.clearance_fraction,
+        heading_gain=law.heading_gain,
+        max_turn=task.tau * task.max_turn_rate,
+        workspace_boundary=law.workspace_boundary,
+        walls=_walls_bounds(task, task.robot_radius),
+    )
+    return consts, params
 
 
-def _move_params(task: Task, law: LawParams, i: int, d: float) -> _Packed:
+def _move_params(
+    task: Task, law: LawParams, i: int, d: float
+) -> tuple[FloatArray, MoveKernelParams]:
+    """The move kernel's contacts and floors ``(4, p − 1)`` and its scalars, for carrying
+    part ``i`` at grasp distance ``d``."""
     others = _others(task.n_parts, i)
     cr = task.robot_part_contact[others]
     cq = task.part_part_contact[i, others]
@@ -652,17 +762,33 @@ def _move_params(task: Task, law: LawParams, i: int, d: float) -> _Packed:
         np.stack([cr, obstacle_floor(cr), cq, obstacle_floor(cq)]), dtype=np.float64
     )
     goal = task.goals_array[i]
-    prm = np.array(
-        [
-            goal[0], goal[1], d, float(law.k3), law.gain,  # type: ignore[arg-type]
-            task.step_length, law.clearance_fraction, law.goal_fraction,
-            task.tau * task.max_turn_rate, 1.0 if law.workspace_boundary else 0.0,
-            *_walls_bounds(task, task.robot_radius),
-            *_walls_bounds(task, float(task.radii[i])),
-        ],
-        dtype=np.float64,
-    )  # fmt: skip
-    return consts, prm
+    assert law.k3 is not None  # resolved (_checked_law)
+    params = MoveKernelParams(
+        goal_x=float(goal[0]),
+        goal_y=float(goal[1]),
+        grasp_distance=float(d),
+        k3=float(law.k3),
+        gain=law.gain,
+        step_length=task.step_length,
+        clearance_fraction=law.clearance_fraction,
+        goal_fraction=law.goal_fraction,
+        max_turn=task.tau * task.max_turn_rate,
+        workspace_boundary=law.workspace_boundary,
+        robot_walls=_walls_bounds(task, task.robot_radius),
+        part_walls=_walls_bounds(task, float(task.radii[i])),
+    )
+    return consts, params
+
+
+def _kernel_params(
+    task: Task, law: LawParams, subtask: Subtask
+) -> tuple[FloatArray, EngageKernelParams | MoveKernelParams]:
+    """The kernels' contacts and floors and named scalars for ``(task, law, subtask)``."""
+    i = _index(subtask.part, task)
+    if subtask.phase == "engage":
+        return _engage_params(task, law, i)
+    assert subtask.grasp_distance is not None
+    return _move_params(task, law, i, subtask.grasp_distance)
 
 
 #: Packed constants per ``(id(task), id(law), subtask)``; each entry holds its task and law,
@@ -681,11 +807,8 @@ def _packed(task: Task, law: LawParams, subtask: Subtask) -> _Packed:
         return hit[2]
     if len(_PACKED) >= _PACKED_MAX:  # keep the cache bounded
         _PACKED.clear()
-    if subtask.phase == "engage":
-        packed = _engage_params(task, law, _index(subtask.part, task))
-    else:
-        assert subtask.grasp_distance is not None
-        packed = _move_params(task, law, _index(subtask.part, task), subtask.grasp_distance)
+    consts, params = _kernel_params(task, law, subtask)
+    packed = (consts, _record(params))
     _PACKED[key] = (task, law, packed)
     return packed
 

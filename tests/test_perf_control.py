@@ -75,3 +75,55 @@ def test_threshold_falls_back_to_numpy(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(control, "NUMBA_MAX_M", 0)
     ref = _law(x, parts, task, law, sub, jac=False).delta
     assert np.array_equal(control.nav_displacement(x, parts, task, law, sub), ref)
+
+
+@pytest.mark.parametrize("boost", [0, 2])
+def test_kernel_params_are_named_and_equal_their_sources(boost: int) -> None:
+    """The kernels get the law's scalars by name (issue 12): each field of the parameter set
+    equals the LawParams / Task value it is built from, and the record the kernels read holds
+    the same names and values."""
+    task, base = _task(True)
+    assert base.k2 is not None and base.k3 is not None
+    law = base.replace(k2=base.k2 * 2**boost, k3=base.k3 * 2**boost)  # the escape rule's boost
+    xmin, ymin, xmax, ymax = task.workspace
+    r, turn = task.robot_radius, task.tau * task.max_turn_rate
+    robot_walls = (xmin + r, xmax - r, ymin + r, ymax - r)
+
+    _, eng = control._kernel_params(task, law, Subtask("engage", 3))
+    assert isinstance(eng, control.EngageKernelParams)
+    assert eng._asdict() == {
+        "part": 3,
+        "k2": law.k2,
+        "gain": law.gain,
+        "step_length": task.step_length,
+        "clearance_fraction": law.clearance_fraction,
+        "heading_gain": law.heading_gain,
+        "max_turn": turn,
+        "workspace_boundary": law.workspace_boundary,
+        "walls": robot_walls,
+    }
+
+    d = float(task.robot_part_contact[2]) + 0.1
+    _, mov = control._kernel_params(task, law, Subtask("move", 2, grasp_distance=d))
+    assert isinstance(mov, control.MoveKernelParams)
+    ri = float(task.radii[2])
+    assert mov._asdict() == {
+        "goal_x": GOALS[2][0],
+        "goal_y": GOALS[2][1],
+        "grasp_distance": d,
+        "k3": law.k3,
+        "gain": law.gain,
+        "step_length": task.step_length,
+        "clearance_fraction": law.clearance_fraction,
+        "goal_fraction": law.goal_fraction,
+        "max_turn": turn,
+        "workspace_boundary": law.workspace_boundary,
+        "robot_walls": robot_walls,
+        "part_walls": (xmin + ri, xmax - ri, ymin + ri, ymax - ri),
+    }
+
+    for params in (eng, mov):  # the record passed to the kernels: same names, same values
+        rec = control._record(params)[0]
+        assert rec.dtype.names == params._fields
+        for name, value in params._asdict().items():
+            assert np.array_equal(rec[name], value), name
