@@ -797,19 +797,29 @@ def _kernel_params(
 _PACKED: dict[tuple[int, int, Subtask], tuple[Task, LawParams, _Packed]] = {}
 #: Entries before :data:`_PACKED` is cleared (one per grasp distance of each task and law).
 _PACKED_MAX: int = 256
+#: The last ``(task, law, subtask, packed)`` of :func:`_packed`: a controller or a filter
+#: calls the law with the same three objects step after step, and checking them by identity
+#: skips hashing the key (~0.3 µs of a ~3 µs call at M = 1).
+_LAST: tuple[Any, ...] = (None, None, None, None)
 
 
 def _packed(task: Task, law: LawParams, subtask: Subtask) -> _Packed:
     """The kernels' constants of ``(task, law, subtask)``, packed once (:data:`_PACKED`)."""
+    global _LAST
+    last = _LAST
+    if last[0] is task and last[1] is law and last[2] is subtask:
+        return last[3]
     key = (id(task), id(law), subtask)
     hit = _PACKED.get(key)
     if hit is not None and hit[0] is task and hit[1] is law:
-        return hit[2]
-    if len(_PACKED) >= _PACKED_MAX:  # keep the cache bounded
-        _PACKED.clear()
-    consts, params = _kernel_params(task, law, subtask)
-    packed = (consts, _record(params))
-    _PACKED[key] = (task, law, packed)
+        packed = hit[2]
+    else:
+        if len(_PACKED) >= _PACKED_MAX:  # keep the cache bounded
+            _PACKED.clear()
+        consts, params = _kernel_params(task, law, subtask)
+        packed = (consts, _record(params))
+        _PACKED[key] = (task, law, packed)
+    _LAST = (task, law, subtask, packed)
     return packed
 
 
