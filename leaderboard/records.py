@@ -7,6 +7,8 @@ Schema version 1 (:data:`SCHEMA_VERSION`); every line is one JSON object with th
 ``suite``        suite name, e.g. ``"paper-v2"``
 ``suite_version`` int, the suite file's ``version``
 ``suite_sha256`` SHA-256 of the suite's definition (:func:`leaderboard.suites.suite_sha256`)
+``kwargs``       ``{"estimator", "policy"}``: the keyword arguments each was built with (the
+                 method's own and the suite defaults it takes, e.g. ``n_particles``)
 ``code_sha256``  only for file plug-ins: ``{"policy", "estimator"}`` SHA-256 of their files
 ``split``        ``"dev"`` or ``"test"``
 ``method``       ``{"policy", "estimator", "estimator_kwargs", "policy_kwargs", "label"}``

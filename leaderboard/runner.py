@@ -70,6 +70,7 @@ __all__ = [
     "RunSummary",
     "dask_executor",
     "load_object",
+    "method_kwargs",
     "plugin_code_sha256",
     "run_identity",
     "run_one",
@@ -352,6 +353,33 @@ class _Plan:
     total: int  # (method, episode) pairs in the run
     todo: list[tuple[MethodSpec, EpisodeSpec]]  # pairs without a (kept) record, in order
     wmethods: dict[str, MethodSpec]  # label -> the method as a worker loads it
+    kwargs: dict[str, dict[str, dict[str, Any]]]  # label -> method_kwargs
+
+
+def method_kwargs(method: MethodSpec, episode: EpisodeSpec) -> dict[str, dict[str, Any]]:
+    """The keyword arguments a method's estimator and policy are built with in ``episode``:
+    the method's own plus the suite defaults the class accepts (as
+    :func:`leaderboard.methods.build_estimator` / ``build_policy`` pass them), e.g. the
+    suite's ``n_particles``. A spec this package cannot resolve gives its own kwargs."""
+    from baselines.nav import NavigationController
+    from estimators.base import resolve_estimator_class
+    from leaderboard.isolation import accepted_kwargs
+
+    est, pol = dict(method.estimator_kwargs), dict(method.policy_kwargs)
+    if method.estimator != "oracle":
+        try:
+            cls = resolve_estimator_class(method.estimator)
+        except ValueError:
+            pass
+        else:
+            est = accepted_kwargs(cls, dict(episode.estimator_defaults), est)
+    if method.policy == "nav":
+        pol = accepted_kwargs(NavigationController, dict(episode.policy_defaults), pol)
+    elif ":" in method.policy:
+        obj = load_object(method.policy)
+        if isinstance(obj, type):
+            pol = accepted_kwargs(obj, dict(episode.policy_defaults), pol)
+    return {"estimator": jsonable(est), "policy": jsonable(pol)}
 
 
 def plugin_code_sha256(method: MethodSpec) -> dict[str, str]:
@@ -418,7 +446,14 @@ def _plan(
         existing = same
     done = done_keys(existing, retry_errors=retry_errors)
     todo = [(m, e) for m, e in tasks if (m.label, split, e.index) not in done]
-    return _Plan(path, len(tasks), todo, {m.label: _worker_method(m) for m, _ in todo})
+    firsts = {m.label: (m, e) for m, e in reversed(todo)}
+    return _Plan(
+        path,
+        len(tasks),
+        todo,
+        {m.label: _worker_method(m) for m, _ in todo},
+        {label: method_kwargs(m, e) for label, (m, e) in firsts.items()},
+    )
 
 
 class _Recorder:
@@ -456,6 +491,7 @@ class _Recorder:
             versions_=res["versions"],
             suite_sha256=e.suite_sha256 or None,
         )
+        rec["kwargs"] = self.plan.kwargs[m.label]
         code = plugin_code_sha256(m)
         if code:
             rec["code_sha256"] = code

@@ -324,6 +324,13 @@ def test_same_records_with_one_and_two_workers(tmp_path: Path) -> None:
     assert set(rec["versions"]) == {"package", "numpy", "gymnasium", "pymunk", "python", "env"}
     assert rec["versions"]["env"] == "PartsRearrange-v2"
     assert rec["metrics"]["n_particles"] == 100  # the suite's estimator default
+    by_label = {r["method"]["label"]: r for r in read_records(s1.path).records}
+    pf = by_label["nav(opt-pf, closed-loop, skill=0.5)"]["kwargs"]
+    # the record says what the estimator was built with: its own kwargs and the suite's
+    # n_particles (which the particle filter takes); raw takes none of the defaults
+    assert pf["estimator"] == {"n_particles": 100, "motion": "closed-loop", "skill": 0.5}
+    assert by_label["nav(raw)"]["kwargs"]["estimator"] == {}
+    assert "placement" not in pf["policy"]  # the toy suite sets no policy defaults
     refs = [r for r in read_records(s1.path) if r["episode"]["reference"]]
     assert len(refs) == 6 and {r["method"]["label"] for r in refs} == {"nav(raw)"}
     # resume: nothing left to do
