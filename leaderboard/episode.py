@@ -141,6 +141,17 @@ def _start(
     return est
 
 
+def _frame(env: Any, est: Any, policy: Any, k: int) -> Any:
+    """``env.render()`` with the estimate drawn over the scene and a caption: the step and,
+    for the analytic controller, its phase and target part."""
+    caption = f"step {k}"
+    phase, target = getattr(policy, "phase", None), getattr(policy, "target", None)
+    if phase is not None:
+        caption += f" · {phase}" + (f" part {target}" if target is not None else "")
+    env.unwrapped.set_overlay(est, caption=caption)
+    return env.render()
+
+
 def _loop(
     env: Any,
     policy: Any,
@@ -169,7 +180,7 @@ def _loop(
     terminated = truncated = False
     k = 0
     if frames is not None:
-        frames.append(env.render())
+        frames.append(_frame(env, est, policy, 0))
     policy_done = gave_up = False
     while not (terminated or truncated):
         action = policy.act(est, obs)
@@ -192,7 +203,7 @@ def _loop(
         if deadline is not None and k % 64 == 0 and time.monotonic() > deadline:
             raise TimeoutError(f"episode exceeded its time budget after {k} steps")
         if frames is not None and (k % frame_every == 0 or terminated or truncated):
-            frames.append(env.render())
+            frames.append(_frame(env, est, policy, k))
     return _Ending(k, bool(terminated), bool(truncated), policy_done, gave_up)
 
 

@@ -291,6 +291,7 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
         self._meas_rng = np.random.default_rng(0)
         self._act_rng = np.random.default_rng(0)
         self._overlay: Any = None
+        self._caption: str | None = None
         self._renderer: Any = None
 
     # ------------------------------------------------------------------ API
@@ -413,10 +414,20 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
         pose[2] = float(wrap_angle(pose[2]))
         return TrueState(pose, world.part_positions(), world.held, world.gripper_closed)
 
-    def set_overlay(self, estimate: Any | None) -> None:
-        """Draw an estimate over the scene (duck-typed: ``robot_mean``, ``robot_cov``,
-        ``parts_mean``, optional ``particles``); None removes it."""
+    def set_overlay(self, estimate: Any | None, caption: str | None = None) -> None:
+        """Draw an estimate over the rendered scene, and a caption below it.
+
+        Parameters
+        ----------
+        estimate : Estimate-like or None
+            Duck-typed: ``robot_mean`` (3,), ``robot_cov`` (3, 3), ``parts_mean`` (p, 2),
+            optional ``parts_cov`` (p, 2, 2) and ``particles`` (N, ≥ 2). None removes it.
+        caption : str, optional
+            A line under the scene (``run_episode`` writes the step and the controller's
+            phase).
+        """
         self._overlay = estimate
+        self._caption = caption
 
     def render(self) -> NDArray[np.uint8] | None:
         """Render per ``render_mode``: ``rgb_array`` → ``(H, W, 3)`` uint8; ``human`` → None."""
@@ -430,7 +441,7 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
 
         if self._renderer is None:
             self._renderer = Renderer(self.base_task, fps=self.metadata["render_fps"])
-        frame = self._renderer.draw(self.task, self.true_state(), self._overlay)
+        frame = self._renderer.draw(self.task, self.true_state(), self._overlay, self._caption)
         if self.render_mode == "human":
             self._renderer.show(frame)
             return None

@@ -1,10 +1,13 @@
 """pygame drawing of the scene on an off-screen surface (``rgb_array``) or a window (``human``).
 
-Draws the workspace, the goals (outlines), the parts, the robot with its gripper heading, the
-held part highlighted, and optionally an estimate overlay: the robot mean with its 2-σ
-position covariance ellipse, the particles if present, and the part means. The overlay is
-duck-typed (attributes ``robot_mean`` (3,), ``robot_cov`` (3, 3), ``parts_mean`` (p, 2) and
-optionally ``particles`` (N, ≥2)), so any estimator's result can be shown.
+Draws the workspace, the goals (outlines, numbered), the parts (numbered: part ``i`` belongs
+on goal ``i``), the robot with its gripper heading, the held part highlighted, and
+optionally an estimate overlay: the robot mean with its 2-σ position covariance ellipse,
+the particles if present, and each part's mean with its 2-σ ellipse. The overlay is
+duck-typed (attributes ``robot_mean`` (3,), ``robot_cov`` (3, 3), ``parts_mean`` (p, 2),
+optionally ``parts_cov`` (p, 2, 2) and ``particles`` (N, ≥2)), so any estimator's result can
+be shown. A strip below the scene holds the legend and a caption (e.g. the step and the
+controller's phase).
 
 ``SDL_VIDEODRIVER=dummy`` is set when no display is available (CI, servers).
 """
@@ -31,6 +34,18 @@ _ROBOT = (200, 60, 60)
 _GRIP = (20, 20, 20)
 _EST = (120, 40, 160)
 _PARTICLE = (160, 120, 200)
+_TEXT = (20, 20, 20)
+#: Height (px) of the strip below the scene with the legend and the caption.
+STRIP = 36
+#: (label, colour, kind) of the legend.
+_LEGEND = (
+    ("part", _PART, "disk"),
+    ("held", _HELD, "disk"),
+    ("goal", _GOAL, "ring"),
+    ("robot", _ROBOT, "disk"),
+    ("estimate (2σ)", _EST, "ring"),
+    ("particles", _PARTICLE, "dot"),
+)
 
 
 def _ensure_headless() -> None:
@@ -65,23 +80,27 @@ class Renderer:
         span = max(xmax - xmin, ymax - ymin) + 2 * margin
         self._scale = size / span
         self.width = round((xmax - xmin + 2 * margin) * self._scale)
-        self.height = round((ymax - ymin + 2 * margin) * self._scale)
+        self.scene_height = round((ymax - ymin + 2 * margin) * self._scale)
+        self.height = self.scene_height + STRIP
         self.fps = fps
         self._surface = pygame.Surface((self.width, self.height))
+        pygame.font.init()
+        self._font = pygame.font.Font(None, 16)  # pygame's bundled font: no system fonts
         self._window: Any = None
         self._clock: Any = None
 
     def _px(self, x: float, y: float) -> tuple[int, int]:
         return (
             round((x - self._x0) * self._scale),
-            round(self.height - (y - self._y0) * self._scale),
+            round(self.scene_height - (y - self._y0) * self._scale),
         )
 
     def _len(self, d: float) -> int:
         return max(1, round(d * self._scale))
 
-    def draw(self, task: Task, state: Any, overlay: Any = None) -> Any:
-        """Draw the scene for ``state`` (a ``TrueState``) and return the surface."""
+    def draw(self, task: Task, state: Any, overlay: Any = None, caption: str | None = None) -> Any:
+        """Draw the scene for ``state`` (a ``TrueState``), the ``overlay`` estimate if any,
+        the legend and ``caption``; return the surface."""
         pg = self._pg
         s = self._surface
         s.fill(_BG)
@@ -93,11 +112,13 @@ class Renderer:
         if task.goals is not None:
             for j, g in enumerate(task.goals_array):
                 pg.draw.circle(s, _GOAL, self._px(*g), self._len(radii[j]), width=2)
+                self._label(str(j), self._px(g[0], g[1] - radii[j]), _GOAL, below=True)
         for j, b in enumerate(state.parts):
             colour = _HELD if state.held == j else _PART
             pg.draw.circle(s, colour, self._px(*b), self._len(radii[j]))
             if state.held == j:
                 pg.draw.circle(s, _GRIP, self._px(*b), self._len(radii[j]), width=2)
+            self._label(str(j), self._px(*b), (255, 255, 255))
         x, y, th = (float(v) for v in state.robot)
         centre = self._px(x, y)
         rr = task.robot_radius
@@ -112,7 +133,49 @@ class Renderer:
             pg.draw.line(s, _GRIP, tip, end, width=1)
         if overlay is not None:
             self._draw_overlay(overlay, task)
+        self._draw_strip(caption)
         return s
+
+    def _label(
+        self, text: str, at: tuple[int, int], colour: tuple[int, int, int], below: bool = False
+    ) -> None:
+        """``text`` centred on ``at`` (or just below it)."""
+        img = self._font.render(text, True, colour)
+        rect = img.get_rect(center=at)
+        if below:
+            rect.top = at[1] + 1
+        self._surface.blit(img, rect)
+
+    def _draw_strip(self, caption: str | None) -> None:
+        """The legend and the caption below the scene."""
+        pg, s = self._pg, self._surface
+        top = self.scene_height
+        pg.draw.rect(s, (230, 230, 225), pg.Rect(0, top, self.width, STRIP))
+        x, y = 6, top + 9
+        for label, colour, kind in _LEGEND:
+            if kind == "disk":
+                pg.draw.circle(s, colour, (x + 5, y), 5)
+            elif kind == "ring":
+                pg.draw.circle(s, colour, (x + 5, y), 5, width=2)
+            else:
+                pg.draw.circle(s, colour, (x + 5, y), 2)
+            img = self._font.render(label, True, _TEXT)
+            s.blit(img, (x + 13, y - img.get_height() // 2))
+            x += 13 + img.get_width() + 10
+        if caption:
+            img = self._font.render(caption, True, _TEXT)
+            s.blit(img, (6, top + STRIP - img.get_height() - 3))
+
+    def _ellipse(self, mean: NDArray[np.float64], cov: NDArray[np.float64]) -> None:
+        """The 2-σ ellipse of a 2-D Gaussian."""
+        c = np.asarray(cov, dtype=float)[:2, :2]
+        vals, vecs = np.linalg.eigh(0.5 * (c + c.T))
+        vals = np.sqrt(np.clip(vals, 0.0, None)) * 2.0
+        t = np.linspace(0.0, 2 * np.pi, 48)
+        pts = mean[:2, None] + vecs @ (vals[:, None] * np.stack([np.cos(t), np.sin(t)]))
+        self._pg.draw.lines(
+            self._surface, _EST, True, [self._px(px, py) for px, py in pts.T], width=1
+        )
 
     def _draw_overlay(self, est: Any, task: Task) -> None:
         pg = self._pg
@@ -127,19 +190,19 @@ class Renderer:
             pg.draw.circle(s, _EST, self._px(m[0], m[1]), 4)
             cov = getattr(est, "robot_cov", None)
             if cov is not None:
-                c = np.asarray(cov, dtype=float)[:2, :2]
-                vals, vecs = np.linalg.eigh(0.5 * (c + c.T))
-                vals = np.sqrt(np.clip(vals, 0.0, None)) * 2.0
-                t = np.linspace(0.0, 2 * np.pi, 48)
-                pts = m[:2, None] + vecs @ (vals[:, None] * np.stack([np.cos(t), np.sin(t)]))
-                pg.draw.lines(s, _EST, True, [self._px(px, py) for px, py in pts.T], width=1)
+                self._ellipse(m, np.asarray(cov, dtype=float))
         pm = getattr(est, "parts_mean", None)
         if pm is not None:
-            for b in np.asarray(pm, dtype=float).reshape(-1, 2):
+            means = np.asarray(pm, dtype=float).reshape(-1, 2)
+            pc = getattr(est, "parts_cov", None)
+            covs = None if pc is None else np.asarray(pc, dtype=float).reshape(-1, 2, 2)
+            for j, b in enumerate(means):
                 c0 = self._px(*b)
                 d = 5
                 pg.draw.line(s, _EST, (c0[0] - d, c0[1] - d), (c0[0] + d, c0[1] + d), width=2)
                 pg.draw.line(s, _EST, (c0[0] - d, c0[1] + d), (c0[0] + d, c0[1] - d), width=2)
+                if covs is not None and j < len(covs):
+                    self._ellipse(b, covs[j])
 
     def to_array(self, surface: Any) -> NDArray[np.uint8]:
         """``(H, W, 3)`` uint8 copy of ``surface``."""

@@ -432,3 +432,40 @@ def test_render_human_headless() -> None:
     env.step(np.zeros(4, dtype=np.float32))
     env.close()
     env.close()
+
+
+def test_animation_frames_show_the_estimate_numbers_legend_and_step() -> None:
+    """Issue 14, acceptance 2: a frame of ``run_episode(..., frames=...)`` with an estimator
+    shows the estimate (particles, ellipses) — found by comparing with the frame without
+    it — and the strip below the scene holds the legend and the step caption."""
+    from gymnasium.wrappers import TimeLimit
+
+    from baselines.nav import NavigationController
+    from estimators import OptimalParticleEstimator
+    from leaderboard.episode import run_episode
+    from parts_env.rendering import _EST, _PARTICLE, STRIP
+
+    def frames_of(estimator):
+        env = TimeLimit(PartsRearrangeEnv(n_parts=3, noise="high", render_mode="rgb_array"), 8)
+        frames: list[np.ndarray] = []
+        run_episode(env, NavigationController(), estimator, seed=5, frames=frames,
+                    frame_every=4, estimator_rng=np.random.default_rng(0))  # fmt: skip
+        env.close()
+        return frames
+
+    with_est = frames_of(OptimalParticleEstimator(n_particles=100))
+    without = frames_of(None)
+    assert len(with_est) == len(without) == 3
+    a, b = with_est[-1], without[-1]
+    scene = a.shape[0] - STRIP
+
+    def count(img: np.ndarray, colour: tuple[int, int, int]) -> int:
+        return int(np.all(img[:scene] == colour, axis=-1).sum())
+
+    assert count(a, _EST) > 100 and count(a, _PARTICLE) > 50  # ellipses, marks, particles
+    assert count(b, _EST) == 0 and count(b, _PARTICLE) == 0
+    # the strip: the legend in both (its estimate swatch too), a caption that changes
+    assert np.any(np.all(b[scene:] == _EST, axis=-1))
+    strip0, strip8 = with_est[0][scene:], with_est[-1][scene:]
+    assert not np.array_equal(strip0, strip8)  # "step 0" vs "step 8"
+    assert np.any(np.all(strip0 == _EST, axis=-1))  # the legend's estimate swatch
