@@ -58,6 +58,12 @@ def _add_episode(sub: Any) -> None:
     _add_method_flags(p)
     p.add_argument("--gif", default=None, metavar="PATH", help="write an animation here")
     p.add_argument(
+        "--video",
+        default=None,
+        metavar="PATH.mp4",
+        help="write the animation as an MP4 (needs the video extra: pip install -e '.[video]')",
+    )
+    p.add_argument(
         "--gif-every", type=int, default=4, help="keep every n-th frame in the GIF (default 4)"
     )
     p.set_defaults(func=_cmd_episode)
@@ -130,7 +136,10 @@ def _cmd_episode(args: argparse.Namespace) -> int:
     from parts_env.env import side_stream
 
     noise = parse_noise(args.noise)
-    render_mode = "rgb_array" if args.gif else None
+    want_frames = bool(args.gif or args.video)
+    if args.video:
+        _check_video_writer()
+    render_mode = "rgb_array" if want_frames else None
     if render_mode:
         os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
     env = gym.make(
@@ -141,7 +150,7 @@ def _cmd_episode(args: argparse.Namespace) -> int:
         noise_model=args.noise_model,
         render_mode=render_mode,
     )
-    frames: list[Any] | None = [] if args.gif else None
+    frames: list[Any] | None = [] if want_frames else None
     method = _method(args)
     try:
         policy = build_policy(method.policy)
@@ -160,9 +169,11 @@ def _cmd_episode(args: argparse.Namespace) -> int:
         )
     finally:
         env.close()
+    fps = max(1, round(env.metadata.get("render_fps", 10) / args.gif_every))
     if args.gif and frames:
-        fps = max(1, round(env.metadata.get("render_fps", 10) / args.gif_every))
         _write_gif(args.gif, frames, fps=fps)
+    if args.video and frames:
+        _write_video(args.video, frames, fps=fps)
     summary = dict(result.summary)
     if estimator is not None:
         summary["method"] = method.label
@@ -302,6 +313,28 @@ def _cmd_board(args: argparse.Namespace) -> int:
     for r in refused:
         print(f"refused: {r['label']} on {r['suite']}: {r['reason']}", file=sys.stderr)
     return 1 if refused else 0
+
+
+def _check_video_writer() -> None:
+    """Fail before the episode runs when the video extra is missing."""
+    try:
+        import moviepy  # noqa: F401
+    except ImportError as exc:
+        raise SystemExit(
+            "parts-bench: --video needs moviepy: pip install -e '.[video]' (or pip install "
+            "'moviepy>=2,<3')"
+        ) from exc
+
+
+def _write_video(path: str, frames: list[Any], fps: int) -> None:
+    """``frames`` (H, W, 3) uint8 as an H.264 MP4 (moviepy's bundled ffmpeg)."""
+    from moviepy import ImageSequenceClip
+
+    h, w = frames[0].shape[:2]  # H.264 wants even sides
+    frames = [np.pad(f, ((0, h % 2), (0, w % 2), (0, 0)), mode="edge") for f in frames]
+    ImageSequenceClip(list(frames), fps=fps).write_videofile(
+        path, codec="libx264", audio=False, logger=None
+    )
 
 
 def _write_gif(path: str, frames: list[Any], fps: int) -> None:

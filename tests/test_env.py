@@ -6,6 +6,7 @@ import os
 import subprocess
 import sys
 import warnings
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -469,3 +470,35 @@ def test_animation_frames_show_the_estimate_numbers_legend_and_step() -> None:
     strip0, strip8 = with_est[0][scene:], with_est[-1][scene:]
     assert not np.array_equal(strip0, strip8)  # "step 0" vs "step 8"
     assert np.any(np.all(strip0 == _EST, axis=-1))  # the legend's estimate swatch
+
+
+def test_mp4_of_20_steps_with_the_video_extra(tmp_path: Path) -> None:
+    """Issue 14, acceptance 2: with the ``video`` extra, Gymnasium's ``RecordVideo`` and
+    ``parts-bench episode --video`` write MP4 files (20 steps)."""
+    pytest.importorskip("moviepy")
+    import contextlib
+    import io
+
+    from gymnasium.wrappers import RecordVideo, TimeLimit
+
+    from leaderboard.cli import main
+
+    env = RecordVideo(
+        TimeLimit(gym.make(ENV_ID, n_parts=2, render_mode="rgb_array"), 20),
+        str(tmp_path / "rv"),
+        episode_trigger=lambda i: True,
+        disable_logger=True,
+    )
+    env.reset(seed=0)
+    done = False
+    while not done:
+        _, _, term, trunc, _ = env.step(env.action_space.sample())
+        done = term or trunc
+    env.close()
+    videos = list((tmp_path / "rv").glob("*.mp4"))
+    assert len(videos) == 1 and videos[0].stat().st_size > 1000
+    out = tmp_path / "run.mp4"
+    with contextlib.redirect_stdout(io.StringIO()):
+        rc = main(["episode", "--parts", "1", "--noise", "none", "--seed", "1",
+                   "--estimator", "kalman", "--video", str(out), "--gif-every", "1"])  # fmt: skip
+    assert rc == 0 and out.stat().st_size > 1000
