@@ -220,7 +220,7 @@ class PartsTracker:
         self.held: int | None = None
         self._robot_prev = np.zeros(3)
         self._robot_cov_prev = np.zeros((3, 3))
-        self._lost_readings: list[list[FloatArray]] = [[] for _ in range(p)]
+        self._reset_window(p)
 
     @staticmethod
     def check_arguments(model: str, part_process_var: float | None, lost_after: int = 3) -> None:
@@ -245,8 +245,23 @@ class PartsTracker:
         self.held = obs.held
         self._robot_prev = np.array(robot_mean, dtype=float)
         self._robot_cov_prev = np.array(robot_cov, dtype=float)
-        self._lost_readings = [[] for _ in range(len(self.mean))]
+        self._reset_window(len(self.mean))
         return self.mean.copy(), self.cov.copy()
+
+    def _reset_window(self, p: int) -> None:
+        """Empty the lost-track windows: a ring buffer of the last ``lost_after + 2`` readings
+        of every part (``_lost_buf[:, _lost_pos]`` is written next), and the number of
+        readings each part's window holds (a part re-initialised starts a new window)."""
+        self._lost_buf = np.zeros((p, self.lost_after + 2, 2))
+        self._lost_count = np.zeros(p, dtype=np.intp)
+        self._lost_pos = 0
+
+    def _window(self, j: int) -> FloatArray:
+        """Part ``j``'s window of readings, oldest first, ``(count, 2)``."""
+        window = self.lost_after + 2
+        n = int(self._lost_count[j])
+        order = (self._lost_pos - n + np.arange(n)) % window
+        return self._lost_buf[j, order]
 
     def step(
         self,
@@ -352,22 +367,48 @@ class PartsTracker:
         # coordinates along n from the pusher: the part at y = dist, the pushing face at contact
         mean_n, var_n, prob = clark_max_moments(dist, var_b, contact, var_p)
         keep = prob > PUSH_PROB_MIN
-        for k, j in enumerate(idx):
-            if not keep[k]:
-                continue
-            nk = n[k]
-            t = np.array([-nk[1], nk[0]])
-            basis = np.stack([nk, t])  # rows n, t
-            c_nt = basis @ self.cov[j] @ basis.T
-            pnt = c_nt[0, 1] * (1.0 - prob[k])
-            bound = math.sqrt(max(var_n[k] * c_nt[1, 1], 0.0))
-            pnt = max(-bound, min(bound, pnt))
-            slip = prob[k] * self.task.proc_var
-            new = np.array([[var_n[k] + slip, pnt], [pnt, c_nt[1, 1] + slip]])
-            self.mean[j] = self.mean[j] + (mean_n[k] - dist[k]) * nk
-            c = basis.T @ new @ basis
-            self.cov[j] = 0.5 * (c + c.T)
-            self.push_prob[j] = max(self.push_prob[j], float(prob[k]))
+        if not np.any(keep):
+            return
+        self._apply_pushes(idx[keep], n[keep], (mean_n - dist)[keep], var_n[keep], prob[keep])
+
+    def _apply_pushes(
+        self,
+        idx: NDArray[np.intp],
+        n: FloatArray,
+        shift: FloatArray,
+        var_n: FloatArray,
+        prob: FloatArray,
+    ) -> None:
+        """The pushed parts' new beliefs (``idx`` distinct): the mean moves by ``shift``
+        along ``n``, the variance along ``n`` becomes ``var_n``, the n–t covariance shrinks
+        by ``1 − prob`` (bounded to keep the matrix positive semi-definite), and a slip of
+        ``prob · proc_var`` is added on both axes.
+
+        Batched over the parts as stacked 2 × 2 products: numpy's matmul makes the same BLAS
+        call on each matrix of a stack as on a lone matrix with the same strides, and the
+        clamps use ``np.where`` in the order of Python's ``min``/``max``, so every part's
+        belief has the bits of the former per-part loop (tests)."""
+        t = np.stack([-n[:, 1], n[:, 0]], axis=1)
+        basis = np.stack([n, t], axis=1)  # (m, 2, 2), rows n, t
+        basis_t = np.swapaxes(basis, 1, 2)
+        c_nt = basis @ self.cov[idx] @ basis_t
+        pnt = c_nt[:, 0, 1] * (1.0 - prob)
+        var_t = c_nt[:, 1, 1]
+        prod = var_n * var_t
+        bound = np.sqrt(np.where(0.0 > prod, 0.0, prod))  # sqrt(max(prod, 0))
+        pnt = np.where(pnt < bound, pnt, bound)  # min(bound, pnt)
+        pnt = np.where(pnt > -bound, pnt, -bound)  # max(-bound, pnt)
+        slip = prob * self.task.proc_var
+        new = np.empty_like(c_nt)
+        new[:, 0, 0] = var_n + slip
+        new[:, 0, 1] = pnt
+        new[:, 1, 0] = pnt
+        new[:, 1, 1] = var_t + slip
+        self.mean[idx] = self.mean[idx] + shift[:, None] * n
+        c = basis_t @ new @ basis
+        self.cov[idx] = 0.5 * (c + np.swapaxes(c, 1, 2))
+        old = self.push_prob[idx]
+        self.push_prob[idx] = np.where(prob > old, prob, old)  # max(old, prob)
 
     # ------------------------------------------------------------------ update
     def _update(self, z: FloatArray) -> None:
@@ -423,25 +464,21 @@ class PartsTracker:
 
         The median test runs batched over the parts with a full window; only a part that
         passes it (or lies within round-off of the threshold) goes through the exact
-        per-part decision below, so the decisions are those of the per-part test."""
+        per-part decision below, so the decisions are those of the per-part test. The
+        windows live in one ring buffer: the batched median sorts each window, so the order
+        of its readings does not matter; the per-part decision reads them oldest first."""
         window = self.lost_after + 2
-        full = []
-        for j in range(len(z)):
-            hist = self._lost_readings[j]
-            hist.append(z[j].copy())
-            if len(hist) > window:
-                hist.pop(0)
-            if len(hist) == window:
-                full.append(j)
-        if not full:
+        self._lost_buf[:, self._lost_pos] = z
+        self._lost_pos = (self._lost_pos + 1) % window
+        np.minimum(self._lost_count + 1, window, out=self._lost_count)
+        idx = np.flatnonzero(self._lost_count == window)
+        if not idx.size:
             return
-        idx = np.array(full)
-        med_all = _median_axis1(np.array([self._lost_readings[j] for j in full]))
+        med_all = _median_axis1(self._lost_buf[idx])
         cov_all = MEDIAN_EFFICIENCY * self.r / window + self.cov[idx]
         d2_all = _mahalanobis2(med_all - self.mean[idx], cov_all)
         for j in idx[d2_all > LOST_NIS_WINDOW * (1.0 - 1e-9)]:
-            hist = self._lost_readings[j]
-            readings = np.array(hist)
+            readings = self._window(j)
             med = np.median(readings, axis=0)
             cov = MEDIAN_EFFICIENCY * self.r / window + self.cov[j]
             d = med - self.mean[j]
@@ -458,4 +495,4 @@ class PartsTracker:
                 continue
             self.mean[j] = med
             self.cov[j] = MEDIAN_EFFICIENCY * self.r / self.lost_after
-            self._lost_readings[j] = []
+            self._lost_count[j] = 0

@@ -1,0 +1,148 @@
+"""The closed loop's faster paths give the same bits as their references (issue 11).
+
+* the parts tracker's ring-buffer lost-track windows against the list windows they replace
+  (a reference subclass below, the former code).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from estimators.parts import (
+    LOST_NIS,
+    LOST_NIS_WINDOW,
+    MEDIAN_EFFICIENCY,
+    PartsTracker,
+    _mahalanobis2,
+    _median_axis1,
+)
+from parts_env.spaces import ObservationParts
+from parts_env.task import make_task
+
+
+class _ListWindows(PartsTracker):
+    """The lost-track rule on per-part lists of readings (the former implementation)."""
+
+    def reset(self, obs, robot_mean, robot_cov):  # type: ignore[no-untyped-def]
+        out = super().reset(obs, robot_mean, robot_cov)
+        self._lists: list[list[np.ndarray]] = [[] for _ in range(len(self.mean))]
+        return out
+
+    def _lost_track(self, z: np.ndarray) -> None:
+        window = self.lost_after + 2
+        full = []
+        for j in range(len(z)):
+            hist = self._lists[j]
+            hist.append(z[j].copy())
+            if len(hist) > window:
+                hist.pop(0)
+            if len(hist) == window:
+                full.append(j)
+        if not full:
+            return
+        idx = np.array(full)
+        med_all = _median_axis1(np.array([self._lists[j] for j in full]))
+        cov_all = MEDIAN_EFFICIENCY * self.r / window + self.cov[idx]
+        d2_all = _mahalanobis2(med_all - self.mean[idx], cov_all)
+        for j in idx[d2_all > LOST_NIS_WINDOW * (1.0 - 1e-9)]:
+            readings = np.array(self._lists[j])
+            med = np.median(readings, axis=0)
+            cov = MEDIAN_EFFICIENCY * self.r / window + self.cov[j]
+            d = med - self.mean[j]
+            if float(d @ np.linalg.solve(cov, d)) <= LOST_NIS_WINDOW:
+                continue
+            near = readings[_mahalanobis2(readings - med, self.r) <= LOST_NIS]
+            if len(near) < self.lost_after:
+                continue
+            d = near.mean(axis=0) - self.mean[j]
+            if float(d @ np.linalg.solve(self.r / len(near) + self.cov[j], d)) <= LOST_NIS_WINDOW:
+                continue
+            self.mean[j] = med
+            self.cov[j] = MEDIAN_EFFICIENCY * self.r / self.lost_after
+            self._lists[j] = []
+
+
+@pytest.mark.parametrize("noise_model", ["gaussian", "outliers"])
+@pytest.mark.parametrize("lost_after", [1, 3, 4])
+def test_ring_buffer_windows_match_list_windows(noise_model: str, lost_after: int) -> None:
+    """Parts that jump (re-initialisations at different steps, so the windows restart out of
+    phase with the ring) and outlier readings: the same means and covariances, bit for bit."""
+    task = make_task(4, noise="medium", noise_model=noise_model)
+    rng = np.random.default_rng(lost_after)
+    truth = rng.uniform(5.0, 25.0, size=(4, 2))
+    sd = float(np.sqrt(task.part_meas_cov[0, 0]))
+    robot, rcov = np.array([1.0, 1.0, 0.0]), 1e-4 * np.eye(3)
+
+    def obs() -> ObservationParts:
+        z = truth + rng.normal(scale=sd, size=truth.shape)
+        wild = rng.random(len(z)) < 0.05
+        z[wild] = rng.uniform(0.0, 30.0, size=(int(wild.sum()), 2))
+        return ObservationParts(robot=robot, parts=z, gripper_closed=False, held=None)
+
+    first = obs()
+    new = PartsTracker(task, lost_after=lost_after)
+    ref = _ListWindows(task, lost_after=lost_after)
+    new.reset(first, robot, rcov)
+    ref.reset(first, robot, rcov)
+    reinits = 0
+    for k in range(300):
+        if k % 37 == 5:
+            truth[k % 4] += rng.normal(scale=2.0, size=2)  # an unmodelled jump
+        o = obs()
+        m1, c1 = new.step(o, robot, rcov)
+        m2, c2 = ref.step(o, robot, rcov)
+        assert m1.tobytes() == m2.tobytes() and c1.tobytes() == c2.tobytes()
+        reinits += int(np.any(new._lost_count == 0))
+    assert reinits >= 3
+
+
+class _LoopPushes(PartsTracker):
+    """The push stage's per-part loop (the former implementation)."""
+
+    def _apply_pushes(self, idx, n, shift, var_n, prob):  # type: ignore[no-untyped-def]
+        for k, j in enumerate(idx):
+            nk = n[k]
+            t = np.array([-nk[1], nk[0]])
+            basis = np.stack([nk, t])  # rows n, t
+            c_nt = basis @ self.cov[j] @ basis.T
+            pnt = c_nt[0, 1] * (1.0 - prob[k])
+            bound = math.sqrt(max(var_n[k] * c_nt[1, 1], 0.0))
+            pnt = max(-bound, min(bound, pnt))
+            slip = prob[k] * self.task.proc_var
+            new = np.array([[var_n[k] + slip, pnt], [pnt, c_nt[1, 1] + slip]])
+            self.mean[j] = self.mean[j] + shift[k] * nk
+            c = basis.T @ new @ basis
+            self.cov[j] = 0.5 * (c + c.T)
+            self.push_prob[j] = max(self.push_prob[j], float(prob[k]))
+
+
+@pytest.mark.parametrize("carry", [False, True])
+def test_batched_pushes_match_the_per_part_loop(carry: bool) -> None:
+    """A robot (carrying part 0 or not) driven through a cluster of parts, with sharp and
+    wide beliefs: the same means, covariances and push probabilities, bit for bit."""
+    task = make_task(6, noise="high")
+    rng = np.random.default_rng(21 + carry)
+    parts = np.array([[10.0, 15.0], [13.0, 15.2], [14.1, 15.9], [14.0, 14.1], [16.0, 15.0],
+                      [20.0, 20.0]])  # fmt: skip
+    held = 0 if carry else None
+    robot = np.array([8.0, 15.0, 0.0])
+    first = ObservationParts(robot=robot, parts=parts, gripper_closed=carry, held=held)
+    trackers = [PartsTracker(task), _LoopPushes(task)]
+    for tr in trackers:
+        tr.reset(first, robot, 1e-3 * np.eye(3))
+    pushes = 0
+    for k in range(120):
+        robot = robot + np.array([0.1, 0.01 * np.sin(k), 0.02])
+        rcov = rng.choice([1e-4, 1e-2, 0.2]) * np.eye(3)
+        z = parts + rng.normal(scale=0.3, size=parts.shape)
+        o = ObservationParts(robot=robot, parts=z, gripper_closed=carry, held=held)
+        delta = np.array([0.1, 0.0, 0.02])
+        outs = [tr.step(o, robot, rcov, delta) for tr in trackers]
+        for a, b in zip(outs[0], outs[1], strict=True):
+            assert a.tobytes() == b.tobytes()
+        assert trackers[0].push_prob.tobytes() == trackers[1].push_prob.tobytes()
+        pushes += int(np.count_nonzero(trackers[0].push_prob > 1e-3))
+    assert pushes > 20
