@@ -61,7 +61,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from estimators.belief import prob_within_disk, resolution_sd
+from estimators.belief import prob_within_disk_and_eigvals, resolution_sd, sd_at_most
 from parts_env import control
 from parts_env.control import Subtask
 from parts_env.geometry import heading_vector, wrap_angle
@@ -643,10 +643,14 @@ class NavigationController:
             placed = np.array([self._is_placed(parts, i) for i in range(p)])
             doubted = ~placed
         else:
-            prob = prob_within_disk(parts, cov, task.goals_array, task.goal_tol)
+            prob, eigvals = prob_within_disk_and_eigvals(
+                parts, cov, task.goals_array, task.goal_tol
+            )
             self.place_probs = prob
-            sd = np.sqrt(np.max(np.linalg.eigvalsh(0.5 * (cov + np.swapaxes(cov, 1, 2))), 1))
-            sharp = sd <= self.resolve_fraction * resolution_sd(task.goal_tol, self.place_prob)
+            # sd = sqrt(λ_max) at most the resolution, decided on eigh's eigenvalues (exactly
+            # as eigvalsh would decide it: sd_at_most)
+            limit = self.resolve_fraction * resolution_sd(task.goal_tol, self.place_prob)
+            sharp = sd_at_most(cov, limit, eigvals)
             placed = prob >= self.place_prob
             doubted = ~placed & ((prob <= self.doubt_prob) | (sharp & (prob < self.keep_prob)))
         for i in np.flatnonzero(doubted):

@@ -1,5 +1,8 @@
 """The closed loop's faster paths give the same bits as their references (issue 11).
 
+* :func:`estimators.belief._ray_exponents` (numba) against the numpy reference
+  :func:`~estimators.belief._ray_exponents_numpy`, and :func:`prob_within_disk` on both;
+* :func:`estimators.belief.sd_at_most` against ``sqrt(max(eigvalsh(·))) <= threshold``;
 * the parts tracker's ring-buffer lost-track windows against the list windows they replace
   (a reference subclass below, the former code).
 """
@@ -11,6 +14,7 @@ import math
 import numpy as np
 import pytest
 
+from estimators import belief
 from estimators.parts import (
     LOST_NIS,
     LOST_NIS_WINDOW,
@@ -21,6 +25,80 @@ from estimators.parts import (
 )
 from parts_env.spaces import ObservationParts
 from parts_env.task import make_task
+
+
+def _beliefs(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Means near a disk of radius 0.25 at the origin, covariances from isotropic to
+    degenerate (rank one, zero), some not exactly symmetric."""
+    a = rng.normal(size=(n, 2, 2)) * rng.choice([1e-4, 0.01, 0.1, 1.0], size=(n, 1, 1))
+    cov = a @ np.swapaxes(a, 1, 2)
+    cov[: n // 10] = 0.0
+    cov[n // 10 : n // 5, 1] = 0.0
+    cov[n // 10 : n // 5, :, 1] = 0.0
+    cov += rng.normal(scale=1e-17, size=cov.shape)
+    mean = rng.normal(scale=0.4, size=(n, 2))
+    mean[: n // 20] = 0.0
+    return mean, cov
+
+
+def test_ray_exponents_compiled_bitwise_equal_to_numpy() -> None:
+    pytest.importorskip("numba")
+    rng = np.random.default_rng(11)
+    mean, cov = _beliefs(rng, 400)
+    c = 0.5 * (cov + np.swapaxes(cov, 1, 2))
+    vals, vecs = np.linalg.eigh(c)
+    vals = np.clip(vals, 0.0, None)
+    args = (vecs, np.sqrt(vals), belief._RAYS, mean, 0.25**2)
+    ref = belief._ray_exponents_numpy(*args)
+    fast = belief._ray_exponents(*args)
+    assert belief._KERNEL  # the compiled path ran
+    for r, f in zip(ref, fast, strict=True):
+        assert r.dtype == f.dtype and r.shape == f.shape
+        assert r.tobytes() == f.tobytes()
+
+
+def test_prob_within_disk_same_bits_on_both_paths(monkeypatch: pytest.MonkeyPatch) -> None:
+    pytest.importorskip("numba")
+    rng = np.random.default_rng(12)
+    mean, cov = _beliefs(rng, 300)
+    centre = rng.normal(scale=0.05, size=(300, 2))
+    monkeypatch.setattr(belief, "SURE_SD", np.inf)  # every belief through the quadrature
+    fast, vals = belief.prob_within_disk_and_eigvals(mean, cov, centre, 0.25)
+    monkeypatch.setattr(belief, "_KERNEL", False)
+    slow = belief.prob_within_disk(mean, cov, centre, 0.25)
+    assert fast.tobytes() == slow.tobytes()
+    np.testing.assert_array_equal(vals, np.linalg.eigh(0.5 * (cov + np.swapaxes(cov, 1, 2)))[0])
+    # the rays are the array the function used to build on each call
+    ang = (np.arange(belief.N_RAYS) + 0.5) * (2.0 * np.pi / belief.N_RAYS)
+    assert belief._RAYS.tobytes() == np.stack([np.cos(ang), np.sin(ang)]).tobytes()
+
+
+def _sd_reference(cov: np.ndarray, threshold: float) -> np.ndarray:
+    with np.errstate(invalid="ignore"):
+        sym = 0.5 * (cov + np.swapaxes(cov, 1, 2))
+        return np.sqrt(np.max(np.linalg.eigvalsh(sym), 1)) <= threshold
+
+
+def test_sd_at_most_decides_as_eigvalsh() -> None:
+    rng = np.random.default_rng(13)
+    threshold = 0.1
+    _, cov = _beliefs(rng, 2000)
+    # on the threshold to round-off: isotropic at sd = threshold, times 1 ± a few ulps
+    near = threshold**2 * (1.0 + rng.integers(-8, 9, size=200) * np.finfo(float).eps)
+    iso = near[:, None, None] * np.eye(2)
+    rot = rng.uniform(-np.pi, np.pi, 200)
+    r = np.stack([np.c_[np.cos(rot), -np.sin(rot)], np.c_[np.sin(rot), np.cos(rot)]], axis=1)
+    diag = np.zeros((200, 2, 2))
+    diag[:, 0, 0], diag[:, 1, 1] = near, 0.3 * near
+    aniso = r @ diag @ np.swapaxes(r, 1, 2)
+    bad = np.array([[[-1.0, 0.0], [0.0, 1e-4]], [[np.nan, 0.0], [0.0, 1.0]], -np.eye(2)])
+    cov = np.concatenate([cov, iso, aniso, bad])
+    vals = np.linalg.eigh(0.5 * (cov + np.swapaxes(cov, 1, 2)))[0]
+    want = _sd_reference(cov, threshold)
+    with np.errstate(invalid="ignore"):
+        assert np.array_equal(belief.sd_at_most(cov, threshold, vals), want)
+        assert np.array_equal(belief.sd_at_most(cov, threshold), want)
+    assert want.any() and not want.all()
 
 
 class _ListWindows(PartsTracker):
