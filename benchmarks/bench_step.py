@@ -2,15 +2,17 @@
 
 Runs ``--episodes`` seeded episodes (env seeds 1 … E, p = ``--parts``, medium difficulty,
 ``--noise``) of ``nav(ESTIMATOR)`` for each ``--estimators`` entry through
-:func:`leaderboard.episode.run_episode`, timing (in process CPU time, which the other loads of a shared machine disturb less than
-wall time) every call of the estimator's ``step``, the controller's ``act`` and the env's
-``step``; ``rest`` is the remainder of the episode's time (the truth recorder's per-step copies, the loop, reset and the summary). The episodes
-run in a worker subprocess importing this tree and, with ``--baseline-path``, in one
-importing that tree, alternately episode by episode (after one untimed warm-up episode per
-estimator, for numba's caches), so both see the same machine state; the table shows medians
-over ``--repeats`` of µs per env step and the medians of the repeats' new/old ratios.
-The last column says whether the two trees' episodes are identical (a SHA-256 over every
-recorded per-step array: robot, parts, estimates, covariances, actions).
+:func:`leaderboard.episode.run_episode`, timing every call of the estimator's ``step``, the
+controller's ``act`` and the env's ``step`` in the main thread's CPU time (which the other
+loads of a shared machine disturb less than wall time); ``rest`` is the remainder of the
+episode's CPU time (the truth recorder's per-step copies, the loop, reset and the summary)
+and ``wall`` the episode's wall time, both per step. The episodes run in a worker subprocess
+importing this tree and, with ``--baseline-path``, in one importing that tree, alternately
+episode by episode (after one untimed warm-up episode per estimator, for numba's caches), so
+both see the same machine state; the table shows medians over ``--repeats`` of µs per env
+step and the medians of the repeats' new/old ratios. The last column says whether the two
+trees' episodes are identical (a SHA-256 over every recorded per-step array: robot, parts,
+estimates, covariances, actions).
 
 Example (the loop-speed issue's table; the baseline is the main checkout)::
 
@@ -32,13 +34,13 @@ from typing import Any
 import numpy as np
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
-COMPONENTS = ("estimator", "controller", "env", "rest", "total")
+COMPONENTS = ("estimator", "controller", "env", "rest", "total", "wall")
 
 
 def _timed(obj: Any, name: str, acc: dict[str, float], key: str) -> None:
-    """Replace ``obj.name`` by a wrapper that adds its wall time to ``acc[key]``."""
+    """Replace ``obj.name`` by a wrapper that adds its (main thread CPU) time to ``acc[key]``."""
     fn = getattr(obj, name)
-    clock = time.process_time
+    clock = time.thread_time
 
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         t = clock()
@@ -74,9 +76,9 @@ def _episode(
         return step(action)
 
     env.step = record_action  # type: ignore[method-assign]
-    t = time.process_time()
+    t, w = time.thread_time(), time.perf_counter()
     res = run_episode(env, ctrl, est, seed=seed, estimator_rng=np.random.default_rng(seed))
-    local["total"] = time.process_time() - t
+    local["total"], local["wall"] = time.thread_time() - t, time.perf_counter() - w
     local["rest"] = local["total"] - local["estimator"] - local["controller"] - local["env"]
     if acc is not None:
         for k, v in local.items():

@@ -121,7 +121,7 @@ def _ray_exponents(
             _KERNEL = numba.njit(cache=True)(_ray_exponents_loops)
     if _KERNEL is False:
         return _ray_exponents_numpy(vecs, sqrt_vals, rays, offset, radius2)
-    return tuple(_KERNEL(vecs, sqrt_vals, rays, offset, radius2))  # type: ignore[return-value]
+    return tuple(_KERNEL(vecs, sqrt_vals, rays, offset, radius2))
 
 
 def prob_within_disk(
