@@ -54,6 +54,7 @@ Initialisation: ``N(z_{i,0}, R)``.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -89,6 +90,8 @@ T_ITERATIONS = 5
 PUSH_PROB_MIN = 1e-9
 
 _SQRT2 = math.sqrt(2.0)
+_EYE2 = np.eye(2)
+_EYE2.flags.writeable = False
 _INV_SQRT2PI = 1.0 / math.sqrt(2.0 * math.pi)
 
 
@@ -136,6 +139,85 @@ def clark_max_moments(
     return mean, np.maximum(second - mean**2, 0.0), pb
 
 
+def _push_near_loops(
+    dist: FloatArray, contact: FloatArray, var_b: FloatArray, var_p: FloatArray
+) -> tuple[NDArray[np.intp], FloatArray, FloatArray, FloatArray, FloatArray, FloatArray,
+           FloatArray]:  # fmt: skip
+    """numba's source for the near test of :meth:`PartsTracker._push_terms_numpy`, operation
+    for operation: the rows whose gap is within 6 sds of contact (their positions), and
+    their distance, contact distance, variances (part, pusher) and Clark's ``θ``, ``α``."""
+    m = dist.shape[0]
+    pos = np.empty(m, dtype=np.intp)
+    out = np.empty((6, m))
+    k = 0
+    for r in range(m):
+        theta = np.sqrt(var_b[r] + var_p[r])
+        if not (dist[r] - contact[r]) < 6.0 * theta:
+            continue
+        pos[k] = r
+        out[0, k], out[1, k], out[2, k], out[3, k] = dist[r], contact[r], var_b[r], var_p[r]
+        out[4, k], out[5, k] = theta, (dist[r] - contact[r]) / theta
+        k += 1
+    return (
+        pos[:k], out[0, :k].copy(), out[1, :k].copy(), out[2, :k].copy(), out[3, :k].copy(),
+        out[4, :k].copy(), out[5, :k].copy(),
+    )  # fmt: skip
+
+
+def _push_moments_loops(
+    dist: FloatArray,
+    contact: FloatArray,
+    var_b: FloatArray,
+    var_p: FloatArray,
+    theta: FloatArray,
+    alpha: FloatArray,
+    ph: FloatArray,
+) -> tuple[NDArray[np.intp], FloatArray, FloatArray, FloatArray]:
+    """numba's source for :func:`clark_max_moments` given the density ``ph`` (the second half
+    of :meth:`PartsTracker._push_terms_numpy`), operation for operation (``erfc`` as
+    Python's ``math.erfc``, sums left to right, the clip at 0 as ``np.maximum``): the rows
+    kept (push probability above :data:`PUSH_PROB_MIN`), the mean's shift along the normal,
+    the variance along it and the probability."""
+    m = dist.shape[0]
+    keep = np.empty(m, dtype=np.intp)
+    out = np.empty((3, m))
+    k = 0
+    for r in range(m):
+        a = alpha[r]
+        pa = 0.5 * math.erfc(-a / _SQRT2)
+        pb = 0.5 * math.erfc(a / _SQRT2)
+        if not pb > PUSH_PROB_MIN:
+            continue
+        mu_a, mu_b, va, vb, th, h = dist[r], contact[r], var_b[r], var_p[r], theta[r], ph[r]
+        mean = mu_a * pa + mu_b * pb + th * h
+        second = (mu_a * mu_a + va) * pa + (mu_b * mu_b + vb) * pb + (mu_a + mu_b) * th * h
+        v = second - mean * mean
+        keep[k] = r
+        out[0, k] = mean - mu_a
+        out[1, k] = v if (v >= 0.0 or v != v) else 0.0
+        out[2, k] = pb
+        k += 1
+    return keep[:k], out[0, :k].copy(), out[1, :k].copy(), out[2, :k].copy()
+
+
+_PUSH_KERNELS: Any = None
+
+
+def _push_kernels() -> tuple[Any, Any] | None:
+    """The compiled ``(_push_near_loops, _push_moments_loops)``, or None without numba (lazy:
+    importing this module never imports numba)."""
+    global _PUSH_KERNELS
+    if _PUSH_KERNELS is None:
+        try:
+            import numba
+        except ImportError:  # pragma: no cover - numba is a core dependency
+            _PUSH_KERNELS = False
+        else:
+            jit = numba.njit(cache=True)
+            _PUSH_KERNELS = (jit(_push_near_loops), jit(_push_moments_loops))
+    return _PUSH_KERNELS or None
+
+
 def kf_update_2d(
     mean: FloatArray, cov: FloatArray, z: FloatArray, r: FloatArray
 ) -> tuple[FloatArray, FloatArray]:
@@ -156,14 +238,14 @@ def kf_update_2d(
     s = cov + r
     gain = np.swapaxes(np.linalg.solve(s, cov), -1, -2)  # K = P S⁻¹ (P, S symmetric)
     m = mean + np.einsum("nij,nj->ni", gain, z - mean)
-    a = np.eye(2) - gain
+    a = _EYE2 - gain
     p = a @ cov @ np.swapaxes(a, -1, -2) + gain @ r @ np.swapaxes(gain, -1, -2)
     return m, 0.5 * (p + np.swapaxes(p, -1, -2))
 
 
 def _mahalanobis2(v: FloatArray, cov: FloatArray) -> FloatArray:
     """``vᵀ C⁻¹ v`` for ``v (n, 2)``, ``C (n, 2, 2)`` or ``(2, 2)``."""
-    c = np.broadcast_to(cov, (len(v), 2, 2))
+    c = cov if np.shape(cov) == (len(v), 2, 2) else np.broadcast_to(cov, (len(v), 2, 2))
     return np.asarray(np.einsum("ni,ni->n", v, np.linalg.solve(c, v[..., None])[..., 0]))
 
 
@@ -352,24 +434,71 @@ class PartsTracker:
         idx = np.flatnonzero(which)
         if idx.size == 0:
             return
+        kernels = _push_kernels()
+        if kernels is None:
+            terms = self._push_terms_numpy(x, cov_x, radius, idx)
+        else:
+            terms = self._push_terms_compiled(kernels, x, cov_x, radius, idx)
+        if terms is not None:
+            self._apply_pushes(*terms)
+
+    def _push_geometry(
+        self, x: FloatArray, cov_x: FloatArray, radius: float, idx: NDArray[np.intp]
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+        """Distance, contact distance, contact normal ``n`` and the variances along ``n`` of
+        the parts ``idx`` (part, pusher + floor) from a pusher at ``x``. numpy on both paths:
+        the einsums' summation order depends on the shapes (numpy's iterator), so a
+        compiled copy could not promise their bits."""
         off = self.mean[idx] - x
         dist = np.hypot(off[:, 0], off[:, 1])
         contact = radius + self.radii[idx]
         n = np.where(dist[:, None] > 1e-12, off / np.maximum(dist, 1e-12)[:, None], [1.0, 0.0])
         var_b = np.einsum("ni,nij,nj->n", n, self.cov[idx], n)
         var_p = np.einsum("ni,ij,nj->n", n, cov_x, n) + self.task.variance_floor
+        return dist, contact, n, var_b, var_p
+
+    def _push_terms_numpy(
+        self, x: FloatArray, cov_x: FloatArray, radius: float, idx: NDArray[np.intp]
+    ) -> tuple[NDArray[np.intp], FloatArray, FloatArray, FloatArray, FloatArray] | None:
+        """The reference: the parts of ``idx`` the push may move (index, contact normal ``n``,
+        the mean's shift along ``n``, the variance along ``n``, the push probability), or
+        None."""
+        dist, contact, n, var_b, var_p = self._push_geometry(x, cov_x, radius, idx)
         s = np.sqrt(var_b + var_p)
         near = (dist - contact) < 6.0 * s  # Φ(−6) ≈ 1e-9
         if not np.any(near):
-            return
+            return None
         idx, n, dist, contact = idx[near], n[near], dist[near], contact[near]
         var_b, var_p = var_b[near], var_p[near]
         # coordinates along n from the pusher: the part at y = dist, the pushing face at contact
         mean_n, var_n, prob = clark_max_moments(dist, var_b, contact, var_p)
         keep = prob > PUSH_PROB_MIN
         if not np.any(keep):
-            return
-        self._apply_pushes(idx[keep], n[keep], (mean_n - dist)[keep], var_n[keep], prob[keep])
+            return None
+        return idx[keep], n[keep], (mean_n - dist)[keep], var_n[keep], prob[keep]
+
+    def _push_terms_compiled(
+        self,
+        kernels: tuple[Any, Any],
+        x: FloatArray,
+        cov_x: FloatArray,
+        radius: float,
+        idx: NDArray[np.intp],
+    ) -> tuple[NDArray[np.intp], FloatArray, FloatArray, FloatArray, FloatArray] | None:
+        """:meth:`_push_terms_numpy` with its near test and Clark's moments in two numba
+        kernels (:func:`_push_near_loops`, :func:`_push_moments_loops`) around numpy's
+        ``exp`` (the normal density, on the same array as the reference's): the same bits."""
+        near_fn, moments_fn = kernels
+        dist, contact, n, var_b, var_p = self._push_geometry(x, cov_x, radius, idx)
+        pos, dist, contact, var_b, var_p, theta, alpha = near_fn(dist, contact, var_b, var_p)
+        if not len(pos):
+            return None
+        ph = _norm_pdf(alpha)
+        keep, shift, var_n, prob = moments_fn(dist, contact, var_b, var_p, theta, alpha, ph)
+        if not len(keep):
+            return None
+        sel = pos[keep]
+        return idx[sel], n[sel], shift, var_n, prob
 
     def _apply_pushes(
         self,
@@ -388,8 +517,10 @@ class PartsTracker:
         call on each matrix of a stack as on a lone matrix with the same strides, and the
         clamps use ``np.where`` in the order of Python's ``min``/``max``, so every part's
         belief has the bits of the former per-part loop (tests)."""
-        t = np.stack([-n[:, 1], n[:, 0]], axis=1)
-        basis = np.stack([n, t], axis=1)  # (m, 2, 2), rows n, t
+        basis = np.empty((len(n), 2, 2))  # rows n, t = (−n_y, n_x)
+        basis[:, 0] = n
+        basis[:, 1, 0] = -n[:, 1]
+        basis[:, 1, 1] = n[:, 0]
         basis_t = np.swapaxes(basis, 1, 2)
         c_nt = basis @ self.cov[idx] @ basis_t
         pnt = c_nt[:, 0, 1] * (1.0 - prob)

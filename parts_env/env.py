@@ -11,7 +11,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from parts_env.arrangement import Layout, sample_goals, sample_layout, validate_layout
-from parts_env.geometry import wrap_angle, wrap_angle_scalar
+from parts_env.geometry import wrap_angle_scalar
 from parts_env.metrics import success
 from parts_env.physics import CONTACT_KINDS, PhysicsParams, StepEvents, World
 from parts_env.spaces import action_space, make_observation_space
@@ -407,7 +407,7 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
         """The true state (copies): robot pose, part centres, held part, gripper flag."""
         world = self._require_world()
         pose = world.robot_pose()
-        pose[2] = float(wrap_angle(pose[2]))
+        pose[2] = wrap_angle_scalar(float(pose[2]))  # wrap_angle's bits, without numpy
         return TrueState(pose, world.part_positions(), world.held, world.gripper_closed)
 
     def set_overlay(self, estimate: Any | None) -> None:

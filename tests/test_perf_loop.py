@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from estimators import belief
+from estimators import parts as parts_module
 from estimators.parts import (
     LOST_NIS,
     LOST_NIS_WINDOW,
@@ -23,6 +24,7 @@ from estimators.parts import (
     _mahalanobis2,
     _median_axis1,
 )
+from parts_env.geometry import wrap_angle, wrap_angle_scalar
 from parts_env.spaces import ObservationParts
 from parts_env.task import make_task
 
@@ -197,10 +199,20 @@ class _LoopPushes(PartsTracker):
             self.push_prob[j] = max(self.push_prob[j], float(prob[k]))
 
 
+class _NumpyTerms(PartsTracker):
+    """The push stage's terms by the numpy reference, never the compiled kernels."""
+
+    def _push_terms_compiled(self, kernels, x, cov_x, radius, idx):  # type: ignore[no-untyped-def]
+        return self._push_terms_numpy(x, cov_x, radius, idx)
+
+
 @pytest.mark.parametrize("carry", [False, True])
-def test_batched_pushes_match_the_per_part_loop(carry: bool) -> None:
+@pytest.mark.parametrize("reference", [_LoopPushes, _NumpyTerms])
+def test_batched_pushes_match_the_per_part_loop(carry: bool, reference: type) -> None:
     """A robot (carrying part 0 or not) driven through a cluster of parts, with sharp and
-    wide beliefs: the same means, covariances and push probabilities, bit for bit."""
+    wide beliefs: the same means, covariances and push probabilities, bit for bit, as the
+    former per-part loop and as the numpy reference of the compiled push terms."""
+    pytest.importorskip("numba")
     task = make_task(6, noise="high")
     rng = np.random.default_rng(21 + carry)
     parts = np.array([[10.0, 15.0], [13.0, 15.2], [14.1, 15.9], [14.0, 14.1], [16.0, 15.0],
@@ -208,7 +220,7 @@ def test_batched_pushes_match_the_per_part_loop(carry: bool) -> None:
     held = 0 if carry else None
     robot = np.array([8.0, 15.0, 0.0])
     first = ObservationParts(robot=robot, parts=parts, gripper_closed=carry, held=held)
-    trackers = [PartsTracker(task), _LoopPushes(task)]
+    trackers = [PartsTracker(task), reference(task)]
     for tr in trackers:
         tr.reset(first, robot, 1e-3 * np.eye(3))
     pushes = 0
@@ -224,3 +236,54 @@ def test_batched_pushes_match_the_per_part_loop(carry: bool) -> None:
         assert trackers[0].push_prob.tobytes() == trackers[1].push_prob.tobytes()
         pushes += int(np.count_nonzero(trackers[0].push_prob > 1e-3))
     assert pushes > 20
+    assert parts_module._PUSH_KERNELS  # the compiled path ran
+
+
+def test_wrap_angle_scalar_has_wrap_angles_bits() -> None:
+    """``PartsRearrangeEnv.true_state`` wraps the heading with the scalar formula."""
+    rng = np.random.default_rng(31)
+    pi = np.pi
+    theta = np.concatenate(
+        [
+            rng.uniform(-50.0, 50.0, 20000),
+            rng.normal(scale=1e-3, size=2000) + rng.integers(-9, 10, 2000) * pi,
+            np.array([0.0, -0.0, pi, -pi, 2 * pi, -2 * pi, 3 * pi, 1e-300, -1e-300, 1e6, -1e6]),
+            np.nextafter(pi, [0.0, 10.0]),
+            np.nextafter(-pi, [0.0, -10.0]),
+        ]
+    )
+    ref = wrap_angle(theta)
+    fast = np.array([wrap_angle_scalar(float(t)) for t in theta])
+    assert ref.tobytes() == fast.tobytes()
+
+
+def test_push_terms_compiled_equal_numpy_on_random_states() -> None:
+    """Random clusters (parts overlapping the pusher, on its centre, far away), random
+    beliefs from sharp to wide: the compiled terms are the numpy reference's, bit for bit."""
+    pytest.importorskip("numba")
+    task = make_task(6, noise="high")
+    tr = PartsTracker(task)
+    rng = np.random.default_rng(41)
+    kernels = parts_module._push_kernels()
+    assert kernels is not None
+    moved = 0
+    for trial in range(3000):
+        x = rng.uniform(5.0, 25.0, 2)
+        tr.mean = x + rng.normal(scale=rng.choice([0.5, 1.5, 4.0]), size=(6, 2))
+        if trial % 50 == 0:
+            tr.mean[0] = x  # on the pusher's centre
+        a = rng.normal(size=(6, 2, 2)) * rng.choice([1e-3, 0.05, 0.5], size=(6, 1, 1))
+        tr.cov = a @ np.swapaxes(a, 1, 2)
+        b = rng.normal(size=(2, 2)) * rng.choice([1e-3, 0.1])
+        cov_x = b @ b.T
+        idx = np.flatnonzero(rng.random(6) < 0.8)
+        if not idx.size:
+            continue
+        ref = tr._push_terms_numpy(x, cov_x, 0.7, idx)
+        fast = tr._push_terms_compiled(kernels, x, cov_x, 0.7, idx)
+        assert (ref is None) == (fast is None)
+        if ref is not None and fast is not None:
+            moved += 1
+            for r, f in zip(ref, fast, strict=True):
+                assert r.dtype == f.dtype and r.tobytes() == f.tobytes()
+    assert moved > 500
