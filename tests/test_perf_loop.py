@@ -50,13 +50,16 @@ def test_ray_exponents_compiled_bitwise_equal_to_numpy() -> None:
     c = 0.5 * (cov + np.swapaxes(cov, 1, 2))
     vals, vecs = np.linalg.eigh(c)
     vals = np.clip(vals, 0.0, None)
-    args = (vecs, np.sqrt(vals), belief._RAYS, mean, 0.25**2)
-    ref = belief._ray_exponents_numpy(*args)
-    fast = belief._ray_exponents(*args)
+    sv = np.sqrt(vals)
+    # the batch sizes of the controller (numpy's einsum picks its loops by shape) and one big
+    for lo, hi in [*((k, k + m) for m in range(1, 7) for k in range(0, 300, 10)), (0, 400)]:
+        args = (vecs[lo:hi], sv[lo:hi], belief._RAYS, mean[lo:hi], 0.25**2)
+        ref = belief._ray_exponents_numpy(*args)
+        fast = belief._ray_exponents(*args)
+        for r, f in zip(ref, fast, strict=True):
+            assert r.dtype == f.dtype and r.shape == f.shape
+            assert r.tobytes() == f.tobytes()
     assert belief._KERNEL  # the compiled path ran
-    for r, f in zip(ref, fast, strict=True):
-        assert r.dtype == f.dtype and r.shape == f.shape
-        assert r.tobytes() == f.tobytes()
 
 
 def test_prob_within_disk_same_bits_on_both_paths(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -66,9 +69,14 @@ def test_prob_within_disk_same_bits_on_both_paths(monkeypatch: pytest.MonkeyPatc
     centre = rng.normal(scale=0.05, size=(300, 2))
     monkeypatch.setattr(belief, "SURE_SD", np.inf)  # every belief through the quadrature
     fast, vals = belief.prob_within_disk_and_eigvals(mean, cov, centre, 0.25)
+    small = [belief.prob_within_disk(mean[k : k + 6], cov[k : k + 6], centre[k : k + 6], 0.25)
+             for k in range(0, 300, 6)]  # fmt: skip
     monkeypatch.setattr(belief, "_KERNEL", False)
     slow = belief.prob_within_disk(mean, cov, centre, 0.25)
     assert fast.tobytes() == slow.tobytes()
+    for k, p in zip(range(0, 300, 6), small, strict=True):
+        ref = belief.prob_within_disk(mean[k : k + 6], cov[k : k + 6], centre[k : k + 6], 0.25)
+        assert p.tobytes() == ref.tobytes()
     np.testing.assert_array_equal(vals, np.linalg.eigh(0.5 * (cov + np.swapaxes(cov, 1, 2)))[0])
     # the rays are the array the function used to build on each call
     ang = (np.arange(belief.N_RAYS) + 0.5) * (2.0 * np.pi / belief.N_RAYS)
