@@ -14,9 +14,10 @@ step and the medians of the repeats' new/old ratios. The last column says whethe
 trees' episodes are identical (a SHA-256 over every recorded per-step array: robot, parts,
 estimates, covariances, actions).
 
-Example (the loop-speed issue's table; the baseline is the main checkout)::
+Example (issue 11's table; the baseline is a checkout of the commit before it, e.g.
+``git worktree add /tmp/base <commit>``)::
 
-    python benchmarks/bench_step.py --baseline-path /work/main --repeats 5
+    python benchmarks/bench_step.py --baseline-path /tmp/base --repeats 5 --episodes 2
 """
 
 from __future__ import annotations
