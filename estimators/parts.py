@@ -54,6 +54,7 @@ Initialisation: ``N(z_{i,0}, R)``.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -136,9 +137,88 @@ def clark_max_moments(
     return mean, np.maximum(second - mean**2, 0.0), pb
 
 
+def _push_near_loops(
+    dist: FloatArray, contact: FloatArray, var_b: FloatArray, var_p: FloatArray
+) -> tuple[NDArray[np.intp], FloatArray, FloatArray, FloatArray, FloatArray, FloatArray,
+           FloatArray]:  # fmt: skip
+    """numba's source for the near test of :meth:`PartsTracker._push_terms_numpy`, operation
+    for operation: the rows whose gap is within 6 sds of contact (their positions), and
+    their distance, contact distance, variances (part, pusher) and Clark's ``θ``, ``α``."""
+    m = dist.shape[0]
+    pos = np.empty(m, dtype=np.intp)
+    out = np.empty((6, m))
+    k = 0
+    for r in range(m):
+        theta = np.sqrt(var_b[r] + var_p[r])
+        if not (dist[r] - contact[r]) < 6.0 * theta:
+            continue
+        pos[k] = r
+        out[0, k], out[1, k], out[2, k], out[3, k] = dist[r], contact[r], var_b[r], var_p[r]
+        out[4, k], out[5, k] = theta, (dist[r] - contact[r]) / theta
+        k += 1
+    return (
+        pos[:k], out[0, :k].copy(), out[1, :k].copy(), out[2, :k].copy(), out[3, :k].copy(),
+        out[4, :k].copy(), out[5, :k].copy(),
+    )  # fmt: skip
+
+
+def _push_moments_loops(
+    dist: FloatArray,
+    contact: FloatArray,
+    var_b: FloatArray,
+    var_p: FloatArray,
+    theta: FloatArray,
+    alpha: FloatArray,
+    ph: FloatArray,
+) -> tuple[NDArray[np.intp], FloatArray, FloatArray, FloatArray]:
+    """numba's source for :func:`clark_max_moments` given the density ``ph`` (the second half
+    of :meth:`PartsTracker._push_terms_numpy`), operation for operation (``erfc`` as
+    Python's ``math.erfc``, sums left to right, the clip at 0 as ``np.maximum``): the rows
+    kept (push probability above :data:`PUSH_PROB_MIN`), the mean's shift along the normal,
+    the variance along it and the probability."""
+    m = dist.shape[0]
+    keep = np.empty(m, dtype=np.intp)
+    out = np.empty((3, m))
+    k = 0
+    for r in range(m):
+        a = alpha[r]
+        pa = 0.5 * math.erfc(-a / _SQRT2)
+        pb = 0.5 * math.erfc(a / _SQRT2)
+        if not pb > PUSH_PROB_MIN:
+            continue
+        mu_a, mu_b, va, vb, th, h = dist[r], contact[r], var_b[r], var_p[r], theta[r], ph[r]
+        mean = mu_a * pa + mu_b * pb + th * h
+        second = (mu_a * mu_a + va) * pa + (mu_b * mu_b + vb) * pb + (mu_a + mu_b) * th * h
+        v = second - mean * mean
+        keep[k] = r
+        out[0, k] = mean - mu_a
+        out[1, k] = v if (v >= 0.0 or v != v) else 0.0
+        out[2, k] = pb
+        k += 1
+    return keep[:k], out[0, :k].copy(), out[1, :k].copy(), out[2, :k].copy()
+
+
+_PUSH_KERNELS: Any = None
+
+
+def _push_kernels() -> tuple[Any, Any] | None:
+    """The compiled ``(_push_near_loops, _push_moments_loops)``, or None without numba (lazy:
+    importing this module never imports numba)."""
+    global _PUSH_KERNELS
+    if _PUSH_KERNELS is None:
+        try:
+            import numba
+        except ImportError:  # pragma: no cover - numba is a core dependency
+            _PUSH_KERNELS = False
+        else:
+            jit = numba.njit(cache=True)
+            _PUSH_KERNELS = (jit(_push_near_loops), jit(_push_moments_loops))
+    return _PUSH_KERNELS or None
+
+
 def _mahalanobis2(v: FloatArray, cov: FloatArray) -> FloatArray:
     """``vᵀ C⁻¹ v`` for ``v (n, 2)``, ``C (n, 2, 2)`` or ``(2, 2)``."""
-    c = np.broadcast_to(cov, (len(v), 2, 2))
+    c = cov if np.shape(cov) == (len(v), 2, 2) else np.broadcast_to(cov, (len(v), 2, 2))
     return np.asarray(np.einsum("ni,ni->n", v, np.linalg.solve(c, v[..., None])[..., 0]))
 
 
@@ -202,7 +282,7 @@ class PartsTracker:
         self.held: int | None = None
         self._robot_prev = np.zeros(3)
         self._robot_cov_prev = np.zeros((3, 3))
-        self._lost_readings: list[list[FloatArray]] = [[] for _ in range(p)]
+        self._reset_window(p)
 
     @staticmethod
     def check_arguments(model: str, part_process_var: float | None, lost_after: int = 3) -> None:
@@ -227,8 +307,23 @@ class PartsTracker:
         self.held = obs.held
         self._robot_prev = np.array(robot_mean, dtype=float)
         self._robot_cov_prev = np.array(robot_cov, dtype=float)
-        self._lost_readings = [[] for _ in range(len(self.mean))]
+        self._reset_window(len(self.mean))
         return self.mean.copy(), self.cov.copy()
+
+    def _reset_window(self, p: int) -> None:
+        """Empty the lost-track windows: a ring buffer of the last ``lost_after + 2`` readings
+        of every part (``_lost_buf[:, _lost_pos]`` is written next), and the number of
+        readings each part's window holds (a part re-initialised starts a new window)."""
+        self._lost_buf = np.zeros((p, self.lost_after + 2, 2))
+        self._lost_count = np.zeros(p, dtype=np.intp)
+        self._lost_pos = 0
+
+    def _window(self, j: int) -> FloatArray:
+        """Part ``j``'s window of readings, oldest first, ``(count, 2)``."""
+        window = self.lost_after + 2
+        n = int(self._lost_count[j])
+        order = (self._lost_pos - n + np.arange(n)) % window
+        return self._lost_buf[j, order]
 
     def step(
         self,
@@ -319,37 +414,112 @@ class PartsTracker:
         idx = np.flatnonzero(which)
         if idx.size == 0:
             return
+        kernels = _push_kernels()
+        if kernels is None:
+            terms = self._push_terms_numpy(x, cov_x, radius, idx)
+        else:
+            terms = self._push_terms_compiled(kernels, x, cov_x, radius, idx)
+        if terms is not None:
+            self._apply_pushes(*terms)
+
+    def _push_geometry(
+        self, x: FloatArray, cov_x: FloatArray, radius: float, idx: NDArray[np.intp]
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+        """Distance, contact distance, contact normal ``n`` and the variances along ``n`` of
+        the parts ``idx`` (part, pusher + floor) from a pusher at ``x``. numpy on both paths:
+        the einsums' summation order depends on the shapes (numpy's iterator), so a
+        compiled copy could not promise their bits."""
         off = self.mean[idx] - x
         dist = np.hypot(off[:, 0], off[:, 1])
         contact = radius + self.radii[idx]
         n = np.where(dist[:, None] > 1e-12, off / np.maximum(dist, 1e-12)[:, None], [1.0, 0.0])
         var_b = np.einsum("ni,nij,nj->n", n, self.cov[idx], n)
         var_p = np.einsum("ni,ij,nj->n", n, cov_x, n) + self.variance_floor
+        return dist, contact, n, var_b, var_p
+
+    def _push_terms_numpy(
+        self, x: FloatArray, cov_x: FloatArray, radius: float, idx: NDArray[np.intp]
+    ) -> tuple[NDArray[np.intp], FloatArray, FloatArray, FloatArray, FloatArray] | None:
+        """The reference: the parts of ``idx`` the push may move (index, contact normal ``n``,
+        the mean's shift along ``n``, the variance along ``n``, the push probability), or
+        None."""
+        dist, contact, n, var_b, var_p = self._push_geometry(x, cov_x, radius, idx)
         s = np.sqrt(var_b + var_p)
         near = (dist - contact) < 6.0 * s  # Φ(−6) ≈ 1e-9
         if not np.any(near):
-            return
+            return None
         idx, n, dist, contact = idx[near], n[near], dist[near], contact[near]
         var_b, var_p = var_b[near], var_p[near]
         # coordinates along n from the pusher: the part at y = dist, the pushing face at contact
         mean_n, var_n, prob = clark_max_moments(dist, var_b, contact, var_p)
         keep = prob > PUSH_PROB_MIN
-        for k, j in enumerate(idx):
-            if not keep[k]:
-                continue
-            nk = n[k]
-            t = np.array([-nk[1], nk[0]])
-            basis = np.stack([nk, t])  # rows n, t
-            c_nt = basis @ self.cov[j] @ basis.T
-            pnt = c_nt[0, 1] * (1.0 - prob[k])
-            bound = math.sqrt(max(var_n[k] * c_nt[1, 1], 0.0))
-            pnt = max(-bound, min(bound, pnt))
-            slip = prob[k] * self.task.proc_var
-            new = np.array([[var_n[k] + slip, pnt], [pnt, c_nt[1, 1] + slip]])
-            self.mean[j] = self.mean[j] + (mean_n[k] - dist[k]) * nk
-            c = basis.T @ new @ basis
-            self.cov[j] = 0.5 * (c + c.T)
-            self.push_prob[j] = max(self.push_prob[j], float(prob[k]))
+        if not np.any(keep):
+            return None
+        return idx[keep], n[keep], (mean_n - dist)[keep], var_n[keep], prob[keep]
+
+    def _push_terms_compiled(
+        self,
+        kernels: tuple[Any, Any],
+        x: FloatArray,
+        cov_x: FloatArray,
+        radius: float,
+        idx: NDArray[np.intp],
+    ) -> tuple[NDArray[np.intp], FloatArray, FloatArray, FloatArray, FloatArray] | None:
+        """:meth:`_push_terms_numpy` with its near test and Clark's moments in two numba
+        kernels (:func:`_push_near_loops`, :func:`_push_moments_loops`) around numpy's
+        ``exp`` (the normal density, on the same array as the reference's): the same bits."""
+        near_fn, moments_fn = kernels
+        dist, contact, n, var_b, var_p = self._push_geometry(x, cov_x, radius, idx)
+        pos, dist, contact, var_b, var_p, theta, alpha = near_fn(dist, contact, var_b, var_p)
+        if not len(pos):
+            return None
+        ph = _norm_pdf(alpha)
+        keep, shift, var_n, prob = moments_fn(dist, contact, var_b, var_p, theta, alpha, ph)
+        if not len(keep):
+            return None
+        sel = pos[keep]
+        return idx[sel], n[sel], shift, var_n, prob
+
+    def _apply_pushes(
+        self,
+        idx: NDArray[np.intp],
+        n: FloatArray,
+        shift: FloatArray,
+        var_n: FloatArray,
+        prob: FloatArray,
+    ) -> None:
+        """The pushed parts' new beliefs (``idx`` distinct): the mean moves by ``shift``
+        along ``n``, the variance along ``n`` becomes ``var_n``, the n–t covariance shrinks
+        by ``1 − prob`` (bounded to keep the matrix positive semi-definite), and a slip of
+        ``prob · proc_var`` is added on both axes.
+
+        Batched over the parts as stacked 2 × 2 products: numpy's matmul makes the same BLAS
+        call on each matrix of a stack as on a lone matrix with the same strides, and the
+        clamps use ``np.where`` in the order of Python's ``min``/``max``, so every part's
+        belief has the bits of the former per-part loop (tests)."""
+        basis = np.empty((len(n), 2, 2))  # rows n, t = (−n_y, n_x)
+        basis[:, 0] = n
+        basis[:, 1, 0] = -n[:, 1]
+        basis[:, 1, 1] = n[:, 0]
+        basis_t = np.swapaxes(basis, 1, 2)
+        c_nt = basis @ self.cov[idx] @ basis_t
+        pnt = c_nt[:, 0, 1] * (1.0 - prob)
+        var_t = c_nt[:, 1, 1]
+        prod = var_n * var_t
+        bound = np.sqrt(np.where(0.0 > prod, 0.0, prod))  # sqrt(max(prod, 0))
+        pnt = np.where(pnt < bound, pnt, bound)  # min(bound, pnt)
+        pnt = np.where(pnt > -bound, pnt, -bound)  # max(-bound, pnt)
+        slip = prob * self.task.proc_var
+        new = np.empty_like(c_nt)
+        new[:, 0, 0] = var_n + slip
+        new[:, 0, 1] = pnt
+        new[:, 1, 0] = pnt
+        new[:, 1, 1] = var_t + slip
+        self.mean[idx] = self.mean[idx] + shift[:, None] * n
+        c = basis_t @ new @ basis
+        self.cov[idx] = 0.5 * (c + np.swapaxes(c, 1, 2))
+        old = self.push_prob[idx]
+        self.push_prob[idx] = np.where(prob > old, prob, old)  # max(old, prob)
 
     # ------------------------------------------------------------------ update
     def _update(self, z: FloatArray) -> None:
@@ -405,25 +575,21 @@ class PartsTracker:
 
         The median test runs batched over the parts with a full window; only a part that
         passes it (or lies within round-off of the threshold) goes through the exact
-        per-part decision below, so the decisions are those of the per-part test."""
+        per-part decision below, so the decisions are those of the per-part test. The
+        windows live in one ring buffer: the batched median sorts each window, so the order
+        of its readings does not matter; the per-part decision reads them oldest first."""
         window = self.lost_after + 2
-        full = []
-        for j in range(len(z)):
-            hist = self._lost_readings[j]
-            hist.append(z[j].copy())
-            if len(hist) > window:
-                hist.pop(0)
-            if len(hist) == window:
-                full.append(j)
-        if not full:
+        self._lost_buf[:, self._lost_pos] = z
+        self._lost_pos = (self._lost_pos + 1) % window
+        np.minimum(self._lost_count + 1, window, out=self._lost_count)
+        idx = np.flatnonzero(self._lost_count == window)
+        if not idx.size:
             return
-        idx = np.array(full)
-        med_all = _median_axis1(np.array([self._lost_readings[j] for j in full]))
+        med_all = _median_axis1(self._lost_buf[idx])
         cov_all = MEDIAN_EFFICIENCY * self.r / window + self.cov[idx]
         d2_all = _mahalanobis2(med_all - self.mean[idx], cov_all)
         for j in idx[d2_all > LOST_NIS_WINDOW * (1.0 - 1e-9)]:
-            hist = self._lost_readings[j]
-            readings = np.array(hist)
+            readings = self._window(j)
             med = np.median(readings, axis=0)
             cov = MEDIAN_EFFICIENCY * self.r / window + self.cov[j]
             d = med - self.mean[j]
@@ -440,4 +606,4 @@ class PartsTracker:
                 continue
             self.mean[j] = med
             self.cov[j] = MEDIAN_EFFICIENCY * self.r / self.lost_after
-            self._lost_readings[j] = []
+            self._lost_count[j] = 0

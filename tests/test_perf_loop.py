@@ -1,0 +1,297 @@
+"""The closed loop's faster paths give the same bits as their references (issue 11).
+
+* :func:`estimators.belief._ray_exponents` (numba) against the numpy reference
+  :func:`~estimators.belief._ray_exponents_numpy`, and :func:`prob_within_disk` on both;
+* :func:`estimators.belief.sd_at_most` against ``sqrt(max(eigvalsh(·))) <= threshold``;
+* the parts tracker's ring-buffer lost-track windows against the list windows they replace
+  (a reference subclass below, the former code).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from estimators import belief
+from estimators import parts as parts_module
+from estimators.parts import (
+    LOST_NIS,
+    LOST_NIS_WINDOW,
+    MEDIAN_EFFICIENCY,
+    PartsTracker,
+    _mahalanobis2,
+    _median_axis1,
+)
+from parts_env.geometry import wrap_angle, wrap_angle_scalar
+from parts_env.spaces import ObservationParts
+from parts_env.task import make_task
+
+
+def _beliefs(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Means near a disk of radius 0.25 at the origin, covariances from isotropic to
+    degenerate (rank one, zero), some not exactly symmetric."""
+    a = rng.normal(size=(n, 2, 2)) * rng.choice([1e-4, 0.01, 0.1, 1.0], size=(n, 1, 1))
+    cov = a @ np.swapaxes(a, 1, 2)
+    cov[: n // 10] = 0.0
+    cov[n // 10 : n // 5, 1] = 0.0
+    cov[n // 10 : n // 5, :, 1] = 0.0
+    cov += rng.normal(scale=1e-17, size=cov.shape)
+    mean = rng.normal(scale=0.4, size=(n, 2))
+    mean[: n // 20] = 0.0
+    return mean, cov
+
+
+def test_ray_exponents_compiled_bitwise_equal_to_numpy() -> None:
+    pytest.importorskip("numba")
+    rng = np.random.default_rng(11)
+    mean, cov = _beliefs(rng, 400)
+    c = 0.5 * (cov + np.swapaxes(cov, 1, 2))
+    vals, vecs = np.linalg.eigh(c)
+    vals = np.clip(vals, 0.0, None)
+    sv = np.sqrt(vals)
+    # the batch sizes of the controller (numpy's einsum picks its loops by shape) and one big
+    for lo, hi in [*((k, k + m) for m in range(1, 7) for k in range(0, 300, 10)), (0, 400)]:
+        args = (vecs[lo:hi], sv[lo:hi], belief._RAYS, mean[lo:hi], 0.25**2)
+        ref = belief._ray_exponents_numpy(*args)
+        fast = belief._ray_exponents(*args)
+        for r, f in zip(ref, fast, strict=True):
+            assert r.dtype == f.dtype and r.shape == f.shape
+            assert r.tobytes() == f.tobytes()
+    assert belief._KERNEL  # the compiled path ran
+
+
+def test_prob_within_disk_same_bits_on_both_paths(monkeypatch: pytest.MonkeyPatch) -> None:
+    pytest.importorskip("numba")
+    rng = np.random.default_rng(12)
+    mean, cov = _beliefs(rng, 300)
+    centre = rng.normal(scale=0.05, size=(300, 2))
+    monkeypatch.setattr(belief, "SURE_SD", np.inf)  # every belief through the quadrature
+    fast, vals = belief.prob_within_disk_and_eigvals(mean, cov, centre, 0.25)
+    small = [belief.prob_within_disk(mean[k : k + 6], cov[k : k + 6], centre[k : k + 6], 0.25)
+             for k in range(0, 300, 6)]  # fmt: skip
+    monkeypatch.setattr(belief, "_KERNEL", False)
+    slow = belief.prob_within_disk(mean, cov, centre, 0.25)
+    assert fast.tobytes() == slow.tobytes()
+    for k, p in zip(range(0, 300, 6), small, strict=True):
+        ref = belief.prob_within_disk(mean[k : k + 6], cov[k : k + 6], centre[k : k + 6], 0.25)
+        assert p.tobytes() == ref.tobytes()
+    np.testing.assert_array_equal(vals, np.linalg.eigh(0.5 * (cov + np.swapaxes(cov, 1, 2)))[0])
+    # the rays are the array the function used to build on each call
+    ang = (np.arange(belief.N_RAYS) + 0.5) * (2.0 * np.pi / belief.N_RAYS)
+    assert belief._RAYS.tobytes() == np.stack([np.cos(ang), np.sin(ang)]).tobytes()
+
+
+def _sd_reference(cov: np.ndarray, threshold: float) -> np.ndarray:
+    with np.errstate(invalid="ignore"):
+        sym = 0.5 * (cov + np.swapaxes(cov, 1, 2))
+        return np.sqrt(np.max(np.linalg.eigvalsh(sym), 1)) <= threshold
+
+
+def test_sd_at_most_decides_as_eigvalsh() -> None:
+    rng = np.random.default_rng(13)
+    threshold = 0.1
+    _, cov = _beliefs(rng, 2000)
+    # on the threshold to round-off: isotropic at sd = threshold, times 1 ± a few ulps
+    near = threshold**2 * (1.0 + rng.integers(-8, 9, size=200) * np.finfo(float).eps)
+    iso = near[:, None, None] * np.eye(2)
+    rot = rng.uniform(-np.pi, np.pi, 200)
+    r = np.stack([np.c_[np.cos(rot), -np.sin(rot)], np.c_[np.sin(rot), np.cos(rot)]], axis=1)
+    diag = np.zeros((200, 2, 2))
+    diag[:, 0, 0], diag[:, 1, 1] = near, 0.3 * near
+    aniso = r @ diag @ np.swapaxes(r, 1, 2)
+    bad = np.array([[[-1.0, 0.0], [0.0, 1e-4]], [[np.nan, 0.0], [0.0, 1.0]], -np.eye(2)])
+    cov = np.concatenate([cov, iso, aniso, bad])
+    vals = np.linalg.eigh(0.5 * (cov + np.swapaxes(cov, 1, 2)))[0]
+    want = _sd_reference(cov, threshold)
+    with np.errstate(invalid="ignore"):
+        assert np.array_equal(belief.sd_at_most(cov, threshold, vals), want)
+        assert np.array_equal(belief.sd_at_most(cov, threshold), want)
+    assert want.any() and not want.all()
+
+
+class _ListWindows(PartsTracker):
+    """The lost-track rule on per-part lists of readings (the former implementation)."""
+
+    def reset(self, obs, robot_mean, robot_cov):  # type: ignore[no-untyped-def]
+        out = super().reset(obs, robot_mean, robot_cov)
+        self._lists: list[list[np.ndarray]] = [[] for _ in range(len(self.mean))]
+        return out
+
+    def _lost_track(self, z: np.ndarray) -> None:
+        window = self.lost_after + 2
+        full = []
+        for j in range(len(z)):
+            hist = self._lists[j]
+            hist.append(z[j].copy())
+            if len(hist) > window:
+                hist.pop(0)
+            if len(hist) == window:
+                full.append(j)
+        if not full:
+            return
+        idx = np.array(full)
+        med_all = _median_axis1(np.array([self._lists[j] for j in full]))
+        cov_all = MEDIAN_EFFICIENCY * self.r / window + self.cov[idx]
+        d2_all = _mahalanobis2(med_all - self.mean[idx], cov_all)
+        for j in idx[d2_all > LOST_NIS_WINDOW * (1.0 - 1e-9)]:
+            readings = np.array(self._lists[j])
+            med = np.median(readings, axis=0)
+            cov = MEDIAN_EFFICIENCY * self.r / window + self.cov[j]
+            d = med - self.mean[j]
+            if float(d @ np.linalg.solve(cov, d)) <= LOST_NIS_WINDOW:
+                continue
+            near = readings[_mahalanobis2(readings - med, self.r) <= LOST_NIS]
+            if len(near) < self.lost_after:
+                continue
+            d = near.mean(axis=0) - self.mean[j]
+            if float(d @ np.linalg.solve(self.r / len(near) + self.cov[j], d)) <= LOST_NIS_WINDOW:
+                continue
+            self.mean[j] = med
+            self.cov[j] = MEDIAN_EFFICIENCY * self.r / self.lost_after
+            self._lists[j] = []
+
+
+@pytest.mark.parametrize("noise_model", ["gaussian", "outliers"])
+@pytest.mark.parametrize("lost_after", [1, 3, 4])
+def test_ring_buffer_windows_match_list_windows(noise_model: str, lost_after: int) -> None:
+    """Parts that jump (re-initialisations at different steps, so the windows restart out of
+    phase with the ring) and outlier readings: the same means and covariances, bit for bit."""
+    task = make_task(4, noise="medium", noise_model=noise_model)
+    rng = np.random.default_rng(lost_after)
+    truth = rng.uniform(5.0, 25.0, size=(4, 2))
+    sd = float(np.sqrt(task.part_meas_cov[0, 0]))
+    robot, rcov = np.array([1.0, 1.0, 0.0]), 1e-4 * np.eye(3)
+
+    def obs() -> ObservationParts:
+        z = truth + rng.normal(scale=sd, size=truth.shape)
+        wild = rng.random(len(z)) < 0.05
+        z[wild] = rng.uniform(0.0, 30.0, size=(int(wild.sum()), 2))
+        return ObservationParts(robot=robot, parts=z, gripper_closed=False, held=None)
+
+    first = obs()
+    new = PartsTracker(task, lost_after=lost_after)
+    ref = _ListWindows(task, lost_after=lost_after)
+    new.reset(first, robot, rcov)
+    ref.reset(first, robot, rcov)
+    reinits = 0
+    for k in range(300):
+        if k % 37 == 5:
+            truth[k % 4] += rng.normal(scale=2.0, size=2)  # an unmodelled jump
+        o = obs()
+        m1, c1 = new.step(o, robot, rcov)
+        m2, c2 = ref.step(o, robot, rcov)
+        assert m1.tobytes() == m2.tobytes() and c1.tobytes() == c2.tobytes()
+        reinits += int(np.any(new._lost_count == 0))
+    assert reinits >= 3
+
+
+class _LoopPushes(PartsTracker):
+    """The push stage's per-part loop (the former implementation)."""
+
+    def _apply_pushes(self, idx, n, shift, var_n, prob):  # type: ignore[no-untyped-def]
+        for k, j in enumerate(idx):
+            nk = n[k]
+            t = np.array([-nk[1], nk[0]])
+            basis = np.stack([nk, t])  # rows n, t
+            c_nt = basis @ self.cov[j] @ basis.T
+            pnt = c_nt[0, 1] * (1.0 - prob[k])
+            bound = math.sqrt(max(var_n[k] * c_nt[1, 1], 0.0))
+            pnt = max(-bound, min(bound, pnt))
+            slip = prob[k] * self.task.proc_var
+            new = np.array([[var_n[k] + slip, pnt], [pnt, c_nt[1, 1] + slip]])
+            self.mean[j] = self.mean[j] + shift[k] * nk
+            c = basis.T @ new @ basis
+            self.cov[j] = 0.5 * (c + c.T)
+            self.push_prob[j] = max(self.push_prob[j], float(prob[k]))
+
+
+class _NumpyTerms(PartsTracker):
+    """The push stage's terms by the numpy reference, never the compiled kernels."""
+
+    def _push_terms_compiled(self, kernels, x, cov_x, radius, idx):  # type: ignore[no-untyped-def]
+        return self._push_terms_numpy(x, cov_x, radius, idx)
+
+
+@pytest.mark.parametrize("carry", [False, True])
+@pytest.mark.parametrize("reference", [_LoopPushes, _NumpyTerms])
+def test_batched_pushes_match_the_per_part_loop(carry: bool, reference: type) -> None:
+    """A robot (carrying part 0 or not) driven through a cluster of parts, with sharp and
+    wide beliefs: the same means, covariances and push probabilities, bit for bit, as the
+    former per-part loop and as the numpy reference of the compiled push terms."""
+    pytest.importorskip("numba")
+    task = make_task(6, noise="high")
+    rng = np.random.default_rng(21 + carry)
+    parts = np.array([[10.0, 15.0], [13.0, 15.2], [14.1, 15.9], [14.0, 14.1], [16.0, 15.0],
+                      [20.0, 20.0]])  # fmt: skip
+    held = 0 if carry else None
+    robot = np.array([8.0, 15.0, 0.0])
+    first = ObservationParts(robot=robot, parts=parts, gripper_closed=carry, held=held)
+    trackers = [PartsTracker(task), reference(task)]
+    for tr in trackers:
+        tr.reset(first, robot, 1e-3 * np.eye(3))
+    pushes = 0
+    for k in range(120):
+        robot = robot + np.array([0.1, 0.01 * np.sin(k), 0.02])
+        rcov = rng.choice([1e-4, 1e-2, 0.2]) * np.eye(3)
+        z = parts + rng.normal(scale=0.3, size=parts.shape)
+        o = ObservationParts(robot=robot, parts=z, gripper_closed=carry, held=held)
+        delta = np.array([0.1, 0.0, 0.02])
+        outs = [tr.step(o, robot, rcov, delta) for tr in trackers]
+        for a, b in zip(outs[0], outs[1], strict=True):
+            assert a.tobytes() == b.tobytes()
+        assert trackers[0].push_prob.tobytes() == trackers[1].push_prob.tobytes()
+        pushes += int(np.count_nonzero(trackers[0].push_prob > 1e-3))
+    assert pushes > 20
+    assert parts_module._PUSH_KERNELS  # the compiled path ran
+
+
+def test_wrap_angle_scalar_has_wrap_angles_bits() -> None:
+    """``PartsRearrangeEnv.true_state`` wraps the heading with the scalar formula."""
+    rng = np.random.default_rng(31)
+    pi = np.pi
+    theta = np.concatenate(
+        [
+            rng.uniform(-50.0, 50.0, 20000),
+            rng.normal(scale=1e-3, size=2000) + rng.integers(-9, 10, 2000) * pi,
+            np.array([0.0, -0.0, pi, -pi, 2 * pi, -2 * pi, 3 * pi, 1e-300, -1e-300, 1e6, -1e6]),
+            np.nextafter(pi, [0.0, 10.0]),
+            np.nextafter(-pi, [0.0, -10.0]),
+        ]
+    )
+    ref = wrap_angle(theta)
+    fast = np.array([wrap_angle_scalar(float(t)) for t in theta])
+    assert ref.tobytes() == fast.tobytes()
+
+
+def test_push_terms_compiled_equal_numpy_on_random_states() -> None:
+    """Random clusters (parts overlapping the pusher, on its centre, far away), random
+    beliefs from sharp to wide: the compiled terms are the numpy reference's, bit for bit."""
+    pytest.importorskip("numba")
+    task = make_task(6, noise="high")
+    tr = PartsTracker(task)
+    rng = np.random.default_rng(41)
+    kernels = parts_module._push_kernels()
+    assert kernels is not None
+    moved = 0
+    for trial in range(3000):
+        x = rng.uniform(5.0, 25.0, 2)
+        tr.mean = x + rng.normal(scale=rng.choice([0.5, 1.5, 4.0]), size=(6, 2))
+        if trial % 50 == 0:
+            tr.mean[0] = x  # on the pusher's centre
+        a = rng.normal(size=(6, 2, 2)) * rng.choice([1e-3, 0.05, 0.5], size=(6, 1, 1))
+        tr.cov = a @ np.swapaxes(a, 1, 2)
+        b = rng.normal(size=(2, 2)) * rng.choice([1e-3, 0.1])
+        cov_x = b @ b.T
+        idx = np.flatnonzero(rng.random(6) < 0.8)
+        if not idx.size:
+            continue
+        ref = tr._push_terms_numpy(x, cov_x, 0.7, idx)
+        fast = tr._push_terms_compiled(kernels, x, cov_x, 0.7, idx)
+        assert (ref is None) == (fast is None)
+        if ref is not None and fast is not None:
+            moved += 1
+            for r, f in zip(ref, fast, strict=True):
+                assert r.dtype == f.dtype and r.tobytes() == f.tobytes()
+    assert moved > 500
