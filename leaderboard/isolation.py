@@ -30,15 +30,12 @@ import signal
 import traceback
 from typing import Any
 
-from estimators.base import accepted_keywords, make_estimator, resolve_estimator_class
+from leaderboard.factory import builder
 from leaderboard.pool import die_with_parent
-from parts_env.plugins import load_object
 
 __all__ = [
     "RemoteEstimator",
     "RemotePolicy",
-    "accepted_kwargs",
-    "build_plugin",
     "close_servers",
     "is_plugin",
     "is_remote",
@@ -54,27 +51,6 @@ def is_plugin(spec: str) -> bool:
     or ``path/to/file.py:Class``); built-in names and saved SB3 models (``.zip``, loaded by
     the package's own loader) are not."""
     return ":" in spec and not spec.endswith(".zip")
-
-
-def accepted_kwargs(cls: Any, defaults: dict[str, Any], explicit: dict[str, Any]) -> dict[str, Any]:
-    """Suite defaults the class accepts (:func:`estimators.base.accepted_keywords`), plus
-    every explicit (method) keyword: a method's own typo fails loudly, a suite default never
-    breaks an estimator that has no use for it."""
-    names = accepted_keywords(cls)
-    kept = defaults if names is None else {k: v for k, v in defaults.items() if k in names}
-    return {**kept, **explicit}
-
-
-def build_plugin(kind: str, spec: str, kwargs: dict[str, Any], defaults: dict[str, Any]) -> Any:
-    """A third-party estimator or policy built in *this* process (the server's job; also
-    what ``isolate=False`` gives in :mod:`leaderboard.methods`)."""
-    if kind == "estimator":
-        cls = resolve_estimator_class(spec)
-        return make_estimator(spec, **accepted_kwargs(cls, defaults, kwargs))
-    obj = load_object(spec)
-    if isinstance(obj, type):
-        return obj(**accepted_kwargs(obj, defaults, kwargs))
-    return obj
 
 
 def _call(obj: Any, kind: str, name: str, args: tuple[Any, ...]) -> Any:
@@ -104,7 +80,7 @@ def _serve(conn: mpc.Connection, parent: int, kind: str, spec: str) -> None:
             return
         try:
             if request[0] == "build":
-                obj = build_plugin(kind, spec, request[1], request[2])
+                obj = builder(kind, spec, request[1], request[2])[0]()
                 reply: tuple[Any, ...] = ("ok", {"motion": getattr(obj, "motion", None)})
             else:
                 reply = ("ok", _call(obj, kind, request[0], request[1]))

@@ -13,12 +13,10 @@ import numpy as np
 
 from estimators.base import (
     Estimate,
-    make_estimator,
-    resolve_estimator_class,
 )
 from estimators.model import VARIANCE_FLOOR
-from leaderboard.isolation import accepted_kwargs, is_plugin, remote
-from leaderboard.runner import load_object
+from leaderboard.factory import builder
+from leaderboard.isolation import is_plugin, remote
 from parts_env.task import Task
 
 __all__ = ["OracleEstimator", "build_estimator", "build_policy"]
@@ -68,8 +66,7 @@ def build_estimator(
         return remote("estimator", spec, dict(kwargs), defaults)
     if spec == "oracle":
         return OracleEstimator(env)
-    cls = resolve_estimator_class(spec)
-    return make_estimator(spec, **accepted_kwargs(cls, dict(defaults or {}), dict(kwargs)))
+    return builder("estimator", spec, kwargs, defaults)[0]()
 
 
 def build_policy(
@@ -89,17 +86,4 @@ def build_policy(
     kwargs = dict(kwargs or {})
     if isolate and is_plugin(spec):
         return remote("policy", spec, kwargs, defaults)
-    if spec == "nav":
-        from baselines.nav import NavigationController
-
-        return NavigationController(
-            **accepted_kwargs(NavigationController, dict(defaults or {}), kwargs)
-        )
-    if spec.endswith(".zip") or (":" not in spec):
-        from baselines.rl.policy import load_policy  # optional extra
-
-        return load_policy(spec, **kwargs)
-    obj = load_object(spec)
-    if isinstance(obj, type):
-        return obj(**accepted_kwargs(obj, dict(defaults or {}), kwargs))
-    return obj
+    return builder("policy", spec, kwargs, defaults)[0]()

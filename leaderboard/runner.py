@@ -354,6 +354,7 @@ class _Plan:
     todo: list[tuple[MethodSpec, EpisodeSpec]]  # pairs without a (kept) record, in order
     wmethods: dict[str, MethodSpec]  # label -> the method as a worker loads it
     kwargs: dict[str, dict[str, dict[str, Any]]]  # label -> method_kwargs
+    code: dict[str, dict[str, str]]  # label -> plugin_code_sha256 (empty for built-ins)
 
 
 def method_kwargs(method: MethodSpec, episode: EpisodeSpec) -> dict[str, dict[str, Any]]:
@@ -361,24 +362,15 @@ def method_kwargs(method: MethodSpec, episode: EpisodeSpec) -> dict[str, dict[st
     the method's own plus the suite defaults the class accepts (as
     :func:`leaderboard.methods.build_estimator` / ``build_policy`` pass them), e.g. the
     suite's ``n_particles``. A spec this package cannot resolve gives its own kwargs."""
-    from baselines.nav import NavigationController
-    from estimators.base import resolve_estimator_class
-    from leaderboard.isolation import accepted_kwargs
+    from leaderboard.factory import builder
 
-    est, pol = dict(method.estimator_kwargs), dict(method.policy_kwargs)
+    est = dict(method.estimator_kwargs)
     if method.estimator != "oracle":
         try:
-            cls = resolve_estimator_class(method.estimator)
-        except ValueError:
+            est = builder("estimator", method.estimator, est, episode.estimator_defaults)[1]
+        except ValueError:  # a name only the episode function knows (e.g. a test's)
             pass
-        else:
-            est = accepted_kwargs(cls, dict(episode.estimator_defaults), est)
-    if method.policy == "nav":
-        pol = accepted_kwargs(NavigationController, dict(episode.policy_defaults), pol)
-    elif ":" in method.policy:
-        obj = load_object(method.policy)
-        if isinstance(obj, type):
-            pol = accepted_kwargs(obj, dict(episode.policy_defaults), pol)
+    pol = builder("policy", method.policy, method.policy_kwargs, episode.policy_defaults)[1]
     return {"estimator": jsonable(est), "policy": jsonable(pol)}
 
 
@@ -453,6 +445,7 @@ def _plan(
         todo,
         {m.label: _worker_method(m) for m, _ in todo},
         {label: method_kwargs(m, e) for label, (m, e) in firsts.items()},
+        {label: plugin_code_sha256(m) for label, (m, _) in firsts.items()},
     )
 
 
@@ -492,9 +485,8 @@ class _Recorder:
             suite_sha256=e.suite_sha256 or None,
         )
         rec["kwargs"] = self.plan.kwargs[m.label]
-        code = plugin_code_sha256(m)
-        if code:
-            rec["code_sha256"] = code
+        if self.plan.code[m.label]:
+            rec["code_sha256"] = self.plan.code[m.label]
         self.writer.append(rec)
         counts = self.counts
         counts[res["status"]] += 1

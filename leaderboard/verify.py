@@ -12,6 +12,7 @@ refused methods' rows and lists them with the reason.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import random
@@ -21,9 +22,12 @@ from typing import Any
 
 from leaderboard.records import MethodSpec, identity, jsonable, latest_records
 from leaderboard.runner import plugin_code_sha256, run_identity, run_one
-from leaderboard.suites import Suite, load_suite
+from leaderboard.suites import EpisodeSpec, Suite, load_suite
 
 __all__ = ["verify_records"]
+
+#: ``episodes_of(suite name, split)``: the split's episodes (built once per run).
+Episodes = Callable[[str, str], list[EpisodeSpec]]
 
 
 def _canonical(metrics: Mapping[str, Any]) -> str:
@@ -37,11 +41,14 @@ def _first_difference(a: Mapping[str, Any], b: Mapping[str, Any]) -> str:
     return "the metrics differ"
 
 
-def _check_one(rec: Mapping[str, Any], suite: Suite, episode_fn: Any) -> str | None:
-    """None when ``rec`` reproduces; else why not."""
+def _check_one(
+    rec: Mapping[str, Any], suite: Suite, episodes_of: Episodes, episode_fn: Any
+) -> str | None:
+    """None when ``rec`` reproduces; else why not (``episodes_of(suite name, split)``: the
+    split's episodes, built once per run)."""
     split, index = rec["split"], int(rec["episode"]["index"])
     try:
-        episodes = suite.episodes(split)
+        episodes = episodes_of(suite.run_name, split)
     except ValueError as exc:
         return f"cannot rebuild its episode: {exc}"
     if index >= len(episodes):
@@ -104,6 +111,13 @@ def verify_records(
         s = load_suite(f)
         suites[s.run_name] = s
     refused: list[dict[str, Any]] = []
+
+    @functools.cache
+    def episodes_of(name: str, split: str) -> list[EpisodeSpec]:
+        suite = suites[name]
+        assert not isinstance(suite, str)
+        return suite.episodes(split)
+
     for (name, label), group in sorted(groups.items()):
         if name not in suites:
             try:
@@ -112,7 +126,7 @@ def verify_records(
                 suites[name] = str(exc)
         suite = suites[name]
         sample = _sample(group, k, rng)
-        reason = _reason(sample, suite, episode_fn, progress)
+        reason = _reason(sample, suite, episodes_of, episode_fn, progress)
         if reason is not None:
             refused.append(
                 {"suite": name, "label": label, "checked": len(sample), "reason": reason}
@@ -130,6 +144,7 @@ def _sample(
 def _reason(
     sample: Sequence[Mapping[str, Any]],
     suite: Suite | str,
+    episodes_of: Episodes,
     episode_fn: Any,
     progress: Callable[[str], None] | None,
 ) -> str | None:
@@ -139,7 +154,7 @@ def _reason(
     for rec in sample:
         if rec["status"] != "ok":
             continue  # failures are counted on the board; there is nothing to reproduce
-        why = _check_one(rec, suite, episode_fn)
+        why = _check_one(rec, suite, episodes_of, episode_fn)
         if progress is not None:
             progress(f"{rec['suite']} {rec['method']['label']} #{rec['episode']['index']}: "
                      f"{'ok' if why is None else why}")  # fmt: skip

@@ -313,7 +313,7 @@ class _Opaque:
 
 
 def test_suite_defaults_reach_only_the_constructors_that_take_them() -> None:
-    from leaderboard.isolation import accepted_kwargs as _accepted
+    from leaderboard.factory import accepted_kwargs as _accepted
 
     defaults = {"n_particles": 100, "resampler": "systematic"}
     # forwarded along the MRO to KalmanEstimator, which takes neither
