@@ -22,6 +22,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from estimators.jit import compiled
+
 __all__ = ["prob_within_disk", "prob_within_disk_and_eigvals", "resolution_sd", "sd_at_most"]
 
 #: Directions of the ray integral in :func:`prob_within_disk` (periodic trapezoid rule).
@@ -37,7 +39,6 @@ SD_MARGIN = 1e-9
 _ANGLES = (np.arange(N_RAYS) + 0.5) * (2.0 * np.pi / N_RAYS)
 #: The rays' unit vectors, (2, N_RAYS) (the same array each call built before).
 _RAYS = np.stack([np.cos(_ANGLES), np.sin(_ANGLES)])
-_KERNEL: Any = None
 
 
 def _ray_exponents_numpy(
@@ -111,17 +112,16 @@ def _ray_exponents(
     radius2: float,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]]:
     """The compiled :func:`_ray_exponents_loops` (numba), else the numpy reference."""
-    global _KERNEL
-    if _KERNEL is None:
-        try:
-            import numba
-        except ImportError:  # pragma: no cover - numba is a core dependency
-            _KERNEL = False
-        else:
-            _KERNEL = numba.njit(cache=True)(_ray_exponents_loops)
-    if _KERNEL is False:
+    kernel = _kernel()
+    if kernel is None:
         return _ray_exponents_numpy(vecs, sqrt_vals, rays, offset, radius2)
-    return tuple(_KERNEL(vecs, sqrt_vals, rays, offset, radius2))
+    return tuple(kernel(vecs, sqrt_vals, rays, offset, radius2))
+
+
+def _kernel() -> Any:
+    """The compiled ray kernel, or None without numba."""
+    kernels = compiled(_ray_exponents_loops)
+    return None if kernels is None else kernels[0]
 
 
 def prob_within_disk(

@@ -59,6 +59,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from estimators.jit import compiled
 from estimators.kf import kf_update
 from estimators.model import VARIANCE_FLOOR, floored_cov
 from parts_env.geometry import wrap_angle
@@ -198,22 +199,9 @@ def _push_moments_loops(
     return keep[:k], out[0, :k].copy(), out[1, :k].copy(), out[2, :k].copy()
 
 
-_PUSH_KERNELS: Any = None
-
-
-def _push_kernels() -> tuple[Any, Any] | None:
-    """The compiled ``(_push_near_loops, _push_moments_loops)``, or None without numba (lazy:
-    importing this module never imports numba)."""
-    global _PUSH_KERNELS
-    if _PUSH_KERNELS is None:
-        try:
-            import numba
-        except ImportError:  # pragma: no cover - numba is a core dependency
-            _PUSH_KERNELS = False
-        else:
-            jit = numba.njit(cache=True)
-            _PUSH_KERNELS = (jit(_push_near_loops), jit(_push_moments_loops))
-    return _PUSH_KERNELS or None
+def _push_kernels() -> tuple[Any, ...] | None:
+    """The compiled ``(_push_near_loops, _push_moments_loops)``, or None without numba."""
+    return compiled(_push_near_loops, _push_moments_loops)
 
 
 def _mahalanobis2(v: FloatArray, cov: FloatArray) -> FloatArray:

@@ -59,7 +59,7 @@ def test_ray_exponents_compiled_bitwise_equal_to_numpy() -> None:
         for r, f in zip(ref, fast, strict=True):
             assert r.dtype == f.dtype and r.shape == f.shape
             assert r.tobytes() == f.tobytes()
-    assert belief._KERNEL  # the compiled path ran
+    assert belief._kernel() is not None  # the compiled path ran
 
 
 def test_prob_within_disk_same_bits_on_both_paths(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -71,7 +71,7 @@ def test_prob_within_disk_same_bits_on_both_paths(monkeypatch: pytest.MonkeyPatc
     fast, vals = belief.prob_within_disk_and_eigvals(mean, cov, centre, 0.25)
     small = [belief.prob_within_disk(mean[k : k + 6], cov[k : k + 6], centre[k : k + 6], 0.25)
              for k in range(0, 300, 6)]  # fmt: skip
-    monkeypatch.setattr(belief, "_KERNEL", False)
+    monkeypatch.setattr(belief, "_kernel", lambda: None)
     slow = belief.prob_within_disk(mean, cov, centre, 0.25)
     assert fast.tobytes() == slow.tobytes()
     for k, p in zip(range(0, 300, 6), small, strict=True):
@@ -244,7 +244,7 @@ def test_batched_pushes_match_the_per_part_loop(carry: bool, reference: type) ->
         assert trackers[0].push_prob.tobytes() == trackers[1].push_prob.tobytes()
         pushes += int(np.count_nonzero(trackers[0].push_prob > 1e-3))
     assert pushes > 20
-    assert parts_module._PUSH_KERNELS  # the compiled path ran
+    assert parts_module._push_kernels() is not None  # the compiled path ran
 
 
 def test_wrap_angle_scalar_has_wrap_angles_bits() -> None:
