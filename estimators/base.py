@@ -141,21 +141,22 @@ def _check_array(name: str, value: Any, shape: tuple[int, ...]) -> None:
 COV_TOL = 1e-9
 
 
-def _psd_2x2_bad(cov: FloatArray) -> NDArray[np.bool_]:
-    """Which matrices of ``cov`` ``(m, 2, 2)`` are not symmetric PSD within :data:`COV_TOL`
-    of their largest absolute entry ``s``: ``|b - c| <= t s``, the diagonal ``>= -t s`` and
-    the determinant ``>= -t s²`` (for a symmetric 2×2 matrix, PSD exactly when its
-    principal minors are non-negative). NaN entries count as bad."""
-    a, b, c, d = cov[:, 0, 0], cov[:, 0, 1], cov[:, 1, 0], cov[:, 1, 1]
-    ts = COV_TOL * np.maximum(np.maximum(np.abs(a), np.abs(d)), np.maximum(np.abs(b), np.abs(c)))
-    good = (np.abs(b - c) <= ts) & (a >= -ts) & (d >= -ts) & (a * d - b * c >= -ts * ts / COV_TOL)
-    return ~good
+def _psd_2x2_ok(cov: list[list[float]]) -> bool:
+    """Whether the 2×2 matrix ``cov`` (nested floats) is symmetric PSD within
+    :data:`COV_TOL` of its largest absolute entry ``s``: ``|b − c| <= t s``, the diagonal
+    ``>= −t s`` and the determinant ``>= −t s²`` (a symmetric 2×2 matrix is PSD exactly when
+    its principal minors are non-negative). NaN entries fail. In plain floats: a loop over
+    ``p`` of these is ~4× cheaper than the vectorised form at p = 6."""
+    (a, b), (c, d) = cov
+    ts = COV_TOL * max(abs(a), abs(b), abs(c), abs(d))
+    return abs(b - c) <= ts and a >= -ts and d >= -ts and a * d - b * c >= -ts * ts / COV_TOL
 
 
-def _psd_3x3_ok(cov: FloatArray) -> bool:
-    """Whether ``cov`` ``(3, 3)`` is finite, symmetric and PSD within :data:`COV_TOL` of its
-    largest absolute entry (every principal minor of order k at least ``-t s^k``)."""
-    (a, b, c), (d, e, f), (g, h, i) = cov.tolist()
+def _psd_3x3_ok(cov: list[list[float]]) -> bool:
+    """Whether ``cov`` (3×3 nested floats) is finite, symmetric and PSD within
+    :data:`COV_TOL` of its largest absolute entry (every principal minor of order k at least
+    ``-t s^k``)."""
+    (a, b, c), (d, e, f), (g, h, i) = cov
     s = max(abs(a), abs(b), abs(c), abs(d), abs(e), abs(f), abs(g), abs(h), abs(i))
     ts = COV_TOL * s
     if not (abs(b - d) <= ts and abs(c - g) <= ts and abs(f - h) <= ts):
@@ -182,16 +183,9 @@ def _core_ok(arrays: dict[str, NDArray[Any]], expected: dict[str, tuple[int, ...
     total = sum(float(arr.sum()) for arr in arrays.values())
     if not math.isfinite(total):  # a non-finite entry (or an overflowing sum: re-checked)
         return False
-    if not _psd_3x3_ok(arrays["robot_cov"]):
-        return False
-    parts_cov = arrays["parts_cov"]
-    if len(parts_cov) > 16:
-        return not _psd_2x2_bad(parts_cov).any()
-    for (a, b), (c, d) in parts_cov.tolist():  # the same test in floats: cheaper for small p
-        ts = COV_TOL * max(abs(a), abs(b), abs(c), abs(d))
-        if not (abs(b - c) <= ts and a >= -ts and d >= -ts and a * d - b * c >= -ts * ts / COV_TOL):
-            return False
-    return True
+    return _psd_3x3_ok(arrays["robot_cov"].tolist()) and all(
+        _psd_2x2_ok(c) for c in arrays["parts_cov"].tolist()
+    )
 
 
 def _check_covariance(name: str, cov: FloatArray) -> None:
@@ -207,10 +201,10 @@ def _check_covariance(name: str, cov: FloatArray) -> None:
             f"Estimate.{name}{where(i)} is not symmetric: |C - C^T| = {asym[i]:.3g} for "
             f"entries of size {scale[i]:.3g}; got {cov[i].tolist()}"
         )
-    bad_psd = _psd_2x2_bad(cov) if cov.shape[1] == 2 else np.array([not _psd_3x3_ok(cov[0])])
-    bad = np.flatnonzero(bad_psd)
-    if bad.size:
-        i = int(bad[0])
+    ok = _psd_2x2_ok if cov.shape[1] == 2 else _psd_3x3_ok
+    bad_psd = [k for k, c in enumerate(cov.tolist()) if not ok(c)]
+    if bad_psd:
+        i = bad_psd[0]
         low = float(np.linalg.eigvalsh(0.5 * (cov[i] + cov[i].T))[0])
         raise ValueError(
             f"Estimate.{name}{where(i)} is not positive semi-definite: smallest eigenvalue "

@@ -118,7 +118,7 @@ def test_covariance_errors_name_the_matrix_and_eigenvalue() -> None:
     e.robot_cov = np.array([[1.0, 0.2, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
     with pytest.raises(ValueError, match=r"robot_cov is not symmetric: \|C - C\^T\| = 0.2"):
         e.validate(3)
-    e = good_estimate(40)  # the vectorised screen (p > 16)
+    e = good_estimate(40)  # many parts
     e.parts_cov = e.parts_cov.copy()
     e.parts_cov[33, 1, 1] = -1e-3
     with pytest.raises(ValueError, match=r"parts_cov\[33\] is not positive"):
