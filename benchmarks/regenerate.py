@@ -80,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
         "--only", nargs="+", help="a subset: withheld reproduce filters robust loop rl board"
     )
     args = ap.parse_args(argv)
-    from leaderboard.board import write_board
+    from leaderboard.publish import write_board
     from leaderboard.reproduce import WITHHELD_METHODS, reproduce
     from leaderboard.runner import run_suite
 

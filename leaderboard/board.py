@@ -4,8 +4,8 @@
 split × cell × method × metric, with ``n``, failures, the mean and the IQM with 95 %
 percentile-bootstrap CIs, paired differences and probabilities of improvement against two
 baselines (``raw`` and ``opt-pf``), and tie-group ranks (:mod:`leaderboard.stats`).
-:func:`write_board` renders them as Markdown and as one self-contained HTML page with
-sortable tables (a few lines of inline JavaScript; works from ``file://``).
+:func:`render_markdown` renders them as ``LEADERBOARD.md``; :mod:`leaderboard.site` as a
+static page, and :func:`leaderboard.publish.write_board` writes both.
 
 Rules
 -----
@@ -28,14 +28,10 @@ Rules
 
 from __future__ import annotations
 
-import base64
-import html
 import math
-import os
 from collections import defaultdict
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -48,7 +44,7 @@ from leaderboard.outcome import (
     outcome_counts,
     share_columns,
 )
-from leaderboard.records import identity, identity_label, latest_records, read_records
+from leaderboard.records import identity, identity_label, latest_records
 
 __all__ = [
     "DEFAULT_KH_FLOOR",
@@ -56,9 +52,11 @@ __all__ = [
     "Row",
     "add_reference_ratios",
     "build_board",
-    "render_html",
+    "failure_table",
+    "metric_table",
+    "outcome_table",
+    "preamble",
     "render_markdown",
-    "write_board",
 ]
 
 #: ``ε_g / ρ`` with the default task (goal_tol 0.25, unit radii): the ``kh_ratio`` floor.
@@ -168,6 +166,10 @@ class Board:
     flags: list[dict[str, Any]] = field(default_factory=list)
     #: (suite, method)s whose records did not reproduce (``parts-bench board --verify``)
     refused: list[dict[str, Any]] = field(default_factory=list)
+    #: suite -> method label -> the records' ``method`` entry (how to rerun it)
+    methods: dict[str, dict[str, dict[str, Any]]] = field(default_factory=dict)
+    #: suite -> :func:`leaderboard.records.identity_label` of its records
+    identities: dict[str, str] = field(default_factory=dict)
 
 
 def _split_identities(recs: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -537,6 +539,8 @@ def build_board(
     references: list[dict[str, Any]] = []
     chosen: dict[str, dict[str, str | None]] = {}
     suite_metrics: dict[str, list[str]] = {}
+    methods: dict[str, dict[str, dict[str, Any]]] = {}
+    identities: dict[str, str] = {}
     for suite in sorted(by_suite):
         srecs = sorted(by_suite[suite], key=lambda r: (r["split"], r["episode"]["index"]))
         main = [r for r in srecs if not r["episode"].get("reference")]
@@ -546,6 +550,8 @@ def build_board(
         chosen[suite] = _pick_baselines({r["method"]["label"]: r["method"] for r in main}, wanted)
         present = {k for r in main if r["status"] == "ok" for k in r["metrics"]}
         suite_metrics[suite] = _suite_metrics(suite, present)
+        methods[suite] = {r["method"]["label"]: dict(r["method"]) for r in srecs}
+        identities[suite] = identity_label(identity(srecs[0]))
         failures += _failure_entries(suite, srecs)
         references += _reference_entries(suite, refs, ref_axes)
         outcomes += _suite_outcomes(suite, main, axes, refs, ref_axes)
@@ -564,6 +570,8 @@ def build_board(
         sources=list(sources),
         n_boot=int(n_boot),
         outcomes=outcomes,
+        methods=methods,
+        identities=identities,
     )
 
 
@@ -584,7 +592,7 @@ def _label(row: Row) -> str:
     return f"{row.label} (reference: true state)" if row.oracle else row.label
 
 
-def _table_rows(board: Board, suite: str, metric: str) -> tuple[list[str], list[list[str]]]:
+def metric_table(board: Board, suite: str, metric: str) -> tuple[list[str], list[list[str]]]:
     bl = board.baselines.get(suite, {})
     head = list(_HEAD)
     for blabel in bl.values():
@@ -620,7 +628,7 @@ def _fmt(v: Any) -> str:
     return "–" if v is None else str(v)
 
 
-def _failure_rows(fails: Sequence[Mapping[str, Any]]) -> tuple[list[str], list[list[str]]]:
+def failure_table(fails: Sequence[Mapping[str, Any]]) -> tuple[list[str], list[list[str]]]:
     """Header and rows of the per-method episodes-and-failures table (markdown and HTML)."""
     head = ["method", "split", "episodes", "ok", "error", "timeout", "first failure"]
     body = [
@@ -649,7 +657,7 @@ OUTCOME_NOTE = (
 )
 
 
-def _outcome_rows(entries: Sequence[Mapping[str, Any]]) -> tuple[list[str], list[list[str]]]:
+def outcome_table(entries: Sequence[Mapping[str, Any]]) -> tuple[list[str], list[list[str]]]:
     """Header and rows of the outcome-share table (markdown and HTML)."""
     unknown = any(e["unknown"] for e in entries)
     head = ["cell", "method", "split", "n", *(OUTCOME_NAMES[o] for o in OUTCOMES)]
@@ -673,7 +681,7 @@ def _md_table(head: Sequence[str], body: Sequence[Sequence[str]]) -> str:
     return "\n".join(md_table(head, body))
 
 
-def _preamble(board: Board) -> list[str]:
+def preamble(board: Board) -> list[str]:
     src = ", ".join(f"`{s}`" for s in board.sources) or "the given records"
     out = [
         f"Generated by `parts-bench board` from {board.n_records} records ({src}). "
@@ -709,7 +717,7 @@ def _preamble(board: Board) -> list[str]:
 
 def render_markdown(board: Board) -> str:
     """The board as Markdown (``LEADERBOARD.md``)."""
-    out = ["# Leaderboard", "", *_preamble(board)]
+    out = ["# Leaderboard", "", *preamble(board)]
     for suite in sorted(board.metrics):
         out += ["", f"## {suite}", ""]
         bl = {k: v for k, v in board.baselines.get(suite, {}).items() if v}
@@ -717,7 +725,7 @@ def render_markdown(board: Board) -> str:
             out.append("Baselines: " + ", ".join(f"{k} = `{v}`" for k, v in bl.items()) + ".")
             out.append("")
         for metric in board.metrics[suite]:
-            head, body = _table_rows(board, suite, metric)
+            head, body = metric_table(board, suite, metric)
             if not body:
                 continue
             direction = "lower" if stats.lower_is_better(metric) else "higher"
@@ -743,165 +751,11 @@ def render_markdown(board: Board) -> str:
         ends = [e for e in board.outcomes if e["suite"] == suite]
         if ends:
             out += ["### How episodes ended (outcome shares per cell)", "", OUTCOME_NOTE, ""]
-            head, body = _outcome_rows(ends)
+            head, body = outcome_table(ends)
             out += [_md_table(head, body), ""]
         fails = [f for f in board.failures if f["suite"] == suite]
         if fails:
             out += ["### Episodes and failures per method", ""]
-            head, body = _failure_rows(fails)
+            head, body = failure_table(fails)
             out += [_md_table(head, body), ""]
     return "\n".join(out).rstrip() + "\n"
-
-
-_JS = """
-document.querySelectorAll("table.sortable th").forEach(function (th) {
-  th.addEventListener("click", function () {
-    var table = th.closest("table"), body = table.tBodies[0];
-    var idx = Array.prototype.indexOf.call(th.parentNode.children, th);
-    var asc = th.dataset.dir !== "asc"; th.dataset.dir = asc ? "asc" : "desc";
-    var key = function (tr) {
-      var t = tr.children[idx].textContent.trim(), v = parseFloat(t);
-      return isNaN(v) ? t : v;
-    };
-    Array.from(body.rows).sort(function (a, b) {
-      var x = key(a), y = key(b), c = (typeof x === typeof y) ? (x < y ? -1 : x > y ? 1 : 0)
-        : (typeof x === "number" ? -1 : 1);
-      return asc ? c : -c;
-    }).forEach(function (tr) { body.appendChild(tr); });
-  });
-});
-"""
-
-_CSS = """
-body { font-family: system-ui, sans-serif; margin: 2em; max-width: 110em; }
-table { border-collapse: collapse; margin: 0.5em 0 1.5em; font-size: 0.9em; }
-th, td { border: 1px solid #ccc; padding: 0.25em 0.5em; text-align: left; }
-th { background: #f0f0f0; cursor: pointer; user-select: none; }
-th[data-dir="asc"]::after { content: " \\25B2"; } th[data-dir="desc"]::after { content: " \\25BC"; }
-tr.ref td { font-style: italic; color: #555; }
-img { max-width: 48em; display: block; margin: 1em 0; }
-"""
-
-
-def _html_table(head: Sequence[str], body: Sequence[Sequence[str]], ref_rows: set[int]) -> str:
-    h = "".join(f"<th>{html.escape(c)}</th>" for c in head)
-    rows = []
-    for i, row in enumerate(body):
-        cls = ' class="ref"' if i in ref_rows else ""
-        rows.append(f"<tr{cls}>" + "".join(f"<td>{html.escape(c)}</td>" for c in row) + "</tr>")
-    return (
-        f'<table class="sortable"><thead><tr>{h}</tr></thead><tbody>'
-        + "".join(rows)
-        + "</tbody></table>"
-    )
-
-
-def render_html(board: Board, figures: Sequence[str | os.PathLike[str]] = ()) -> str:
-    """The board as one self-contained HTML page (figures embedded as data URIs)."""
-    parts = [
-        "<!DOCTYPE html>",
-        '<html lang="en"><head><meta charset="utf-8"><title>parts-rearrange leaderboard</title>',
-        f"<style>{_CSS}</style></head><body>",
-        "<h1>parts-rearrange leaderboard</h1>",
-    ]
-    parts += [f"<p>{html.escape(p)}</p>" for p in _preamble(board) if p]
-    parts.append("<p>Click a column header to sort.</p>")
-    for suite in sorted(board.metrics):
-        parts.append(f"<h2>{html.escape(suite)}</h2>")
-        for metric in board.metrics[suite]:
-            head, body = _table_rows(board, suite, metric)
-            if not body:
-                continue
-            direction = "lower" if stats.lower_is_better(metric) else "higher"
-            refs = {i for i, row in enumerate(body) if row[1] == "ref"}
-            parts.append(f"<h3>{html.escape(metric)} ({direction} is better)</h3>")
-            parts.append(_html_table(head, body, refs))
-        ends = [e for e in board.outcomes if e["suite"] == suite]
-        if ends:
-            parts.append("<h3>How episodes ended (outcome shares per cell)</h3>")
-            parts.append(f"<p>{html.escape(OUTCOME_NOTE)}</p>")
-            head, body = _outcome_rows(ends)
-            ref_rows = {i for i, e in enumerate(ends) if e["reference"] or e["oracle"]}
-            parts.append(_html_table(head, body, ref_rows))
-        fails = [f for f in board.failures if f["suite"] == suite]
-        if fails:
-            parts.append("<h3>Episodes and failures per method</h3>")
-            head, body = _failure_rows(fails)
-            parts.append(_html_table(head, body, set()))
-    for fig in figures:
-        p = Path(fig)
-        mime = "image/svg+xml" if p.suffix == ".svg" else "image/png"
-        data = base64.b64encode(p.read_bytes()).decode("ascii")
-        parts.append(f'<figure><img alt="{html.escape(p.stem)}" src="data:{mime};base64,{data}">')
-        parts.append(f"<figcaption>{html.escape(p.name)}</figcaption></figure>")
-    parts.append(f"<script>{_JS}</script></body></html>")
-    return "\n".join(parts) + "\n"
-
-
-def write_board(
-    records: Iterable[Mapping[str, Any]]
-    | str
-    | os.PathLike[str]
-    | Sequence[str | os.PathLike[str]],
-    *,
-    out_md: str | os.PathLike[str] = "leaderboard/LEADERBOARD.md",
-    out_html: str | os.PathLike[str] | None = "leaderboard/site/index.html",
-    figures: Sequence[str | os.PathLike[str]] = (),
-    baselines: Mapping[str, str] | None = None,
-    n_boot: int = stats.DEFAULT_N_BOOT,
-    seed: int = 0,
-    refused: Sequence[Mapping[str, Any]] = (),
-) -> Board:
-    """Build the board and write ``LEADERBOARD.md`` and (optionally) the HTML page.
-
-    Parameters
-    ----------
-    records : records, or a path / paths of ``.jsonl`` files or directories
-        Directories contribute every ``*.jsonl`` in them.
-    out_md, out_html : path-like
-        Outputs (parents created); ``out_html=None`` skips the page.
-    figures : sequence of path-like
-        PNG/SVG files embedded in the page.
-    baselines, n_boot, seed
-        As in :func:`build_board`.
-    refused : sequence of dict
-        :func:`leaderboard.verify.verify_records`'s refusals: those (suite, method)s'
-        records are left out, and the board says why.
-
-    Returns
-    -------
-    Board
-    """
-    truncated: list[str] = []
-    sources: list[str] = []
-    if isinstance(records, (str, os.PathLike)) or (
-        isinstance(records, Sequence)
-        and records
-        and all(isinstance(p, (str, os.PathLike)) for p in records)
-    ):
-        paths = [records] if isinstance(records, (str, os.PathLike)) else list(records)
-        res = read_records(paths)
-        recs: list[Mapping[str, Any]] = list(res.records)
-        truncated = res.truncated
-        sources = [str(p) for p in paths]
-    else:
-        recs = list(records)  # type: ignore[arg-type]
-    drop = {(r["suite"], r["label"]) for r in refused}
-    recs = [r for r in recs if (r["suite"], r["method"]["label"]) not in drop]
-    board = build_board(
-        recs,
-        baselines=baselines,
-        n_boot=n_boot,
-        seed=seed,
-        truncated=truncated,
-        sources=sources,
-    )
-    board.refused = [dict(r) for r in refused]
-    md = Path(out_md)
-    md.parent.mkdir(parents=True, exist_ok=True)
-    md.write_text(render_markdown(board), encoding="utf-8")
-    if out_html is not None:
-        page = Path(out_html)
-        page.parent.mkdir(parents=True, exist_ok=True)
-        page.write_text(render_html(board, figures), encoding="utf-8")
-    return board

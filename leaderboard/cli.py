@@ -90,6 +90,12 @@ def _add_method_flags(p: argparse.ArgumentParser) -> None:
         help="keyword arguments of the estimator as JSON, e.g. '{\"n_particles\": 1000}'",
     )
     p.add_argument(
+        "--policy-kwargs",
+        default=None,
+        metavar="JSON",
+        help="keyword arguments of the policy as JSON, e.g. '{\"stop\": false}'",
+    )
+    p.add_argument(
         "--particles", type=int, default=None, help="shorthand for estimator kwarg n_particles"
     )
     p.add_argument(
@@ -105,16 +111,8 @@ def _method(args: argparse.Namespace) -> Any:
     """The MethodSpec named by the method flags."""
     from leaderboard.records import MethodSpec
 
-    kwargs: dict[str, Any] = {}
-    if args.estimator_kwargs:
-        try:
-            kwargs = json.loads(args.estimator_kwargs)
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"--estimator-kwargs must be a JSON object: {exc}") from exc
-        if not isinstance(kwargs, dict):
-            raise ValueError(
-                f"--estimator-kwargs must be a JSON object, got {type(kwargs).__name__}"
-            )
+    kwargs = _json_object(args.estimator_kwargs, "--estimator-kwargs")
+    policy_kwargs = _json_object(getattr(args, "policy_kwargs", None), "--policy-kwargs")
     if args.particles is not None:
         kwargs["n_particles"] = args.particles
     if args.motion is not None:
@@ -123,8 +121,25 @@ def _method(args: argparse.Namespace) -> Any:
     if kwargs and args.estimator is None:
         raise ValueError("estimator options need --estimator NAME")
     return MethodSpec(
-        policy=args.policy, estimator=estimator, estimator_kwargs=kwargs, name=args.name
+        policy=args.policy,
+        estimator=estimator,
+        estimator_kwargs=kwargs,
+        policy_kwargs=policy_kwargs,
+        name=args.name,
     )
+
+
+def _json_object(text: str | None, flag: str) -> dict[str, Any]:
+    """A flag's JSON object (``{}`` when the flag is absent)."""
+    if not text:
+        return {}
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{flag} must be a JSON object: {exc}") from exc
+    if not isinstance(value, dict):
+        raise ValueError(f"{flag} must be a JSON object, got {type(value).__name__}")
+    return value
 
 
 def _cmd_episode(args: argparse.Namespace) -> int:
@@ -153,7 +168,7 @@ def _cmd_episode(args: argparse.Namespace) -> int:
     frames: list[Any] | None = [] if want_frames else None
     method = _method(args)
     try:
-        policy = build_policy(method.policy)
+        policy = build_policy(method.policy, dict(method.policy_kwargs))
         estimator = None
         if args.estimator is not None:
             estimator = build_estimator(method.estimator, dict(method.estimator_kwargs), env)
@@ -287,7 +302,7 @@ def _add_board(sub: Any) -> None:
 
 
 def _cmd_board(args: argparse.Namespace) -> int:
-    from leaderboard.board import write_board
+    from leaderboard.publish import write_board
     from leaderboard.records import read_records
 
     paths = args.records or ["results"]

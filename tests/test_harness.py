@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from estimators import KalmanEstimator, OptimalParticleEstimator
-from leaderboard.board import write_board
 from leaderboard.cli import main
+from leaderboard.publish import write_board
 from leaderboard.records import MethodSpec, read_records
 from leaderboard.runner import run_suite
 

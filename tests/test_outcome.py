@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import parts_env  # noqa: F401  (registers the env)
-from leaderboard.board import build_board, render_html, render_markdown
+from leaderboard.board import build_board, render_markdown
 from leaderboard.episode import run_episode
 from leaderboard.evaluate import score
 from leaderboard.outcome import (
@@ -21,6 +21,7 @@ from leaderboard.outcome import (
     truncation_dominated,
 )
 from leaderboard.records import MethodSpec, make_record
+from leaderboard.site import render_site
 from parts_env.env import PartsRearrangeEnv
 
 IDLE = np.zeros(4, dtype=np.float32)
@@ -279,7 +280,7 @@ def test_board_outcome_shares_per_cell() -> None:
     e = entries[("noise=low", "nav(raw)")]
     assert (e["n"], e["failed"], e["success"], e["policy_stop"], e["truncated"]) == (4, 1, 2, 1, 1)
     assert sum(e[o] for o in OUTCOMES) == e["n"]
-    page = render_html(board)
+    page = render_site(board)
     assert "<h3>How episodes ended (outcome shares per cell)</h3>" in page
     assert (
         "<td>noise=low</td><td>nav(raw)</td><td>dev</td><td>4</td><td>50 % (2/4)</td>"

@@ -16,7 +16,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from leaderboard.board import build_board, render_markdown, write_board
+from leaderboard.board import build_board, render_markdown
+from leaderboard.publish import write_board
 from leaderboard.records import (
     SCHEMA_VERSION,
     MethodSpec,
