@@ -12,6 +12,8 @@ reproduce
     Reproduce the paper's experiments (paper-v2 and crlb-v3): figures and summary.md.
 train
     Train a Stable-Baselines3 policy (the ``rl`` extra).
+zoo-sidecar
+    Write the metadata sidecar of a model trained with rl-zoo3, from the zoo's run folder.
 """
 
 from __future__ import annotations
@@ -75,7 +77,7 @@ def _add_method_flags(p: argparse.ArgumentParser) -> None:
         "--policy",
         default="nav",
         help="nav (the analytic controller) | module:Class | path/file.py:Class | a saved "
-        "SB3 model (.zip) (default nav)",
+        "SB3 model (.zip) | an rl-zoo3 run folder (default nav)",
     )
     p.add_argument(
         "--estimator",
@@ -355,6 +357,9 @@ def build_parser() -> argparse.ArgumentParser:
     from baselines.rl.train import add_train_parser
 
     add_train_parser(sub)
+    from baselines.rl.zoo import add_zoo_parser
+
+    add_zoo_parser(sub)
     _add_run(sub)
     _add_board(sub)
     from leaderboard.reproduce import add_reproduce_parser

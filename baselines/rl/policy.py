@@ -10,7 +10,10 @@ network input (:func:`baselines.rl.features.features`) and calls ``model.predict
 
 Each model ``DIR/ALGO.zip`` has a JSON sidecar ``DIR/ALGO.json`` written by
 :func:`baselines.rl.train.train` (algorithm, estimator and its kwargs, env settings, seed,
-steps, CPU time); :func:`load_policy` reads both.
+steps, CPU time); :func:`load_policy` reads both. A model trained with rl-zoo3 has no
+sidecar: :func:`read_metadata` builds it from the zoo's run folder
+(:func:`baselines.rl.zoo.zoo_metadata`), and a run that normalised observations
+(``normalize``) has its ``VecNormalize`` statistics applied to the features.
 
 Examples
 --------
@@ -46,15 +49,40 @@ def sidecar_path(model_path: str | os.PathLike[str]) -> Path:
 
 
 def read_metadata(model_path: str | os.PathLike[str]) -> dict[str, Any]:
-    """The sidecar of a saved model (raises ``ValueError`` naming the file when absent)."""
+    """The sidecar of a saved model, or the metadata of an rl-zoo3 run.
+
+    ``DIR/ALGO.json`` when it exists; else, for a model in an rl-zoo3 run folder (or the
+    folder itself), :func:`baselines.rl.zoo.zoo_metadata` of the zoo's ``config.yml`` and
+    ``args.yml``.
+
+    Raises
+    ------
+    ValueError
+        Neither a sidecar nor a zoo run (the message names both and the fixes), or a zoo
+        run the adapter cannot feed.
+    """
+    return _model_and_metadata(model_path)[1]
+
+
+def _model_and_metadata(model_path: str | os.PathLike[str]) -> tuple[Path, dict[str, Any]]:
+    """The model file and its metadata (the sidecar's, else the zoo run's)."""
     side = sidecar_path(model_path)
-    if not side.is_file():
+    if side.is_file():
+        meta: dict[str, Any] = json.loads(side.read_text())
+        return side.with_suffix(".zip"), meta
+    from baselines.rl.zoo import find_zoo_run, zoo_metadata
+
+    run = find_zoo_run(model_path)
+    if run is None:
         raise ValueError(
-            f"no metadata sidecar {str(side)!r} beside the model {str(model_path)!r}; models "
-            "saved by 'parts-bench train' have one (algo, estimator, env settings)"
+            f"no metadata sidecar {str(side)!r} beside the model {str(model_path)!r}, and "
+            f"{str(side.parent)!r} is not an rl-zoo3 run folder (no ENV/config.yml and "
+            "ENV/args.yml); models saved by 'parts-bench train' have a sidecar (algo, "
+            "estimator, env settings); for an rl-zoo3 model pass the zoo's run folder "
+            "(logs/ppo/PartsRearrange-v2_1) or a .zip in it, or write the sidecar there "
+            "with 'parts-bench zoo-sidecar RUN' and keep it beside the model"
         )
-    meta: dict[str, Any] = json.loads(side.read_text())
-    return meta
+    return run.model, zoo_metadata(run)
 
 
 class SB3Policy:
@@ -74,6 +102,10 @@ class SB3Policy:
         analytic controller declares its ``t_f``; ``0.15 = release_fraction · goal_tol`` is
         the controller's own release rule). Default None: the policy never stops itself and
         the episode ends by the env (true success, or truncation at ``800 + 500 p`` steps).
+    obs_normalizer : stable_baselines3.common.vec_env.VecNormalize, optional
+        Statistics of a run trained with ``VecNormalize`` (rl-zoo3's ``normalize``): its
+        ``normalize_obs`` is applied to the features before ``model.predict``. Default
+        None (the models of ``parts-bench train``).
 
     Attributes
     ----------
@@ -93,8 +125,10 @@ class SB3Policy:
         *,
         deterministic: bool = True,
         done_tol: float | None = None,
+        obs_normalizer: Any = None,
     ) -> None:
         self.model = model
+        self.obs_normalizer = obs_normalizer
         self.done_tol = None if done_tol is None else float(done_tol)
         self.done = False
         self.metadata = dict(metadata)
@@ -153,6 +187,8 @@ class SB3Policy:
                 / 2
             )
             self.done = bool(np.all(np.hypot(d[:, 0], d[:, 1]) * half <= self.done_tol))
+        if self.obs_normalizer is not None:
+            x = self.obs_normalizer.normalize_obs(x)
         if self.recurrent:
             action, self._state = self.model.predict(
                 x,
@@ -179,7 +215,9 @@ def load_policy(
     Parameters
     ----------
     path : path-like
-        The model file (``.zip`` may be omitted).
+        The model file (``.zip`` may be omitted), or an rl-zoo3 run folder
+        (``logs/ppo/PartsRearrange-v2_1``: its ``PartsRearrange-v2.zip``); a zoo model
+        without a sidecar takes its metadata from the run (:func:`read_metadata`).
     deterministic : bool
         Mean actions (default).
     done_tol : float, optional
@@ -194,12 +232,12 @@ def load_policy(
     Raises
     ------
     ValueError
-        No sidecar, or an unknown algorithm in it.
+        No sidecar and no zoo run, an unknown algorithm, or a missing ``vecnormalize``
+        file.
     ImportError
         Without the ``rl`` extra.
     """
-    meta = read_metadata(path)
-    model_file = sidecar_path(path).with_suffix(".zip")
+    model_file, meta = _model_and_metadata(path)
     try:
         from stable_baselines3 import PPO, SAC
     except ImportError as exc:  # pragma: no cover - depends on the environment
@@ -225,4 +263,27 @@ def load_policy(
     if algo == "sac":  # no replay buffer for prediction (HER's needs the env to build)
         custom = {"replay_buffer_class": None, "replay_buffer_kwargs": {}, "buffer_size": 1}
     model = cls.load(str(model_file), device=device, custom_objects=custom)
-    return SB3Policy(model, meta, deterministic=deterministic, done_tol=done_tol)
+    normalizer = _obs_normalizer(model_file, meta.get("vecnormalize"))
+    return SB3Policy(
+        model, meta, deterministic=deterministic, done_tol=done_tol, obs_normalizer=normalizer
+    )
+
+
+def _obs_normalizer(model_file: Path, name: str | None) -> Any:
+    """The ``VecNormalize`` statistics named by the metadata (relative to the model)."""
+    if not name:
+        return None
+    pkl = model_file.parent / name
+    if not pkl.is_file():
+        raise ValueError(
+            f"the metadata of {str(model_file)!r} names the VecNormalize statistics "
+            f"{name!r}, but {str(pkl)!r} does not exist; copy the zoo's vecnormalize.pkl "
+            "there (the model's inputs are normalised with it)"
+        )
+    import pickle
+
+    with open(pkl, "rb") as fh:  # what VecNormalize.load does, without an env to attach
+        normalizer = pickle.load(fh)
+    normalizer.training = False
+    normalizer.norm_reward = False
+    return normalizer
