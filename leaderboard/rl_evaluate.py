@@ -258,7 +258,9 @@ def _read_jsonl(path: str) -> list[dict[str, Any]]:
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m leaderboard.rl_evaluate MODEL|nav [--suite rl-v1] [--parts P] ...``."""
     ap = argparse.ArgumentParser(prog="python -m leaderboard.rl_evaluate")
-    ap.add_argument("policy", nargs="?", help="DIR/ALGO.zip, nav or nav-nostop")
+    ap.add_argument(
+        "policy", nargs="?", help="DIR/ALGO.zip, an rl-zoo3 run folder, nav or nav-nostop"
+    )
     ap.add_argument(
         "--compare",
         nargs=2,

@@ -255,6 +255,17 @@ def test_fake_zoo_run_refused(
         load_policy(run)
 
 
+def test_fake_zoo_run_without_the_named_model(tmp_path: Path) -> None:
+    from baselines.rl.zoo import find_zoo_run
+
+    run = _fake_run(tmp_path, {"env_wrapper": _WRAPPERS})
+    with pytest.raises(ValueError, match=r"no model 'best_model\.zip' \(it holds \['Parts"):
+        find_zoo_run(run / "best_model.zip")
+    (run / f"{ENV_ID}.zip").unlink()
+    with pytest.raises(ValueError, match=r"it holds no \.zip"):
+        find_zoo_run(run)
+
+
 def test_no_sidecar_and_no_zoo_run_says_how_to_fix(tmp_path: Path) -> None:
     from baselines.rl.policy import load_policy
 

@@ -109,13 +109,13 @@ def find_zoo_run(path: str | os.PathLike[str]) -> ZooRun | None:
             f"{str(run)!r} holds {len(params)} rl-zoo3 parameter folders "
             f"({', '.join(d.name for d in params)}), expected one (the zoo writes RUN/ENV/)"
         )
-    if model is None:
-        model = run / f"{params[0].name}.zip"
-        if not model.is_file():
-            raise ValueError(
-                f"the rl-zoo3 run {str(run)!r} has no model {model.name!r}; pass the .zip "
-                "to load (e.g. best_model.zip)"
-            )
+    model = model if model is not None else run / f"{params[0].name}.zip"
+    if not model.is_file():
+        held = sorted(z.name for z in run.glob("*.zip"))
+        raise ValueError(
+            f"the rl-zoo3 run {str(run)!r} has no model {model.name!r} (it holds "
+            f"{held or 'no .zip'}); pass one of its models (e.g. best_model.zip)"
+        )
     return ZooRun(model=model, params=params[0])
 
 
