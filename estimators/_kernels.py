@@ -58,7 +58,6 @@ __all__ = [
 ]
 
 _TWO_PI = 2.0 * math.pi
-_INV_TWO_PI = 1.0 / _TWO_PI
 _FAST = {"reassoc", "contract"}
 
 # Taylor coefficients on the whole circle: sin δ = δ Σ_k S[k] u^k (k ≤ 13), cos δ = Σ_k C[k] u^k
@@ -71,10 +70,8 @@ COS_COEFS = tuple((-1.0) ** k / math.factorial(2 * k) for k in range(15))
 
 @njit(cache=True, inline="always")
 def _wrap(a: float) -> float:
-    t = a * _INV_TWO_PI
-    t = np.rint(t)
-    t *= _TWO_PI
-    return a - t
+    # parts_env.geometry.wrap_angle, bit for bit (numba's float % is Python's, as numpy's mod)
+    return math.pi - (math.pi - a) % _TWO_PI
 
 
 @njit(cache=True, inline="always")

@@ -65,6 +65,7 @@ from estimators.model import (
 from estimators.noise import PoseNoise, _is_diag, diag_or_none, mat_apply, quad_form
 from estimators.parts import PartsTracker
 from estimators.resampling import Resampler, counts_to_indices, get_resampler
+from parts_env.geometry import wrap_angle
 from parts_env.task import Task
 
 __all__ = [
@@ -88,25 +89,11 @@ BoolArray = NDArray[np.bool_]
 ClosedLoopMap = Callable[[FloatArray], FloatArray]
 _TWO_PI = 2.0 * math.pi
 _LOG2PI = math.log(_TWO_PI)
-_INV_TWO_PI = 1.0 / _TWO_PI
 
 
 _max = np.maximum.reduce
 _min = np.minimum.reduce
 _sum = np.add.reduce
-
-
-def _wrap_inplace(a: FloatArray) -> FloatArray:
-    """Wrap angles in place to ``[-π, π]``: ``a − 2π·rint(a / 2π)``.
-
-    Cheaper than the ``mod`` form of ``parts_env.geometry.wrap_angle`` (3× at N = 10⁵);
-    it may return ``-π`` where that returns ``π`` (same angle).
-    """
-    t = a * _INV_TWO_PI
-    np.rint(t, out=t)
-    t *= _TWO_PI
-    a -= t
-    return a
 
 
 # ---------------------------------------------------------------------------- proposals
@@ -162,7 +149,7 @@ class BootstrapProposal:
         x = mat_apply(self.chol, eps, self._chol_d)
         x += f
         e = z[:, :, None] - x
-        _wrap_inplace(e[:, 2])
+        wrap_angle(e[:, 2], out=e[:, 2])
         if self.noise.kind == "gaussian":
             q = quad_form(e, self.prec)
             return x, self.log_norm - 0.5 * q, q
@@ -291,7 +278,7 @@ class OptimalGaussianProposal:
         ``(B, N)`` uniforms, required under the outlier model; ``g``: ``(B, 3, N)``
         standard gammas, required under Student-t noise)."""
         e = z[:, :, None] - f
-        _wrap_inplace(e[:, 2])
+        wrap_angle(e[:, 2], out=e[:, 2])
         if self.gamma_shape is not None:
             return self._propose_scale_mixture(f, e, eps, g)
         x = mat_apply(self.gain, e, self._gain_d)
@@ -317,7 +304,7 @@ class OptimalGaussianProposal:
             return x, inc, None
         # (outlier model with outlier_prob 0) exact importance weight p(z|x) p(x|x') / q(x|x', z)
         r = z[:, :, None] - x
-        _wrap_inplace(r[:, 2])
+        wrap_angle(r[:, 2], out=r[:, 2])
         dx = x - f
         log_prior = self.proc_log_norm - 0.5 * quad_form(dx, self.proc_prec)
         log_q = self.post_log_norm - 0.5 * (eps[:, 0] ** 2 + eps[:, 1] ** 2 + eps[:, 2] ** 2)
@@ -493,7 +480,7 @@ class _TrackLoss:
         (B, 3, N); returns the ``(B,)`` mask of the filters that reach ``lost_after`` (their
         count restarts)."""
         e = z[:, :, None] - f
-        _wrap_inplace(e[:, 2])
+        wrap_angle(e[:, 2], out=e[:, 2])
         unexplained = _min(quad_form(e, self.prec), axis=-1) > self.q_lost
         d = z[:, :2] - self.z_last[:, :2]
         with np.errstate(over="ignore"):  # a reading ~1e154 away: inf, does not agree
@@ -547,7 +534,7 @@ class _Recovery:
             rngs[b].standard_normal(out=eps[k])
         x = mat_apply(self.chol, eps, diag_or_none(self.chol))
         x += z[rows][:, :, None]
-        _wrap_inplace(x[:, 2])
+        wrap_angle(x[:, 2], out=x[:, 2])
         target[rows] = x
 
 
@@ -1039,7 +1026,7 @@ class ParticleFilter:
         kp = self._kprop
         if kp is None:
             x, inc, q = self.proposal.propose(f, zz, work.eps, work.u, work.g)
-            _wrap_inplace(x[:, 2])
+            wrap_angle(x[:, 2], out=x[:, 2])
             return _Step(x, self.logw, inc, q)
         bsz, n = zz.shape[0], self.n
         new = np.empty if work.pool is None else work.pool.empty  # (handed out)
@@ -1294,7 +1281,7 @@ def _weighted_moments(x: FloatArray, w: FloatArray) -> tuple[FloatArray, FloatAr
         np.einsum("bn,bn->b", w, np.sin(th)), np.einsum("bn,bn->b", w, np.cos(th))
     )
     d = x - mean[:, :, None]
-    _wrap_inplace(d[:, 2])
+    wrap_angle(d[:, 2], out=d[:, 2])
     wd = d * w[:, None, :]
     cov = np.einsum("bin,bjn->bij", wd, d)
     cov += cov.transpose(0, 2, 1)

@@ -14,27 +14,43 @@ if TYPE_CHECKING:
 __all__ = ["heading_normal", "heading_vector", "wrap_angle", "wrap_angle_scalar"]
 
 
-def wrap_angle(theta: ArrayLike) -> NDArray[np.float64]:
-    """Wrap angles to the half-open interval (-π, π].
+def wrap_angle(theta: ArrayLike, out: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+    """Wrap angles to the half-open interval (-π, π]: ``π − mod(π − θ, 2π)``.
+
+    ``-π`` comes out only by round-off (when ``mod`` rounds up to ``2π``, for ``θ`` within
+    an ulp of ``-π`` modulo ``2π``); it is the same angle.
+
+    The one definition of the wrap: :func:`wrap_angle_scalar` (plain floats) and the particle
+    filters' numba kernel (``estimators._kernels._wrap``) compute the same formula to the bit
+    (tests check).
 
     Parameters
     ----------
     theta : array_like
         Angles in radians, any shape.
+    out : ndarray of float64, optional
+        Where to write the result (may be ``theta`` itself: wrapped in place, no allocation;
+        the same bits as without ``out``).
 
     Returns
     -------
     ndarray
-        Same shape, wrapped.
+        Same shape, wrapped (``out`` when given).
 
     Examples
     --------
     >>> float(wrap_angle(np.pi)), float(wrap_angle(-np.pi)), float(wrap_angle(3 * np.pi / 2))
     (3.141592653589793, 3.141592653589793, -1.5707963267948966)
+    >>> a = np.array([4.0, -4.0]); _ = wrap_angle(a, out=a); a.round(6).tolist()
+    [-2.283185, 2.283185]
     """
-    t = np.asarray(theta, dtype=float)
-    out = np.pi - np.mod(np.pi - t, 2.0 * np.pi)
-    return np.asarray(out)
+    if out is None:
+        t = np.asarray(theta, dtype=float)
+        return np.asarray(np.pi - np.mod(np.pi - t, 2.0 * np.pi))
+    np.subtract(np.pi, theta, out=out)
+    np.mod(out, 2.0 * np.pi, out=out)
+    np.subtract(np.pi, out, out=out)
+    return out
 
 
 def wrap_angle_scalar(theta: float) -> float:

@@ -247,11 +247,10 @@ def test_batched_pushes_match_the_per_part_loop(carry: bool, reference: type) ->
     assert parts_module._push_kernels() is not None  # the compiled path ran
 
 
-def test_wrap_angle_scalar_has_wrap_angles_bits() -> None:
-    """``PartsRearrangeEnv.true_state`` wraps the heading with the scalar formula."""
+def _wrap_inputs() -> np.ndarray:
     rng = np.random.default_rng(31)
     pi = np.pi
-    theta = np.concatenate(
+    return np.concatenate(
         [
             rng.uniform(-50.0, 50.0, 20000),
             rng.normal(scale=1e-3, size=2000) + rng.integers(-9, 10, 2000) * pi,
@@ -260,9 +259,44 @@ def test_wrap_angle_scalar_has_wrap_angles_bits() -> None:
             np.nextafter(-pi, [0.0, -10.0]),
         ]
     )
+
+
+def test_wrap_angle_scalar_has_wrap_angles_bits() -> None:
+    """``PartsRearrangeEnv.true_state`` wraps the heading with the scalar formula."""
+    theta = _wrap_inputs()
     ref = wrap_angle(theta)
     fast = np.array([wrap_angle_scalar(float(t)) for t in theta])
     assert ref.tobytes() == fast.tobytes()
+    # the same angle (to round-off) as the input
+    # in [-π, π]: -π only by round-off (mod(π − θ, 2π) rounded up to 2π)
+    assert np.all(ref >= -np.pi) and np.all(ref <= np.pi)
+    small = np.abs(theta) < 1e3
+    assert np.allclose(np.cos(ref[small]), np.cos(theta[small]), atol=1e-9)
+    assert np.allclose(np.sin(ref[small]), np.sin(theta[small]), atol=1e-9)
+
+
+def test_wrap_angle_in_place_and_the_particle_kernel_have_its_bits() -> None:
+    """The particle filters wrap in place (``out=``, also on strided columns) and in their
+    numba kernel: both are ``wrap_angle``'s formula, bit for bit."""
+    theta = _wrap_inputs()
+    ref = wrap_angle(theta)
+    cols = np.zeros((theta.size, 3))
+    cols[:, 2] = theta
+    got = wrap_angle(cols[:, 2], out=cols[:, 2])
+    assert got is not None and cols[:, 2].tobytes() == ref.tobytes()
+    pytest.importorskip("numba")
+    from numba import njit
+
+    from estimators._kernels import _wrap
+
+    @njit(cache=False)
+    def wrap_all(x: np.ndarray) -> np.ndarray:
+        out = np.empty_like(x)
+        for i in range(x.size):
+            out[i] = _wrap(x[i])
+        return out
+
+    assert wrap_all(theta).tobytes() == ref.tobytes()
 
 
 def test_push_terms_compiled_equal_numpy_on_random_states() -> None:
