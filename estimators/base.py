@@ -215,6 +215,22 @@ def _check_covariance(name: str, cov: FloatArray) -> None:
 def validate_estimate(estimate: Any, n_parts: int) -> Estimate:
     """Check that a (possibly third-party) estimator returned a valid :class:`Estimate`.
 
+    The environment harness (:func:`leaderboard.episode.run_episode`) calls it on every
+    estimate (the one ``reset`` returns included) and re-raises a failure naming the step;
+    in a suite run the episode then gets an ``error`` record.
+
+    Parameters
+    ----------
+    estimate : Any
+        What the estimator returned.
+    n_parts : int
+        ``p``, the number of parts of the task.
+
+    Returns
+    -------
+    Estimate
+        ``estimate`` itself, unchanged.
+
     Raises
     ------
     TypeError
@@ -235,11 +251,43 @@ class Estimator(Protocol):
     """Anything that turns observations and commanded actions into estimates."""
 
     def reset(self, obs: dict[str, Any], task: Task, *, rng: np.random.Generator) -> Estimate:
-        """Start an episode from its first observation."""
+        """Start an episode from its first observation.
+
+        Parameters
+        ----------
+        obs : dict
+            The env's Dict observation after ``reset``: ``"observation"`` ``(4 + 3p,)``
+            float32 (:func:`estimators.model.parse_observation` splits it),
+            ``"achieved_goal"`` and ``"desired_goal"`` ``(2p,)``.
+        task : Task
+            The episode's constants (goals set).
+        rng : numpy.random.Generator
+            The estimator's own random stream.
+
+        Returns
+        -------
+        Estimate
+            The estimate of step 0.
+        """
         ...
 
     def step(self, action: NDArray[np.floating], obs: dict[str, Any]) -> Estimate:
-        """Advance by the commanded ``action`` (4,) and absorb the next observation."""
+        """Advance by the commanded ``action`` and absorb the next observation.
+
+        Parameters
+        ----------
+        action : (4,) ndarray
+            ``[vx, vy, ω, grip]``, the action the environment executed this step
+            (:func:`estimators.model.command_displacement` decodes it); ``None`` in the
+            suites that withhold the command (the eq. 9 truth).
+        obs : dict
+            The Dict observation after the step.
+
+        Returns
+        -------
+        Estimate
+            The estimate of this step.
+        """
         ...
 
 

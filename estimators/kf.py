@@ -42,6 +42,7 @@ def kf_predict(
     -------
     mean : (..., d) ndarray
     cov : (..., d, d) ndarray
+        New arrays; the covariance is symmetrised, ``(P + Pᵀ)/2``.
     """
     m = np.asarray(mean, dtype=float)
     p = np.asarray(cov, dtype=float)
@@ -82,6 +83,13 @@ def kf_update(
     -------
     mean : (..., d) ndarray
     cov : (..., d, d) ndarray
+        New arrays; the covariance is symmetrised, ``(P + Pᵀ)/2``.
+
+    Raises
+    ------
+    numpy.linalg.LinAlgError
+        When the innovation covariance ``S = H P Hᵀ + R`` is singular (a floored ``R``
+        keeps it positive definite).
     """
     m = np.asarray(mean, dtype=float)
     p = np.asarray(cov, dtype=float)

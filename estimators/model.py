@@ -133,12 +133,19 @@ def floored_cov(cov: NDArray[np.floating], floor: float) -> FloatArray:
     Parameters
     ----------
     cov : (..., d, d) array_like
+        Covariances, any leading shape; only their diagonals change.
     floor : float
+        The smallest variance kept (the built-ins pass :data:`VARIANCE_FLOOR`).
 
     Returns
     -------
     (..., d, d) ndarray
-        A new array.
+        A new float array (``cov`` is not modified).
+
+    Examples
+    --------
+    >>> floored_cov(np.diag([0.0, 2.0]), VARIANCE_FLOOR).tolist()
+    [[1e-06, 0.0], [0.0, 2.0]]
     """
     c = np.array(cov, dtype=float)
     d = c.shape[-1]
@@ -155,6 +162,14 @@ def parse_observation(obs: dict[str, Any] | NDArray[np.floating], n_parts: int) 
     obs : dict or (4 + 3p,) ndarray
         A Dict observation (its ``"observation"`` key is used) or the flat vector.
     n_parts : int
+        ``p``, the number of parts of the task.
+
+    Returns
+    -------
+    parts_env.spaces.ObservationParts
+        ``robot`` ``(3,)`` float64 (the noisy ``[x, y, θ]``), ``gripper_closed`` (bool,
+        exact), ``held`` (the exact index of the held part, or None) and ``parts``
+        ``(p, 2)`` float64 (the noisy part positions); new arrays.
 
     Raises
     ------

@@ -233,6 +233,8 @@ class PartsTracker:
     cov : (p, 2, 2) ndarray
     push_prob : (p,) ndarray
         Probability that each part was pushed in the last step (diagnostics).
+    held : int or None
+        The held part of the last observation.
     """
 
     def __init__(
@@ -288,7 +290,24 @@ class PartsTracker:
     def reset(
         self, obs: ObservationParts, robot_mean: FloatArray, robot_cov: FloatArray
     ) -> tuple[FloatArray, FloatArray]:
-        """Initialise every part at ``N(z_{j,0}, R)``; returns (p, 2) means, (p, 2, 2) covs."""
+        """Initialise every part at ``N(z_{j,0}, R)`` (``R`` the floored part measurement
+        covariance).
+
+        Parameters
+        ----------
+        obs : ObservationParts
+            The first observation (:func:`estimators.model.parse_observation`).
+        robot_mean : (3,) ndarray
+            The robot filter's initial mean (kept for the first step's carried part).
+        robot_cov : (3, 3) ndarray
+            Its covariance.
+
+        Returns
+        -------
+        mean : (p, 2) ndarray
+        cov : (p, 2, 2) ndarray
+            Copies (the tracker keeps its own).
+        """
         self.mean = np.array(obs.parts, dtype=float)
         self.cov = np.broadcast_to(self.r, (*self.mean.shape, 2)).copy()
         self.push_prob = np.zeros(len(self.mean))
