@@ -84,3 +84,33 @@ def test_runs_an_episode_in_the_harness():
 
     assert main(["episode", "--parts", "1", "--noise", "high", "--noise-model", "outliers",
                  "--seed", "0", "--estimator", SPEC]) == 0  # fmt: skip
+
+
+def test_the_estimators_page_skeleton_is_raw(tmp_path: Path) -> None:
+    """docs/ESTIMATORS.md's smallest estimator (its first python block) loads by path, runs
+    in the harness, and reports what ``raw`` reports."""
+    import re
+
+    from estimators import RawEstimator
+    from leaderboard.cli import main
+
+    page = (EXAMPLE.parents[1] / "ESTIMATORS.md").read_text(encoding="utf-8")
+    block = re.search(r"```python\n(.*?)```", page, re.DOTALL)
+    assert block is not None
+    path = tmp_path / "my_readings.py"
+    path.write_text(block.group(1), encoding="utf-8")
+    task = make_task(2, noise="high")
+    rng = np.random.default_rng(4)
+    mine, ref = make_estimator(f"{path}:Readings"), RawEstimator()
+    parts = np.array([[5.0, 5.0], [20.0, 22.0]])
+    for k in range(5):
+        o = obs(rng.normal(size=3) * 4 + [15.0, 15.0, 0.0], parts + rng.normal(size=(2, 2)))
+        if k == 0:
+            a = mine.reset(o, task, rng=np.random.default_rng(0))
+            b = ref.reset(o, task, rng=np.random.default_rng(0))
+        else:
+            a, b = mine.step(np.zeros(4), o), ref.step(np.zeros(4), o)
+        for field in ("robot_mean", "robot_cov", "parts_mean", "parts_cov"):
+            np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
+    assert main(["episode", "--parts", "1", "--seed", "0", "--estimator",
+                 f"{path}:Readings"]) == 0  # fmt: skip
