@@ -127,3 +127,38 @@ def test_model_references_name_existing_sections() -> None:
 )
 def test_reference_pattern(text: str, expected: list[str]) -> None:
     assert [n for m in _REFERENCE.finditer(text) for n in _cited(m.group(1))] == expected
+
+
+def _module_map() -> set[str]:
+    """The files ``docs/DESIGN.md``'s module table names: a row's first cell lists
+    ``pkg/mod.py`` paths, later bare ``other.py`` names in the same folder, or a sub-package
+    folder ``pkg/sub/`` (its modules together)."""
+    named: set[str] = set()
+    for line in (ROOT / "docs" / "DESIGN.md").read_text(encoding="utf-8").splitlines():
+        if not line.startswith("| `"):
+            continue
+        folder = None
+        for name in re.findall(r"`([^`]+)`", line.split("|")[1]):
+            if "/" in name:
+                folder = name.rstrip("/") if name.endswith("/") else name.rsplit("/", 1)[0]
+                named.add(name)
+            elif name.endswith(".py") and folder:
+                named.add(f"{folder}/{name}")
+    return named
+
+
+def test_the_design_module_map_names_every_module_and_nothing_else() -> None:
+    named = _module_map()
+    subpackages = {n.rstrip("/") for n in named if n.endswith("/") and n.count("/") >= 2}
+    modules = [
+        p.relative_to(ROOT).as_posix()
+        for pkg in ("parts_env", "estimators", "baselines", "leaderboard")
+        for p in sorted((ROOT / pkg).rglob("*.py"))
+        if p.name != "__init__.py"
+    ]
+    missing = [
+        m for m in modules if m not in named and not any(m.startswith(d + "/") for d in subpackages)
+    ]
+    assert not missing, f"modules docs/DESIGN.md's module map does not name: {missing}"
+    stale = sorted(n for n in named if not list(ROOT.glob(n.rstrip("/"))))
+    assert not stale, f"docs/DESIGN.md's module map names what does not exist: {stale}"
