@@ -15,7 +15,7 @@ from parts_env import metrics
 from parts_env.arrangement import difficulty
 from parts_env.metrics import episode_collisions
 
-__all__ = ["EpisodeResult", "run_episode"]
+__all__ = ["EpisodeResult", "check_estimate", "run_episode"]
 
 
 @dataclass
@@ -89,7 +89,7 @@ class _Ending(NamedTuple):
     gave_up: bool
 
 
-def _checked(est: Any, n_parts: int, k: int) -> None:
+def check_estimate(est: Any, n_parts: int, k: int) -> None:
     """Validate the estimator's output at step ``k`` (:func:`estimators.base.validate_estimate`:
     shapes, finite values, symmetric PSD covariances); the error names the step and field."""
     try:
@@ -125,7 +125,7 @@ def _start(
         if estimator_rng is None:
             raise ValueError("an estimator needs estimator_rng= (its own random stream)")
         est = estimator.reset(obs, task, rng=estimator_rng)
-        _checked(est, task.n_parts, 0)
+        check_estimate(est, task.n_parts, 0)
         trace.keep(est)
         if on_estimate is not None:
             on_estimate(0, est)
@@ -196,7 +196,7 @@ def _loop(
         trace.truth.append(base.true_state())
         if estimator is not None:
             est = estimator.step(action, obs)
-            _checked(est, base.task.n_parts, k)
+            check_estimate(est, base.task.n_parts, k)
             trace.keep(est)
             if on_estimate is not None:
                 on_estimate(k, est)

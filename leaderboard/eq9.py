@@ -47,6 +47,7 @@ from estimators.base import Estimate
 from estimators.model import VARIANCE_FLOOR, closed_loop_fd, command_displacement
 from leaderboard import crlb
 from leaderboard.consistency import excess_kurtosis, nees_metrics
+from leaderboard.episode import check_estimate
 from leaderboard.methods import build_estimator, build_policy
 from leaderboard.outcome import episode_outcome
 from leaderboard.records import MethodSpec
@@ -273,6 +274,7 @@ class _Eq9Run:
         world.move(action, task, self.act_rng, self.q_sd)
         self.obs = world.obs(task, self.meas_rng)
         est = self.est = self.estimator.step(None, self.obs)
+        check_estimate(est, task.n_parts, len(trace.phase))  # phase holds steps 0..k-1
         if est.particles is not None and est.weights is not None:
             trace.kurt.append(excess_kurtosis(est.particles, est.weights))
         trace.keep(est, world)
@@ -312,6 +314,7 @@ def _start_eq9(
     ctrl.reset(world.obs(task, None), task)
     obs = world.obs(task, meas_rng)
     est: Estimate = estimator.reset(obs, task, rng=estimator_rng)
+    check_estimate(est, task.n_parts, 0)
     belief_ctrl = controller()
     if getattr(estimator, "motion", None) == "closed-loop":
         estimator.bind_closed_loop(belief_ctrl.closed_loop_map)

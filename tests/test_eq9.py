@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -192,3 +194,44 @@ def test_plan_differs_counts_the_steps_the_two_plans_part() -> None:
         meas_rng=rng(0), **kw,
     )  # fmt: skip
     assert 0.0 < noisy["plan_differs"] <= 1.0
+
+
+def test_every_estimate_is_checked_as_in_env_episodes() -> None:
+    """The eq. 9 truth checks the estimator's output at reset and every step, as
+    ``run_episode`` does: a bad estimate fails with the step and the field named."""
+    inner = make_estimator("kalman", motion="random-walk")
+
+    class Broken:
+        motion = "random-walk"
+
+        def __init__(self, bad_at: int) -> None:
+            self.k, self.bad_at = 0, bad_at
+
+        def reset(self, obs, task, *, rng):
+            est = inner.reset(obs, task, rng=rng)
+            return dataclasses.replace(est, robot_cov=-est.robot_cov) if self.bad_at == 0 else est
+
+        def step(self, action, obs):
+            self.k += 1
+            est = inner.step(action, obs)
+            if self.k == self.bad_at:
+                est = dataclasses.replace(est, parts_mean=np.full_like(est.parts_mean, np.nan))
+            return est
+
+    env = PartsRearrangeEnv(n_parts=3, difficulty="hard", noise="medium")
+    env.reset(seed=5)
+    st, task = env.true_state(), env.task
+    env.close()
+
+    def run(bad_at: int) -> dict:
+        rngs = [np.random.default_rng(i) for i in (1, 2, 3)]
+        return simulate_eq9(
+            task, st.robot, st.parts, Broken(bad_at),
+            meas_rng=rngs[0], act_rng=rngs[1], estimator_rng=rngs[2], command="withheld",
+        )  # fmt: skip
+
+    with pytest.raises(ValueError, match=r"at step 0: .*robot_cov"):
+        run(0)
+    with pytest.raises(ValueError, match=r"at step 7: .*parts_mean"):
+        run(7)
+    assert run(-1)["steps"] > 10
