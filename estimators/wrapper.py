@@ -35,13 +35,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from estimators.base import Estimate, make_estimator, validate_estimate
+from parts_env.env import ENV_STREAMS, side_stream
 from parts_env.geometry import wrap_angle
 from parts_env.task import Task
 
 __all__ = ["ESTIMATOR_SPAWN_KEY", "EstimatorWrapper", "belief_observation"]
 
-#: Spawn key of the estimator stream under the reset seed (the env uses 0, 1, 2).
-ESTIMATOR_SPAWN_KEY = 3
+#: Spawn key of the estimator stream under the reset seed (the env uses 0, 1, 2): the key of
+#: :func:`parts_env.env.side_stream`.
+ESTIMATOR_SPAWN_KEY = len(ENV_STREAMS)
 
 
 def belief_observation(
@@ -149,8 +151,7 @@ class EstimatorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     ) -> tuple[dict[str, NDArray[np.float32]], dict[str, Any]]:
         obs, info = self.env.reset(seed=seed, options=options)
         if seed is not None:
-            ss = np.random.SeedSequence(seed, spawn_key=(ESTIMATOR_SPAWN_KEY,))
-            self._rng = np.random.default_rng(ss)
+            self._rng = np.random.default_rng(side_stream(seed))
         rng = self._rng.spawn(1)[0]
         task = self.env.unwrapped.task  # type: ignore[attr-defined]
         est = self.estimator.reset(obs, task, rng=rng)

@@ -79,6 +79,7 @@ import numpy as np
 
 from leaderboard.records import MethodSpec
 from leaderboard.stats import lower_is_better
+from parts_env.env import ENV_STREAMS as _ENV_STREAM_NAMES
 
 __all__ = [
     "DEFAULT_TIME_BUDGET_S",
@@ -104,8 +105,9 @@ DEFAULT_TIME_BUDGET_S: float = 300.0
 SPLITS: tuple[str, ...] = ("dev", "test")
 #: Child index of each role under an episode's ``SeedSequence``.
 ROLES: dict[str, int] = {"env": 0, "estimator": 1, "policy": 2}
-#: Spawn keys of the env's own streams under ``SeedSequence(env_seed)`` (docs/MODEL.md §9).
-ENV_STREAMS: dict[str, list[int]] = {"layout": [0], "sensor": [1], "actuation": [2]}
+#: Spawn keys of the env's own streams under ``SeedSequence(env_seed)`` (docs/MODEL.md §9),
+#: in :data:`parts_env.env.ENV_STREAMS`' order: ``{"layout": [0], "sensor": [1], ...}``.
+ENV_STREAMS: dict[str, list[int]] = {name: [i] for i, name in enumerate(_ENV_STREAM_NAMES)}
 
 _TOP_KEYS = {
     "name",

@@ -15,6 +15,7 @@ import gymnasium as gym
 import numpy as np
 
 from parts_env.arrangement import Layout, sample_layout, validate_layout
+from parts_env.env import side_stream
 
 __all__ = ["PrePlacedCurriculum"]
 
@@ -50,7 +51,7 @@ class PrePlacedCurriculum(gym.Wrapper):
     ) -> tuple[Any, dict[str, Any]]:
         if seed is not None:
             # the env spawns three children of SeedSequence(seed); the fourth is ours
-            self._rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(4)[3])
+            self._rng = np.random.default_rng(side_stream(seed))
         if (options and "layout" in options) or self._rng.random() >= self.prob:
             obs, info = self.env.reset(seed=seed, options=options)
             info["preplaced"] = -1
