@@ -44,7 +44,7 @@ from numpy.typing import NDArray
 
 from baselines.nav import NavigationController
 from estimators.base import Estimate
-from estimators.model import VARIANCE_FLOOR, closed_loop_fd, command_displacement
+from estimators.model import VARIANCE_FLOOR, closed_loop_fd, command_displacement, floored_cov
 from leaderboard import crlb
 from leaderboard.consistency import excess_kurtosis, nees_metrics
 from leaderboard.methods import build_estimator, build_policy
@@ -347,7 +347,7 @@ class _Bounds(NamedTuple):
 
 def _eq9_bounds(task: Task, f: FloatArray) -> _Bounds:
     """Both bounds from the Jacobians ``f`` (K, 3, 3) and the task's noise covariances."""
-    r = np.maximum(task.meas_cov, VARIANCE_FLOOR * np.eye(3))
+    r = floored_cov(task.meas_cov, VARIANCE_FLOOR)
     full = crlb.posterior_crlb(f, task.proc_cov, r)
     seed = crlb.seed_crlb(f, r)
     bound_seed, seed_ok = _position_bound(seed.J)

@@ -21,7 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from estimators.base import Estimate
-from estimators.model import VARIANCE_FLOOR
+from estimators.model import VARIANCE_FLOOR, floored_cov
 from leaderboard import crlb
 from leaderboard.consistency import excess_kurtosis, nees_metrics
 from leaderboard.episode import EpisodeResult, run_episode
@@ -53,7 +53,7 @@ def env_bound(task: Task, steps: int) -> NDArray[np.float64]:
     """
     eye = np.broadcast_to(np.eye(2), (steps, 2, 2))
     q = task.proc_cov[:2, :2]
-    r = np.maximum(task.meas_cov[:2, :2], VARIANCE_FLOOR * np.eye(2))
+    r = floored_cov(task.meas_cov[:2, :2], VARIANCE_FLOOR)
     j = crlb.posterior_crlb(eye, q, r)
     return crlb.crlb_position(j)
 
@@ -101,7 +101,7 @@ def parts_bound_gap(result: EpisodeResult, task: Task) -> float | None:
             end[j] = min(end[j], k)
         if info.get("grasped") is not None:
             end[int(info["grasped"])] = min(end[int(info["grasped"])], k)
-    var = max(float(task.meas_var), float(VARIANCE_FLOOR))
+    var = float(floored_cov(task.part_meas_cov, VARIANCE_FLOOR)[0, 0])
     err2: list[float] = []
     bound2: list[float] = []
     for j in range(p):
