@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from estimators.base import Estimate
-from estimators.kf import kf_predict, kf_update
+from estimators.kf import kf_predict, kf_predict_cov, kf_update
 from estimators.model import (
     FD_STEP,
     VARIANCE_FLOOR,
@@ -140,8 +140,7 @@ class KalmanEstimator:
             )
         m, jac = closed_loop_fd(self._map, self._mean, FD_STEP)
         m[2] = float(wrap_angle(m[2]))
-        p = jac @ self._cov @ jac.T + self._q
-        return m, 0.5 * (p + p.T)
+        return m, kf_predict_cov(self._cov, self._q, transition=jac)
 
     def step(self, action: NDArray[np.floating] | None, obs: dict[str, Any]) -> Estimate:
         """Predict (with the commanded ``action`` (4,) under ``control-input``), update with

@@ -12,7 +12,7 @@ from numpy.typing import NDArray
 
 from parts_env.geometry import wrap_angle
 
-__all__ = ["kf_predict", "kf_update"]
+__all__ = ["kf_predict", "kf_predict_cov", "kf_update"]
 
 FloatArray = NDArray[np.float64]
 
@@ -42,17 +42,45 @@ def kf_predict(
     -------
     mean : (..., d) ndarray
     cov : (..., d, d) ndarray
-        New arrays; the covariance is symmetrised, ``(P + Pᵀ)/2``.
+        New arrays; the covariance is :func:`kf_predict_cov`'s (symmetrised).
     """
     m = np.asarray(mean, dtype=float)
+    if transition is not None:
+        m = np.einsum("...ij,...j->...i", np.asarray(transition, dtype=float), m)
+    m = m + (0.0 if control is None else np.asarray(control, dtype=float))
+    return m, kf_predict_cov(cov, process_cov, transition=transition)
+
+
+def kf_predict_cov(
+    cov: NDArray[np.floating],
+    process_cov: NDArray[np.floating],
+    *,
+    transition: NDArray[np.floating] | None = None,
+) -> FloatArray:
+    """The prediction's covariance ``P⁻ = F P Fᵀ + Q``, symmetrised ``(P⁻ + P⁻ᵀ)/2``.
+
+    :func:`kf_predict` and the robot filter's EKF prediction through the closed-loop map
+    (whose mean is the map's, not ``F x``) share it.
+
+    Parameters
+    ----------
+    cov : (..., d, d) array_like
+    process_cov : (..., d, d) array_like
+        ``Q``; broadcast against ``cov``.
+    transition : (..., d, d) array_like, optional
+        ``F`` (identity when omitted).
+
+    Returns
+    -------
+    (..., d, d) ndarray
+        A new array.
+    """
     p = np.asarray(cov, dtype=float)
     if transition is not None:
         f = np.asarray(transition, dtype=float)
-        m = np.einsum("...ij,...j->...i", f, m)
         p = f @ p @ np.swapaxes(f, -1, -2)
-    m = m + (0.0 if control is None else np.asarray(control, dtype=float))
     p = p + np.asarray(process_cov, dtype=float)
-    return m, 0.5 * (p + np.swapaxes(p, -1, -2))
+    return 0.5 * (p + np.swapaxes(p, -1, -2))
 
 
 def kf_update(
