@@ -36,6 +36,8 @@ from typing import Any
 
 import numpy as np
 
+from parts_env.geometry import wrap_angle_scalar
+
 try:
     from numba import njit
 except ImportError:  # importable without numba (doctest collection); never selected then
@@ -57,7 +59,6 @@ __all__ = [
     "step",
 ]
 
-_TWO_PI = 2.0 * math.pi
 _FAST = {"reassoc", "contract"}
 
 # Taylor coefficients on the whole circle: sin δ = δ Σ_k S[k] u^k (k ≤ 13), cos δ = Σ_k C[k] u^k
@@ -68,10 +69,9 @@ COS_COEFS = tuple((-1.0) ** k / math.factorial(2 * k) for k in range(15))
 (C0, C1, C2, C3, C4, C5, C6, C7, C8, C9, C10, C11, C12, C13, C14) = COS_COEFS
 
 
-@njit(cache=True, inline="always")
-def _wrap(a: float) -> float:
-    # parts_env.geometry.wrap_angle, bit for bit (numba's float % is Python's, as numpy's mod)
-    return math.pi - (math.pi - a) % _TWO_PI
+#: parts_env.geometry.wrap_angle, bit for bit: its float form ``wrap_angle_scalar`` compiled
+#: (numba's float ``%`` is Python's, as numpy's ``mod``).
+_wrap = njit(cache=True, inline="always")(wrap_angle_scalar)
 
 
 @njit(cache=True, inline="always")
@@ -85,6 +85,15 @@ def _quadratic_terms(prec: Any) -> tuple[float, ...]:
     return (
         prec[0, 0], prec[1, 1], prec[2, 2], 2.0 * prec[0, 1], 2.0 * prec[0, 2], 2.0 * prec[1, 2]
     )  # fmt: skip
+
+
+@njit(cache=True, inline="always")
+def _quadratic(pt: Any, r0: float, r1: float, r2: float) -> float:
+    """``rᵀ P⁻¹ r`` from :func:`_quadratic_terms`' coefficients ``pt`` (``quad_form``'s
+    order: the diagonal terms, then the cross terms)."""
+    p00, p11, p22, p01, p02, p12 = pt
+    q = p00 * r0 * r0 + p11 * r1 * r1 + p22 * r2 * r2
+    return q + p01 * r0 * r1 + p02 * r0 * r2 + p12 * r1 * r2
 
 
 @njit(cache=True, inline="always")
@@ -125,7 +134,7 @@ def _optimal_row(
     n = x_out.shape[2]
     g00, g01, g02, g10, g11, g12, g20, g21, g22 = _unpack3(gain)
     l00, l01, l02, l10, l11, l12, l20, l21, l22 = _unpack3(chol)
-    p00, p11, p22, p01, p02, p12 = _quadratic_terms(prec)
+    pt = _quadratic_terms(prec)
     z0, z1, z2 = z[b, 0], z[b, 1], z[b, 2]
     for i in range(n):
         f0, f1, f2 = x_out[b, 0, i], x_out[b, 1, i], x_out[b, 2, i]
@@ -136,8 +145,7 @@ def _optimal_row(
         y0 = ((g00 * r0 + g01 * r1 + g02 * r2) + f0) + (l00 * e0 + l01 * e1 + l02 * e2)
         y1 = ((g10 * r0 + g11 * r1 + g12 * r2) + f1) + (l10 * e0 + l11 * e1 + l12 * e2)
         y2 = ((g20 * r0 + g21 * r1 + g22 * r2) + f2) + (l20 * e0 + l21 * e1 + l22 * e2)
-        q = p00 * r0 * r0 + p11 * r1 * r1 + p22 * r2 * r2
-        q = q + p01 * r0 * r1 + p02 * r0 * r2 + p12 * r1 * r2
+        q = _quadratic(pt, r0, r1, r2)
         _store(b, i, y0, y1, y2, q, log_norm, logw, x_out, lw_out, q_out)
 
 
@@ -149,7 +157,7 @@ def _prior_row(
     """The prior as proposal (SIR): ``y = f + L ε``, weighted by ``N(z; y, R)``."""
     n = x_out.shape[2]
     l00, l01, l02, l10, l11, l12, l20, l21, l22 = _unpack3(chol)
-    p00, p11, p22, p01, p02, p12 = _quadratic_terms(prec)
+    pt = _quadratic_terms(prec)
     z0, z1, z2 = z[b, 0], z[b, 1], z[b, 2]
     for i in range(n):
         f0, f1, f2 = x_out[b, 0, i], x_out[b, 1, i], x_out[b, 2, i]
@@ -160,8 +168,7 @@ def _prior_row(
         r0 = z0 - y0
         r1 = z1 - y1
         r2 = _wrap(z2 - y2)
-        q = p00 * r0 * r0 + p11 * r1 * r1 + p22 * r2 * r2
-        q = q + p01 * r0 * r1 + p02 * r0 * r2 + p12 * r1 * r2
+        q = _quadratic(pt, r0, r1, r2)
         _store(b, i, y0, y1, y2, q, log_norm, logw, x_out, lw_out, q_out)
 
 
