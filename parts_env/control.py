@@ -101,6 +101,7 @@ from parts_env.potentials import (
     _in_chunks,
     _index,
     _move_eval,
+    _move_offset,
     _others,
     _parts,
     _points,
@@ -170,6 +171,43 @@ class _Law(NamedTuple):
     jac: FloatArray | None  # (M, 3, 3)
 
 
+def _step_jacobian(
+    n: FloatArray,
+    grad_s: FloatArray,
+    alpha: FloatArray,
+    h: FloatArray,
+    active: NDArray[np.intp],
+    gain: float,
+) -> FloatArray:
+    """``∂Δ/∂x`` of the saturated step ``Δ = −s n`` (``n = g/||g||``, ``s`` the active cap,
+    ``α = s/||g||``) in the gradient's coordinates: ``−n ∇sᵀ − α (I − n nᵀ) H``, and
+    ``−gain H`` where the proportional cap ``s = gain ||g||`` is active.
+
+    Parameters
+    ----------
+    n : (M, k) ndarray
+        The gradient's direction.
+    grad_s : (M, k) ndarray
+        ``∇s`` of the active cap (zero for the speed cap).
+    alpha : (M,) ndarray
+    h : (M, k, k) ndarray
+        The Hessian of the log-potential.
+    active : (M,) int ndarray
+        The active cap (``_PROP``, ``_SPEED``, ``_CLEAR``, ``_GOAL``).
+    gain : float
+        ``law.gain``.
+
+    Returns
+    -------
+    (M, k, k) ndarray
+    """
+    proj = np.eye(n.shape[1]) - n[:, :, None] * n[:, None, :]
+    jac = -n[:, :, None] * grad_s[:, None, :] - alpha[:, None, None] * (proj @ h)
+    prop = active == _PROP
+    jac[prop] = -gain * h[prop]
+    return jac
+
+
 def _engage_law(
     poses: FloatArray, parts: FloatArray, task: Task, law: LawParams, i: int, jac: bool
 ) -> _Law:
@@ -222,10 +260,7 @@ def _engage_law(
     on = (active == _CLEAR) & (gmin > EPS_GAP)
     grad_s[on, 0] = law.clearance_fraction * nx[on]
     grad_s[on, 1] = law.clearance_fraction * ny[on]
-    proj = np.eye(2) - n[:, :, None] * n[:, None, :]
-    j2 = -n[:, :, None] * grad_s[:, None, :] - alpha[:, None, None] * (proj @ h)
-    prop = active == _PROP
-    j2[prop] = -law.gain * h[prop]
+    j2 = _step_jacobian(n, grad_s, alpha, h, active, law.gain)
     out = np.zeros((m, 3, 3))
     out[:, :2, :2] = j2
     free = np.abs(raw) < turn
@@ -367,10 +402,7 @@ def _move_jacobian(
     grad_s[goal, 0] = fg * ev.egx[goal] / dg[goal]
     grad_s[goal, 1] = fg * ev.egy[goal] / dg[goal]
     grad_s[goal, 2] = fg * (ev.egx * ux + ev.egy * uy)[goal] / dg[goal]
-    proj = np.eye(3) - n[:, :, None] * n[:, None, :]
-    jm = -n[:, :, None] * grad_s[:, None, :] - alpha[:, None, None] * (proj @ hm)
-    prop = active == _PROP
-    jm[prop] = -law.gain * hm[prop]
+    jm = _step_jacobian(n, grad_s, alpha, hm, active, law.gain)
     # Back to pose coordinates: ∂Δ/∂x = D⁻¹ Jm D.
     jm[:, 2, :] /= d
     jm[:, :, 2] *= d
@@ -430,6 +462,23 @@ def _wall_push(x: float, y: float, wall: Any) -> tuple[float, float, float]:
     )
 
 
+def _add_walls(
+    x: float, y: float, wall: Any, gx: float, gy: float, gmin: float
+) -> tuple[float, float, float]:
+    """``(gx, gy)`` plus :func:`_wall_push` of a disk at ``(x, y)``, and ``gmin`` lowered to
+    its smallest wall gap."""
+    px, py, m = _wall_push(x, y, wall)
+    return gx + px, gy + py, min(gmin, m)
+
+
+def _attraction(gam: float, k: float) -> float:
+    """``2k/γ``, the attractive factor ``γ^k``'s coefficient in the log-gradient (0 where
+    ``γ`` is at the floor :data:`GAMMA_FLOOR`)."""
+    gc = max(gam, GAMMA_FLOOR)
+    ig = (1.0 if gam > GAMMA_FLOOR else 0.0) / gc
+    return 2.0 * k * ig
+
+
 def _engage_rows(poses: Any, parts: Any, c: Any, prm: Any, add: bool, out: Any) -> None:
     """:func:`_engage_law` (``jac=False``) one pose at a time; ``out = x + Δ`` if ``add``.
 
@@ -445,45 +494,20 @@ def _engage_rows(poses: Any, parts: Any, c: Any, prm: Any, add: bool, out: Any) 
     contact = c[0]
     floor = c[1]
     m = poses.shape[0]
-    p = parts.shape[0]
     for r in range(m):
         x = poses[r, 0]
         y = poses[r, 1]
         th = poses[r, 2]
-        sx = 0.0
-        sy = 0.0
-        gmin = math.inf
-        gam = 0.0
-        exi = 0.0
-        eyi = 0.0
-        for j in range(p):
-            ex = x - parts[j, 0]
-            ey = y - parts[j, 1]
-            n2 = ex * ex
-            n2 += ey * ey
-            c = contact[j]
-            beta = n2 - c * c
-            bc = max(beta, floor[j])
-            w = 1.0 / bc
-            sx += w * ex
-            sy += w * ey
-            gap = math.sqrt(n2) - c
-            if gap < gmin:
-                gmin = gap
-            if j == i:
-                gam = n2
-                exi = ex
-                eyi = ey
+        sx, sy, gmin = _obstacle_sum(x, y, parts, contact, floor)
+        exi = x - parts[i, 0]
+        eyi = y - parts[i, 1]
+        gam = exi * exi
+        gam += eyi * eyi
         ox = -2.0 * sx
         oy = -2.0 * sy
         if boundary:
-            px, py, m = _wall_push(x, y, wall)
-            ox = ox + px
-            oy = oy + py
-            gmin = min(gmin, m)
-        gc = max(gam, GAMMA_FLOOR)
-        ig = (1.0 if gam > GAMMA_FLOOR else 0.0) / gc
-        a = 2.0 * k * ig
+            ox, oy, gmin = _add_walls(x, y, wall, ox, oy, gmin)
+        a = _attraction(gam, k)
         gx = a * exi + ox
         gy = a * eyi + oy
         ng = math.sqrt(gx * gx + gy * gy)
@@ -566,17 +590,9 @@ def _move_rows(poses: Any, bo: Any, c: Any, prm: Any, offset: float, add: bool, 
         qgx = -2.0 * sqx
         qgy = -2.0 * sqy
         if boundary:
-            px, py, m = _wall_push(x, y, wall_r)
-            rx = rx + px
-            ry = ry + py
-            gmin = min(gmin, m)
-            px, py, m = _wall_push(qx, qy, wall_q)
-            qgx = qgx + px
-            qgy = qgy + py
-            gmin = min(gmin, m)
-        gc = max(gam, GAMMA_FLOOR)
-        ig = (1.0 if gam > GAMMA_FLOOR else 0.0) / gc
-        a = 2.0 * k * ig
+            rx, ry, gmin = _add_walls(x, y, wall_r, rx, ry, gmin)
+            qgx, qgy, gmin = _add_walls(qx, qy, wall_q, qgx, qgy, gmin)
+        a = _attraction(gam, k)
         gqx = a * egx + qgx
         gqy = a * egy + qgy
         gx = gqx + rx
@@ -615,10 +631,12 @@ def _numba_kernels() -> Any:
             _NUMBA = False
         else:
             jit = numba.njit(cache=True)
-            global _wrap1, _wall_push, _obstacle_sum, _move_obstacles
+            global _wrap1, _wall_push, _add_walls, _attraction, _obstacle_sum, _move_obstacles
             inline = numba.njit(cache=True, inline="always")
             _wrap1 = inline(_wrap1)
             _wall_push = inline(_wall_push)
+            _add_walls = inline(_add_walls)
+            _attraction = inline(_attraction)
             _obstacle_sum = inline(_obstacle_sum)
             _move_obstacles = inline(_move_obstacles)
             _NUMBA = (jit(_engage_rows), jit(_move_rows))
@@ -845,12 +863,8 @@ def _law_compiled(
         kern[0](x, b, packed[0], packed[1], add, out)
         return out
     i = subtask.part
-    others = _others(task.n_parts, i)
-    bo = b[others]
-    offset = 0.0
-    if law.move_gamma_offset and others.size:
-        offset = float(np.sum((bo - task.goals_array[others]) ** 2))
-    kern[1](x, bo, packed[0], packed[1], offset, add, out)
+    bo = b[_others(task.n_parts, i)]
+    kern[1](x, bo, packed[0], packed[1], _move_offset(b, i, task, law), add, out)
     return out
 
 

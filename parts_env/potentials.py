@@ -163,6 +163,15 @@ def _others(n_parts: int, i: int) -> NDArray[np.intp]:
     return idx
 
 
+def _move_offset(parts: FloatArray, i: int, task: Task, law: LawParams) -> float:
+    """The move ``γ``'s offset ``C_i = Σ_{j≠i} ||b_j − g_j||²`` (``law.move_gamma_offset``;
+    0 without it or without other parts), for :func:`_move_eval` and the compiled move law."""
+    others = _others(task.n_parts, i)
+    if not (law.move_gamma_offset and others.size):
+        return 0.0
+    return float(np.sum((parts[others] - task.goals_array[others]) ** 2))
+
+
 # --------------------------------------------------------------------------- obstacle factors
 class _Factors(NamedTuple):
     """One set of obstacle factors ``β = ||e||² − c²`` for ``K`` obstacles and ``M`` points.
@@ -247,6 +256,39 @@ def _walls(px: FloatArray, py: FloatArray, radius: float, task: Task) -> _Walls:
     return _Walls(value, inv[1] - inv[0], inv[3] - inv[2], v[0] + v[1], v[2] + v[3])
 
 
+def _repulsion_grad(f: _Factors, walls: _Walls | None) -> tuple[FloatArray, FloatArray]:
+    """Gradient ``(x, y)`` of one disk's repulsive terms: the obstacles'
+    (:func:`_neg_log_grad`) plus the walls' (``law.workspace_boundary``; None without)."""
+    gx, gy = _neg_log_grad(f)
+    if walls is not None:
+        gx, gy = gx + walls.gx, gy + walls.gy
+    return gx, gy
+
+
+def _repulsion_hess(f: _Factors, walls: _Walls | None) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Hessian ``(xx, xy, yy)`` of one disk's repulsive terms: the obstacles'
+    (:func:`_neg_log_hess`) plus the walls' diagonal (None without walls)."""
+    hxx, hxy, hyy = _neg_log_hess(f)
+    if walls is not None:
+        hxx, hyy = hxx + walls.hxx, hyy + walls.hyy
+    return hxx, hxy, hyy
+
+
+def _disk_hess(
+    a: FloatArray,
+    b4: FloatArray,
+    ex: FloatArray,
+    ey: FloatArray,
+    f: _Factors,
+    walls: _Walls | None,
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Hessian ``(xx, xy, yy)`` of ``k log γ`` (``γ = ||e||²`` plus a constant: ``a I − b4 e
+    eᵀ``, ``a = 2k/γ``, ``b4 = 4k/γ²``) plus :func:`_repulsion_hess`, for the disk that the
+    attraction pulls (the robot when engaging, the carried part when moving)."""
+    hxx, hxy, hyy = _repulsion_hess(f, walls)
+    return a - b4 * ex * ex + hxx, -b4 * ex * ey + hxy, a - b4 * ey * ey + hyy
+
+
 class _EngageEval(NamedTuple):
     logv: FloatArray | None
     grad: FloatArray | None  # (M, 2)
@@ -276,22 +318,18 @@ def _engage_eval(
     ig = (gam > GAMMA_FLOOR) / gc  # 1/γ, 0 where γ is floored
     exi, eyi = fac.ex[i], fac.ey[i]
     a = 2.0 * k * ig
-    ox, oy = _neg_log_grad(fac)
-    if walls is not None:
-        ox, oy = ox + walls.gx, oy + walls.gy
+    ox, oy = _repulsion_grad(fac, walls)
     grad = np.empty((r.shape[0], 2))
     grad[:, 0] = a * exi + ox
     grad[:, 1] = a * eyi + oy
     if order == 1:
         return _EngageEval(logv, grad, None, fac)
-    hxx, hxy, hyy = _neg_log_hess(fac)
-    if walls is not None:
-        hxx, hyy = hxx + walls.hxx, hyy + walls.hyy
     b4 = 4.0 * k * ig * ig
+    hxx, hxy, hyy = _disk_hess(a, b4, exi, eyi, fac, walls)
     hess = np.empty((r.shape[0], 2, 2))
-    hess[:, 0, 0] = a - b4 * exi * exi + hxx
-    hess[:, 0, 1] = hess[:, 1, 0] = -b4 * exi * eyi + hxy
-    hess[:, 1, 1] = a - b4 * eyi * eyi + hyy
+    hess[:, 0, 0] = hxx
+    hess[:, 0, 1] = hess[:, 1, 0] = hxy
+    hess[:, 1, 1] = hyy
     return _EngageEval(logv, grad, hess, fac)
 
 
@@ -376,10 +414,7 @@ def _move_eval(
     qy = y + d * st
     goal = task.goals_array[i]
     egx, egy = qx - goal[0], qy - goal[1]
-    offset = 0.0
-    if law.move_gamma_offset and others.size:
-        offset = float(np.sum((bo - task.goals_array[others]) ** 2))
-    gam = egx * egx + egy * egy + offset
+    gam = egx * egx + egy * egy + _move_offset(parts, i, task, law)
     gc = np.maximum(gam, GAMMA_FLOOR)
     fr = _factors(x, y, bo, task.robot_part_contact[others])
     fq = _factors(qx, qy, bo, task.part_part_contact[i, others])
@@ -394,11 +429,8 @@ def _move_eval(
         return _MoveEval(logv, None, None, fr, fq, egx, egy, ct, st)
     ig = (gam > GAMMA_FLOOR) / gc
     a = 2.0 * k * ig
-    rx, ry = _neg_log_grad(fr)
-    qgx, qgy = _neg_log_grad(fq)
-    if wr is not None and wq is not None:
-        rx, ry = rx + wr.gx, ry + wr.gy
-        qgx, qgy = qgx + wq.gx, qgy + wq.gy
+    rx, ry = _repulsion_grad(fr, wr)
+    qgx, qgy = _repulsion_grad(fq, wq)
     gqx = a * egx + qgx  # ∂/∂q of the q-terms
     gqy = a * egy + qgy
     grad = np.empty((pose.shape[0], 3))
@@ -408,15 +440,8 @@ def _move_eval(
     if order == 1:
         return _MoveEval(logv, grad, None, fr, fq, egx, egy, ct, st)
     b4 = 4.0 * k * ig * ig
-    qxx, qxy, qyy = _neg_log_hess(fq)
-    if wq is not None:
-        qxx, qyy = qxx + wq.hxx, qyy + wq.hyy
-    hqxx = a - b4 * egx * egx + qxx
-    hqxy = -b4 * egx * egy + qxy
-    hqyy = a - b4 * egy * egy + qyy
-    rxx, rxy, ryy = _neg_log_hess(fr)
-    if wr is not None:
-        rxx, ryy = rxx + wr.hxx, ryy + wr.hyy
+    hqxx, hqxy, hqyy = _disk_hess(a, b4, egx, egy, fq, wq)
+    rxx, rxy, ryy = _repulsion_hess(fr, wr)
     # H_q u'(θ), u' = (−sin θ, cos θ)
     hux = -st * hqxx + ct * hqxy
     huy = -st * hqxy + ct * hqyy
