@@ -322,6 +322,18 @@ def _min_gap_ok(
     return bool(np.all(dist - radii - new_r >= gap))
 
 
+def _uniform_point(task: Task, margin: float, rng: np.random.Generator) -> FloatArray:
+    """A point uniform in the workspace shrunk by ``margin`` on every side (two draws, ``x``
+    then ``y``)."""
+    xmin, ymin, xmax, ymax = task.workspace
+    return np.array(
+        [
+            xmin + margin + rng.random() * (xmax - xmin - 2 * margin),
+            ymin + margin + rng.random() * (ymax - ymin - 2 * margin),
+        ]
+    )
+
+
 def sample_layout(
     task: Task,
     rng: np.random.Generator,
@@ -347,7 +359,6 @@ def sample_layout(
     """
     p = task.n_parts
     g = sample_goals(task, rng, settings) if goals is None else np.asarray(goals, dtype=float)
-    xmin, ymin, xmax, ymax = task.workspace
     r = task.radii
     for _ in range(settings.max_tries):
         parts = np.empty((0, 2))
@@ -355,12 +366,7 @@ def sample_layout(
         for j in range(p):
             m = r[j] + settings.wall_gap
             for _try in range(200):
-                cand = np.array(
-                    [
-                        xmin + m + rng.random() * (xmax - xmin - 2 * m),
-                        ymin + m + rng.random() * (ymax - ymin - 2 * m),
-                    ]
-                )
+                cand = _uniform_point(task, m, rng)
                 if _min_gap_ok(parts, r[: len(parts)], cand, r[j], settings.part_gap) and (
                     _min_gap_ok(g, r, cand, r[j], settings.part_gap)
                 ):
@@ -374,12 +380,7 @@ def sample_layout(
         rr = task.robot_radius
         m = rr + settings.robot_gap
         for _try in range(500):
-            cand = np.array(
-                [
-                    xmin + m + rng.random() * (xmax - xmin - 2 * m),
-                    ymin + m + rng.random() * (ymax - ymin - 2 * m),
-                ]
-            )
+            cand = _uniform_point(task, m, rng)
             if _min_gap_ok(parts, r, cand, rr, settings.robot_gap):
                 theta = float(wrap_angle(rng.uniform(-np.pi, np.pi)))
                 return Layout(robot=np.array([cand[0], cand[1], theta]), parts=parts, goals=g)
