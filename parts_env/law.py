@@ -21,14 +21,9 @@ from typing import Any
 
 import numpy as np
 
-from parts_env.task import Task
+from parts_env.task import Task, _check
 
 __all__ = ["LAW_FIELDS", "LawParams"]
-
-
-def _check(cond: bool, message: str) -> None:
-    if not cond:
-        raise ValueError(message)
 
 
 @dataclass(frozen=True)
