@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import math
 from collections import defaultdict
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -54,6 +54,7 @@ __all__ = [
     "build_board",
     "failure_table",
     "metric_table",
+    "metric_tables",
     "outcome_table",
     "preamble",
     "render_markdown",
@@ -592,6 +593,18 @@ def _label(row: Row) -> str:
     return f"{row.label} (reference: true state)" if row.oracle else row.label
 
 
+def metric_tables(
+    board: Board, suite: str
+) -> Iterator[tuple[str, str, list[str], list[list[str]]]]:
+    """The suite's non-empty :func:`metric_table` in its metric order, as ``(metric,
+    direction, head, body)`` with ``direction`` ``"lower"`` or ``"higher"`` (is better): the
+    tables of ``LEADERBOARD.md`` and of the site."""
+    for metric in board.metrics[suite]:
+        head, body = metric_table(board, suite, metric)
+        if body:
+            yield metric, "lower" if stats.lower_is_better(metric) else "higher", head, body
+
+
 def metric_table(board: Board, suite: str, metric: str) -> tuple[list[str], list[list[str]]]:
     bl = board.baselines.get(suite, {})
     head = list(_HEAD)
@@ -724,11 +737,7 @@ def render_markdown(board: Board) -> str:
         if bl:
             out.append("Baselines: " + ", ".join(f"{k} = `{v}`" for k, v in bl.items()) + ".")
             out.append("")
-        for metric in board.metrics[suite]:
-            head, body = metric_table(board, suite, metric)
-            if not body:
-                continue
-            direction = "lower" if stats.lower_is_better(metric) else "higher"
+        for metric, direction, head, body in metric_tables(board, suite):
             out += [f"### {metric} ({direction} is better)", "", _md_table(head, body), ""]
         refs = [r for r in board.references if r["suite"] == suite]
         if refs:

@@ -38,7 +38,7 @@ from leaderboard.board import (
     Board,
     Row,
     failure_table,
-    metric_table,
+    metric_tables,
     outcome_table,
     preamble,
 )
@@ -429,8 +429,10 @@ def _img(data: bytes, mime: str, alt: str, caption: str, cls: str) -> str:
     )
 
 
-def _figure_file(path: Path) -> tuple[bytes, str]:
-    return path.read_bytes(), "image/svg+xml" if path.suffix == ".svg" else "image/png"
+def _figure_img(caption: str, path: Path) -> str:
+    """A reproduction figure's file (SVG or PNG) as a captioned image."""
+    mime = "image/svg+xml" if path.suffix == ".svg" else "image/png"
+    return _img(path.read_bytes(), mime, path.stem, caption, "repro")
 
 
 # --------------------------------------------------------------------------- sections
@@ -463,11 +465,7 @@ def _cell_filter(cells: Sequence[str]) -> str:
 
 def _metric_tables(board: Board, suite: str) -> list[str]:
     parts = []
-    for metric in board.metrics[suite]:
-        head, body = metric_table(board, suite, metric)
-        if not body:
-            continue
-        direction = "lower" if stats.lower_is_better(metric) else "higher"
+    for metric, direction, head, body in metric_tables(board, suite):
         refs = {i for i, row in enumerate(body) if row[1] == "ref"}
         parts.append(
             f'<h4 id="{_slug(suite)}-{_e(metric)}">{_e(metric)} ({direction} is better)</h4>'
@@ -525,9 +523,7 @@ def _suite_section(
                  f"{suite}: every method's mean and 95 % bootstrap CI per metric and cell "
                  "(open diamonds: the oracle, fed the true state).", "plot")
         )  # fmt: skip
-    for caption, path in figures:
-        data, mime = _figure_file(path)
-        parts.append(_img(data, mime, path.stem, caption, "repro"))
+    parts += [_figure_img(caption, path) for caption, path in figures]
     parts.append("<h3>Tables</h3>")
     parts.append(_cell_filter(cells))
     parts += _metric_tables(board, suite)
@@ -635,9 +631,7 @@ def render_site(
         parts.append(_suite_section(board, suite, placed.get(suite, []), model))
     if other:
         parts.append('<section id="figures"><h2>Figures</h2>')
-        for caption, path in other:
-            data, mime = _figure_file(path)
-            parts.append(_img(data, mime, path.stem, caption, "repro"))
+        parts += [_figure_img(caption, path) for caption, path in other]
         parts.append("</section>")
     parts.append(_definitions(model))
     parts.append(f"</main><script>{_JS}</script></body></html>")
