@@ -11,6 +11,7 @@ from __future__ import annotations
 import difflib
 import inspect
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
@@ -333,6 +334,14 @@ def resolve_estimator_class(spec: str) -> Any:
     return _load_target(spec)
 
 
+def _parameters(fn: Any) -> Mapping[str, inspect.Parameter] | None:
+    """``inspect.signature(fn).parameters``, or None where it has no signature to read."""
+    try:
+        return inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        return None
+
+
 def accepted_keywords(cls: Any, *, strict: bool = False) -> set[str] | None:
     """Keyword names ``cls(...)`` accepts; ``None`` when it cannot be told (any may be).
 
@@ -348,9 +357,8 @@ def accepted_keywords(cls: Any, *, strict: bool = False) -> set[str] | None:
     names: set[str] = set()
     keyword = (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
     if not isinstance(cls, type):  # a factory function
-        try:
-            params = inspect.signature(cls).parameters
-        except (TypeError, ValueError):
+        params = _parameters(cls)
+        if params is None:
             return None
         if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
             return None
@@ -361,9 +369,8 @@ def accepted_keywords(cls: Any, *, strict: bool = False) -> set[str] | None:
             continue
         if klass is object:
             return names
-        try:
-            params = inspect.signature(init).parameters
-        except (TypeError, ValueError):
+        params = _parameters(init)
+        if params is None:
             return None
         names |= {n for i, (n, p) in enumerate(params.items()) if i > 0 and p.kind in keyword}
         if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
