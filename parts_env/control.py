@@ -171,6 +171,29 @@ class _Law(NamedTuple):
     jac: FloatArray | None  # (M, 3, 3)
 
 
+def _caps(task: Task, law: LawParams, ng: FloatArray) -> FloatArray:
+    """The ``(4, M)`` step-length caps with the proportional (``gain ||g||``) and the speed
+    (``task.step_length``) rows filled; the laws fill the clearance and goal rows."""
+    caps = np.empty((4, ng.shape[0]))
+    caps[_PROP] = law.gain * ng
+    caps[_SPEED] = task.step_length
+    return caps
+
+
+def _step_against(
+    s: FloatArray, ng: FloatArray, gx: FloatArray, gy: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The step of length ``s`` against the gradient: ``ngs = max(||g||, tiny)``,
+    ``α = s / ngs`` and ``Δ`` ``(M, 3)`` with its planar part ``−α (gx, gy)`` (the heading
+    component is the law's)."""
+    ngs = np.maximum(ng, _TINY)
+    alpha = s / ngs
+    delta = np.empty((ng.shape[0], 3))
+    delta[:, 0] = -alpha * gx
+    delta[:, 1] = -alpha * gy
+    return ngs, alpha, delta
+
+
 def _step_jacobian(
     n: FloatArray,
     grad_s: FloatArray,
@@ -222,18 +245,12 @@ def _engage_law(
     if law.workspace_boundary:  # then the wall gaps, rows p..p+3
         gaps = np.concatenate([gaps, wall_gaps(r[:, 0], r[:, 1], task.robot_radius, task)])
     gmin = gaps.min(axis=0)
-    caps = np.empty((4, m))
-    caps[_PROP] = law.gain * ng
-    caps[_SPEED] = task.step_length
+    caps = _caps(task, law, ng)
     caps[_CLEAR] = law.clearance_fraction * np.maximum(gmin, EPS_GAP)
     caps[_GOAL] = np.inf
     s = np.minimum(np.minimum(caps[_PROP], caps[_SPEED]), caps[_CLEAR])
-    ngs = np.maximum(ng, _TINY)
-    alpha = s / ngs
+    ngs, alpha, delta = _step_against(s, ng, gx, gy)
     turn = task.tau * task.max_turn_rate
-    delta = np.empty((m, 3))
-    delta[:, 0] = -alpha * gx
-    delta[:, 1] = -alpha * gy
     vx = parts[i, 0] - r[:, 0]
     vy = parts[i, 1] - r[:, 1]
     raw = law.heading_gain * wrap_angle(np.arctan2(vy, vx) - poses[:, 2])
@@ -281,15 +298,12 @@ def _move_law(
     d: float,
     jac: bool,
 ) -> _Law:
-    m = poses.shape[0]
     ev = _move_eval(poses, parts, i, d, task, law, order=2 if jac else 1, value=False)
     assert ev.grad is not None
     gx, gy, gs = ev.grad[:, 0], ev.grad[:, 1], ev.grad[:, 2] / d
     ng = np.sqrt(gx * gx + gy * gy + gs * gs)
     dist = np.sqrt(ev.egx * ev.egx + ev.egy * ev.egy)
-    caps = np.empty((4, m))
-    caps[_PROP] = law.gain * ng
-    caps[_SPEED] = task.step_length
+    caps = _caps(task, law, ng)
     caps[_GOAL] = law.goal_fraction * dist
     k = ev.fr.n2.shape[0]
     others = _others(task.n_parts, i)
@@ -312,11 +326,7 @@ def _move_law(
     else:
         caps[_CLEAR] = np.inf
     s = np.minimum(np.minimum(caps[0], caps[1]), np.minimum(caps[2], caps[3]))
-    ngs = np.maximum(ng, _TINY)
-    alpha = s / ngs
-    delta = np.empty((m, 3))
-    delta[:, 0] = -alpha * gx
-    delta[:, 1] = -alpha * gy
+    ngs, alpha, delta = _step_against(s, ng, gx, gy)
     delta[:, 2] = -alpha * gs / d
     turn = task.tau * task.max_turn_rate
     adth = np.abs(delta[:, 2])
@@ -462,13 +472,13 @@ def _wall_push(x: float, y: float, wall: Any) -> tuple[float, float, float]:
     )
 
 
-def _add_walls(
-    x: float, y: float, wall: Any, gx: float, gy: float, gmin: float
-) -> tuple[float, float, float]:
-    """``(gx, gy)`` plus :func:`_wall_push` of a disk at ``(x, y)``, and ``gmin`` lowered to
-    its smallest wall gap."""
-    px, py, m = _wall_push(x, y, wall)
-    return gx + px, gy + py, min(gmin, m)
+def _offset(x: float, y: float, bx: float, by: float) -> tuple[float, float, float]:
+    """``e = p − b`` and ``||e||²`` for the point ``p = (x, y)`` and a part centre ``b``."""
+    ex = x - bx
+    ey = y - by
+    n2 = ex * ex
+    n2 += ey * ey
+    return ex, ey, n2
 
 
 def _attraction(gam: float, k: float) -> float:
@@ -498,15 +508,8 @@ def _engage_rows(poses: Any, parts: Any, c: Any, prm: Any, add: bool, out: Any) 
         x = poses[r, 0]
         y = poses[r, 1]
         th = poses[r, 2]
-        sx, sy, gmin = _obstacle_sum(x, y, parts, contact, floor)
-        exi = x - parts[i, 0]
-        eyi = y - parts[i, 1]
-        gam = exi * exi
-        gam += eyi * eyi
-        ox = -2.0 * sx
-        oy = -2.0 * sy
-        if boundary:
-            ox, oy, gmin = _add_walls(x, y, wall, ox, oy, gmin)
+        ox, oy, gmin = _repulsion(x, y, parts, contact, floor, boundary, wall)
+        exi, eyi, gam = _offset(x, y, parts[i, 0], parts[i, 1])
         a = _attraction(gam, k)
         gx = a * exi + ox
         gy = a * eyi + oy
@@ -534,10 +537,7 @@ def _obstacle_sum(x: float, y: float, bo: Any, c: Any, floor: Any) -> tuple[floa
     sy = 0.0
     gmin = math.inf
     for j in range(bo.shape[0]):
-        ex = x - bo[j, 0]
-        ey = y - bo[j, 1]
-        n2 = ex * ex
-        n2 += ey * ey
+        ex, ey, n2 = _offset(x, y, bo[j, 0], bo[j, 1])
         cj = c[j]
         w = 1.0 / max(n2 - cj * cj, floor[j])
         sx += w * ex
@@ -546,14 +546,21 @@ def _obstacle_sum(x: float, y: float, bo: Any, c: Any, floor: Any) -> tuple[floa
     return sx, sy, gmin
 
 
-def _move_obstacles(
-    x: float, y: float, qx: float, qy: float, bo: Any, cr: Any, fr: Any, cq: Any, fq: Any
-) -> tuple[float, float, float, float, float]:
-    """:func:`_obstacle_sum` of the robot at ``(x, y)`` and of the carried part at
-    ``(qx, qy)``, and the smallest of their gaps to the other parts."""
-    srx, sry, gr = _obstacle_sum(x, y, bo, cr, fr)
-    sqx, sqy, gq = _obstacle_sum(qx, qy, bo, cq, fq)
-    return srx, sry, sqx, sqy, min(gr, gq)
+def _repulsion(
+    x: float, y: float, bo: Any, c: Any, floor: Any, boundary: bool, wall: Any
+) -> tuple[float, float, float]:
+    """The repulsive part of the log-gradient of a disk at ``(x, y)``: ``−2`` times
+    :func:`_obstacle_sum` (the parts ``bo``), plus :func:`_wall_push` if ``boundary``; and the
+    smallest gap to them (and to the walls)."""
+    sx, sy, gmin = _obstacle_sum(x, y, bo, c, floor)
+    gx = -2.0 * sx
+    gy = -2.0 * sy
+    if boundary:
+        px, py, m = _wall_push(x, y, wall)
+        gx = gx + px
+        gy = gy + py
+        gmin = min(gmin, m)
+    return gx, gy, gmin
 
 
 def _move_rows(poses: Any, bo: Any, c: Any, prm: Any, offset: float, add: bool, out: Any) -> None:
@@ -584,14 +591,9 @@ def _move_rows(poses: Any, bo: Any, c: Any, prm: Any, offset: float, add: bool, 
         egx = qx - goal_x
         egy = qy - goal_y
         gam = egx * egx + egy * egy + offset
-        srx, sry, sqx, sqy, gmin = _move_obstacles(x, y, qx, qy, bo, cr, fr, cq, fq)
-        rx = -2.0 * srx
-        ry = -2.0 * sry
-        qgx = -2.0 * sqx
-        qgy = -2.0 * sqy
-        if boundary:
-            rx, ry, gmin = _add_walls(x, y, wall_r, rx, ry, gmin)
-            qgx, qgy, gmin = _add_walls(qx, qy, wall_q, qgx, qgy, gmin)
+        rx, ry, gr = _repulsion(x, y, bo, cr, fr, boundary, wall_r)
+        qgx, qgy, gq = _repulsion(qx, qy, bo, cq, fq, boundary, wall_q)
+        gmin = min(gr, gq)
         a = _attraction(gam, k)
         gqx = a * egx + qgx
         gqy = a * egy + qgy
@@ -631,14 +633,14 @@ def _numba_kernels() -> Any:
             _NUMBA = False
         else:
             jit = numba.njit(cache=True)
-            global _wrap1, _wall_push, _add_walls, _attraction, _obstacle_sum, _move_obstacles
+            global _wrap1, _wall_push, _offset, _attraction, _obstacle_sum, _repulsion
             inline = numba.njit(cache=True, inline="always")
             _wrap1 = inline(_wrap1)
             _wall_push = inline(_wall_push)
-            _add_walls = inline(_add_walls)
+            _offset = inline(_offset)
             _attraction = inline(_attraction)
             _obstacle_sum = inline(_obstacle_sum)
-            _move_obstacles = inline(_move_obstacles)
+            _repulsion = inline(_repulsion)
             _NUMBA = (jit(_engage_rows), jit(_move_rows))
     return _NUMBA or None
 
