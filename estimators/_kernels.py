@@ -88,6 +88,14 @@ def _quadratic_terms(prec: Any) -> tuple[float, ...]:
 
 
 @njit(cache=True, inline="always")
+def _residual(
+    z0: float, z1: float, z2: float, x0: float, x1: float, x2: float
+) -> tuple[float, float, float]:
+    """The reading's residual ``z − x``, heading wrapped."""
+    return z0 - x0, z1 - x1, _wrap(z2 - x2)
+
+
+@njit(cache=True, inline="always")
 def _quadratic(pt: Any, r0: float, r1: float, r2: float) -> float:
     """``rᵀ P⁻¹ r`` from :func:`_quadratic_terms`' coefficients ``pt`` (``quad_form``'s
     order: the diagonal terms, then the cross terms)."""
@@ -139,9 +147,7 @@ def _optimal_row(
     for i in range(n):
         f0, f1, f2 = x_out[b, 0, i], x_out[b, 1, i], x_out[b, 2, i]
         e0, e1, e2 = eps[b, 0, i], eps[b, 1, i], eps[b, 2, i]
-        r0 = z0 - f0
-        r1 = z1 - f1
-        r2 = _wrap(z2 - f2)
+        r0, r1, r2 = _residual(z0, z1, z2, f0, f1, f2)
         y0 = ((g00 * r0 + g01 * r1 + g02 * r2) + f0) + (l00 * e0 + l01 * e1 + l02 * e2)
         y1 = ((g10 * r0 + g11 * r1 + g12 * r2) + f1) + (l10 * e0 + l11 * e1 + l12 * e2)
         y2 = ((g20 * r0 + g21 * r1 + g22 * r2) + f2) + (l20 * e0 + l21 * e1 + l22 * e2)
@@ -165,9 +171,7 @@ def _prior_row(
         y0 = (l00 * e0 + l01 * e1 + l02 * e2) + f0
         y1 = (l10 * e0 + l11 * e1 + l12 * e2) + f1
         y2 = (l20 * e0 + l21 * e1 + l22 * e2) + f2
-        r0 = z0 - y0
-        r1 = z1 - y1
-        r2 = _wrap(z2 - y2)
+        r0, r1, r2 = _residual(z0, z1, z2, y0, y1, y2)
         q = _quadratic(pt, r0, r1, r2)
         _store(b, i, y0, y1, y2, q, log_norm, logw, x_out, lw_out, q_out)
 
