@@ -481,12 +481,15 @@ def _offset(x: float, y: float, bx: float, by: float) -> tuple[float, float, flo
     return ex, ey, n2
 
 
-def _attraction(gam: float, k: float) -> float:
-    """``2k/γ``, the attractive factor ``γ^k``'s coefficient in the log-gradient (0 where
-    ``γ`` is at the floor :data:`GAMMA_FLOOR`)."""
+def _attract(
+    gam: float, k: float, ex: float, ey: float, ox: float, oy: float
+) -> tuple[float, float]:
+    """The log-gradient ``(2k/γ) e + o``: the attractive factor ``γ^k``'s term (0 where ``γ``
+    is at the floor :data:`GAMMA_FLOOR`) added to the repulsive part ``o``."""
     gc = max(gam, GAMMA_FLOOR)
     ig = (1.0 if gam > GAMMA_FLOOR else 0.0) / gc
-    return 2.0 * k * ig
+    a = 2.0 * k * ig
+    return a * ex + ox, a * ey + oy
 
 
 def _engage_rows(poses: Any, parts: Any, c: Any, prm: Any, add: bool, out: Any) -> None:
@@ -510,9 +513,7 @@ def _engage_rows(poses: Any, parts: Any, c: Any, prm: Any, add: bool, out: Any) 
         th = poses[r, 2]
         ox, oy, gmin = _repulsion(x, y, parts, contact, floor, boundary, wall)
         exi, eyi, gam = _offset(x, y, parts[i, 0], parts[i, 1])
-        a = _attraction(gam, k)
-        gx = a * exi + ox
-        gy = a * eyi + oy
+        gx, gy = _attract(gam, k, exi, eyi, ox, oy)
         ng = math.sqrt(gx * gx + gy * gy)
         s = min(min(gain * ng, speed), fc * max(gmin, EPS_GAP))
         alpha = s / max(ng, _TINY)
@@ -594,9 +595,7 @@ def _move_rows(poses: Any, bo: Any, c: Any, prm: Any, offset: float, add: bool, 
         rx, ry, gr = _repulsion(x, y, bo, cr, fr, boundary, wall_r)
         qgx, qgy, gq = _repulsion(qx, qy, bo, cq, fq, boundary, wall_q)
         gmin = min(gr, gq)
-        a = _attraction(gam, k)
-        gqx = a * egx + qgx
-        gqy = a * egy + qgy
+        gqx, gqy = _attract(gam, k, egx, egy, qgx, qgy)
         gx = gqx + rx
         gy = gqy + ry
         gs = d * (ct * gqy - st * gqx) / d
@@ -633,12 +632,12 @@ def _numba_kernels() -> Any:
             _NUMBA = False
         else:
             jit = numba.njit(cache=True)
-            global _wrap1, _wall_push, _offset, _attraction, _obstacle_sum, _repulsion
+            global _wrap1, _wall_push, _offset, _attract, _obstacle_sum, _repulsion
             inline = numba.njit(cache=True, inline="always")
             _wrap1 = inline(_wrap1)
             _wall_push = inline(_wall_push)
             _offset = inline(_offset)
-            _attraction = inline(_attraction)
+            _attract = inline(_attract)
             _obstacle_sum = inline(_obstacle_sum)
             _repulsion = inline(_repulsion)
             _NUMBA = (jit(_engage_rows), jit(_move_rows))
