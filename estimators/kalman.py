@@ -48,7 +48,7 @@ def random_walk_cov(task: Task) -> FloatArray:
     the command nor the controller's law.
     """
     s = task.step_length
-    turn = task.tau * task.max_turn_rate
+    turn = task.max_turn
     extra = np.diag([0.5 * s * s, 0.5 * s * s, turn * turn / 3.0])
     return floored_cov(task.proc_cov + extra, VARIANCE_FLOOR)
 

@@ -69,19 +69,19 @@ def command_displacement(action: NDArray[np.floating], task: Task) -> FloatArray
             raise ValueError(f"action must be finite, got {a}")
         if not math.isfinite(float(a[3])):
             raise ValueError(f"action must be finite, got {a}")
-        sc = task.tau * task.max_speed / max(math.sqrt(vx * vx + vy * vy), 1.0)
-        return np.array([vx * sc, vy * sc, om * (task.tau * task.max_turn_rate)])
+        sc = task.step_length / max(math.sqrt(vx * vx + vy * vy), 1.0)
+        return np.array([vx * sc, vy * sc, om * task.max_turn])
     if a.ndim < 1 or a.shape[-1] != 4:
         raise ValueError(f"action must have shape (4,) [vx, vy, ω, grip], got {a.shape}")
     if not np.all(np.isfinite(a)):
         raise ValueError(f"action must be finite, got {a}")
     v = a[..., :2]
     norm = np.sqrt(v[..., 0] ** 2 + v[..., 1] ** 2)
-    scale = task.tau * task.max_speed / np.maximum(norm, 1.0)
+    scale = task.step_length / np.maximum(norm, 1.0)
     out = np.empty((*a.shape[:-1], 3))
     out[..., 0] = v[..., 0] * scale
     out[..., 1] = v[..., 1] * scale
-    out[..., 2] = a[..., 2] * (task.tau * task.max_turn_rate)
+    out[..., 2] = a[..., 2] * task.max_turn
     return out
 
 

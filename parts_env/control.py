@@ -250,7 +250,7 @@ def _engage_law(
     caps[_GOAL] = np.inf
     s = np.minimum(np.minimum(caps[_PROP], caps[_SPEED]), caps[_CLEAR])
     ngs, alpha, delta = _step_against(s, ng, gx, gy)
-    turn = task.tau * task.max_turn_rate
+    turn = task.max_turn
     vx = parts[i, 0] - r[:, 0]
     vy = parts[i, 1] - r[:, 1]
     raw = law.heading_gain * wrap_angle(np.arctan2(vy, vx) - poses[:, 2])
@@ -328,7 +328,7 @@ def _move_law(
     s = np.minimum(np.minimum(caps[0], caps[1]), np.minimum(caps[2], caps[3]))
     ngs, alpha, delta = _step_against(s, ng, gx, gy)
     delta[:, 2] = -alpha * gs / d
-    turn = task.tau * task.max_turn_rate
+    turn = task.max_turn
     adth = np.abs(delta[:, 2])
     over = adth > turn
     scale = turn / np.maximum(adth, turn)
@@ -666,7 +666,7 @@ class EngageKernelParams(NamedTuple):
     clearance_fraction: float
     #: ``k_h``, the heading law's gain (``law.heading_gain``).
     heading_gain: float
-    #: ``τ·ω_max``, the turn cap per step (``task.tau * task.max_turn_rate``).
+    #: ``τ·ω_max``, the turn cap per step (``task.max_turn``).
     max_turn: float
     #: Whether the robot's four wall gaps enter ``β`` (``law.workspace_boundary``).
     workspace_boundary: bool
@@ -697,7 +697,7 @@ class MoveKernelParams(NamedTuple):
     clearance_fraction: float
     #: ``f_g``, the goal cap's fraction (``law.goal_fraction``).
     goal_fraction: float
-    #: ``τ·ω_max``, the turn cap per step (``task.tau * task.max_turn_rate``).
+    #: ``τ·ω_max``, the turn cap per step (``task.max_turn``).
     max_turn: float
     #: Whether the wall gaps of the robot and of the carried part enter ``β``
     #: (``law.workspace_boundary``).
@@ -762,7 +762,7 @@ def _engage_params(task: Task, law: LawParams, i: int) -> tuple[FloatArray, Enga
         step_length=task.step_length,
         clearance_fraction=law.clearance_fraction,
         heading_gain=law.heading_gain,
-        max_turn=task.tau * task.max_turn_rate,
+        max_turn=task.max_turn,
         workspace_boundary=law.workspace_boundary,
         walls=_walls_bounds(task, task.robot_radius),
     )
@@ -791,7 +791,7 @@ def _move_params(
         step_length=task.step_length,
         clearance_fraction=law.clearance_fraction,
         goal_fraction=law.goal_fraction,
-        max_turn=task.tau * task.max_turn_rate,
+        max_turn=task.max_turn,
         workspace_boundary=law.workspace_boundary,
         robot_walls=_walls_bounds(task, task.robot_radius),
         part_walls=_walls_bounds(task, float(task.radii[i])),
@@ -970,7 +970,7 @@ def displacement_to_action(delta: ArrayLike, task: Task, grip: bool) -> NDArray[
         [
             dl[0] / task.step_length,
             dl[1] / task.step_length,
-            dl[2] / (task.tau * task.max_turn_rate),
+            dl[2] / task.max_turn,
         ]
     )
     planar = math.hypot(a[0], a[1])
@@ -978,7 +978,7 @@ def displacement_to_action(delta: ArrayLike, task: Task, grip: bool) -> NDArray[
     if excess > ACTION_TOLERANCE:
         raise ValueError(
             f"displacement {dl.tolist()} exceeds the step limits (step_length "
-            f"{task.step_length}, turn {task.tau * task.max_turn_rate} rad) by a factor "
+            f"{task.step_length}, turn {task.max_turn} rad) by a factor "
             f"{1.0 + excess:.6g}; only nav_displacement outputs (or smaller) are valid"
         )
     if planar > 1.0:

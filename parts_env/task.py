@@ -401,6 +401,11 @@ class Task:
         """Length of a full-speed control step, ``τ · max_speed``."""
         return self.tau * self.max_speed
 
+    @property
+    def max_turn(self) -> float:
+        """The most the heading turns in one control step (radians), ``τ · max_turn_rate``."""
+        return self.tau * self.max_turn_rate
+
     @cached_property
     def meas_cov(self) -> FloatArray:
         """``(3, 3)`` robot pose measurement covariance ``Σ_ν`` (x, y, θ)."""
