@@ -101,6 +101,7 @@ from parts_env.potentials import (
     _in_chunks,
     _index,
     _move_eval,
+    _move_offset,
     _others,
     _parts,
     _points,
@@ -170,6 +171,66 @@ class _Law(NamedTuple):
     jac: FloatArray | None  # (M, 3, 3)
 
 
+def _caps(task: Task, law: LawParams, ng: FloatArray) -> FloatArray:
+    """The ``(4, M)`` step-length caps with the proportional (``gain ||g||``) and the speed
+    (``task.step_length``) rows filled; the laws fill the clearance and goal rows."""
+    caps = np.empty((4, ng.shape[0]))
+    caps[_PROP] = law.gain * ng
+    caps[_SPEED] = task.step_length
+    return caps
+
+
+def _step_against(
+    s: FloatArray, ng: FloatArray, gx: FloatArray, gy: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The step of length ``s`` against the gradient: ``ngs = max(||g||, tiny)``,
+    ``α = s / ngs`` and ``Δ`` ``(M, 3)`` with its planar part ``−α (gx, gy)`` (the heading
+    component is the law's)."""
+    ngs = np.maximum(ng, _TINY)
+    alpha = s / ngs
+    delta = np.empty((ng.shape[0], 3))
+    delta[:, 0] = -alpha * gx
+    delta[:, 1] = -alpha * gy
+    return ngs, alpha, delta
+
+
+def _step_jacobian(
+    n: FloatArray,
+    grad_s: FloatArray,
+    alpha: FloatArray,
+    h: FloatArray,
+    active: NDArray[np.intp],
+    gain: float,
+) -> FloatArray:
+    """``∂Δ/∂x`` of the saturated step ``Δ = −s n`` (``n = g/||g||``, ``s`` the active cap,
+    ``α = s/||g||``) in the gradient's coordinates: ``−n ∇sᵀ − α (I − n nᵀ) H``, and
+    ``−gain H`` where the proportional cap ``s = gain ||g||`` is active.
+
+    Parameters
+    ----------
+    n : (M, k) ndarray
+        The gradient's direction.
+    grad_s : (M, k) ndarray
+        ``∇s`` of the active cap (zero for the speed cap).
+    alpha : (M,) ndarray
+    h : (M, k, k) ndarray
+        The Hessian of the log-potential.
+    active : (M,) int ndarray
+        The active cap (``_PROP``, ``_SPEED``, ``_CLEAR``, ``_GOAL``).
+    gain : float
+        ``law.gain``.
+
+    Returns
+    -------
+    (M, k, k) ndarray
+    """
+    proj = np.eye(n.shape[1]) - n[:, :, None] * n[:, None, :]
+    jac = -n[:, :, None] * grad_s[:, None, :] - alpha[:, None, None] * (proj @ h)
+    prop = active == _PROP
+    jac[prop] = -gain * h[prop]
+    return jac
+
+
 def _engage_law(
     poses: FloatArray, parts: FloatArray, task: Task, law: LawParams, i: int, jac: bool
 ) -> _Law:
@@ -184,18 +245,12 @@ def _engage_law(
     if law.workspace_boundary:  # then the wall gaps, rows p..p+3
         gaps = np.concatenate([gaps, wall_gaps(r[:, 0], r[:, 1], task.robot_radius, task)])
     gmin = gaps.min(axis=0)
-    caps = np.empty((4, m))
-    caps[_PROP] = law.gain * ng
-    caps[_SPEED] = task.step_length
+    caps = _caps(task, law, ng)
     caps[_CLEAR] = law.clearance_fraction * np.maximum(gmin, EPS_GAP)
     caps[_GOAL] = np.inf
     s = np.minimum(np.minimum(caps[_PROP], caps[_SPEED]), caps[_CLEAR])
-    ngs = np.maximum(ng, _TINY)
-    alpha = s / ngs
-    turn = task.tau * task.max_turn_rate
-    delta = np.empty((m, 3))
-    delta[:, 0] = -alpha * gx
-    delta[:, 1] = -alpha * gy
+    ngs, alpha, delta = _step_against(s, ng, gx, gy)
+    turn = task.max_turn
     vx = parts[i, 0] - r[:, 0]
     vy = parts[i, 1] - r[:, 1]
     raw = law.heading_gain * wrap_angle(np.arctan2(vy, vx) - poses[:, 2])
@@ -222,10 +277,7 @@ def _engage_law(
     on = (active == _CLEAR) & (gmin > EPS_GAP)
     grad_s[on, 0] = law.clearance_fraction * nx[on]
     grad_s[on, 1] = law.clearance_fraction * ny[on]
-    proj = np.eye(2) - n[:, :, None] * n[:, None, :]
-    j2 = -n[:, :, None] * grad_s[:, None, :] - alpha[:, None, None] * (proj @ h)
-    prop = active == _PROP
-    j2[prop] = -law.gain * h[prop]
+    j2 = _step_jacobian(n, grad_s, alpha, h, active, law.gain)
     out = np.zeros((m, 3, 3))
     out[:, :2, :2] = j2
     free = np.abs(raw) < turn
@@ -246,15 +298,12 @@ def _move_law(
     d: float,
     jac: bool,
 ) -> _Law:
-    m = poses.shape[0]
     ev = _move_eval(poses, parts, i, d, task, law, order=2 if jac else 1, value=False)
     assert ev.grad is not None
     gx, gy, gs = ev.grad[:, 0], ev.grad[:, 1], ev.grad[:, 2] / d
     ng = np.sqrt(gx * gx + gy * gy + gs * gs)
     dist = np.sqrt(ev.egx * ev.egx + ev.egy * ev.egy)
-    caps = np.empty((4, m))
-    caps[_PROP] = law.gain * ng
-    caps[_SPEED] = task.step_length
+    caps = _caps(task, law, ng)
     caps[_GOAL] = law.goal_fraction * dist
     k = ev.fr.n2.shape[0]
     others = _others(task.n_parts, i)
@@ -277,13 +326,9 @@ def _move_law(
     else:
         caps[_CLEAR] = np.inf
     s = np.minimum(np.minimum(caps[0], caps[1]), np.minimum(caps[2], caps[3]))
-    ngs = np.maximum(ng, _TINY)
-    alpha = s / ngs
-    delta = np.empty((m, 3))
-    delta[:, 0] = -alpha * gx
-    delta[:, 1] = -alpha * gy
+    ngs, alpha, delta = _step_against(s, ng, gx, gy)
     delta[:, 2] = -alpha * gs / d
-    turn = task.tau * task.max_turn_rate
+    turn = task.max_turn
     adth = np.abs(delta[:, 2])
     over = adth > turn
     scale = turn / np.maximum(adth, turn)
@@ -367,10 +412,7 @@ def _move_jacobian(
     grad_s[goal, 0] = fg * ev.egx[goal] / dg[goal]
     grad_s[goal, 1] = fg * ev.egy[goal] / dg[goal]
     grad_s[goal, 2] = fg * (ev.egx * ux + ev.egy * uy)[goal] / dg[goal]
-    proj = np.eye(3) - n[:, :, None] * n[:, None, :]
-    jm = -n[:, :, None] * grad_s[:, None, :] - alpha[:, None, None] * (proj @ hm)
-    prop = active == _PROP
-    jm[prop] = -law.gain * hm[prop]
+    jm = _step_jacobian(n, grad_s, alpha, hm, active, law.gain)
     # Back to pose coordinates: ∂Δ/∂x = D⁻¹ Jm D.
     jm[:, 2, :] /= d
     jm[:, :, 2] *= d
@@ -430,6 +472,26 @@ def _wall_push(x: float, y: float, wall: Any) -> tuple[float, float, float]:
     )
 
 
+def _offset(x: float, y: float, bx: float, by: float) -> tuple[float, float, float]:
+    """``e = p − b`` and ``||e||²`` for the point ``p = (x, y)`` and a part centre ``b``."""
+    ex = x - bx
+    ey = y - by
+    n2 = ex * ex
+    n2 += ey * ey
+    return ex, ey, n2
+
+
+def _attract(
+    gam: float, k: float, ex: float, ey: float, ox: float, oy: float
+) -> tuple[float, float]:
+    """The log-gradient ``(2k/γ) e + o``: the attractive factor ``γ^k``'s term (0 where ``γ``
+    is at the floor :data:`GAMMA_FLOOR`) added to the repulsive part ``o``."""
+    gc = max(gam, GAMMA_FLOOR)
+    ig = (1.0 if gam > GAMMA_FLOOR else 0.0) / gc
+    a = 2.0 * k * ig
+    return a * ex + ox, a * ey + oy
+
+
 def _engage_rows(poses: Any, parts: Any, c: Any, prm: Any, add: bool, out: Any) -> None:
     """:func:`_engage_law` (``jac=False``) one pose at a time; ``out = x + Δ`` if ``add``.
 
@@ -445,47 +507,13 @@ def _engage_rows(poses: Any, parts: Any, c: Any, prm: Any, add: bool, out: Any) 
     contact = c[0]
     floor = c[1]
     m = poses.shape[0]
-    p = parts.shape[0]
     for r in range(m):
         x = poses[r, 0]
         y = poses[r, 1]
         th = poses[r, 2]
-        sx = 0.0
-        sy = 0.0
-        gmin = math.inf
-        gam = 0.0
-        exi = 0.0
-        eyi = 0.0
-        for j in range(p):
-            ex = x - parts[j, 0]
-            ey = y - parts[j, 1]
-            n2 = ex * ex
-            n2 += ey * ey
-            c = contact[j]
-            beta = n2 - c * c
-            bc = max(beta, floor[j])
-            w = 1.0 / bc
-            sx += w * ex
-            sy += w * ey
-            gap = math.sqrt(n2) - c
-            if gap < gmin:
-                gmin = gap
-            if j == i:
-                gam = n2
-                exi = ex
-                eyi = ey
-        ox = -2.0 * sx
-        oy = -2.0 * sy
-        if boundary:
-            px, py, m = _wall_push(x, y, wall)
-            ox = ox + px
-            oy = oy + py
-            gmin = min(gmin, m)
-        gc = max(gam, GAMMA_FLOOR)
-        ig = (1.0 if gam > GAMMA_FLOOR else 0.0) / gc
-        a = 2.0 * k * ig
-        gx = a * exi + ox
-        gy = a * eyi + oy
+        ox, oy, gmin = _repulsion(x, y, parts, contact, floor, boundary, wall)
+        exi, eyi, gam = _offset(x, y, parts[i, 0], parts[i, 1])
+        gx, gy = _attract(gam, k, exi, eyi, ox, oy)
         ng = math.sqrt(gx * gx + gy * gy)
         s = min(min(gain * ng, speed), fc * max(gmin, EPS_GAP))
         alpha = s / max(ng, _TINY)
@@ -510,10 +538,7 @@ def _obstacle_sum(x: float, y: float, bo: Any, c: Any, floor: Any) -> tuple[floa
     sy = 0.0
     gmin = math.inf
     for j in range(bo.shape[0]):
-        ex = x - bo[j, 0]
-        ey = y - bo[j, 1]
-        n2 = ex * ex
-        n2 += ey * ey
+        ex, ey, n2 = _offset(x, y, bo[j, 0], bo[j, 1])
         cj = c[j]
         w = 1.0 / max(n2 - cj * cj, floor[j])
         sx += w * ex
@@ -522,14 +547,21 @@ def _obstacle_sum(x: float, y: float, bo: Any, c: Any, floor: Any) -> tuple[floa
     return sx, sy, gmin
 
 
-def _move_obstacles(
-    x: float, y: float, qx: float, qy: float, bo: Any, cr: Any, fr: Any, cq: Any, fq: Any
-) -> tuple[float, float, float, float, float]:
-    """:func:`_obstacle_sum` of the robot at ``(x, y)`` and of the carried part at
-    ``(qx, qy)``, and the smallest of their gaps to the other parts."""
-    srx, sry, gr = _obstacle_sum(x, y, bo, cr, fr)
-    sqx, sqy, gq = _obstacle_sum(qx, qy, bo, cq, fq)
-    return srx, sry, sqx, sqy, min(gr, gq)
+def _repulsion(
+    x: float, y: float, bo: Any, c: Any, floor: Any, boundary: bool, wall: Any
+) -> tuple[float, float, float]:
+    """The repulsive part of the log-gradient of a disk at ``(x, y)``: ``−2`` times
+    :func:`_obstacle_sum` (the parts ``bo``), plus :func:`_wall_push` if ``boundary``; and the
+    smallest gap to them (and to the walls)."""
+    sx, sy, gmin = _obstacle_sum(x, y, bo, c, floor)
+    gx = -2.0 * sx
+    gy = -2.0 * sy
+    if boundary:
+        px, py, m = _wall_push(x, y, wall)
+        gx = gx + px
+        gy = gy + py
+        gmin = min(gmin, m)
+    return gx, gy, gmin
 
 
 def _move_rows(poses: Any, bo: Any, c: Any, prm: Any, offset: float, add: bool, out: Any) -> None:
@@ -560,25 +592,10 @@ def _move_rows(poses: Any, bo: Any, c: Any, prm: Any, offset: float, add: bool, 
         egx = qx - goal_x
         egy = qy - goal_y
         gam = egx * egx + egy * egy + offset
-        srx, sry, sqx, sqy, gmin = _move_obstacles(x, y, qx, qy, bo, cr, fr, cq, fq)
-        rx = -2.0 * srx
-        ry = -2.0 * sry
-        qgx = -2.0 * sqx
-        qgy = -2.0 * sqy
-        if boundary:
-            px, py, m = _wall_push(x, y, wall_r)
-            rx = rx + px
-            ry = ry + py
-            gmin = min(gmin, m)
-            px, py, m = _wall_push(qx, qy, wall_q)
-            qgx = qgx + px
-            qgy = qgy + py
-            gmin = min(gmin, m)
-        gc = max(gam, GAMMA_FLOOR)
-        ig = (1.0 if gam > GAMMA_FLOOR else 0.0) / gc
-        a = 2.0 * k * ig
-        gqx = a * egx + qgx
-        gqy = a * egy + qgy
+        rx, ry, gr = _repulsion(x, y, bo, cr, fr, boundary, wall_r)
+        qgx, qgy, gq = _repulsion(qx, qy, bo, cq, fq, boundary, wall_q)
+        gmin = min(gr, gq)
+        gqx, gqy = _attract(gam, k, egx, egy, qgx, qgy)
         gx = gqx + rx
         gy = gqy + ry
         gs = d * (ct * gqy - st * gqx) / d
@@ -615,12 +632,14 @@ def _numba_kernels() -> Any:
             _NUMBA = False
         else:
             jit = numba.njit(cache=True)
-            global _wrap1, _wall_push, _obstacle_sum, _move_obstacles
+            global _wrap1, _wall_push, _offset, _attract, _obstacle_sum, _repulsion
             inline = numba.njit(cache=True, inline="always")
             _wrap1 = inline(_wrap1)
             _wall_push = inline(_wall_push)
+            _offset = inline(_offset)
+            _attract = inline(_attract)
             _obstacle_sum = inline(_obstacle_sum)
-            _move_obstacles = inline(_move_obstacles)
+            _repulsion = inline(_repulsion)
             _NUMBA = (jit(_engage_rows), jit(_move_rows))
     return _NUMBA or None
 
@@ -647,7 +666,7 @@ class EngageKernelParams(NamedTuple):
     clearance_fraction: float
     #: ``k_h``, the heading law's gain (``law.heading_gain``).
     heading_gain: float
-    #: ``τ·ω_max``, the turn cap per step (``task.tau * task.max_turn_rate``).
+    #: ``τ·ω_max``, the turn cap per step (``task.max_turn``).
     max_turn: float
     #: Whether the robot's four wall gaps enter ``β`` (``law.workspace_boundary``).
     workspace_boundary: bool
@@ -678,7 +697,7 @@ class MoveKernelParams(NamedTuple):
     clearance_fraction: float
     #: ``f_g``, the goal cap's fraction (``law.goal_fraction``).
     goal_fraction: float
-    #: ``τ·ω_max``, the turn cap per step (``task.tau * task.max_turn_rate``).
+    #: ``τ·ω_max``, the turn cap per step (``task.max_turn``).
     max_turn: float
     #: Whether the wall gaps of the robot and of the carried part enter ``β``
     #: (``law.workspace_boundary``).
@@ -743,7 +762,7 @@ def _engage_params(task: Task, law: LawParams, i: int) -> tuple[FloatArray, Enga
         step_length=task.step_length,
         clearance_fraction=law.clearance_fraction,
         heading_gain=law.heading_gain,
-        max_turn=task.tau * task.max_turn_rate,
+        max_turn=task.max_turn,
         workspace_boundary=law.workspace_boundary,
         walls=_walls_bounds(task, task.robot_radius),
     )
@@ -772,7 +791,7 @@ def _move_params(
         step_length=task.step_length,
         clearance_fraction=law.clearance_fraction,
         goal_fraction=law.goal_fraction,
-        max_turn=task.tau * task.max_turn_rate,
+        max_turn=task.max_turn,
         workspace_boundary=law.workspace_boundary,
         robot_walls=_walls_bounds(task, task.robot_radius),
         part_walls=_walls_bounds(task, float(task.radii[i])),
@@ -845,12 +864,8 @@ def _law_compiled(
         kern[0](x, b, packed[0], packed[1], add, out)
         return out
     i = subtask.part
-    others = _others(task.n_parts, i)
-    bo = b[others]
-    offset = 0.0
-    if law.move_gamma_offset and others.size:
-        offset = float(np.sum((bo - task.goals_array[others]) ** 2))
-    kern[1](x, bo, packed[0], packed[1], offset, add, out)
+    bo = b[_others(task.n_parts, i)]
+    kern[1](x, bo, packed[0], packed[1], _move_offset(b, i, task, law), add, out)
     return out
 
 
@@ -955,7 +970,7 @@ def displacement_to_action(delta: ArrayLike, task: Task, grip: bool) -> NDArray[
         [
             dl[0] / task.step_length,
             dl[1] / task.step_length,
-            dl[2] / (task.tau * task.max_turn_rate),
+            dl[2] / task.max_turn,
         ]
     )
     planar = math.hypot(a[0], a[1])
@@ -963,7 +978,7 @@ def displacement_to_action(delta: ArrayLike, task: Task, grip: bool) -> NDArray[
     if excess > ACTION_TOLERANCE:
         raise ValueError(
             f"displacement {dl.tolist()} exceeds the step limits (step_length "
-            f"{task.step_length}, turn {task.tau * task.max_turn_rate} rad) by a factor "
+            f"{task.step_length}, turn {task.max_turn} rad) by a factor "
             f"{1.0 + excess:.6g}; only nav_displacement outputs (or smaller) are valid"
         )
     if planar > 1.0:
