@@ -267,6 +267,12 @@ def _summary_cell(rows: Sequence[Row], board: Board, suite: str) -> str:
         return "–"
     best = ranked[0]
     tied = [r.label for r in ranked[1:] if r.rank == best.rank]
+    if len(ranked) > 1 and len(tied) == len(ranked) - 1:
+        # one tie group holds every method: no method is best here
+        return (
+            f'<span class="best">all {len(ranked)} tied</span><br><span class="tied">e.g. '
+            f"{_e(best.label)} {_e(best.mean.fmt())}</span>"
+        )
     out = [f'<span class="best">{_e(best.label)}</span> {_e(best.mean.fmt())}']
     if tied:
         out.append(f'<span class="tied">tied with {_e(", ".join(tied))}</span>')

@@ -97,8 +97,8 @@ def test_the_summary_names_the_best_method_per_cell_with_its_paired_difference()
     # the means is -1.035, and its CI excludes 0; no tie
     assert '<span class="best">nav(kalman)</span> 2 [2, 2]' in rmse_high
     assert "Δ vs nav(raw): -1.03 [" in rmse_high and "tied" not in rmse_high
-    # success is 1 for both: one tie group, both listed
-    assert "tied with nav(" in rows["success"][0][1]
+    # success is 1 for both: one tie group holding every method, so no "best" is named
+    assert rows["success"][0][1].startswith('<span class="best">all 2 tied</span>')
 
 
 def test_tables_tag_rows_by_cell_for_the_filter() -> None:
