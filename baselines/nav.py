@@ -50,6 +50,15 @@ the placement probabilities, and the navigation law's exponents and gains, ``law
   copied), up to ``2**MAX_BOOST`` times. By Rimon & Koditschek (1992) a large enough
   exponent removes the spurious minima of ``γ^k/β``; the boost is reset when ``i`` is placed.
 
+* **detour** (ours; ``detour=True``, the default): a stall of part ``i`` that has stalled
+  before since it was last placed (the escape has not got it out: a pocket of placed parts
+  round its goal, or round the robot) plans a path on a grid of the free space
+  (:mod:`baselines.detour`: the robot's centre to the part in engage, the gripper pose with
+  the carried part to its goal in move) and follows it in straight steps, each kept
+  ``DETOUR_FLOOR`` clear; at its end (or when blocked, overdue, or no path exists) the law
+  and the escape rule take over again. A first stall, and every step without a stall, are
+  the seed's rule unchanged.
+
 The controller holding a part it did not target (a grasp that took a neighbour) simply moves
 the part it holds.
 """
@@ -59,11 +68,13 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
+from baselines.detour import plan_engage, plan_move
 from estimators.belief import prob_within_disk_and_eigvals, resolution_sd, sd_at_most
 from parts_env import control
 from parts_env.control import Subtask
@@ -86,10 +97,30 @@ STRAIGHT_CLEARANCE = 0.3
 UNWEDGE_STEPS = 6
 UNWEDGE_REACH = 1.0
 
+#: Steps of a detour whose step is refused (too close to an obstacle) before it is dropped.
+DETOUR_BLOCKED = 5
+#: A detour step may not bring anything closer than this, unless it opens the tightest gap.
+DETOUR_FLOOR = 0.05
+#: Waypoints ahead of the nearest one that a detour step may aim at.
+DETOUR_LOOKAHEAD = 4
+
 Phase = Literal["select", "engage", "move", "wait", "done"]
 Placement = Literal["belief", "literal"]
 #: Placement rules of :class:`NavigationController`.
 PLACEMENT_RULES: tuple[str, ...] = ("belief", "literal")
+
+
+@dataclass
+class _Detour:
+    """A planned path being followed: ``kind`` ``"engage"`` (robot centres, ``(n, 2)``) or
+    ``"move"`` (gripper poses, ``(n, 3)``) for part ``part``."""
+
+    kind: Literal["engage", "move"]
+    part: int
+    path: NDArray[np.float64]
+    at: int = 0
+    steps: int = 0
+    blocked: int = 0
 
 
 def _check_arguments(
@@ -174,6 +205,9 @@ class NavigationController:
         The navigation law's exponents, gains and options (a mapping gives
         :class:`~parts_env.law.LawParams` fields); ``k2``/``k3`` left ``None`` take the
         defaults for the task's number of parts at :meth:`reset`. None: the defaults.
+    detour : bool
+        After a repeated stall on a part, follow a grid path round the obstacles (module
+        docstring, **detour**); False: the escape rule alone (the behaviour before it).
 
     Attributes
     ----------
@@ -222,6 +256,7 @@ class NavigationController:
         stall_window: int = 60,
         stall_progress: float = 0.05,
         law: LawParams | Mapping[str, Any] | None = None,
+        detour: bool = True,
     ) -> None:
         _check_arguments(
             placement=placement, place_prob=place_prob, doubt_prob=doubt_prob,
@@ -249,6 +284,9 @@ class NavigationController:
         self.stall_progress = float(stall_progress)
         self._law_arg = _law_argument(law)
         self.law: LawParams | None = self._law_arg
+        #: plan a grid path round the obstacles after a part's repeated stall (the detour)
+        self.detour = bool(detour)
+        self._detour: _Detour | None = None
         self._attempts: dict[int, int] = {}
         self._given_up: set[int] = set()
         self._todo: set[int] = set()
@@ -311,6 +349,7 @@ class NavigationController:
         self._on_goal = False
         self._unwedge = 0
         self._escapes = 0
+        self._detour = None
         self.place_probs = None
         self._start_subtask()
 
@@ -372,6 +411,10 @@ class NavigationController:
         self._parts = parts.copy()
         if self._unwedge > 0 and (o.held is not None or not o.gripper_closed):
             return self._act_unwedge(pose, parts, o.held)
+        if self._detour is not None:
+            along = self._follow_detour(pose, parts, o.held)
+            if along is not None:
+                return along
         if o.held is not None:
             return self._act_move(pose, parts, o.held)
         if o.gripper_closed:
@@ -462,6 +505,9 @@ class NavigationController:
         gap = float(np.hypot(*offset)) - float(task.robot_part_contact[i])
         bearing_err = float(wrap_angle(math.atan2(offset[1], offset[0]) - pose[2]))
         if self._stalled(gap):
+            if self._start_detour(pose, parts, i, held=False):
+                along = self._follow_detour(pose, parts, None)
+                return along if along is not None else self._action(np.zeros(3), grip=False)
             self._abandon(i, "stall_engage")
             self._unwedge = UNWEDGE_STEPS
             self._escapes += 1
@@ -499,7 +545,7 @@ class NavigationController:
         # the carried part where the estimate puts it; the law runs on the gripper pose
         # consistent with it (the robot's estimate shifted by the discrepancy)
         q = parts[held]
-        gripper_pose = np.array([*(q - d * heading_vector(heading)), heading])
+        gripper_pose = self._gripper_pose(pose, parts, held)
         goal = task.goals_array[held]
         dist = float(np.hypot(*(q - goal)))
         if dist <= self.release_fraction * task.goal_tol or self._on_goal:
@@ -520,6 +566,9 @@ class NavigationController:
                     break
             return self._action(np.array([*away, 0.0]), grip=False)
         if self._stalled(dist):
+            if self._start_detour(pose, parts, held, held=True):
+                along = self._follow_detour(pose, parts, held)
+                return along if along is not None else self._action(np.zeros(3), grip=True)
             if self._boost.get(held, 0) < MAX_BOOST:
                 # escape first, holding on: straight out of the pocket, exponents doubled
                 self._event("unwedge", held)
@@ -539,6 +588,109 @@ class NavigationController:
             gripper_pose[None, :], parts, task, self._law_now, self.subtask
         )[0]
         return self._action(delta, grip=True)
+
+    # ------------------------------------------------------------------ detour
+    def _gripper_pose(
+        self, pose: NDArray[np.float64], parts: NDArray[np.float64], held: int
+    ) -> NDArray[np.float64]:
+        """The gripper-frame pose ``(x, y, θ̂ + δ̂)`` whose carried part is at its estimate."""
+        assert self._grasp_distance is not None
+        heading = pose[2] + self._grasp_offset
+        return np.array([*(parts[held] - self._grasp_distance * heading_vector(heading)), heading])
+
+    def _start_detour(
+        self, pose: NDArray[np.float64], parts: NDArray[np.float64], i: int, *, held: bool
+    ) -> bool:
+        """On a stall of part ``i`` that has stalled before (since it was last placed), plan a
+        grid path (:mod:`baselines.detour`) and start following it; False when the option is
+        off, this is the part's first stall, or there is no path."""
+        if not self.detour or self._boost.get(i, 0) < 1:
+            return False
+        if held:
+            assert self._grasp_distance is not None
+            path = plan_move(
+                self._gripper_pose(pose, parts, i), self._grasp_distance, parts, self.task, i
+            )
+        else:
+            path = plan_engage(pose[:2], parts, self.task, i)
+        if path is None:
+            self._event("no_detour", i)
+            return False
+        self._event("detour", i)
+        self._boost[i] = min(self._boost.get(i, 0) + 1, MAX_BOOST)
+        self._detour = _Detour("move" if held else "engage", i, path)
+        return True
+
+    def _follow_detour(
+        self, pose: NDArray[np.float64], parts: NDArray[np.float64], held: int | None
+    ) -> NDArray[np.float32] | None:
+        """The next straight step along the detour; None (and the detour dropped) once it is
+        done, blocked, overdue, or no longer matches what the gripper holds."""
+        det = self._detour
+        assert det is not None
+        task = self.task
+        moving = det.kind == "move"
+        if (held == det.part) != moving or (not moving and held is not None):
+            self._end_detour("detour_lost")
+            return None
+        here = self._gripper_pose(pose, parts, det.part) if moving else pose.copy()
+        path = det.path
+        window = path[det.at : det.at + DETOUR_LOOKAHEAD + 1, :2]
+        det.at += int(np.argmin(np.hypot(*(window - here[:2]).T)))
+        if det.at == len(path) - 1 or det.steps > 3 * len(path) + 20:
+            self._end_detour("detour_end")
+            return None
+        delta = self._detour_step(here, path, det.at, moving)
+        if not moving:
+            to = parts[det.part] - pose[:2]
+            turn = wrap_angle(math.atan2(to[1], to[0]) - pose[2])
+            delta[2] = float(np.clip(0.5 * turn, -task.max_turn, task.max_turn))
+        det.steps += 1
+        skip = det.part if moving else -1
+
+        def gap_after(shift: NDArray[np.float64]) -> float:
+            if not moving:
+                return self._min_gap(pose[:2] + shift[:2], parts, skip=skip)
+            assert self._grasp_distance is not None
+            q = here[:2] + shift[:2] + self._grasp_distance * heading_vector(here[2] + shift[2])
+            return self._min_gap(here[:2] + shift[:2], parts, skip=skip, carried=(q, skip))
+
+        if gap_after(delta) < min(DETOUR_FLOOR, gap_after(np.zeros(3))):
+            det.blocked += 1
+            if det.blocked > DETOUR_BLOCKED:
+                self._end_detour("detour_blocked")
+                return None
+            delta[:] = 0.0
+        self.subtask = None
+        return self._action(delta, grip=moving)
+
+    def _detour_step(
+        self, here: NDArray[np.float64], path: NDArray[np.float64], at: int, moving: bool
+    ) -> NDArray[np.float64]:
+        """The displacement towards the farthest waypoint (at most :data:`DETOUR_LOOKAHEAD`
+        past ``at``) within one step, or the step towards the next one, cut to the limits."""
+        task = self.task
+        best = None
+        for j in range(at + 1, min(at + DETOUR_LOOKAHEAD, len(path) - 1) + 1):
+            delta = np.zeros(3)
+            delta[:2] = path[j, :2] - here[:2]
+            if moving:
+                delta[2] = float(wrap_angle(path[j, 2] - here[2]))
+            fits = np.hypot(*delta[:2]) <= task.step_length and abs(delta[2]) <= task.max_turn
+            if best is None or fits:
+                best = delta
+            if not fits:
+                break
+        assert best is not None
+        scale = max(np.hypot(*best[:2]) / task.step_length, abs(best[2]) / task.max_turn, 1.0)
+        return best / scale
+
+    def _end_detour(self, why: str) -> None:
+        """Drop the detour (the law takes over, with fresh stall windows)."""
+        assert self._detour is not None
+        self._event(why, self._detour.part)
+        self._detour = None
+        self._start_subtask()
 
     # ------------------------------------------------------------------ helpers
     def _estimate_grasp(

@@ -92,3 +92,31 @@ def test_protocol_and_closed_loop_map() -> None:
 def test_act_before_reset_is_a_clear_error() -> None:
     with pytest.raises(RuntimeError, match="call reset"):
         NavigationController().act(None, {"observation": np.zeros(13, np.float32)})
+
+
+#: A hard p = 6 arrangement (bench_loop's episode 79 of entropy 12345, rounded): the goal of
+#: part 3, selected last, lies in a pocket of the placed parts 0, 1, 4 and 5 (gaps 0.85, 0.99,
+#: 2.61 and 1.53 from the part at its goal); the potentials hold the robot behind the cluster.
+POCKET_LAYOUT = {
+    "robot": [14.34, 6.15, 2.47],
+    "parts": [[20.1, 25.55], [8.25, 18.69], [4.94, 20.71], [9.38, 22.23], [20.57, 19.21],
+              [12.14, 19.6]],
+    "goals": [[20.18, 11.37], [20.46, 14.49], [4.9, 15.22], [17.86, 13.02], [14.73, 16.4],
+              [18.01, 16.54]],
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("detour", [True, False])
+def test_detour_finishes_a_pocket(detour: bool) -> None:
+    """Noise-free, the detour (a grid path after a repeated stall) places the pocketed part
+    with no collision; without it the stall-escape loop does not finish in 1500 steps."""
+    env = gym.make("PartsRearrange-v2", n_parts=6, noise="none", max_episode_steps=1500)
+    ctrl = NavigationController(detour=detour)
+    r = run_episode(env, ctrl, seed=0, options={"layout": POCKET_LAYOUT})
+    env.close()
+    names = [name for _, name, _ in ctrl.events]
+    if detour:
+        assert r.success and r.summary["collisions"] == 0
+        assert "detour" in names
+    else:
+        assert not r.success and "detour" not in names
