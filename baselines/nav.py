@@ -603,7 +603,7 @@ class NavigationController:
     ) -> bool:
         """On a stall of part ``i`` that has stalled before (since it was last placed), plan a
         grid path (:mod:`baselines.detour`) and start following it; False when the option is
-        off, this is the part's first stall, or there is no path."""
+        off, this is the part's first stall, or there is no path (or one of a single cell)."""
         if not self.detour or self._boost.get(i, 0) < 1:
             return False
         if held:
@@ -613,7 +613,8 @@ class NavigationController:
             )
         else:
             path = plan_engage(pose[:2], parts, self.task, i)
-        if path is None:
+        if path is None or len(path) < 2:
+            # no path, or one with nothing to follow (the start is already at its end)
             self._event("no_detour", i)
             return False
         self._event("detour", i)
