@@ -50,7 +50,8 @@ the placement probabilities, and the navigation law's exponents and gains, ``law
   copied), up to ``2**MAX_BOOST`` times. By Rimon & Koditschek (1992) a large enough
   exponent removes the spurious minima of ``γ^k/β``; the boost is reset when ``i`` is placed.
 
-* **detour** (ours; ``detour=True``, the default): a stall of part ``i`` that has stalled
+* **detour** (ours; ``detour=True``; off by default until the committed records are
+  regenerated with it, docs/MODEL.md §3.5): a stall of part ``i`` that has stalled
   before since it was last placed (the escape has not got it out: a pocket of placed parts
   round its goal, or round the robot) plans a path on a grid of the free space
   (:mod:`baselines.detour`: the robot's centre to the part in engage, the gripper pose with
@@ -207,7 +208,8 @@ class NavigationController:
         defaults for the task's number of parts at :meth:`reset`. None: the defaults.
     detour : bool
         After a repeated stall on a part, follow a grid path round the obstacles (module
-        docstring, **detour**); False: the escape rule alone (the behaviour before it).
+        docstring, **detour**). False (the default, which the committed records were made
+        with): the escape rule alone.
 
     Attributes
     ----------
@@ -256,7 +258,7 @@ class NavigationController:
         stall_window: int = 60,
         stall_progress: float = 0.05,
         law: LawParams | Mapping[str, Any] | None = None,
-        detour: bool = True,
+        detour: bool = False,
     ) -> None:
         _check_arguments(
             placement=placement, place_prob=place_prob, doubt_prob=doubt_prob,

@@ -13,6 +13,9 @@ The closed-loop issue's two checks (not CI tests: they take minutes)::
     python benchmarks/bench_loop.py --parts 3 --noise medium --estimator kalman --episodes 200
     python benchmarks/bench_loop.py --parts 6 --noise none --difficulty easy medium hard \\
         --episodes 100
+    # the same with the controller's detour (off by default; docs/MODEL.md §3.5)
+    python benchmarks/bench_loop.py --parts 6 --noise none --difficulty easy medium hard \\
+        --episodes 100 --detour
 """
 
 from __future__ import annotations
@@ -35,19 +38,19 @@ ENTROPY = int.from_bytes(hashlib.sha256(b"parts-rearrange/bench_loop").digest()[
 OUTCOMES = ("success", "policy_stop", "give_up", "truncated")
 
 
-def _episode(args: tuple[int, str, str, str, int, int, str]) -> dict[str, Any]:
+def _episode(args: tuple[int, str, str, str, int, int, str, bool]) -> dict[str, Any]:
     from baselines.nav import NavigationController
     from estimators.base import make_estimator
     from leaderboard.episode import run_episode
     from parts_env.env import PartsRearrangeEnv
 
-    n_parts, difficulty, noise, estimator, env_seed, est_seed, placement = args
+    n_parts, difficulty, noise, estimator, env_seed, est_seed, placement, detour = args
     env = PartsRearrangeEnv(
         n_parts=n_parts, difficulty=None if n_parts == 1 else difficulty, noise=noise
     )
     kwargs = {"n_particles": 100} if estimator in ("sir-pf", "opt-pf") else {}
     est = make_estimator(estimator, **kwargs)
-    policy = NavigationController(placement=placement)  # type: ignore[arg-type]
+    policy = NavigationController(placement=placement, detour=detour)  # type: ignore[arg-type]
     res = run_episode(
         env, policy, est, seed=env_seed, estimator_rng=np.random.default_rng(est_seed)
     )
@@ -68,6 +71,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--difficulty", nargs="+", default=["medium"])
     ap.add_argument("--estimator", default="kalman")
     ap.add_argument("--placement", default="belief", choices=["belief", "literal"])
+    ap.add_argument(
+        "--detour",
+        action="store_true",
+        help="the controller's grid-path detour (docs/MODEL.md §3.5)",
+    )
     ap.add_argument("--episodes", type=int, default=200)
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--entropy", type=int, default=ENTROPY)
@@ -88,6 +96,7 @@ def main(argv: list[str] | None = None) -> int:
                     int(env_ss.generate_state(1, np.uint64)[0]),
                     int(est_ss.generate_state(1, np.uint64)[0]),
                     args.placement,
+                    args.detour,
                 )
             )
     t0 = time.perf_counter()
@@ -96,7 +105,8 @@ def main(argv: list[str] | None = None) -> int:
     wall = time.perf_counter() - t0
     print(
         f"\nnav({args.estimator}), p = {args.parts}, noise {args.noise}, placement "
-        f"{args.placement}, {args.episodes} episodes per difficulty, entropy {args.entropy}"
+        f"{args.placement}, detour {args.detour}, {args.episodes} episodes per difficulty, "
+        f"entropy {args.entropy}"
     )
     head = "| difficulty | " + " | ".join(OUTCOMES) + " | median steps | collisions/ep |"
     print(head)
