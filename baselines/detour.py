@@ -138,18 +138,9 @@ def _descend(
             return path
         best, best_d = here, dist[here]
         for offset, _length in moves:
-            nb = []
-            for axis, (h, k) in enumerate(zip(here, offset, strict=True)):
-                n = h + k
-                if axis == periodic:
-                    n %= dist.shape[axis]
-                elif not 0 <= n < dist.shape[axis]:
-                    break
-                nb.append(n)
-            else:
-                cell = tuple(nb)
-                if dist[cell] < best_d:
-                    best, best_d = cell, dist[cell]
+            cell = _neighbour(here, offset, dist.shape, periodic)
+            if cell is not None and dist[cell] < best_d:
+                best, best_d = cell, dist[cell]
         if best == here:
             return None
         here = best
@@ -169,20 +160,30 @@ def _start_cell(
     best: tuple[int, ...] | None = None
     best_key = (math.inf, math.inf)
     for off in np.ndindex(*(2 * spread + 1,) * dist.ndim):
-        cell = []
-        for axis, (c, o) in enumerate(zip(near, off, strict=True)):
-            n = c + o - spread
-            if axis == periodic:
-                n %= dist.shape[axis]
-            elif not 0 <= n < dist.shape[axis]:
-                break
-            cell.append(n)
-        else:
-            d = float(dist[tuple(cell)])
-            length = math.hypot(*(s * (o - spread) for s, o in zip(scales, off, strict=True)))
-            if math.isfinite(d) and (length, d) < best_key:
-                best, best_key = tuple(cell), (length, d)
+        cell = _neighbour(near, tuple(o - spread for o in off), dist.shape, periodic)
+        if cell is None:
+            continue
+        d = float(dist[cell])
+        length = math.hypot(*(s * (o - spread) for s, o in zip(scales, off, strict=True)))
+        if math.isfinite(d) and (length, d) < best_key:
+            best, best_key = cell, (length, d)
     return best
+
+
+def _neighbour(
+    cell: tuple[int, ...], offset: tuple[int, ...], shape: tuple[int, ...], periodic: int | None
+) -> tuple[int, ...] | None:
+    """``cell + offset`` on a grid of ``shape`` (wrapped along axis ``periodic``), or None
+    when it leaves the grid along another axis."""
+    out = []
+    for axis, (c, o) in enumerate(zip(cell, offset, strict=True)):
+        n = c + o
+        if axis == periodic:
+            n %= shape[axis]
+        elif not 0 <= n < shape[axis]:
+            return None
+        out.append(n)
+    return tuple(out)
 
 
 def _near(

@@ -15,6 +15,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import pytest
+from policy_checks import assert_policy_acts_like_its_model
 
 import parts_env  # noqa: F401
 from baselines.rl.features import (
@@ -216,7 +217,6 @@ def test_policy_matches_model_on_wrapper_observations(tmp_path: Path) -> None:
     pytest.importorskip("stable_baselines3")
     from baselines.rl.policy import load_policy
     from baselines.rl.train import make_env
-    from estimators import make_estimator
 
     path = _smoke(
         tmp_path,
@@ -229,21 +229,8 @@ def test_policy_matches_model_on_wrapper_observations(tmp_path: Path) -> None:
     )
     pol = load_policy(path)
     env = make_env(n_parts=1, estimator="kalman", monitor=False)
-    wrapped_obs, _ = env.reset(seed=5)
     est_wrapper = env.env  # FeatureWrapper -> EstimatorWrapper
-    raw_env = gym.make("PartsRearrange-v2", n_parts=1, noise="medium")
-    raw_obs, _ = raw_env.reset(seed=5)
-    est = make_estimator("kalman")
-    rng = np.random.default_rng(np.random.SeedSequence(5, spawn_key=(3,))).spawn(1)[0]
-    e = est.reset(raw_obs, raw_env.unwrapped.task, rng=rng)
-    pol.reset(raw_obs, raw_env.unwrapped.task)
-    for _ in range(10):
-        a = pol.act(e, raw_obs)
-        m, _ = pol.model.predict(wrapped_obs, deterministic=True)
-        np.testing.assert_allclose(a, np.clip(m, -1, 1), atol=1e-6)
-        wrapped_obs, *_ = env.step(a)
-        raw_obs, *_ = raw_env.step(a)
-        e = est.step(a, raw_obs)
+    assert_policy_acts_like_its_model(pol, env)
     assert est_wrapper.estimate is not None
 
 

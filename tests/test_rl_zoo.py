@@ -20,6 +20,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import pytest
+from policy_checks import assert_policy_acts_like_its_model
 
 import parts_env  # noqa: F401
 
@@ -112,24 +113,9 @@ def test_zoo_policy_acts_like_the_model_on_the_zoo_env(zoo_run: Path) -> None:
     """The adapter, fed the harness's estimate, gives the model's action on the zoo's own
     wrapped observation (same estimator stream)."""
     from baselines.rl.policy import load_policy
-    from estimators import make_estimator
 
     pol = load_policy(zoo_run / f"{ENV_ID}.zip")
-    env = _zoo_env(zoo_run)
-    wrapped_obs, _ = env.reset(seed=5)
-    raw_env = gym.make(ENV_ID, n_parts=1, noise="medium")
-    raw_obs, _ = raw_env.reset(seed=5)
-    est = make_estimator(pol.estimator, **pol.estimator_kwargs)
-    rng = np.random.default_rng(np.random.SeedSequence(5, spawn_key=(3,))).spawn(1)[0]
-    e = est.reset(raw_obs, raw_env.unwrapped.task, rng=rng)
-    pol.reset(raw_obs, raw_env.unwrapped.task)
-    for _ in range(10):
-        a = pol.act(e, raw_obs)
-        m, _ = pol.model.predict(wrapped_obs, deterministic=True)
-        np.testing.assert_allclose(a, np.clip(m, -1, 1), atol=1e-6)
-        wrapped_obs, *_ = env.step(a)
-        raw_obs, *_ = raw_env.step(a)
-        e = est.step(a, raw_obs)
+    assert_policy_acts_like_its_model(pol, _zoo_env(zoo_run))
 
 
 def test_zoo_sidecar_lets_the_model_travel(
