@@ -114,7 +114,7 @@ def _method(args: argparse.Namespace) -> Any:
     from leaderboard.records import MethodSpec
 
     kwargs = _json_object(args.estimator_kwargs, "--estimator-kwargs")
-    policy_kwargs = _json_object(getattr(args, "policy_kwargs", None), "--policy-kwargs")
+    policy_kwargs = _json_object(args.policy_kwargs, "--policy-kwargs")
     if args.particles is not None:
         kwargs["n_particles"] = args.particles
     if args.motion is not None:

@@ -22,6 +22,7 @@ from __future__ import annotations
 import base64
 import html
 import io
+import json
 import os
 import re
 import shlex
@@ -42,6 +43,7 @@ from leaderboard.board import (
     outcome_table,
     preamble,
 )
+from leaderboard.records import MethodSpec
 
 __all__ = [
     "FIGURE_CAPTIONS",
@@ -197,10 +199,6 @@ def run_command(method: Mapping[str, Any], suite: str, split: str) -> str:
     str
         A shell command; the test split's entropy is a placeholder (never stored).
     """
-    import json
-
-    from leaderboard.records import MethodSpec
-
     spec = MethodSpec.from_dict(method)
     words = ["parts-bench", "run", "--suite", _base(suite)]
     if spec.policy != "nav":
@@ -385,16 +383,14 @@ def suite_plot(board: Board, suite: str) -> bytes | None:
     FigureCanvasAgg(fig)
     axes = np.atleast_1d(fig.subplots(nrow, ncol, squeeze=False)).ravel()
     width = 0.7 / max(1, len(labels))
+    by_key = {(r.metric, r.split, r.cell, r.label): r for r in rows}
+    oracles = {r.label for r in rows if r.oracle}
     handles: dict[str, Any] = {}
     for ax, metric in zip(axes, metrics, strict=False):
         for j, label in enumerate(labels):
             xs, ys, lo, hi = [], [], [], []
             for i, col in enumerate(cols):
-                row = next(
-                    (r for r in rows if r.metric == metric and (r.split, r.cell) == col
-                     and r.label == label),
-                    None,
-                )  # fmt: skip
+                row = by_key.get((metric, *col, label))
                 if row is None or not np.isfinite(row.mean.estimate):
                     continue
                 xs.append(i - 0.35 + width * (j + 0.5))
@@ -403,7 +399,7 @@ def suite_plot(board: Board, suite: str) -> bytes | None:
                 hi.append(row.mean.high - row.mean.estimate)
             if not xs:
                 continue
-            oracle = any(r.oracle for r in rows if r.label == label)
+            oracle = label in oracles
             h = ax.errorbar(
                 xs, ys, yerr=[lo, hi], fmt="o" if not oracle else "D", ms=4, capsize=2,
                 color=f"C{j % 10}", mfc="white" if oracle else f"C{j % 10}", lw=1,
