@@ -50,15 +50,14 @@ the placement probabilities, and the navigation law's exponents and gains, ``law
   copied), up to ``2**MAX_BOOST`` times. By Rimon & Koditschek (1992) a large enough
   exponent removes the spurious minima of ``γ^k/β``; the boost is reset when ``i`` is placed.
 
-* **detour** (ours; ``detour=True``; off by default until the committed records are
-  regenerated with it, docs/MODEL.md §3.5): a stall of part ``i`` that has stalled
-  before since it was last placed (the escape has not got it out: a pocket of placed parts
-  round its goal, or round the robot) plans a path on a grid of the free space
-  (:mod:`baselines.detour`: the robot's centre to the part in engage, the gripper pose with
-  the carried part to its goal in move) and follows it in straight steps, each kept
-  ``DETOUR_FLOOR`` clear; at its end (or when blocked, overdue, or no path exists) the law
-  and the escape rule take over again. A first stall, and every step without a stall, are
-  the seed's rule unchanged.
+* **detour** (ours; on by default, ``detour=False`` turns it off; docs/MODEL.md §3.5): a
+  stall of part ``i`` that has stalled before since it was last placed (the escape has not
+  got it out: a pocket of placed parts round its goal, or round the robot) plans a path on a
+  grid of the free space (:mod:`baselines.detour`: the robot's centre to the part in engage,
+  the gripper pose with the carried part to its goal in move) and follows it in straight
+  steps, each kept ``DETOUR_FLOOR`` clear; at its end (or when blocked, overdue, or no path
+  exists) the law and the escape rule take over again. A first stall, and every step without
+  a stall, are the seed's rule unchanged.
 
 The controller holding a part it did not target (a grasp that took a neighbour) simply moves
 the part it holds.
@@ -79,7 +78,7 @@ from baselines.detour import plan_engage, plan_move
 from estimators.belief import prob_within_disk_and_eigvals, resolution_sd, sd_at_most
 from parts_env import control
 from parts_env.control import Subtask
-from parts_env.geometry import heading_vector, wrap_angle
+from parts_env.geometry import goal_distances, heading_vector, wrap_angle
 from parts_env.law import LAW_FIELDS, LawParams
 from parts_env.potentials import next_part
 from parts_env.spaces import split_observation
@@ -208,8 +207,7 @@ class NavigationController:
         defaults for the task's number of parts at :meth:`reset`. None: the defaults.
     detour : bool
         After a repeated stall on a part, follow a grid path round the obstacles (module
-        docstring, **detour**). False (the default, which the committed records were made
-        with): the escape rule alone.
+        docstring, **detour**; the default). False: the escape rule alone, as the seed has it.
 
     Attributes
     ----------
@@ -258,7 +256,7 @@ class NavigationController:
         stall_window: int = 60,
         stall_progress: float = 0.05,
         law: LawParams | Mapping[str, Any] | None = None,
-        detour: bool = False,
+        detour: bool = True,
     ) -> None:
         _check_arguments(
             placement=placement, place_prob=place_prob, doubt_prob=doubt_prob,
@@ -818,7 +816,7 @@ class NavigationController:
 
     def _is_placed(self, parts: NDArray[np.float64], i: int) -> bool:
         """Placed judgement on the estimate, with hysteresis for parts we released."""
-        dist = float(np.hypot(*(parts[i] - self.task.goals_array[i])))
+        dist = float(goal_distances(parts[i], self.task.goals_array[i]))
         if i in self._placed:
             if dist <= self.unplace_tol:
                 return True

@@ -13,9 +13,9 @@ The closed-loop issue's two checks (not CI tests: they take minutes)::
     python benchmarks/bench_loop.py --parts 3 --noise medium --estimator kalman --episodes 200
     python benchmarks/bench_loop.py --parts 6 --noise none --difficulty easy medium hard \\
         --episodes 100
-    # the same with the controller's detour (off by default; docs/MODEL.md §3.5)
+    # the same without the controller's detour (the seed's escape rule alone; docs/MODEL.md §3.5)
     python benchmarks/bench_loop.py --parts 6 --noise none --difficulty easy medium hard \\
-        --episodes 100 --detour
+        --episodes 100 --no-detour
 """
 
 from __future__ import annotations
@@ -73,8 +73,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--placement", default="belief", choices=["belief", "literal"])
     ap.add_argument(
         "--detour",
-        action="store_true",
-        help="the controller's grid-path detour (docs/MODEL.md §3.5)",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="the controller's grid-path detour (docs/MODEL.md §3.5; on by default)",
     )
     ap.add_argument("--episodes", type=int, default=200)
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)

@@ -9,14 +9,13 @@ step is ``τ · (v, ω)``.
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from parts_env.geometry import wrap_angle
-from parts_env.spaces import ObservationParts, split_observation
+from parts_env.spaces import ObservationParts, action_velocity, split_observation
 from parts_env.task import Task
 
 __all__ = [
@@ -36,7 +35,8 @@ VARIANCE_FLOOR: float = 1e-6
 
 
 def command_displacement(action: NDArray[np.floating], task: Task) -> FloatArray:
-    """The commanded pose displacement ``τ·u_k`` of one control step.
+    """The commanded pose displacement ``τ·u_k`` of one control step: ``task.tau`` times
+    :func:`parts_env.spaces.action_velocity` (the env's decoder).
 
     Parameters
     ----------
@@ -62,27 +62,7 @@ def command_displacement(action: NDArray[np.floating], task: Task) -> FloatArray
     >>> round(float(np.hypot(d[0], d[1])), 6), round(float(d[2]), 6)
     (0.6, 0.15)
     """
-    a = np.asarray(action, dtype=float)
-    if a.shape == (4,):  # the per-step case: scalar arithmetic, same formulas
-        vx, vy, om = float(a[0]), float(a[1]), float(a[2])
-        if not (math.isfinite(vx) and math.isfinite(vy) and math.isfinite(om)):
-            raise ValueError(f"action must be finite, got {a}")
-        if not math.isfinite(float(a[3])):
-            raise ValueError(f"action must be finite, got {a}")
-        sc = task.step_length / max(math.sqrt(vx * vx + vy * vy), 1.0)
-        return np.array([vx * sc, vy * sc, om * task.max_turn])
-    if a.ndim < 1 or a.shape[-1] != 4:
-        raise ValueError(f"action must have shape (4,) [vx, vy, ω, grip], got {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"action must be finite, got {a}")
-    v = a[..., :2]
-    norm = np.sqrt(v[..., 0] ** 2 + v[..., 1] ** 2)
-    scale = task.step_length / np.maximum(norm, 1.0)
-    out = np.empty((*a.shape[:-1], 3))
-    out[..., 0] = v[..., 0] * scale
-    out[..., 1] = v[..., 1] * scale
-    out[..., 2] = a[..., 2] * task.max_turn
-    return out
+    return task.tau * action_velocity(action, task)
 
 
 #: Central-difference step of :func:`closed_loop_fd`.

@@ -21,6 +21,8 @@ from typing import Any
 
 import numpy as np
 
+from parts_env.env import side_stream
+
 __all__ = ["METRICS", "compare", "evaluate", "main"]
 
 #: The metrics :func:`compare` pairs (success as 0/1 per episode).
@@ -94,11 +96,12 @@ def _seed_runs(
     seeds: Sequence[int] | None, n_parts: int | None, env_kwargs: dict[str, Any] | None
 ) -> list[_Run]:
     """Plain reset seeds on one cell (``n_parts`` (default 1), medium noise, ``env_kwargs``);
-    the estimator's stream of seed ``sd`` is ``default_rng([sd, 1])``."""
+    the estimator's stream of seed ``sd`` is :func:`parts_env.env.side_stream` (as in
+    ``parts-bench episode --seed``)."""
     if seeds is None:
         raise ValueError("give a suite or seeds")
     cell = {"n_parts": n_parts or 1, "noise": "medium", **(env_kwargs or {})}
-    return [(dict(cell), int(sd), np.random.default_rng([int(sd), 1])) for sd in seeds]
+    return [(dict(cell), int(sd), np.random.default_rng(side_stream(int(sd)))) for sd in seeds]
 
 
 def _run_all(
@@ -178,7 +181,7 @@ def evaluate(
         Take the episodes (cells, env seeds, estimator streams) of this suite's dev split,
         restricted to ``n_parts`` if given. None: use ``seeds`` and ``env_kwargs``.
     seeds : sequence of int, optional
-        Reset seeds (with ``suite=None``); estimator streams ``default_rng([seed, 1])``.
+        Reset seeds (with ``suite=None``); estimator streams ``side_stream(seed)``.
     estimator, estimator_kwargs : optional
         Override the policy's own estimator (default: the one it was trained on; ``nav``:
         ``opt-pf`` with the control-input motion model).

@@ -12,10 +12,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from parts_env.arrangement import Layout, sample_goals, sample_layout, validate_layout
-from parts_env.geometry import wrap_angle_scalar
+from parts_env.geometry import goal_distances, wrap_angle_scalar
 from parts_env.metrics import success
 from parts_env.physics import CONTACT_KINDS, PhysicsParams, StepEvents, World
-from parts_env.spaces import action_space, make_observation_space
+from parts_env.spaces import action_space, make_observation_space, velocity
 from parts_env.task import MOVED_FIELDS, Task, make_task, unknown_fields_error
 
 __all__ = [
@@ -343,14 +343,10 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
             raise RuntimeError("call reset() before step()")
         ax, ay, aw, grip = self._check_action(action)
         task = self.task
-        n = math.hypot(ax, ay)
-        if n > 1.0:
-            ax, ay = ax / n, ay / n
-        velocity = (ax * task.max_speed, ay * task.max_speed)
-        omega = aw * task.max_turn_rate
+        vx, vy, omega = velocity(ax, ay, aw, task)
         z = self._act_rng.standard_normal(3).tolist()
         eta = [sum(lij * zj for lij, zj in zip(row, z, strict=True)) for row in self._proc_L_rows]
-        events = world.step(velocity, omega, eta, grip > 0.0)
+        events = world.step((float(vx), float(vy)), float(omega), eta, grip > 0.0)
         self._elapsed += 1
         parts = world.part_positions()
         terminated = success(parts, self.task)
@@ -383,21 +379,14 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
         ag = np.asarray(achieved_goal, dtype=np.float64)
         dg = np.asarray(desired_goal, dtype=np.float64)
         p = self.n_parts
-        if ag.shape == dg.shape == (2 * p,):  # the per-step case, without the batch machinery
-            d = (ag - dg).tolist()
-            dist1 = [math.hypot(d[2 * i], d[2 * i + 1]) for i in range(p)]
-            if self.reward_type == "dense":
-                return float(np.float32(-(math.fsum(dist1) / p)))
-            ok = all(x <= self.task.goal_tol for x in dist1)
-            return float(np.float32(0.0 if ok else -1.0))
         if ag.shape[-1:] != (2 * p,) or dg.shape[-1:] != (2 * p,):
             raise ValueError(
                 f"achieved_goal and desired_goal must end in an axis of length 2p = {2 * p}, "
                 f"got shapes {ag.shape} and {dg.shape}"
             )
-        ag, dg = np.broadcast_arrays(ag, dg)
-        diff = (ag - dg).reshape((*ag.shape[:-1], p, 2))
-        dist = np.sqrt(np.sum(diff * diff, axis=-1))
+        dist = goal_distances(
+            ag.reshape((*ag.shape[:-1], p, 2)), dg.reshape((*dg.shape[:-1], p, 2))
+        )
         if self.reward_type == "dense":
             r = -np.mean(dist, axis=-1)
         else:

@@ -11,7 +11,14 @@ from numpy.typing import ArrayLike, NDArray
 if TYPE_CHECKING:
     from parts_env.task import Task
 
-__all__ = ["heading_normal", "heading_vector", "wrap_angle", "wrap_angle_scalar"]
+__all__ = [
+    "at_goal",
+    "goal_distances",
+    "heading_normal",
+    "heading_vector",
+    "wrap_angle",
+    "wrap_angle_scalar",
+]
 
 
 def wrap_angle(theta: ArrayLike, out: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
@@ -101,3 +108,49 @@ def grasp_candidate(pose: ArrayLike, parts: ArrayLike, task: Task) -> int | None
         return None
     cand = np.flatnonzero(ok)
     return int(cand[np.argmin(gap[cand])])
+
+
+def goal_distances(parts: ArrayLike, goals: ArrayLike) -> NDArray[np.float64]:
+    """Each part's distance to its goal, ``||b_i − g_i||``: the one goal-distance formula.
+
+    The success test (:func:`parts_env.metrics.success`), the env's reward, ``kh`` and the
+    controller's choice of unplaced parts all take it from here (:func:`at_goal`).
+
+    Parameters
+    ----------
+    parts, goals : (..., p, 2) array_like
+        Part centres and goals; broadcast against each other.
+
+    Returns
+    -------
+    (..., p) ndarray
+
+    Examples
+    --------
+    >>> goal_distances([[3.0, 4.0], [1.0, 1.0]], [[0.0, 0.0], [1.0, 1.0]]).tolist()
+    [5.0, 0.0]
+    """
+    e = np.asarray(parts, dtype=np.float64) - np.asarray(goals, dtype=np.float64)
+    return np.asarray(np.hypot(e[..., 0], e[..., 1]))
+
+
+def at_goal(parts: ArrayLike, task: Task) -> NDArray[np.bool_]:
+    """``(p,)`` True for each part within ``task.goal_tol`` of its goal: the one success test.
+    The task is done (the env's termination, :func:`parts_env.metrics.success`) when every
+    part is; the controller's unplaced parts are the others.
+
+    Parameters
+    ----------
+    parts : (p, 2) array_like
+        Part centres.
+    task : Task
+        Supplies the goals and ``goal_tol``.
+
+    Examples
+    --------
+    >>> from parts_env.task import Task
+    >>> task = Task(n_parts=2, goals=((10.0, 10.0), (20.0, 20.0)))
+    >>> at_goal([[10.25, 10.0], [20.0, 20.26]], task).tolist()
+    [True, False]
+    """
+    return np.asarray(goal_distances(parts, task.goals_array) <= task.goal_tol)

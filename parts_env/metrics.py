@@ -12,12 +12,13 @@ task, never of an estimate:
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterable, Mapping
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import ArrayLike
+
+from parts_env.geometry import at_goal, goal_distances
 
 if TYPE_CHECKING:
     from parts_env.task import Task
@@ -147,8 +148,7 @@ def kh(parts_final: ArrayLike, task: Task) -> float:
     parts_final : (p, 2) array_like
     task : Task
     """
-    b = np.asarray(parts_final, dtype=float)
-    return float(np.mean(np.hypot(*(b - task.goals_array).T) / task.radii))
+    return float(np.mean(goal_distances(parts_final, task.goals_array) / task.radii))
 
 
 def success(parts: ArrayLike, task: Task) -> bool:
@@ -160,9 +160,4 @@ def success(parts: ArrayLike, task: Task) -> bool:
         True part centres.
     task : Task
     """
-    tol = task.goal_tol
-    goals = task.goals_array.tolist()
-    return all(
-        math.hypot(x - gx, y - gy) <= tol
-        for (x, y), (gx, gy) in zip(np.asarray(parts, dtype=float).tolist(), goals, strict=True)
-    )
+    return bool(np.all(at_goal(parts, task)))

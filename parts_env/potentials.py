@@ -63,6 +63,7 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from parts_env.geometry import at_goal
 from parts_env.law import LawParams
 from parts_env.task import Task
 
@@ -557,9 +558,7 @@ def global_log_potential(parts: ArrayLike, task: Task, law: LawParams) -> tuple[
 
 def unfinished_mask(parts: ArrayLike, task: Task) -> NDArray[np.bool_]:
     """``(p,)`` True for parts farther than ``task.goal_tol`` from their goals."""
-    b = _parts(parts, task)
-    e = b - task.goals_array
-    return np.asarray(np.hypot(e[:, 0], e[:, 1]) > task.goal_tol)
+    return ~at_goal(_parts(parts, task), task)
 
 
 def next_part(

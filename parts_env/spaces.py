@@ -7,20 +7,22 @@
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 from gymnasium import spaces
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from parts_env.task import Task
 
 __all__ = [
     "ObservationParts",
     "action_space",
+    "action_velocity",
     "make_observation_space",
     "observation_size",
     "split_observation",
+    "velocity",
 ]
 
 
@@ -72,6 +74,59 @@ def split_observation(observation: NDArray[np.floating], n_parts: int) -> Observ
 def action_space() -> spaces.Box:
     """``Box(-1, 1, (4,), float32)``: ``vx, vy`` (scaled into the unit disk), ``ω``, ``grip``."""
     return spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
+
+
+def action_velocity(action: ArrayLike, task: Task) -> NDArray[np.float64]:
+    """The commanded velocity ``u = [vx, vy, ω]`` of an action: the one decoder of actions.
+
+    ``(vx, vy)`` is scaled into the unit disk (divided by its norm when that exceeds 1) and
+    times ``task.max_speed``; ``ω`` times ``task.max_turn_rate``; ``grip`` is not part of it.
+    The env moves the robot by ``τ u`` (plus the actuation noise) and the filters predict
+    with the same ``τ u`` (:func:`estimators.model.command_displacement`).
+
+    Parameters
+    ----------
+    action : (..., 4) array_like
+        ``[vx, vy, ω, grip]``, any leading shape; finite (the env also checks ``[-1, 1]``).
+    task : Task
+        Supplies ``max_speed`` and ``max_turn_rate``.
+
+    Returns
+    -------
+    (..., 3) ndarray
+        ``[vx, vy, ω]`` in workspace units per second and radians per second.
+
+    Raises
+    ------
+    ValueError
+        On a trailing axis other than 4, or a non-finite action.
+
+    Examples
+    --------
+    >>> from parts_env.task import make_task
+    >>> action_velocity([1.0, 1.0, -0.5, 1.0], make_task(2)).round(6).tolist()
+    [4.242641, 4.242641, -1.5]
+    """
+    a = np.asarray(action, dtype=np.float64)
+    if a.ndim < 1 or a.shape[-1] != 4:
+        raise ValueError(f"action must have shape (..., 4) [vx, vy, ω, grip], got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"action must be finite, got {a}")
+    return np.stack(velocity(a[..., 0], a[..., 1], a[..., 2], task), axis=-1)
+
+
+def velocity(vx: Any, vy: Any, omega: Any, task: Task) -> tuple[Any, Any, Any]:
+    """The decoding formula of :func:`action_velocity`, on its three components: floats (the
+    env's per-step call) or arrays of one shape.
+
+    Returns
+    -------
+    tuple
+        ``(vx, vy, ω)`` scaled: ``(vx, vy) / max(||(vx, vy)||, 1) · max_speed`` and
+        ``ω · max_turn_rate``; NumPy scalars for float inputs.
+    """
+    norm = np.fmax(np.hypot(vx, vy), 1.0)
+    return vx / norm * task.max_speed, vy / norm * task.max_speed, omega * task.max_turn_rate
 
 
 def make_observation_space(task: Task) -> spaces.Dict:

@@ -32,6 +32,7 @@ from gymnasium import spaces
 from numpy.typing import NDArray
 
 from estimators.wrapper import belief_observation
+from parts_env.geometry import goal_distances
 from parts_env.task import Task
 
 __all__ = [
@@ -196,7 +197,7 @@ def potential(
     held = int(np.argmax(onehot)) if np.max(onehot, initial=0.0) > 0.5 else None
     parts = o[4 + p :].reshape(p, 2)
     goals = np.asarray(obs["desired_goal"], dtype=np.float64).reshape(p, 2)
-    dist = np.hypot(*(parts - goals).T)
+    dist = goal_distances(parts, goals)
     phi = -w_goal * float(dist.sum())
     unplaced = dist > task.goal_tol
     if held is None or not unplaced[held]:
