@@ -505,9 +505,9 @@ class NavigationController:
         gap = float(np.hypot(*offset)) - float(task.robot_part_contact[i])
         bearing_err = float(wrap_angle(math.atan2(offset[1], offset[0]) - pose[2]))
         if self._stalled(gap):
-            if self._start_detour(pose, parts, i, held=False):
-                along = self._follow_detour(pose, parts, None)
-                return along if along is not None else self._action(np.zeros(3), grip=False)
+            along = self._start_detour(pose, parts, i, held=False)
+            if along is not None:
+                return along
             self._abandon(i, "stall_engage")
             self._unwedge = UNWEDGE_STEPS
             self._escapes += 1
@@ -546,8 +546,7 @@ class NavigationController:
         # consistent with it (the robot's estimate shifted by the discrepancy)
         q = parts[held]
         gripper_pose = self._gripper_pose(pose, parts, held)
-        goal = task.goals_array[held]
-        dist = float(np.hypot(*(q - goal)))
+        dist = float(goal_distances(q, task.goals_array[held]))
         if dist <= self.release_fraction * task.goal_tol or self._on_goal:
             # released within the margin, or right after a step commanded onto the goal:
             # the belief of a carried part is no sharper than one step's actuation noise, so
@@ -566,9 +565,9 @@ class NavigationController:
                     break
             return self._action(np.array([*away, 0.0]), grip=False)
         if self._stalled(dist):
-            if self._start_detour(pose, parts, held, held=True):
-                along = self._follow_detour(pose, parts, held)
-                return along if along is not None else self._action(np.zeros(3), grip=True)
+            along = self._start_detour(pose, parts, held, held=True)
+            if along is not None:
+                return along
             if self._boost.get(held, 0) < MAX_BOOST:
                 # escape first, holding on: straight out of the pocket, exponents doubled
                 self._event("unwedge", held)
@@ -600,12 +599,14 @@ class NavigationController:
 
     def _start_detour(
         self, pose: NDArray[np.float64], parts: NDArray[np.float64], i: int, *, held: bool
-    ) -> bool:
+    ) -> NDArray[np.float32] | None:
         """On a stall of part ``i`` that has stalled before (since it was last placed), plan a
-        grid path (:mod:`baselines.detour`) and start following it; False when the option is
-        off, this is the part's first stall, or there is no path (or one of a single cell)."""
+        grid path (:mod:`baselines.detour`), start following it and return its first step (a
+        step in place, the gripper as it is, when that step already ends it); None when the
+        option is off, this is the part's first stall, or there is no path (or one of a single
+        cell)."""
         if not self.detour or self._boost.get(i, 0) < 1:
-            return False
+            return None
         if held:
             assert self._grasp_distance is not None
             path = plan_move(
@@ -616,11 +617,12 @@ class NavigationController:
         if path is None or len(path) < 2:
             # no path, or one with nothing to follow (the start is already at its end)
             self._event("no_detour", i)
-            return False
+            return None
         self._event("detour", i)
         self._boost[i] = min(self._boost.get(i, 0) + 1, MAX_BOOST)
         self._detour = _Detour("move" if held else "engage", i, path)
-        return True
+        along = self._follow_detour(pose, parts, i if held else None)
+        return along if along is not None else self._action(np.zeros(3), grip=held)
 
     def _follow_detour(
         self, pose: NDArray[np.float64], parts: NDArray[np.float64], held: int | None
