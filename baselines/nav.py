@@ -541,12 +541,10 @@ class NavigationController:
             self._event("move", held)
         assert self._grasp_distance is not None
         d = self._grasp_distance
-        heading = pose[2] + self._grasp_offset
         # the carried part where the estimate puts it; the law runs on the gripper pose
         # consistent with it (the robot's estimate shifted by the discrepancy)
-        q = parts[held]
         gripper_pose = self._gripper_pose(pose, parts, held)
-        dist = float(goal_distances(q, task.goals_array[held]))
+        dist = float(goal_distances(parts[held], task.goals_array[held]))
         if dist <= self.release_fraction * task.goal_tol or self._on_goal:
             # released within the margin, or right after a step commanded onto the goal:
             # the belief of a carried part is no sharper than one step's actuation noise, so
@@ -560,7 +558,7 @@ class NavigationController:
             # open and back straight away from the part in the same step: the actuation
             # noise of a robot left at grasp distance would bump the part it just placed
             for frac in (1.0, 0.5, 0.0):
-                away = -frac * task.step_length * heading_vector(heading)
+                away = -frac * task.step_length * heading_vector(gripper_pose[2])
                 if frac == 0.0 or self._clear(gripper_pose[:2] + away, parts, skip=held):
                     break
             return self._action(np.array([*away, 0.0]), grip=False)
