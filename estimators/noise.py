@@ -163,4 +163,6 @@ def mat_apply(
 
 def diag_or_none(mat: NDArray[np.floating]) -> FloatArray | None:
     """``mat``'s diagonal as a ``(1, 3, 1)`` array if ``mat`` is diagonal, else None."""
-    return np.diag(mat).reshape(1, 3, 1).copy() if _is_diag(mat) else None
+    if not _is_diag(mat):
+        return None
+    return np.asarray(np.diag(mat).reshape(1, 3, 1).copy(), dtype=np.float64)

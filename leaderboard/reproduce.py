@@ -1263,9 +1263,9 @@ def _crlb_samples(curves: Mapping[str, CrlbCurves]) -> list[str]:
                     str(int(c.steps[k])),
                     str(int(c.count[k])),
                     f"{100 * c.move_frac[k]:.0f} %",
-                    _g(c.rmse[k]),
-                    _g(c.full[k]),
-                    _g(c.seed[k]),
+                    _g(float(c.rmse[k])),
+                    _g(float(c.full[k])),
+                    _g(float(c.seed[k])),
                 ]
                 for k in pick
             ],
