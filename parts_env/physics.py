@@ -379,6 +379,35 @@ class World:
         self._radii_list = [float(task.robot_radius)] + [float(r) for r in task.radii]
         self._state: FloatArray | None = None
 
+    # ------------------------------------------------------------------ pickling
+    def __getstate__(self) -> dict[str, Any]:
+        """The world without its :mod:`pymunk.batch` buffers (cffi memory, not picklable).
+
+        The pymunk space pickles itself (bodies, shapes, joints, the collision handlers,
+        which are this world's bound methods, and the arbiters with their accumulated
+        impulses), so an unpickled world steps exactly as the original would
+        (``tests/test_rl_determinism.py``: a training run resumed from a checkpoint).
+        """
+        state = dict(self.__dict__)
+        for name in ("_batch", "_set_buf", "_ids_bytes", "_order", "_native", "_set_rows"):
+            state.pop(name, None)
+        state["_state"] = None
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        """Restore a pickled world; the batch buffers are rebuilt (a copied body gets a new
+        ``id``, so the native order is read again on the next :meth:`body_state`)."""
+        self.__dict__.update(state)
+        self._batch = pymunk.batch.Buffer()
+        self._ids_bytes = b""
+        self._order = np.zeros(0, dtype=int)
+        self._control_row = 0
+        self._native = np.zeros((0, 6))
+        self._set_rows = np.zeros((0, 6))
+        self._set_buf = pymunk.batch.Buffer()
+        self._body_ids = np.array([self.robot.id] + [b.id for b in self.part_bodies])
+        self._state = None
+
     # ------------------------------------------------------------------ callbacks
     def _key(self, arbiter: pymunk.Arbiter) -> tuple[int, int]:
         sa, sb = arbiter.shapes
