@@ -16,8 +16,14 @@ same table, used when PyYAML is missing).
 Outputs in ``--out DIR``: ``ALGO.zip`` (``ppo``, ``sac``, ``recurrentppo``) and its sidecar
 ``ALGO.json`` (algorithm, estimator, env settings, seed, steps, CPU time: what
 :func:`baselines.rl.policy.load_policy` needs), ``best/best_model.zip`` (+ sidecar: the best
-periodic evaluation), ``eval/evaluations.npz``, ``progress.csv`` and TensorBoard event files
-when ``tensorboard`` is importable.
+periodic evaluation), ``eval/evaluations.npz``, ``progress.csv``, TensorBoard event files
+when ``tensorboard`` is importable, and ``checkpoint/`` (the last checkpoint, every
+``--checkpoint-freq`` steps and at the end: :mod:`baselines.rl.checkpoint`).
+
+Reproducible and resumable: a run is a function of its settings and seed (bit-identical
+weights on the same torch version, thread count and CPU; ``tests/test_rl_determinism.py``),
+and ``--resume`` continues a killed run from its last checkpoint to ``--steps`` with the
+weights an unbroken run would have given (docs/RL.md, "Reproducible and resumable runs").
 
 Examples
 --------
@@ -25,6 +31,9 @@ Examples
 
     parts-bench train --algo ppo --parts 1 --noise medium --estimator opt-pf \\
         --shaping potential --steps 1000000 --seed 0 --out runs/ppo-p1
+    # killed? the same command with --resume continues from runs/ppo-p1/checkpoint
+    parts-bench train --algo ppo --parts 1 --noise medium --estimator opt-pf \\
+        --shaping potential --steps 1000000 --seed 0 --out runs/ppo-p1 --resume
     python -m baselines.rl.train --algo sac --her --parts 1 --steps 200000 --out runs/sac-p1
 """
 
@@ -38,6 +47,7 @@ import resource
 import shutil
 import sys
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -267,7 +277,7 @@ def make_env(
     return env
 
 
-def _progress_callback(total: int) -> Any:
+def _progress_callback(total: int, initial: int = 0) -> Any:
     from stable_baselines3.common.callbacks import BaseCallback
     from tqdm.auto import tqdm
 
@@ -279,7 +289,9 @@ def _progress_callback(total: int) -> Any:
             self.bar: Any = None
 
         def _on_training_start(self) -> None:
-            self.bar = tqdm(total=total, unit="step", dynamic_ncols=True, file=sys.stderr)
+            self.bar = tqdm(
+                total=total, initial=initial, unit="step", dynamic_ncols=True, file=sys.stderr
+            )
 
         def _on_step(self) -> bool:
             self.bar.update(self.training_env.num_envs)
@@ -364,6 +376,15 @@ class TrainConfig:
         Torch threads; stop after this much CPU time of this process (``vec_env="subproc"``
         workers are not counted; the sidecar records the steps taken); a progress bar; SB3's
         verbosity.
+    checkpoint_freq
+        Write ``out/checkpoint/`` at the first rollout boundary at least this many steps
+        after the last one, and at the end (0: never; :mod:`baselines.rl.checkpoint`).
+    resume
+        ``True``: continue the run from ``out/checkpoint`` up to ``steps`` (the settings
+        must be the checkpoint's; ``steps``, ``cpu_budget_s``, ``vec_env``, ``progress``,
+        ``verbose`` and ``checkpoint_freq`` may change); a path: that checkpoint folder (or
+        the run folder holding it). The result is the unbroken run's, bit for bit, when the
+        torch version, thread count and CPU are the same. ``False``: a fresh run.
     """
 
     algo: str = "ppo"
@@ -393,6 +414,8 @@ class TrainConfig:
     cpu_budget_s: float | None = None
     progress: bool = True
     verbose: int = 0
+    checkpoint_freq: int = 100_000
+    resume: bool | str | Path = False
 
     def __post_init__(self) -> None:
         if self.algo not in ("ppo", "sac"):
@@ -412,6 +435,14 @@ class TrainConfig:
             raise ValueError(f"vec_env must be 'dummy' or 'subproc', got {self.vec_env!r}")
         if self.n_envs is not None and self.n_envs < 1:
             raise ValueError(f"n_envs must be >= 1, got {self.n_envs}")
+        if self.checkpoint_freq < 0:
+            raise ValueError(
+                f"checkpoint_freq must be >= 0 (0: no checkpoints), got {self.checkpoint_freq}"
+            )
+        if not isinstance(self.resume, (bool, str, Path)) or self.resume == "":
+            raise ValueError(
+                f"resume must be True, False or a checkpoint path, got {self.resume!r}"
+            )
 
     @property
     def name(self) -> str:
@@ -459,10 +490,13 @@ def _settings(cfg: TrainConfig) -> _Settings:
     )
 
 
-def _vec_envs(cfg: TrainConfig, st: _Settings) -> tuple[Any, Any]:
+def _vec_envs(cfg: TrainConfig, st: _Settings, replayable: bool = False) -> tuple[Any, Any]:
     """The training envs (seeds ``seed + rank``) and the evaluation env (no shaping, no
-    curriculum: it runs the task itself)."""
+    curriculum: it runs the task itself); with ``replayable`` each env is wrapped in
+    :class:`~baselines.rl.checkpoint.ReplayableEnv` (it can be checkpointed mid-episode)."""
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+    from baselines.rl.checkpoint import ReplayableEnv
 
     env_kwargs: dict[str, Any] = dict(
         n_parts=cfg.n_parts,
@@ -478,13 +512,14 @@ def _vec_envs(cfg: TrainConfig, st: _Settings) -> tuple[Any, Any]:
 
     def factory(rank: int, training: bool) -> Callable[[], Any]:
         def _make() -> Any:
-            return make_env(
+            env = make_env(
                 **env_kwargs,
                 shaping=cfg.shaping if training else "none",
                 shaping_kwargs=st.shaping_kwargs,
                 seed=cfg.seed + rank,
                 preplaced=cfg.preplaced if training else 0.0,
             )
+            return ReplayableEnv(env) if replayable else env
 
         return _make
 
@@ -512,9 +547,11 @@ def _make_model(cfg: TrainConfig, st: _Settings, venv: Any, out_dir: Path) -> An
 
 
 def _callbacks(
-    cfg: TrainConfig, st: _Settings, eval_env: Any, out_dir: Path, cpu0: float
+    cfg: TrainConfig, st: _Settings, eval_env: Any, out_dir: Path, cpu0: float, initial: int = 0
 ) -> list[Any]:
-    """Periodic evaluation (best model kept), the progress bar and the CPU budget."""
+    """Periodic evaluation (best model kept), the progress bar (from ``initial`` steps) and
+    the CPU budget (counted from ``cpu0``, which a resumed run backdates by the checkpoint's
+    CPU time)."""
     from stable_baselines3.common.callbacks import EvalCallback
 
     callbacks: list[Any] = []
@@ -531,21 +568,59 @@ def _callbacks(
             )
         )
     if cfg.progress:
-        callbacks.append(_progress_callback(int(cfg.steps)))
+        callbacks.append(_progress_callback(int(cfg.steps), initial))
     if cfg.cpu_budget_s:
         callbacks.append(_budget_callback(float(cfg.cpu_budget_s), cpu0))
     return callbacks
 
 
+def _versions() -> dict[str, Any]:
+    """:func:`parts_env.provenance.versions` and those of SB3, sb3-contrib and torch."""
+    from parts_env.provenance import versions
+
+    out = dict(versions())
+    try:
+        from importlib import metadata
+
+        out["stable_baselines3"] = metadata.version("stable-baselines3")
+        out["sb3_contrib"] = metadata.version("sb3-contrib")
+        out["torch"] = metadata.version("torch")
+    except Exception:  # pragma: no cover - metadata missing
+        pass
+    return out
+
+
+def _hp_names(hp: dict[str, Any]) -> dict[str, Any]:
+    """Hyperparameters with classes named by their names, as the file gives them."""
+    return {k: (v.__name__ if isinstance(v, type) else v) for k, v in hp.items()}
+
+
+@dataclass
+class _Clock:
+    """CPU and wall time of a run over its segments (a resumed run adds the checkpoint's)."""
+
+    cpu0: float
+    wall0: float
+    cpu_before: float = 0.0
+    wall_before: float = 0.0
+    resumed_from: list[dict[str, Any]] = dataclasses.field(default_factory=list)
+
+    def elapsed(self) -> tuple[float, float]:
+        """``(cpu, wall)`` seconds of the run so far, earlier segments included."""
+        return (
+            self.cpu_before + _cpu_seconds() - self.cpu0,
+            self.wall_before + time.perf_counter() - self.wall0,
+        )
+
+
 def _sidecar(
-    cfg: TrainConfig, st: _Settings, model: Any, cpu: float, wall: float, out_dir: Path
+    cfg: TrainConfig, st: _Settings, model: Any, clock: _Clock, out_dir: Path
 ) -> dict[str, Any]:
     """The model's sidecar: what was trained, how, on which versions, and its evaluations."""
     import numpy as np
 
-    from parts_env.provenance import versions
-
-    hp = st.hp  # classes named by their names, as the file gives them
+    cpu, wall = clock.elapsed()
+    hp = st.hp
     meta: dict[str, Any] = {
         "format": 1,
         "algo": cfg.name,
@@ -572,23 +647,19 @@ def _sidecar(
         "cpu_budget_s": cfg.cpu_budget_s,
         "n_envs": st.n_envs,
         "vec_env": cfg.vec_env,
-        "hyperparams": {k: (v.__name__ if isinstance(v, type) else v) for k, v in hp.items()}
-        | {"policy": st.policy},
+        "hyperparams": _hp_names(hp) | {"policy": st.policy},
         "cpu_time_s": round(cpu, 1),
         # SubprocVecEnv workers are children of SB3's forkserver, not of this process
         "cpu_time_scope": "this process" if cfg.vec_env == "dummy" else "learner process only",
         "wall_time_s": round(wall, 1),
         "torch_threads": int(cfg.torch_threads),
-        "versions": versions(),
+        "checkpoint_freq": int(cfg.checkpoint_freq),
+        "versions": _versions(),
     }
-    try:
-        from importlib import metadata
-
-        meta["versions"]["stable_baselines3"] = metadata.version("stable-baselines3")
-        meta["versions"]["sb3_contrib"] = metadata.version("sb3-contrib")
-        meta["versions"]["torch"] = metadata.version("torch")
-    except Exception:  # pragma: no cover - metadata missing
-        pass
+    if clock.resumed_from:
+        # CPU and wall time count the segments up to each checkpoint resumed from, not the
+        # work a killed process did after its last checkpoint (the resumed run redid it)
+        meta["resumed_from"] = list(clock.resumed_from)
     evals = out_dir / "eval" / "evaluations.npz"
     if evals.is_file():
         data = np.load(evals)
@@ -604,7 +675,162 @@ def _sidecar(
     return meta
 
 
-def train(config: TrainConfig | None = None, /, **kwargs: Any) -> Path:
+#: The command-line option behind each entry of a run's identity (named when a checkpoint's
+#: identity differs from the resuming run's).
+_IDENTITY_OPTIONS: dict[str, str] = {
+    "algo": "--algo / --recurrent",
+    "her": "--her",
+    "n_parts": "--parts",
+    "difficulty": "--difficulty",
+    "noise": "--noise",
+    "noise_model": "--noise-model",
+    "estimator": "--estimator",
+    "estimator_kwargs": "--estimator-kwargs",
+    "seed": "--seed",
+    "n_envs": "--n-envs",
+    "max_episode_steps": "--max-episode-steps",
+    "reward_scale": "--reward-scale",
+    "shaping": "--shaping",
+    "shaping_kwargs": "--shaping-kwargs",
+    "preplaced": "--preplaced",
+    "policy": "--hyperparams",
+    "hyperparams": "--hyperparams / --hp",
+    "eval_freq": "--eval-freq",
+    "eval_episodes": "--eval-episodes",
+}
+
+
+def _identity(cfg: TrainConfig, st: _Settings) -> dict[str, Any]:
+    """What a run's weights depend on (as JSON values): a checkpoint resumes only into a run
+    with the same identity. ``steps``, the CPU budget, the vec env class (both give the same
+    weights), the progress bar, the verbosity and the checkpoint frequency are not in it."""
+    ident = {
+        "algo": cfg.name,
+        "her": bool(cfg.her),
+        "n_parts": cfg.n_parts,
+        "difficulty": cfg.difficulty,
+        "noise": cfg.noise,
+        "noise_model": cfg.noise_model,
+        "estimator": cfg.estimator,
+        "estimator_kwargs": st.est_kwargs,
+        "seed": cfg.seed,
+        "n_envs": st.n_envs,
+        "max_episode_steps": st.max_episode_steps,
+        "reward_scale": st.reward_scale,
+        "shaping": cfg.shaping,
+        "shaping_kwargs": st.shaping_kwargs,
+        "preplaced": cfg.preplaced,
+        "policy": st.policy,
+        "hyperparams": _hp_names(st.hp),
+        "eval_freq": cfg.eval_freq,
+        "eval_episodes": cfg.eval_episodes,
+    }
+    out: dict[str, Any] = json.loads(json.dumps(ident, sort_keys=True, default=str))
+    return out
+
+
+def _resume_point(cfg: TrainConfig, st: _Settings) -> tuple[Path, dict[str, Any]] | None:
+    """The checkpoint folder and its ``checkpoint.json`` to resume (None for a fresh run),
+    checked against this run (:func:`baselines.rl.checkpoint.check_resumable`)."""
+    if cfg.resume is False:
+        return None
+    from baselines.rl.checkpoint import check_resumable, find_checkpoint, read_checkpoint
+
+    folder = find_checkpoint(cfg.resume, Path(cfg.out))
+    meta = read_checkpoint(folder)
+    check_resumable(meta, _identity(cfg, st), int(cfg.steps), folder, _IDENTITY_OPTIONS)
+    now = {"torch_threads": int(cfg.torch_threads), "torch": _versions().get("torch")}
+    then = {"torch_threads": meta.get("torch_threads"), "torch": meta["versions"].get("torch")}
+    changed = [f"{k} {then[k]} -> {now[k]}" for k in now if then[k] != now[k]]
+    if changed:
+        warnings.warn(
+            f"resuming {str(folder)!r} with {', '.join(changed)}: the run goes on, but its "
+            "weights need not be bit-identical to an unbroken run's",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+    return folder, meta
+
+
+def _checkpointing(
+    cfg: TrainConfig,
+    st: _Settings,
+    objects: dict[str, Any],
+    clock: _Clock,
+    out_dir: Path,
+) -> Any:
+    """The callback that checkpoints ``objects`` (model, venv, eval_env, eval_callback) into
+    ``out_dir/checkpoint`` every ``cfg.checkpoint_freq`` steps."""
+    from baselines.rl.checkpoint import checkpoint_callback, write_checkpoint
+
+    model = objects["model"]
+    identity = _identity(cfg, st)
+
+    def write() -> None:
+        cpu, wall = clock.elapsed()
+        meta = {
+            "algo": cfg.name,
+            "steps": int(model.num_timesteps),
+            "steps_requested": int(cfg.steps),
+            "identity": identity,
+            "cpu_time_s": round(cpu, 3),
+            "wall_time_s": round(wall, 3),
+            "resumed_from": clock.resumed_from,
+            "torch_threads": int(cfg.torch_threads),
+            "vec_env": cfg.vec_env,
+            "versions": _versions(),
+        }
+        write_checkpoint(out_dir, meta=meta, **objects)
+
+    def on_error(message: str) -> None:
+        warnings.warn(f"checkpoints are off for this run: {message}", RuntimeWarning, stacklevel=2)
+
+    return checkpoint_callback(int(cfg.checkpoint_freq), int(model.num_timesteps), write, on_error)
+
+
+def _learn(
+    cfg: TrainConfig,
+    st: _Settings,
+    objects: dict[str, Any],
+    resume: tuple[Path, dict[str, Any]] | None,
+    extra: Sequence[Any],
+) -> _Clock:
+    """Restore the checkpoint (if resuming), then ``model.learn`` up to ``cfg.steps``."""
+    from stable_baselines3.common.callbacks import CallbackList, EvalCallback
+
+    from baselines.rl.checkpoint import restore_checkpoint, restore_progress_log
+
+    model, out_dir = objects["model"], Path(cfg.out)
+    clock = _Clock(cpu0=_cpu_seconds(), wall0=time.perf_counter())
+    if resume is not None:
+        meta = resume[1]
+        clock.cpu_before, clock.wall_before = float(meta["cpu_time_s"]), float(meta["wall_time_s"])
+        clock.resumed_from = [
+            *meta.get("resumed_from", []),
+            {"steps": int(meta["steps"]), "cpu_time_s": float(meta["cpu_time_s"])},
+        ]
+    done = int(resume[1]["steps"]) if resume is not None else 0
+    callbacks = _callbacks(
+        cfg, st, objects["eval_env"], out_dir, clock.cpu0 - clock.cpu_before, initial=done
+    )
+    eval_cb = next((c for c in callbacks if isinstance(c, EvalCallback)), None)
+    objects = {**objects, "eval_callback": eval_cb}
+    if resume is not None:
+        restore_checkpoint(resume[0], callbacks=callbacks, **objects)
+        restore_progress_log(resume[0], model)
+    if cfg.checkpoint_freq > 0:
+        callbacks.append(_checkpointing(cfg, st, objects, clock, out_dir))
+    model.learn(
+        total_timesteps=int(cfg.steps) - int(model.num_timesteps),
+        callback=CallbackList([*callbacks, *extra]),
+        reset_num_timesteps=resume is None,
+    )
+    return clock
+
+
+def train(
+    config: TrainConfig | None = None, /, *, callbacks: Sequence[Any] = (), **kwargs: Any
+) -> Path:
     """Train one model and save it with its sidecar; returns the model's path.
 
     Parameters
@@ -612,30 +838,37 @@ def train(config: TrainConfig | None = None, /, **kwargs: Any) -> Path:
     config : TrainConfig, optional
         The run; keyword arguments are :class:`TrainConfig` fields and replace the config's
         (``train(n_parts=2, steps=10_000)`` is ``train(TrainConfig(n_parts=2, steps=10_000))``).
+    callbacks : sequence of stable_baselines3 callbacks
+        Called after the built-in ones (evaluation, progress bar, CPU budget, checkpoints).
 
     Returns
     -------
     Path
         ``out/ALGO.zip``; its sidecar is ``out/ALGO.json`` (the best periodic evaluation's
         model, if any, is ``out/best/best_model.zip``).
+
+    Raises
+    ------
+    baselines.rl.checkpoint.CheckpointError
+        ``resume`` finds no checkpoint, or one written with other settings (a ValueError).
     """
     import torch
-    from stable_baselines3.common.callbacks import CallbackList
 
     cfg = dataclasses.replace(config, **kwargs) if config is not None else TrainConfig(**kwargs)
     st = _settings(cfg)
+    resume = _resume_point(cfg, st)
     torch.set_num_threads(int(cfg.torch_threads))
     out_dir = Path(cfg.out)
     out_dir.mkdir(parents=True, exist_ok=True)
-    venv, eval_env = _vec_envs(cfg, st)
-    model = _make_model(cfg, st, venv, out_dir)
-    cpu0, wall0 = _cpu_seconds(), time.perf_counter()
-    callbacks = _callbacks(cfg, st, eval_env, out_dir, cpu0)
-    model.learn(total_timesteps=int(cfg.steps), callback=CallbackList(callbacks))
-    venv.close()
-    eval_env.close()
-    cpu, wall = _cpu_seconds() - cpu0, time.perf_counter() - wall0
-    meta = _sidecar(cfg, st, model, cpu, wall, out_dir)
+    venv, eval_env = _vec_envs(cfg, st, replayable=cfg.checkpoint_freq > 0 or resume is not None)
+    try:
+        model = _make_model(cfg, st, venv, out_dir)
+        objects = {"model": model, "venv": venv, "eval_env": eval_env}
+        clock = _learn(cfg, st, objects, resume, callbacks)
+    finally:
+        venv.close()
+        eval_env.close()
+    meta = _sidecar(cfg, st, model, clock, out_dir)
     path = out_dir / f"{cfg.name}.zip"
     model.save(path)
     _write_json(path.with_suffix(".json"), meta)
@@ -728,6 +961,25 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
         "--eval-freq", type=int, default=25_000, help="evaluate every F steps (0: never)"
     )
     p.add_argument("--eval-episodes", type=int, default=10, help="episodes per evaluation")
+    p.add_argument(
+        "--checkpoint-freq",
+        type=int,
+        default=100_000,
+        metavar="N",
+        help="write DIR/checkpoint (weights, optimizer, replay buffer, envs, random streams) "
+        "every N steps, at a rollout boundary, and at the end (default 100000; 0: never)",
+    )
+    p.add_argument(
+        "--resume",
+        nargs="?",
+        const=True,
+        default=False,
+        metavar="CHECKPOINT",
+        help="continue a killed or finished run from DIR/checkpoint (or the CHECKPOINT folder) "
+        "up to --steps, with the same settings as the run that wrote it (they are checked). "
+        "Exact: the weights equal an unbroken run's on the same torch version, thread count "
+        "and CPU; work after the last checkpoint is redone",
+    )
 
 
 def _add_reward_arguments(p: argparse.ArgumentParser) -> None:
@@ -781,7 +1033,12 @@ def _add_algorithm_arguments(p: argparse.ArgumentParser) -> None:
         metavar="JSON",
         help="hyperparameter overrides, e.g. '{\"learning_rate\": 1e-4}'",
     )
-    p.add_argument("--torch-threads", type=int, default=1, help="torch threads (default 1)")
+    p.add_argument(
+        "--torch-threads",
+        type=int,
+        default=1,
+        help="torch threads (default 1; the weights depend on it)",
+    )
     p.add_argument(
         "--cpu-budget",
         type=float,
@@ -831,6 +1088,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         cpu_budget_s=args.cpu_budget,
         progress=not args.no_progress,
         verbose=args.verbose,
+        checkpoint_freq=args.checkpoint_freq,
+        resume=args.resume,
     )
     meta = json.loads(path.with_suffix(".json").read_text())
     summary = {k: meta[k] for k in ("label", "steps", "cpu_time_s", "wall_time_s")}
