@@ -383,10 +383,12 @@ class World:
     def __getstate__(self) -> dict[str, Any]:
         """The world without its :mod:`pymunk.batch` buffers (cffi memory, not picklable).
 
-        The pymunk space pickles itself (bodies, shapes, joints, the collision handlers,
-        which are this world's bound methods, and the arbiters with their accumulated
-        impulses), so an unpickled world steps exactly as the original would
-        (``tests/test_rl_determinism.py``: a training run resumed from a checkpoint).
+        The pymunk space pickles itself (bodies, shapes, joints and the collision handlers,
+        which are this world's bound methods). A world pickled right after a reset steps
+        exactly as the original would; one pickled while bodies touch does not (pymunk 7
+        does not pickle all of the solver's warm-start state: up to 0.16 units of drift in
+        a step at p = 2), so the training checkpoints pickle an env only at its reset and
+        replay the actions since (:class:`baselines.rl.checkpoint.ReplayableEnv`).
         """
         state = dict(self.__dict__)
         for name in ("_batch", "_set_buf", "_ids_bytes", "_order", "_native", "_set_rows"):
