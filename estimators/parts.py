@@ -199,6 +199,55 @@ def _push_moments_loops(
     return keep[:k], out[0, :k].copy(), out[1, :k].copy(), out[2, :k].copy()
 
 
+def _out_of_reach_loops(
+    mean: FloatArray,
+    cov: FloatArray,
+    idx: NDArray[np.intp],
+    x: FloatArray,
+    cov_x: FloatArray,
+    radius: float,
+    radii: FloatArray,
+    floor: float,
+) -> bool:
+    """Whether no part of ``idx`` can pass the near test of
+    :meth:`PartsTracker._push_terms_numpy`, ``dist − contact < 6·sqrt(nᵀP n + nᵀC_x n +
+    floor)``, by a bound that needs no contact normal: the variance of a 2 × 2 covariance
+    ``C`` along any unit vector is at most ``max(C₀₀, C₁₁) + |C₀₁ + C₁₀|/2``. A relative
+    margin of 1e-6 (and 1e-12 absolute) covers the round-off of both sides; a NaN anywhere
+    answers False, so the full test runs.
+
+    Parameters
+    ----------
+    mean : (p, 2) ndarray
+    cov : (p, 2, 2) ndarray
+    idx : (k,) int ndarray
+        The parts tested.
+    x : (2,) ndarray
+        The pusher's mean.
+    cov_x : (2, 2) ndarray
+    radius : float
+        The pusher's radius.
+    radii : (p,) ndarray
+    floor : float
+        The variance floor added to the pusher's variance.
+    """
+    bound_p = max(cov_x[0, 0], cov_x[1, 1]) + 0.5 * abs(cov_x[0, 1] + cov_x[1, 0]) + floor
+    for k in range(idx.shape[0]):
+        j = idx[k]
+        c = cov[j]
+        bound_b = max(c[0, 0], c[1, 1]) + 0.5 * abs(c[0, 1] + c[1, 0])
+        reach = 6.0 * math.sqrt((bound_b + bound_p) * (1.0 + 1e-6)) + 1e-12
+        gap = math.hypot(mean[j, 0] - x[0], mean[j, 1] - x[1]) - (radius + radii[j])
+        if not gap >= reach:
+            return False
+    return True
+
+
+def _reach_kernel() -> tuple[Any, ...] | None:
+    """The compiled :func:`_out_of_reach_loops`, or None without numba."""
+    return compiled(_out_of_reach_loops)
+
+
 def _push_kernels() -> tuple[Any, ...] | None:
     """The compiled ``(_push_near_loops, _push_moments_loops)``, or None without numba."""
     return compiled(_push_near_loops, _push_moments_loops)
@@ -419,7 +468,7 @@ class PartsTracker:
     ) -> None:
         """Apply the push of a disk at ``x`` (belief ``N(x, cov_x)``) to the parts ``which``."""
         idx = np.flatnonzero(which)
-        if idx.size == 0:
+        if idx.size == 0 or self._out_of_reach(x, cov_x, radius, idx):
             return
         kernels = _push_kernels()
         if kernels is None:
@@ -428,6 +477,17 @@ class PartsTracker:
             terms = self._push_terms_compiled(kernels, x, cov_x, radius, idx)
         if terms is not None:
             self._apply_pushes(*terms)
+
+    def _out_of_reach(
+        self, x: FloatArray, cov_x: FloatArray, radius: float, idx: NDArray[np.intp]
+    ) -> bool:
+        """Whether every part of ``idx`` certainly fails the push stage's near test
+        (:func:`_out_of_reach_loops`, compiled when numba is installed), so that
+        :meth:`_push_terms_numpy` and :meth:`_push_terms_compiled` would return None and
+        skipping them leaves every bit of the beliefs as it was."""
+        kernels = _reach_kernel()
+        fn = _out_of_reach_loops if kernels is None else kernels[0]
+        return bool(fn(self.mean, self.cov, idx, x, cov_x, radius, self.radii, self.variance_floor))
 
     def _push_geometry(
         self, x: FloatArray, cov_x: FloatArray, radius: float, idx: NDArray[np.intp]

@@ -329,3 +329,47 @@ def test_push_terms_compiled_equal_numpy_on_random_states() -> None:
             for r, f in zip(ref, fast, strict=True):
                 assert r.dtype == f.dtype and r.tobytes() == f.tobytes()
     assert moved > 500
+
+
+def test_out_of_reach_only_skips_pushes_that_would_do_nothing() -> None:
+    """The push stage's shortcut: wherever :meth:`PartsTracker._out_of_reach` says every part
+    is out of reach, the near test itself finds none (the reference returns None), on random
+    states that put parts just outside and just inside 6 sds of contact; the shortcut fires
+    often enough to matter, and the compiled bound decides as its Python source does."""
+    task = make_task(6, noise="high")
+    tr = PartsTracker(task)
+    rng = np.random.default_rng(43)
+    kernels = parts_module._reach_kernel()
+    skipped = near_misses = 0
+    for _ in range(4000):
+        x = rng.uniform(5.0, 25.0, 2)
+        a = rng.normal(size=(6, 2, 2)) * rng.choice([1e-4, 0.05, 0.5], size=(6, 1, 1))
+        tr.cov = a @ np.swapaxes(a, 1, 2)
+        b = rng.normal(size=(2, 2)) * rng.choice([1e-4, 0.1])
+        cov_x = b @ b.T
+        # distances around the reach: contact + 6 sd along a random direction, scaled
+        sd = np.sqrt(np.linalg.eigvalsh(tr.cov)[:, 1] + np.linalg.eigvalsh(cov_x)[1])
+        ang = rng.uniform(0, 2 * np.pi, 6)
+        reach = 0.7 + tr.radii + 6.0 * sd * rng.uniform(0.9, 1.6, 6)
+        tr.mean = x + reach[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+        idx = np.flatnonzero(rng.random(6) < 0.8)
+        if not idx.size:
+            continue
+        out = tr._out_of_reach(x, cov_x, 0.7, idx)
+        src = parts_module._out_of_reach_loops(
+            tr.mean, tr.cov, idx, x, cov_x, 0.7, tr.radii, tr.variance_floor
+        )
+        assert out == src
+        if kernels is not None:
+            fast = kernels[0](tr.mean, tr.cov, idx, x, cov_x, 0.7, tr.radii, tr.variance_floor)
+            assert bool(fast) == src
+        ref = tr._push_terms_numpy(x, cov_x, 0.7, idx)
+        if out:
+            skipped += 1
+            assert ref is None
+        elif ref is None:
+            near_misses += 1  # the bound is conservative: the full test runs and finds none
+    assert skipped > 300 and near_misses > 100
+    # a NaN belief is never skipped (the full test decides)
+    tr.mean[0] = np.nan
+    assert not tr._out_of_reach(np.zeros(2), np.eye(2), 0.7, np.arange(6))
