@@ -248,6 +248,62 @@ def _reach_kernel() -> tuple[Any, ...] | None:
     return compiled(_out_of_reach_loops)
 
 
+def _medians_explained_loops(
+    buf: FloatArray,
+    idx: NDArray[np.intp],
+    mean: FloatArray,
+    cov: FloatArray,
+    scale: FloatArray,
+    threshold: float,
+) -> bool:
+    """Whether the window median of every part of ``idx`` lies certainly within the
+    lost-track threshold, ``dᵀ (scale + P)⁻¹ d < threshold · (1 − 1e-6)`` with ``d`` the
+    median minus the mean, by the 2 × 2 closed form. That is 1e-6 (relative) inside the
+    batched test's ``threshold · (1 − 1e-9)``. A covariance that is not safely positive
+    definite (``det ≤ 1e-4 · C₀₀ C₁₁``, a correlation above 0.99995, where the closed form
+    could lose accuracy) or a NaN answers False, so the exact test runs.
+
+    Parameters
+    ----------
+    buf : (p, w, 2) ndarray
+        The readings' windows (any order: the median sorts).
+    idx : (k,) int ndarray
+        The parts with a full window.
+    mean : (p, 2) ndarray
+    cov : (p, 2, 2) ndarray
+    scale : (2, 2) ndarray
+        The median's covariance, ``π/2 · R / w``.
+    threshold : float
+    """
+    w = buf.shape[1]
+    limit = threshold * (1.0 - 1e-6)
+    col = np.empty(w)
+    for k in range(idx.shape[0]):
+        j = idx[k]
+        d = np.empty(2)
+        for a in range(2):
+            for r in range(w):
+                col[r] = buf[j, r, a]
+            col.sort()
+            med = col[w // 2] if w % 2 else (col[w // 2 - 1] + col[w // 2]) / 2.0
+            d[a] = med - mean[j, a]
+        c00 = scale[0, 0] + cov[j, 0, 0]
+        c11 = scale[1, 1] + cov[j, 1, 1]
+        c01 = 0.5 * ((scale[0, 1] + cov[j, 0, 1]) + (scale[1, 0] + cov[j, 1, 0]))
+        det = c00 * c11 - c01 * c01
+        if not (c00 > 0.0 and c11 > 0.0 and det > 1e-4 * (c00 * c11)):
+            return False
+        d2 = (c11 * d[0] * d[0] - 2.0 * c01 * d[0] * d[1] + c00 * d[1] * d[1]) / det
+        if not d2 < limit:
+            return False
+    return True
+
+
+def _explained_kernel() -> tuple[Any, ...] | None:
+    """The compiled :func:`_medians_explained_loops`, or None without numba."""
+    return compiled(_medians_explained_loops)
+
+
 def _push_kernels() -> tuple[Any, ...] | None:
     """The compiled ``(_push_near_loops, _push_moments_loops)``, or None without numba."""
     return compiled(_push_near_loops, _push_moments_loops)
@@ -636,6 +692,15 @@ class PartsTracker:
             w = (nu + 2.0) / (nu + d2)
         return um, uc
 
+    def _all_explained(self, idx: NDArray[np.intp]) -> bool:
+        """Whether every window median of the parts ``idx`` is certainly explained by its
+        belief (:func:`_medians_explained_loops`, compiled when numba is installed): then
+        the batched test below would pass no part on, and skipping it changes nothing."""
+        kernels = _explained_kernel()
+        fn = _medians_explained_loops if kernels is None else kernels[0]
+        scale = MEDIAN_EFFICIENCY * self.r / (self.lost_after + 2)
+        return bool(fn(self._lost_buf, idx, self.mean, self.cov, scale, LOST_NIS_WINDOW))
+
     def _lost_track(self, z: FloatArray) -> None:
         """Re-initialise a part whose last ``lost_after + 2`` readings have a median that the
         belief does not explain (module docstring).
@@ -650,7 +715,7 @@ class PartsTracker:
         self._lost_pos = (self._lost_pos + 1) % window
         np.minimum(self._lost_count + 1, window, out=self._lost_count)
         idx = np.flatnonzero(self._lost_count == window)
-        if not idx.size:
+        if not idx.size or self._all_explained(idx):
             return
         med_all = _median_axis1(self._lost_buf[idx])
         cov_all = MEDIAN_EFFICIENCY * self.r / window + self.cov[idx]

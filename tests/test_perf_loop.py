@@ -373,3 +373,50 @@ def test_out_of_reach_only_skips_pushes_that_would_do_nothing() -> None:
     # a NaN belief is never skipped (the full test decides)
     tr.mean[0] = np.nan
     assert not tr._out_of_reach(np.zeros(2), np.eye(2), 0.7, np.arange(6))
+
+
+def test_medians_explained_only_skips_windows_the_exact_test_passes() -> None:
+    """The lost-track shortcut: wherever :func:`_medians_explained_loops` says every full
+    window's median is explained, the batched test of :meth:`PartsTracker._lost_track`
+    flags no part, on random windows whose medians sit just inside and just outside the
+    threshold (and strongly correlated beliefs); the compiled kernel decides as its Python
+    source does, and the shortcut fires often."""
+    task = make_task(6, noise="medium")
+    tr = PartsTracker(task)
+    rng = np.random.default_rng(47)
+    kernels = parts_module._explained_kernel()
+    w = tr.lost_after + 2
+    scale = parts_module.MEDIAN_EFFICIENCY * tr.r / w
+    thr = parts_module.LOST_NIS_WINDOW
+    skipped = flagged = 0
+    for trial in range(3000):
+        a = rng.normal(size=(6, 2, 2)) * rng.choice([1e-3, 0.05, 0.5], size=(6, 1, 1))
+        cov = a @ np.swapaxes(a, 1, 2)
+        if trial % 10 == 0:  # nearly singular beliefs
+            v = rng.normal(size=(6, 2, 1))
+            cov = v @ np.swapaxes(v, 1, 2) + 1e-12 * np.eye(2)
+        mean = rng.uniform(5.0, 25.0, (6, 2))
+        # windows centred so that the median's NIS is near the threshold
+        c = scale + cov
+        dirs = rng.normal(size=(6, 2))
+        q = np.einsum("ni,nij,nj->n", dirs, np.linalg.inv(c), dirs)
+        shift = dirs * np.sqrt(thr * rng.uniform(0.6, 1.1, 6) / q)[:, None]
+        buf = mean[:, None, :] + shift[:, None, :] + rng.normal(scale=1e-3, size=(6, w, 2))
+        idx = np.flatnonzero(rng.random(6) < 0.8)
+        if not idx.size:
+            continue
+        src = parts_module._medians_explained_loops(buf, idx, mean, cov, scale, thr)
+        if kernels is not None:
+            assert bool(kernels[0](buf, idx, mean, cov, scale, thr)) == src
+        med = parts_module._median_axis1(buf[idx])
+        d2 = parts_module._mahalanobis2(med - mean[idx], scale + cov[idx])
+        exact_flags = bool(np.any(d2 > thr * (1.0 - 1e-9)))
+        if src:
+            skipped += 1
+            assert not exact_flags
+        flagged += exact_flags
+    assert skipped > 200 and flagged > 200
+    nan_buf = np.full((6, w, 2), np.nan)
+    assert not parts_module._medians_explained_loops(
+        nan_buf, np.arange(6), np.zeros((6, 2)), np.broadcast_to(np.eye(2), (6, 2, 2)), scale, thr
+    )
