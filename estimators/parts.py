@@ -199,6 +199,111 @@ def _push_moments_loops(
     return keep[:k], out[0, :k].copy(), out[1, :k].copy(), out[2, :k].copy()
 
 
+def _out_of_reach_loops(
+    mean: FloatArray,
+    cov: FloatArray,
+    idx: NDArray[np.intp],
+    x: FloatArray,
+    cov_x: FloatArray,
+    radius: float,
+    radii: FloatArray,
+    floor: float,
+) -> bool:
+    """Whether no part of ``idx`` can pass the near test of
+    :meth:`PartsTracker._push_terms_numpy`, ``dist − contact < 6·sqrt(nᵀP n + nᵀC_x n +
+    floor)``, by a bound that needs no contact normal: the variance of a 2 × 2 covariance
+    ``C`` along any unit vector is at most ``max(C₀₀, C₁₁) + |C₀₁ + C₁₀|/2``. A relative
+    margin of 1e-6 (and 1e-12 absolute) covers the round-off of both sides; a NaN anywhere
+    answers False, so the full test runs.
+
+    Parameters
+    ----------
+    mean : (p, 2) ndarray
+    cov : (p, 2, 2) ndarray
+    idx : (k,) int ndarray
+        The parts tested.
+    x : (2,) ndarray
+        The pusher's mean.
+    cov_x : (2, 2) ndarray
+    radius : float
+        The pusher's radius.
+    radii : (p,) ndarray
+    floor : float
+        The variance floor added to the pusher's variance.
+    """
+    bound_p = max(cov_x[0, 0], cov_x[1, 1]) + 0.5 * abs(cov_x[0, 1] + cov_x[1, 0]) + floor
+    for k in range(idx.shape[0]):
+        j = idx[k]
+        c = cov[j]
+        bound_b = max(c[0, 0], c[1, 1]) + 0.5 * abs(c[0, 1] + c[1, 0])
+        reach = 6.0 * math.sqrt((bound_b + bound_p) * (1.0 + 1e-6)) + 1e-12
+        gap = math.hypot(mean[j, 0] - x[0], mean[j, 1] - x[1]) - (radius + radii[j])
+        if not gap >= reach:
+            return False
+    return True
+
+
+def _reach_kernel() -> tuple[Any, ...] | None:
+    """The compiled :func:`_out_of_reach_loops`, or None without numba."""
+    return compiled(_out_of_reach_loops)
+
+
+def _medians_explained_loops(
+    buf: FloatArray,
+    idx: NDArray[np.intp],
+    mean: FloatArray,
+    cov: FloatArray,
+    scale: FloatArray,
+    threshold: float,
+) -> bool:
+    """Whether the window median of every part of ``idx`` lies certainly within the
+    lost-track threshold, ``dᵀ (scale + P)⁻¹ d < threshold · (1 − 1e-6)`` with ``d`` the
+    median minus the mean, by the 2 × 2 closed form. That is 1e-6 (relative) inside the
+    batched test's ``threshold · (1 − 1e-9)``. A covariance that is not safely positive
+    definite (``det ≤ 1e-4 · C₀₀ C₁₁``, a correlation above 0.99995, where the closed form
+    could lose accuracy) or a NaN answers False, so the exact test runs.
+
+    Parameters
+    ----------
+    buf : (p, w, 2) ndarray
+        The readings' windows (any order: the median sorts).
+    idx : (k,) int ndarray
+        The parts with a full window.
+    mean : (p, 2) ndarray
+    cov : (p, 2, 2) ndarray
+    scale : (2, 2) ndarray
+        The median's covariance, ``π/2 · R / w``.
+    threshold : float
+    """
+    w = buf.shape[1]
+    limit = threshold * (1.0 - 1e-6)
+    col = np.empty(w)
+    for k in range(idx.shape[0]):
+        j = idx[k]
+        d = np.empty(2)
+        for a in range(2):
+            for r in range(w):
+                col[r] = buf[j, r, a]
+            col.sort()
+            med = col[w // 2] if w % 2 else (col[w // 2 - 1] + col[w // 2]) / 2.0
+            d[a] = med - mean[j, a]
+        c00 = scale[0, 0] + cov[j, 0, 0]
+        c11 = scale[1, 1] + cov[j, 1, 1]
+        c01 = 0.5 * ((scale[0, 1] + cov[j, 0, 1]) + (scale[1, 0] + cov[j, 1, 0]))
+        det = c00 * c11 - c01 * c01
+        if not (c00 > 0.0 and c11 > 0.0 and det > 1e-4 * (c00 * c11)):
+            return False
+        d2 = (c11 * d[0] * d[0] - 2.0 * c01 * d[0] * d[1] + c00 * d[1] * d[1]) / det
+        if not d2 < limit:
+            return False
+    return True
+
+
+def _explained_kernel() -> tuple[Any, ...] | None:
+    """The compiled :func:`_medians_explained_loops`, or None without numba."""
+    return compiled(_medians_explained_loops)
+
+
 def _push_kernels() -> tuple[Any, ...] | None:
     """The compiled ``(_push_near_loops, _push_moments_loops)``, or None without numba."""
     return compiled(_push_near_loops, _push_moments_loops)
@@ -419,7 +524,7 @@ class PartsTracker:
     ) -> None:
         """Apply the push of a disk at ``x`` (belief ``N(x, cov_x)``) to the parts ``which``."""
         idx = np.flatnonzero(which)
-        if idx.size == 0:
+        if idx.size == 0 or self._out_of_reach(x, cov_x, radius, idx):
             return
         kernels = _push_kernels()
         if kernels is None:
@@ -428,6 +533,17 @@ class PartsTracker:
             terms = self._push_terms_compiled(kernels, x, cov_x, radius, idx)
         if terms is not None:
             self._apply_pushes(*terms)
+
+    def _out_of_reach(
+        self, x: FloatArray, cov_x: FloatArray, radius: float, idx: NDArray[np.intp]
+    ) -> bool:
+        """Whether every part of ``idx`` certainly fails the push stage's near test
+        (:func:`_out_of_reach_loops`, compiled when numba is installed), so that
+        :meth:`_push_terms_numpy` and :meth:`_push_terms_compiled` would return None and
+        skipping them leaves every bit of the beliefs as it was."""
+        kernels = _reach_kernel()
+        fn = _out_of_reach_loops if kernels is None else kernels[0]
+        return bool(fn(self.mean, self.cov, idx, x, cov_x, radius, self.radii, self.variance_floor))
 
     def _push_geometry(
         self, x: FloatArray, cov_x: FloatArray, radius: float, idx: NDArray[np.intp]
@@ -576,6 +692,15 @@ class PartsTracker:
             w = (nu + 2.0) / (nu + d2)
         return um, uc
 
+    def _all_explained(self, idx: NDArray[np.intp]) -> bool:
+        """Whether every window median of the parts ``idx`` is certainly explained by its
+        belief (:func:`_medians_explained_loops`, compiled when numba is installed): then
+        the batched test below would pass no part on, and skipping it changes nothing."""
+        kernels = _explained_kernel()
+        fn = _medians_explained_loops if kernels is None else kernels[0]
+        scale = MEDIAN_EFFICIENCY * self.r / (self.lost_after + 2)
+        return bool(fn(self._lost_buf, idx, self.mean, self.cov, scale, LOST_NIS_WINDOW))
+
     def _lost_track(self, z: FloatArray) -> None:
         """Re-initialise a part whose last ``lost_after + 2`` readings have a median that the
         belief does not explain (module docstring).
@@ -590,7 +715,7 @@ class PartsTracker:
         self._lost_pos = (self._lost_pos + 1) % window
         np.minimum(self._lost_count + 1, window, out=self._lost_count)
         idx = np.flatnonzero(self._lost_count == window)
-        if not idx.size:
+        if not idx.size or self._all_explained(idx):
             return
         med_all = _median_axis1(self._lost_buf[idx])
         cov_all = MEDIAN_EFFICIENCY * self.r / window + self.cov[idx]
