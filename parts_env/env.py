@@ -15,7 +15,7 @@ from parts_env.arrangement import Layout, sample_goals, sample_layout, validate_
 from parts_env.geometry import goal_distances, wrap_angle_scalar
 from parts_env.metrics import success
 from parts_env.physics import CONTACT_KINDS, PhysicsParams, StepEvents, World
-from parts_env.spaces import action_space, make_observation_space, velocity
+from parts_env.spaces import action_space, make_observation_space, velocity_scalar
 from parts_env.task import MOVED_FIELDS, Task, make_task, unknown_fields_error
 
 __all__ = [
@@ -51,6 +51,9 @@ def side_stream(seed: int) -> np.random.SeedSequence:
     ``parts-bench episode --seed``)."""
     return np.random.SeedSequence(seed, spawn_key=(len(ENV_STREAMS),))
 
+
+#: Steps of standard draws a stream prefetches (``PartsRearrangeEnv._draw``).
+_DRAW_BLOCK = 64
 
 #: Reward options of :class:`PartsRearrangeEnv`.
 REWARD_TYPES: tuple[str, ...] = ("dense", "sparse")
@@ -273,7 +276,9 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
         self._meas_L = _psd_sqrt(task.meas_cov)
         self._part_L = _psd_sqrt(task.part_meas_cov)
         self._proc_L = _psd_sqrt(task.proc_cov)
-        self._proc_L_rows = self._proc_L.tolist()
+        self._proc_L_rows: list[tuple[float, float, float]] = [
+            (float(a), float(b), float(c)) for a, b, c in self._proc_L.tolist()
+        ]
         self._exact = task.meas_var == 0 and task.meas_var_heading == 0
         # one matrix maps the reading's standard draws to its noise (block diagonal)
         p = task.n_parts
@@ -281,15 +286,36 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
         self._noise_L[:3, :3] = self._meas_L
         for j in range(p):
             self._noise_L[3 + 2 * j : 5 + 2 * j, 3 + 2 * j : 5 + 2 * j] = self._part_L
-        self._xy_rows = np.r_[0, 1, 3 : 3 + 2 * p]
+        # (state row, state column, noise index) of each reading x, y, x1, y1, ...
+        self._xy_map: list[tuple[int, int, int]] = [
+            (r, c, 2 * r + c - 1 + (r > 0)) for r in range(1 + p) for c in (1, 2)
+        ]
+        # a diagonal noise matrix's product, as Python floats (see _observe)
+        diagonal = np.count_nonzero(self._noise_L - np.diag(np.diag(self._noise_L))) == 0
+        self._noise_diag: list[float] | None = np.diag(self._noise_L).tolist() if diagonal else None
         self._lo = np.asarray(task.sensor_low, dtype=float)
         self._hi = np.asarray(task.sensor_high, dtype=float)
+        lox, loy = (float(v) for v in self._lo)
+        hix, hiy = (float(v) for v in self._hi)
+        self._lo_xy, self._hi_xy = (lox, loy), (hix, hiy)
+        # the readings are clipped in Python floats when that is numpy's clip to the bit: a
+        # tie with a bound keeps the reading, which is the bound's bits unless the bound is 0
+        self._clip_py = lox < hix and loy < hiy and 0.0 not in (lox, loy, hix, hiy)
+        # the observation's gripper flag and held one-hot, by held part (None last)
+        self._onehots: list[list[float]] = [
+            [1.0 if i == j else 0.0 for i in range(p)] for j in range(p + 1)
+        ]
+        # step's reward is compute_reward's, computed without its input checks unless a
+        # subclass overrides compute_reward
+        self._own_reward = type(self).compute_reward is PartsRearrangeEnv.compute_reward
+        self._goals64 = np.zeros(2 * p)
         self._world: World | None = None
         self._goals_flat = np.zeros(2 * task.n_parts, dtype=np.float32)
         self._elapsed = 0
         self._layout_rng: np.random.Generator | None = None
         self._meas_rng = np.random.default_rng(0)
         self._act_rng = np.random.default_rng(0)
+        self._drawn: dict[str, list[list[float]]] = {}  # _draws' prefetched rows, by stream
         self._overlay: Any = None
         self._caption: str | None = None
         self._renderer: Any = None
@@ -312,6 +338,7 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
         self._layout_rng = np.random.default_rng(layout_ss)
         self._meas_rng = np.random.default_rng(meas_ss)
         self._act_rng = np.random.default_rng(act_ss)
+        self._drawn = {}
         base = self.base_task
         layout_opt = options.get("layout")
         if layout_opt is not None:
@@ -326,6 +353,7 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
             layout = sample_layout(base, self._layout_rng, goals=goals)
         self.task = base.replace(goals=tuple((float(x), float(y)) for x, y in layout.goals))
         self._goals_flat = np.asarray(layout.goals, dtype=np.float32).reshape(-1)
+        self._goals64 = self._goals_flat.astype(np.float64)
         self._world = World(self.task, layout.robot, layout.parts, self.physics_params)
         self._elapsed = 0
         parts = self._world.part_positions()
@@ -343,17 +371,33 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
             raise RuntimeError("call reset() before step()")
         ax, ay, aw, grip = self._check_action(action)
         task = self.task
-        vx, vy, omega = velocity(ax, ay, aw, task)
-        z = self._act_rng.standard_normal(3).tolist()
-        eta = [sum(lij * zj for lij, zj in zip(row, z, strict=True)) for row in self._proc_L_rows]
-        events = world.step((float(vx), float(vy)), float(omega), eta, grip > 0.0)
+        vx, vy, omega = velocity_scalar(ax, ay, aw, task.max_speed, task.max_turn_rate)
+        z0, z1, z2 = self._draw("actuation")
+        # eta = proc_L @ z, each row summed by the builtin sum (its float summation, as before)
+        e0, e1, e2 = [sum((l0 * z0, l1 * z1, l2 * z2)) for l0, l1, l2 in self._proc_L_rows]
+        # World.step's conversions are done: the world takes the perturbed velocity directly
+        tau = world.task.tau
+        grip_events = world._apply_grip(grip > 0.0)
+        events = world._advance(vx + e0 / tau, vy + e1 / tau, omega + e2 / tau, grip_events)
         self._elapsed += 1
-        parts = world.part_positions()
-        terminated = success(parts, self.task)
+        terminated = self._success()
         truncated = (not terminated) and self._elapsed >= task.max_episode_steps
         obs, saturated = self._observe()
-        info = self._info(events, terminated, saturated)
-        reward = float(self.compute_reward(obs["achieved_goal"], obs["desired_goal"], info))
+        c = events.contacts
+        info = {  # _info's dict; the events are this step's own (no copies needed)
+            "is_success": terminated,
+            "contacts": c,
+            "touched": events.touched,
+            "grasped": events.grasped,
+            "grasp_failed": events.grasp_failed,
+            "grasp_touch": events.grasp_touch,
+            "saturated": saturated,
+            "cost": float(c["robot_part"] + c["held_part"] + c["part_part"]),
+        }
+        if self._own_reward:
+            reward = self._reward(obs["observation"])
+        else:
+            reward = float(self.compute_reward(obs["achieved_goal"], obs["desired_goal"], info))
         if self.render_mode == "human":
             self.render()
         return obs, reward, terminated, truncated, info
@@ -451,66 +495,209 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
 
     def _check_action(self, action: ArrayLike) -> list[float]:
         """The action as four Python floats ``[vx, vy, ω, grip]``, or a ``ValueError``."""
-        a = np.asarray(action)
-        if a.dtype.kind not in "fiu":
-            raise ValueError(
-                f"action must be a real float array of shape (4,), got dtype {a.dtype}"
-            )
-        if a.shape != (4,):
-            raise ValueError(
-                f"action must have shape (4,) (vx, vy, omega, grip), got shape {a.shape}"
-            )
-        vals = [float(x) for x in a.tolist()]
+        if type(action) is np.ndarray and action.shape == (4,) and action.dtype.char in "fd":
+            vals: list[float] = action.tolist()  # Python floats already (float32 exactly)
+        else:
+            a = np.asarray(action)
+            if a.dtype.kind not in "fiu":
+                raise ValueError(
+                    f"action must be a real float array of shape (4,), got dtype {a.dtype}"
+                )
+            if a.shape != (4,):
+                raise ValueError(
+                    f"action must have shape (4,) (vx, vy, omega, grip), got shape {a.shape}"
+                )
+            vals = [float(x) for x in a.tolist()]
+        a0, a1, a2, a3 = vals
         # NaN fails every comparison: -1 <= x <= 1 is False for it, as for values outside
-        if not all(-1.0 <= x <= 1.0 for x in vals):
-            if any(math.isnan(x) for x in vals):
-                raise ValueError(f"action must be finite, got {vals}")
-            raise ValueError(
-                f"action must lie in [-1, 1] (the action space), got {vals}; "
-                "wrap the env in gymnasium.wrappers.ClipAction to clip"
-            )
-        return vals
+        if -1.0 <= a0 <= 1.0 and -1.0 <= a1 <= 1.0 and -1.0 <= a2 <= 1.0 and -1.0 <= a3 <= 1.0:
+            return vals
+        if any(math.isnan(x) for x in vals):
+            raise ValueError(f"action must be finite, got {vals}")
+        raise ValueError(
+            f"action must lie in [-1, 1] (the action space), got {vals}; "
+            "wrap the env in gymnasium.wrappers.ClipAction to clip"
+        )
+
+    def _draw(self, stream: str) -> list[float]:
+        """This step's standard draws of a stream, as the per-step call would give them.
+
+        ``"actuation"``: ``_act_rng.standard_normal(3)``; ``"sensor"``:
+        ``_meas_rng.standard_normal(3 + 2p)``, or for ``noise_model="student_t"``
+        ``_meas_rng.standard_t(dof, 3 + 2p) * sqrt((dof - 2) / dof)``. They are drawn
+        :data:`_DRAW_BLOCK` steps at a time: numpy's generators fill an array element by
+        element from the bit stream, so row ``k`` of one ``(K, n)`` draw is the ``k``-th of
+        ``K`` draws of ``n`` (the generator's own state runs up to a block ahead; the stream
+        is the episode's alone, and ``reset`` starts new ones).
+
+        Returns
+        -------
+        list of float
+            ``3`` (actuation) or ``3 + 2p`` (sensor) draws.
+        """
+        rows = self._drawn.get(stream)
+        if not rows:
+            if stream == "actuation":
+                block = self._act_rng.standard_normal((_DRAW_BLOCK, 3))
+            else:
+                n = 3 + 2 * self.n_parts
+                task = self.task
+                if task.noise_model == "student_t":
+                    dof = task.student_t_dof
+                    block = self._meas_rng.standard_t(dof, size=(_DRAW_BLOCK, n)) * math.sqrt(
+                        (dof - 2.0) / dof
+                    )
+                else:
+                    block = self._meas_rng.standard_normal((_DRAW_BLOCK, n))
+            rows = block.tolist()
+            rows.reverse()  # popped from the end
+            self._drawn[stream] = rows
+        return rows.pop()
+
+    def _success(self) -> bool:
+        """:func:`parts_env.metrics.success` of the true state, with an early ``False``.
+
+        A part whose offset from its goal exceeds ``goal_tol`` by a relative 1e-9 along an
+        axis is not at its goal: ``np.hypot`` (accurate to about an ulp, far below 1e-9) of
+        that offset exceeds ``goal_tol``. Otherwise the test is ``success`` itself.
+        """
+        world = self._require_world()
+        task = self.task
+        bound = task.goal_tol * (1.0 + 1e-9)
+        rows = world._state_rows()
+        for j, (gx, gy) in enumerate(task.goals or ()):
+            row = rows[j + 1]
+            if abs(row[1] - gx) > bound or abs(row[2] - gy) > bound:
+                return False
+        return success(world.part_positions(), task)
+
+    def _reward(self, vec: NDArray[np.float32]) -> float:
+        """``compute_reward`` of this step's observation, without its input handling.
+
+        Parameters
+        ----------
+        vec : (4 + 3p,) float32 ndarray
+            ``obs["observation"]``; its perceived part positions are ``achieved_goal``, the
+            goals of the episode (``_goals_flat``) ``desired_goal``.
+
+        Returns
+        -------
+        float
+            As ``float(compute_reward(achieved_goal, desired_goal, info))``: the same numpy
+            calls on the same layouts (``np.hypot`` on stride-2 views, ``np.mean``'s sum
+            ``np.add.reduce``), so the same bits.
+        """
+        p = self.n_parts
+        e = vec[4 + p :].astype(np.float64)
+        e -= self._goals64
+        dist = np.hypot(e[0::2], e[1::2])
+        if self.reward_type == "dense":
+            # np.mean(dist, axis=-1): np.add.reduce with mean's arguments, over the count
+            total = np.add.reduce(dist, axis=-1, dtype=None, out=None, keepdims=False, where=True)
+            return float(np.float32(-(total / p)))
+        return -0.0 if bool((dist <= self.task.goal_tol).all()) else -1.0
 
     def _observe(self) -> tuple[ObsDict, int]:
         world = self._require_world()
         task = self.task
         p = task.n_parts
-        state = world.body_state()
-        xy = state[:, 1:3].copy()  # robot, then the parts
-        theta = float(state[0, 0])
-        if not self._exact:
+        rows = world._state_rows()
+        theta = rows[0][0]
+        if self._exact:
+            xy = [v for row in rows for v in (row[1], row[2])]  # robot, then the parts
+        else:
             rng = self._meas_rng
-            if task.noise_model == "student_t":
-                dof = task.student_t_dof
-                z = rng.standard_t(dof, size=3 + 2 * p) * math.sqrt((dof - 2.0) / dof)
+            if task.noise_model == "outliers":  # its other draws interleave: drawn per step
+                z_list: list[float] = rng.standard_normal(3 + 2 * p).tolist()
             else:
-                z = rng.standard_normal(3 + 2 * p)
-            noise = self._noise_L @ z  # [robot x, y, θ, part 0 x, y, ...]
-            xy += noise[self._xy_rows].reshape(1 + p, 2)
-            theta += float(noise[2])
+                z_list = self._draw("sensor")
+            # noise = L @ z: [robot x, y, θ, part 0 x, y, ...]. For a diagonal L every
+            # product off the diagonal is a zero, and any sum of one nonzero value and zeros
+            # is that value: BLAS's dot product of row i is L_ii z_i, Python's product. A
+            # zero product's sign would be the BLAS's: then L @ z itself.
+            diag = self._noise_diag
+            if diag is not None:
+                noise = [d * v for d, v in zip(diag, z_list, strict=True)]
+                if 0.0 in noise:
+                    noise = (self._noise_L @ np.array(z_list)).tolist()
+            else:
+                noise = (self._noise_L @ np.array(z_list)).tolist()
+            xy = [rows[r][c] + noise[i] for r, c, i in self._xy_map]
+            theta += noise[2]
             if task.noise_model == "outliers":
                 hit = rng.random(1 + p) < task.outlier_prob
                 uni = rng.uniform(self._lo, self._hi, size=(1 + p, 2))
                 uth = rng.uniform(-math.pi, math.pi)
                 if hit[0]:
                     theta = float(uth)
-                xy = np.where(hit[:, None], uni, xy)
+                hits = hit.tolist()
+                u = uni.ravel().tolist()
+                xy = [u[i] if hits[i >> 1] else v for i, v in enumerate(xy)]
         theta = wrap_angle_scalar(theta)
-        clipped = np.minimum(np.maximum(xy, self._lo), self._hi)
-        saturated = int(np.count_nonzero(clipped != xy))
-        vec = np.zeros(4 + 3 * p, dtype=np.float32)
-        vec[0:2] = clipped[0]
-        vec[2] = theta
-        vec[3] = 1.0 if world.gripper_closed else 0.0
-        if world.held is not None:
-            vec[4 + world.held] = 1.0
-        vec[4 + p :] = clipped[1:].reshape(-1)
+        fast = self._clip(xy) if self._clip_py else None
+        if fast is None:  # numpy's clip, on the (1 + p, 2) readings
+            arr = np.array(xy).reshape(1 + p, 2)
+            out = np.minimum(np.maximum(arr, self._lo), self._hi)
+            saturated = int(np.count_nonzero(out != arr))
+            clipped: list[float] = out.reshape(-1).tolist()
+        else:
+            clipped, saturated = fast
+        held = world.held
+        vec = np.array(
+            [
+                clipped[0],
+                clipped[1],
+                theta,
+                1.0 if world.gripper_closed else 0.0,
+                *self._onehots[p if held is None else held],
+                *clipped[2:],
+            ],
+            dtype=np.float32,
+        )
         obs = {
             "observation": vec,
             "achieved_goal": vec[4 + p :].copy(),
             "desired_goal": self._goals_flat.copy(),
         }
         return obs, saturated
+
+    def _clip(self, xy: list[float]) -> tuple[list[float], int] | None:
+        """``np.minimum(np.maximum(xy, lo), hi)`` of the flat readings, in Python floats.
+
+        Parameters
+        ----------
+        xy : (2 + 2p,) list of float
+            The readings ``[x, y, x1, y1, ...]``.
+
+        Returns
+        -------
+        tuple or None
+            The clipped readings, a ``(2 + 2p,)`` list of float, and how many of them the
+            clip changed; None for a NaN reading (numpy's clip handles it).
+        """
+        lox, loy = self._lo_xy
+        hix, hiy = self._hi_xy
+        out = xy.copy()
+        saturated = 0
+        for i in range(0, len(xy), 2):
+            x, y = xy[i], xy[i + 1]
+            if not (lox <= x <= hix):
+                if x < lox:
+                    out[i] = lox
+                elif x > hix:
+                    out[i] = hix
+                else:
+                    return None
+                saturated += 1
+            if not (loy <= y <= hiy):
+                if y < loy:
+                    out[i + 1] = loy
+                elif y > hiy:
+                    out[i + 1] = hiy
+                else:
+                    return None
+                saturated += 1
+        return out, saturated
 
     def _info(self, events: StepEvents, success: bool, saturated: int) -> dict[str, Any]:
         c = events.contacts

@@ -89,6 +89,7 @@ measured precision, interpenetration and cost are in docs/MODEL.md §4.3.
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, NamedTuple
@@ -107,6 +108,20 @@ try:  # chipmunk's step without pymunk's per-call wrapper (same function pymunk 
     _cp_step: Callable[[Any, float], None] | None = _cp_lib.cpSpaceStep
 except (ImportError, AttributeError):  # pragma: no cover - other pymunk builds
     _cp_step = None
+
+try:  # the C calls of pymunk.batch.get/set_space_bodies, without its per-call set-up
+    from pymunk._chipmunk import ffi as _cp_ffi
+    from pymunk._chipmunk import lib as _cp_batch_lib
+
+    _cp_each_body: Any = _cp_batch_lib.cpSpaceEachBody
+    _cp_get_func: Any = _cp_ffi.addressof(_cp_batch_lib, "pmSpaceBodyGetIteratorFuncBatched")
+    _cp_set_func: Any = _cp_ffi.addressof(_cp_batch_lib, "pmSpaceBodySetIteratorFuncBatched")
+    _cp_get_position: Any = _cp_batch_lib.cpBodyGetPosition
+    _cp_set_position: Any = _cp_batch_lib.cpBodySetPosition
+    _cp_set_velocity: Any = _cp_batch_lib.cpBodySetVelocity
+    _cp_set_angular_velocity: Any = _cp_batch_lib.cpBodySetAngularVelocity
+except (ImportError, AttributeError):  # pragma: no cover - other pymunk builds
+    _cp_each_body = None
 
 __all__ = [
     "CONTACT_KINDS",
@@ -371,13 +386,48 @@ class World:
         )
         self._ids_bytes = b""
         self._order = np.zeros(0, dtype=int)
-        self._control_row = 0
-        self._native = np.zeros((0, 6))
+        self._robot_row = 0  # native row of the robot
+        self._control_row = 0  # native row of the control body
+        self._row_getter: Any = None
         self._set_rows = np.zeros((0, 6))
         self._set_buf = pymunk.batch.Buffer()
+        # the set buffer holds the native state (as the last write left it, or as read)
+        self._set_fresh = False
         self._body_ids = np.array([self.robot.id] + [b.id for b in self.part_bodies])
         self._radii_list = [float(task.robot_radius)] + [float(r) for r in task.radii]
+        self._workspace = task.workspace
         self._state: FloatArray | None = None
+        self._rows: list[list[float]] | None = None
+        self._native_flat: list[float] = []
+        # pymunk.batch's get/set functions set up a pmBatchedData per call: set up once here
+        self._get_data: Any = None
+        self._set_data: Any = None
+        if _cp_each_body is not None:
+            try:
+                data = _cp_ffi.new("pmBatchedData *")
+                data.fields = self._batch_fields.value
+                data.floatArray = self._batch._float_arr
+                data.intArray = self._batch._int_arr
+                self._get_data = data
+            except (AttributeError, TypeError):  # pragma: no cover - other pymunk builds
+                self._get_data = None
+
+    def _bind_set_buffer(self, n_bodies: int) -> None:
+        """A fresh ``(n_bodies, 6)`` set buffer (native order) and its pymunk binding."""
+        self._set_rows = np.zeros((n_bodies, 6))
+        self._set_buf = pymunk.batch.Buffer()
+        self._set_buf.set_float_buf(self._set_rows)
+        self._set_fresh = False
+        self._set_data = None
+        if self._get_data is not None:
+            try:
+                data = _cp_ffi.new("pmBatchedData *")
+                data.fields = self._set_fields.value
+                data.floatArray = self._set_buf._float_arr
+                data.intArray = self._set_buf._int_arr
+                self._set_data = data
+            except (AttributeError, TypeError):  # pragma: no cover - other pymunk builds
+                self._set_data = None
 
     # ------------------------------------------------------------------ callbacks
     def _key(self, arbiter: pymunk.Arbiter) -> tuple[int, int]:
@@ -415,50 +465,123 @@ class World:
         the returned array is the cache (read-only to callers).
         """
         if self._state is None:
-            self._read_native()
-        assert self._state is not None
+            self._state_rows()  # a fresh read if the world changed
+            if self._set_fresh:  # the set buffer holds the native state (last written)
+                native = self._set_rows
+            elif self._get_data is None:
+                native = np.frombuffer(self._batch.float_buf(), dtype=np.float64).reshape(-1, 6)
+            else:  # the last read's buffer (unchanged until the next read)
+                floats = self._batch._float_arr
+                buffer = _cp_ffi.buffer(floats.arr, floats.num * 8)
+                native = np.frombuffer(buffer, dtype=np.float64).reshape(-1, 6)
+            self._state = native[self._order]
         return self._state
+
+    def _state_rows(self) -> list[list[float]]:
+        """:meth:`body_state` as Python floats, ``1 + p`` rows of 6 (the cache: read-only).
+
+        Returns
+        -------
+        list of (6,) list of float
+            Row 0 the robot, row ``j + 1`` part ``j``: angle, x, y, vx, vy, ω.
+        """
+        rows = self._rows
+        if rows is None:
+            self._read_native()
+            rows = self._rows
+            assert rows is not None
+        return rows
+
+    def _invalidate(self) -> None:
+        """The world changed: drop the cached state (the next read goes to pymunk)."""
+        self._state = None
+        self._rows = None
 
     def _read_native(self) -> None:
         """Read every body's state (native order) and map it to robot-then-parts rows."""
         buf = self._batch
-        buf.clear()
-        pymunk.batch.get_space_bodies(self.space, self._batch_fields, buf)
-        ids = bytes(buf.int_buf())
+        data = self._get_data
+        if data is None:
+            buf.clear()
+            pymunk.batch.get_space_bodies(self.space, self._batch_fields, buf)
+            ids = bytes(buf.int_buf())
+        else:  # pymunk.batch.get_space_bodies' one C call
+            ints, floats = buf._int_arr, buf._float_arr
+            ints.num = 0
+            floats.num = 0
+            _cp_each_body(self.space._space, _cp_get_func, data)
+            ids = _cp_ffi.buffer(ints.arr, ints.num * _cp_ffi.sizeof("uintptr_t"))[:]
         if ids != self._ids_bytes:
             native = np.frombuffer(ids, dtype=np.uintp)
             where = {int(b): k for k, b in enumerate(native)}
             self._order = np.array([where[int(b)] for b in self._body_ids])
+            self._robot_row = int(self._order[0])
             self._control_row = where[int(self.control.id)]
+            # each state row's slice of the flat native record (1 + p >= 2 rows: a tuple)
+            self._row_getter = operator.itemgetter(
+                *[slice(6 * int(k), 6 * int(k) + 6) for k in self._order]
+            )
             self._ids_bytes = ids
-            self._set_rows = np.zeros((len(native), 6))
-            self._set_buf = pymunk.batch.Buffer()
-            self._set_buf.set_float_buf(self._set_rows)
-        self._native = np.frombuffer(buf.float_buf(), dtype=np.float64).reshape(-1, 6).copy()
-        self._state = self._native[self._order]
+            self._bind_set_buffer(len(native))
+        if data is None:
+            flat = np.frombuffer(buf.float_buf(), dtype=np.float64).tolist()
+        else:
+            flat = _cp_ffi.unpack(buf._float_arr.arr, buf._float_arr.num)
+        self._native_flat = flat
+        self._rows = list(self._row_getter(flat))
+        self._state = None
+        self._set_fresh = False
+
+    def _refresh_set_buffer(self) -> None:
+        """Copy the last read into the set buffer (native order), unless it holds it already."""
+        if self._set_fresh:
+            return
+        if self._get_data is None:
+            self._set_rows.reshape(-1)[:] = self._native_flat
+        else:
+            floats = self._batch._float_arr
+            _cp_ffi.memmove(self._set_rows, floats.arr, floats.num * 8)
+        self._set_fresh = True
+
+    def _write_native(self) -> None:
+        """Write the set buffer to every body (pymunk.batch.set_space_bodies)."""
+        data = self._set_data
+        if data is None:
+            pymunk.batch.set_space_bodies(self.space, self._set_fields, self._set_buf)
+            return
+        floats = self._set_buf._float_arr
+        num = floats.num
+        floats.num = 0
+        _cp_each_body(self.space._space, _cp_set_func, data)
+        floats.num = num
 
     def _fly(self, vx: float, vy: float, w: float, t: float) -> None:
         """Free flight for ``t`` seconds, written to pymunk in one batched call: the robot
         (and the control body) moves by ``(vx, vy) t`` and turns by ``w t``; the held part
         turns rigidly with it; nothing else moves. Requires a fresh :meth:`body_state`."""
-        nat = self._native
-        rows = self._set_rows
-        rows[:] = nat
-        ir = int(self._order[0])
+        rows = self._state_rows()
+        self._refresh_set_buffer()
+        buf = self._set_rows  # every body's native row, as pymunk has it now
         ic = self._control_row
-        a0, x0, y0 = float(nat[ir, 0]), float(nat[ir, 1]), float(nat[ir, 2])
+        a0, x0, y0 = rows[0][0], rows[0][1], rows[0][2]
         x1, y1 = x0 + vx * t, y0 + vy * t
-        rows[ir] = (a0 + w * t, x1, y1, vx, vy, w)
-        rows[ic] = (float(nat[ic, 0]) + w * t, x1, y1, vx, vy, w)
+        robot = [a0 + w * t, x1, y1, vx, vy, w]
+        buf[self._robot_row] = robot
+        buf[ic] = (float(buf[ic, 0]) + w * t, x1, y1, vx, vy, w)
+        new_rows = rows.copy()
+        new_rows[0] = robot
         if self.held is not None:
-            ih = int(self._order[self.held + 1])
-            ox, oy = float(nat[ih, 1]) - x0, float(nat[ih, 2]) - y0
+            q = rows[self.held + 1]
+            ox, oy = q[1] - x0, q[2] - y0
             c, s = math.cos(w * t), math.sin(w * t)
             rx, ry = c * ox - s * oy, s * ox + c * oy
-            rows[ih] = (float(nat[ih, 0]) + w * t, x1 + rx, y1 + ry, vx - w * ry, vy + w * rx, w)
-        pymunk.batch.set_space_bodies(self.space, self._set_fields, self._set_buf)
-        self._native = rows.copy()
-        self._state = self._native[self._order]
+            part = [q[0] + w * t, x1 + rx, y1 + ry, vx - w * ry, vy + w * rx, w]
+            buf[int(self._order[self.held + 1])] = part
+            new_rows[self.held + 1] = part
+        self._write_native()
+        # the cache is what was written (as before: the values, not a read back)
+        self._rows = new_rows
+        self._state = None
 
     def _in_contact(self) -> bool:
         """Does the robot or its held part touch anything now?"""
@@ -477,7 +600,7 @@ class World:
         return grasp_candidate(self.robot_pose(), self.part_positions(), self.task)
 
     def _grasp(self, j: int) -> None:
-        self._state = None
+        self._invalidate()
         body = self.part_bodies[j]
         anchor = self.robot.world_to_local(body.position)
         grip = pymunk.PivotJoint(self.robot, body, anchor, (0.0, 0.0))
@@ -489,7 +612,7 @@ class World:
         self.held = j
 
     def _release(self) -> None:
-        self._state = None
+        self._invalidate()
         j = self.held
         if j is None or self._grip is None:
             return
@@ -540,9 +663,40 @@ class World:
         tau = self.task.tau
         v0, v1 = (float(x) for x in np.asarray(velocity, dtype=float).tolist())
         e0, e1, e2 = (float(x) for x in np.asarray(eta, dtype=float).tolist())
-        vx = v0 + e0 / tau
-        vy = v1 + e1 / tau
-        w = float(omega) + e2 / tau
+        return self._advance(
+            v0 + e0 / tau,
+            v1 + e1 / tau,
+            float(omega) + e2 / tau,
+            (grasped, grasp_failed, grasp_touch),
+            on_substep,
+        )
+
+    def _advance(
+        self,
+        vx: float,
+        vy: float,
+        w: float,
+        grip_events: tuple[int | None, bool, int],
+        on_substep: Callable[[], None] | None = None,
+    ) -> StepEvents:
+        """:meth:`step` after the gripper and the input conversion: trusted Python floats.
+
+        Parameters
+        ----------
+        vx, vy : float
+            The perturbed planar velocity ``u + η_xy / τ`` (units/s).
+        w : float
+            The perturbed heading rate ``ω + η_θ / τ`` (rad/s).
+        grip_events : tuple
+            :meth:`_apply_grip`'s result of this step: ``(grasped, grasp_failed,
+            grasp_touch)``.
+        on_substep : callable, optional
+            As in :meth:`step`.
+
+        Returns
+        -------
+        StepEvents
+        """
         dt = self.dt
         n = self.params.substeps
         k = 0
@@ -554,31 +708,52 @@ class World:
                 self._began = set()
                 if on_substep is not None:
                     on_substep()
-                return self._collect(grasped, grasp_failed, grasp_touch)
-        robot = self.robot
-        control = self.control
-        control.position = robot.position
-        control.velocity = (vx, vy)
-        control.angular_velocity = w
-        if not self._in_contact():
-            robot.velocity = (vx, vy)
-            robot.angular_velocity = w
-            if self.held is not None:
-                body = self.part_bodies[self.held]
-                rel = body.position - robot.position
-                body.velocity = (vx - w * rel.y, vy + w * rel.x)
-                body.angular_velocity = w
-        self._state = None
+                return self._collect(*grip_events)
+        self._drive(vx, vy, w)
+        self._invalidate()
         self._began = set()
         if k > 0:
-            self.body_state()
+            self._state_rows()
             self._fly(vx, vy, w, k * dt)
             n -= k
             if on_substep is not None:
                 on_substep()
         self._run_substeps(n, dt, on_substep)
-        self._state = None
-        return self._collect(grasped, grasp_failed, grasp_touch)
+        self._invalidate()
+        return self._collect(*grip_events)
+
+    def _drive(self, vx: float, vy: float, w: float) -> None:
+        """Command the control body (at the robot's position) with ``(vx, vy), w``; when the
+        robot and its held part touch nothing, set their velocities to it too (rigidly)."""
+        robot = self.robot
+        control = self.control
+        if _cp_each_body is None:  # pragma: no cover - other pymunk builds
+            control.position = robot.position
+            control.velocity = (vx, vy)
+            control.angular_velocity = w
+            if not self._in_contact():
+                robot.velocity = (vx, vy)
+                robot.angular_velocity = w
+                if self.held is not None:
+                    body = self.part_bodies[self.held]
+                    rel = body.position - robot.position
+                    body.velocity = (vx - w * rel.y, vy + w * rel.x)
+                    body.angular_velocity = w
+            return
+        # the same chipmunk calls as the Body properties, without their Python wrappers
+        rb, cb = robot._body, control._body
+        _cp_set_position(cb, _cp_get_position(rb))
+        _cp_set_velocity(cb, (vx, vy))
+        _cp_set_angular_velocity(cb, w)
+        if not self._in_contact():
+            _cp_set_velocity(rb, (vx, vy))
+            _cp_set_angular_velocity(rb, w)
+            if self.held is not None:
+                hb = self.part_bodies[self.held]._body
+                b, r = _cp_get_position(hb), _cp_get_position(rb)
+                rel_x, rel_y = b.x - r.x, b.y - r.y
+                _cp_set_velocity(hb, (vx - w * rel_y, vy + w * rel_x))
+                _cp_set_angular_velocity(hb, w)
 
     def _apply_grip(self, grip: bool) -> tuple[int | None, bool, int]:
         """Close (grasp the candidate, if any) or open the gripper at the start of a step.
@@ -612,20 +787,23 @@ class World:
         if on_substep is not None:
             for _ in range(n):
                 space.step(dt)
-                self._state = None
+                self._invalidate()
                 on_substep()
         elif _cp_step is None:
             for _ in range(n):
                 space.step(dt)
         else:
-            # The first substep goes through pymunk's wrapper (body checks, deferred adds);
-            # the rest call chipmunk directly: pymunk's per-call Python bookkeeping costs as
-            # much as the C step at this size. Our callbacks never add or remove objects.
-            space.step(dt)
+            # pymunk's wrapper (body checks, deferred adds and removals, post-step callbacks)
+            # only when it has something to do: the first substep of the world; the rest call
+            # chipmunk directly: pymunk's per-call Python bookkeeping costs as much as the C
+            # step at this size. Our callbacks never add or remove objects.
+            if not _space_idle(space):
+                space.step(dt)
+                n -= 1
             cp_space = space._space
             space._locked = True
             try:
-                for _ in range(n - 1):
+                for _ in range(n):
                     _cp_step(cp_space, dt)
             finally:
                 space._locked = False
@@ -645,24 +823,31 @@ class World:
         is a time in which no contact can begin: the substeps inside it are free flight.
         """
         full = self.params.substeps
-        task = self.task
+        tau = self.task.tau
         held = self.held
-        rows = self.body_state().tolist()
+        rows = self._state_rows()
         radii = self._radii_list
+        hypot = math.hypot
         robot = rows[0]
+        rx, ry = robot[1], robot[2]
         # in contact the robot's velocity is the last substep's, not the command
-        speed = max(math.hypot(vx, vy), math.hypot(robot[3], robot[4]))
-        movers = [(robot[1], robot[2], radii[0], speed)]
+        # (``b if b > a else a`` is ``max(a, b)``, ``b if b < a else a`` is ``min(a, b)``)
+        speed = hypot(vx, vy)
+        s2 = hypot(robot[3], robot[4])
+        speed = s2 if s2 > speed else speed
+        fastest = speed
+        held_row = -1
         if held is not None:
-            q = rows[held + 1]
-            turn = max(abs(w), abs(robot[5]))
-            arm = math.hypot(q[1] - robot[1], q[2] - robot[2])
-            movers.append((q[1], q[2], radii[held + 1], speed + turn * arm))
-        fastest = max(m[3] for m in movers)
+            held_row = held + 1
+            q = rows[held_row]
+            turn = abs(w)
+            t2 = abs(robot[5])
+            turn = t2 if t2 > turn else turn
+            arm = hypot(q[1] - rx, q[2] - ry)
+            held_speed = speed + turn * arm
+            fastest = held_speed if held_speed > fastest else fastest
         moving = 0.0  # the fastest free part (closing speeds add)
         resting = True
-        others = []
-        held_row = -1 if held is None else held + 1
         for j in range(1, len(rows)):
             if j == held_row:
                 continue
@@ -671,30 +856,46 @@ class World:
             spin = abs(row[5])
             if vj > REST_SPEED or spin > REST_SPEED:
                 resting = False
-                moving = max(moving, vj + spin * radii[j])
-            others.append((row[1], row[2], radii[j]))
+                m = vj + spin * radii[j]
+                moving = m if m > moving else moving
         closing = fastest + moving
-        n = min(full, max(MIN_SUBSTEPS, math.ceil(closing * task.tau / SUBSTEP_TRAVEL)))
+        n = min(full, max(MIN_SUBSTEPS, math.ceil(closing * tau / SUBSTEP_TRAVEL)))
         if self._touching or not resting:
             return 0, n
-        xmin, ymin, xmax, ymax = task.workspace
+        xmin, ymin, xmax, ymax = self._workspace
         t_free = math.inf
-        hypot = math.hypot
+        movers = [(rx, ry, radii[0], speed)]
+        if held is not None:
+            movers.append((q[1], q[2], radii[held_row], held_speed))
         for x, y, rad, v in movers:
             if v <= 0.0:
                 continue
-            gap = min(x - xmin, xmax - x, y - ymin, ymax - y) - rad
-            for ox, oy, orad in others:
-                gap = min(gap, hypot(ox - x, oy - y) - orad - rad)
-            t_free = min(t_free, (gap - FREE_FLIGHT_MARGIN) / v)
+            gap = x - xmin
+            g = xmax - x
+            gap = g if g < gap else gap
+            g = y - ymin
+            gap = g if g < gap else gap
+            g = ymax - y
+            gap = g if g < gap else gap
+            gap = gap - rad
+            for j in range(1, len(rows)):
+                if j == held_row:
+                    continue
+                o = rows[j]
+                g = hypot(o[1] - x, o[2] - y) - radii[j] - rad
+                gap = g if g < gap else gap
+            t = (gap - FREE_FLIGHT_MARGIN) / v
+            t_free = t if t < t_free else t_free
         if t_free == math.inf:
             return n, n
         if t_free <= 0.0:
             return 0, n
-        return min(n, int(t_free * n / task.tau)), n
+        return min(n, int(t_free * n / tau)), n
 
     def _collect(self, grasped: int | None, grasp_failed: bool, grasp_touch: int) -> StepEvents:
         counts = dict.fromkeys(CONTACT_KINDS, 0)
+        if not (self._began or self._touching or self._prev_touching or self._counted):
+            return StepEvents(counts, [], grasped, grasp_failed, grasp_touch)  # nothing touches
         touched: set[int] = set()
         wall = self._wall_index
         held = -1 if self.held is None else self.held + 1
@@ -720,6 +921,22 @@ class World:
         self._counted &= now
         self._prev_touching = now
         return StepEvents(counts, sorted(touched), grasped, grasp_failed, grasp_touch)
+
+
+def _space_idle(space: pymunk.Space) -> bool:
+    """Would :meth:`pymunk.Space.step` do nothing but chipmunk's step? (No body to check,
+    nothing deferred, no post-step callback, not threaded; False when unsure.)"""
+    try:
+        return not (
+            space.threaded
+            or space._bodies_to_check
+            or space._add_later
+            or space._remove_later
+            or space._post_step_callbacks
+            or space._removed_shapes
+        )
+    except AttributeError:  # pragma: no cover - other pymunk builds
+        return False
 
 
 def max_interpenetration(world: World) -> float:

@@ -23,6 +23,7 @@ __all__ = [
     "observation_size",
     "split_observation",
     "velocity",
+    "velocity_scalar",
 ]
 
 
@@ -127,6 +128,45 @@ def velocity(vx: Any, vy: Any, omega: Any, task: Task) -> tuple[Any, Any, Any]:
     """
     norm = np.fmax(np.hypot(vx, vy), 1.0)
     return vx / norm * task.max_speed, vy / norm * task.max_speed, omega * task.max_turn_rate
+
+
+def velocity_scalar(
+    vx: float, vy: float, omega: float, max_speed: float, max_turn_rate: float
+) -> tuple[float, float, float]:
+    """:func:`velocity` of one action, in Python floats, to the bit (the env's per-step call).
+
+    Parameters
+    ----------
+    vx, vy, omega : float
+        The action's first three components (finite: the env checks them).
+    max_speed, max_turn_rate : float
+        ``task.max_speed`` and ``task.max_turn_rate``.
+
+    Returns
+    -------
+    tuple of float
+        ``(vx, vy) / max(||(vx, vy)||, 1) · max_speed`` and ``ω · max_turn_rate``.
+
+    Notes
+    -----
+    The norm is ``np.hypot``'s (``math.hypot`` may differ in the last bit), taken only when
+    ``vx² + vy²`` is not clearly below 1: below ``1 - 1e-9`` the exact norm is below 1, and so
+    is ``np.hypot``'s (accurate to about an ulp), and ``np.fmax(norm, 1.0)`` is 1 either way.
+    ``np.fmax(norm, 1.0)`` is ``norm if norm > 1.0 else 1.0`` for a norm that is not NaN.
+
+    Examples
+    --------
+    >>> from parts_env.task import make_task
+    >>> velocity_scalar(1.0, 1.0, -0.5, 6.0, 3.0) == tuple(
+    ...     float(v) for v in velocity(1.0, 1.0, -0.5, make_task(2)))
+    True
+    """
+    if vx * vx + vy * vy < 1.0 - 1e-9:
+        return vx * max_speed, vy * max_speed, omega * max_turn_rate  # vx / 1.0 is vx
+    norm = float(np.hypot(vx, vy))
+    if not norm > 1.0:
+        norm = 1.0
+    return vx / norm * max_speed, vy / norm * max_speed, omega * max_turn_rate
 
 
 def make_observation_space(task: Task) -> spaces.Dict:

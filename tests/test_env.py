@@ -16,7 +16,8 @@ from gymnasium.utils.env_checker import check_env
 import parts_env
 from estimators.model import command_displacement
 from parts_env.env import PartsRearrangeEnv
-from parts_env.spaces import split_observation
+from parts_env.metrics import success
+from parts_env.spaces import split_observation, velocity, velocity_scalar
 from parts_env.task import NOISE_LEVELS, make_task
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
@@ -290,6 +291,88 @@ def test_compute_reward_vectorised() -> None:
         assert env.compute_reward(ag[None], dg[None], None).shape == (1, 2)
     env = PartsRearrangeEnv(n_parts=1)
     assert env.compute_reward(np.array([3.0, 4.0]), np.zeros(2), {}) == -5.0
+
+
+# ---------------------------------------------------------------- the step's shortcuts, to the bit
+def test_velocity_scalar_is_velocity_to_the_bit() -> None:
+    """The step's float decoder gives :func:`velocity`'s bits, round the unit circle too."""
+    task = make_task(2)
+    rng = np.random.default_rng(0)
+    ang = rng.uniform(-np.pi, np.pi, 300)
+    cases = [*rng.uniform(-1, 1, (300, 3)).tolist(), [1.0, 0.0, 1.0], [-0.0, 0.0, -0.0]]
+    cases += [[c, s, 0.5] for c, s in zip(np.cos(ang), np.sin(ang), strict=True)]
+    cases += [[c * (1 + d), s * (1 + d), 0.1] for c, s in zip(np.cos(ang), np.sin(ang), strict=True)
+              for d in (-1e-9, -1e-12, 1e-12)]  # fmt: skip
+    for vx, vy, w in cases:
+        want = [float(v).hex() for v in velocity(vx, vy, w, task)]
+        got = velocity_scalar(vx, vy, w, task.max_speed, task.max_turn_rate)
+        assert [v.hex() for v in got] == want, (vx, vy, w)
+
+
+@pytest.mark.parametrize("reward_type", ["dense", "sparse"])
+def test_step_reward_and_success_are_the_reference_to_the_bit(reward_type: str) -> None:
+    """The step's reward is ``compute_reward``'s and its termination ``metrics.success``'s."""
+    layout = {"robot": [15.0, 15.0, 0.0], "parts": [[8.0, 8.0], [22.0, 8.0]],
+              "goals": [[8.1, 8.0], [22.0, 8.2]]}  # fmt: skip
+    env = PartsRearrangeEnv(n_parts=2, noise="low", reward_type=reward_type)
+    env.reset(seed=5, options={"layout": layout})
+    rng = np.random.default_rng(1)
+    for _ in range(60):
+        a = (0.05 * rng.uniform(-1, 1, 4)).astype(np.float32)
+        obs, r, term, _, info = env.step(a)
+        ref = float(env.compute_reward(obs["achieved_goal"], obs["desired_goal"], info))
+        assert r.hex() == ref.hex()
+        assert term is success(env.true_state().parts, env.unwrapped.task)
+
+
+def test_a_subclass_compute_reward_is_the_step_reward() -> None:
+    class Shifted(PartsRearrangeEnv):
+        def compute_reward(self, achieved_goal, desired_goal, info):  # type: ignore[no-untyped-def]
+            return super().compute_reward(achieved_goal, desired_goal, info) - 1.0
+
+    env = Shifted(n_parts=2)
+    env.reset(seed=0)
+    obs, r, _, _, info = env.step(np.zeros(4, dtype=np.float32))
+    assert (
+        r
+        == PartsRearrangeEnv.compute_reward(env, obs["achieved_goal"], obs["desired_goal"], info)
+        - 1.0
+    )
+
+
+def test_observation_clip_is_numpys() -> None:
+    """The readings' clip in Python floats is numpy's; a NaN goes to numpy's clip."""
+    env = PartsRearrangeEnv(n_parts=3, sensor_margin=1.0)
+    lo, hi = env.unwrapped._lo, env.unwrapped._hi
+    rng = np.random.default_rng(2)
+    for _ in range(200):
+        xy = rng.uniform(-3.0, 33.0, 8)
+        xy[rng.integers(8)] = rng.choice([lo[0], hi[1], -1.0, 31.0])  # ties with the bounds
+        clipped, saturated = env.unwrapped._clip(xy.tolist())
+        ref = np.minimum(np.maximum(xy.reshape(4, 2), lo), hi)
+        assert np.array_equal(np.array(clipped), ref.reshape(-1))
+        assert saturated == np.count_nonzero(ref != xy.reshape(4, 2))
+    assert env.unwrapped._clip([np.nan] + [1.0] * 7) is None
+
+
+@pytest.mark.parametrize("model", ["gaussian", "student_t"])
+def test_prefetched_draws_are_the_per_step_draws(model: str) -> None:
+    """The prefetched blocks of draws are the per-step draws of the same stream."""
+    env = PartsRearrangeEnv(n_parts=2, noise="medium", noise_model=model)
+    env.reset(seed=4)
+    task = env.unwrapped.task
+    sensor, act = (np.random.default_rng(s) for s in parts_env.env.env_streams(4)[1:])
+    dof = task.student_t_dof
+
+    def sensor_draw() -> list[float]:
+        if model == "gaussian":
+            return sensor.standard_normal(7).tolist()
+        return (sensor.standard_t(dof, size=7) * np.sqrt((dof - 2.0) / dof)).tolist()
+
+    sensor_draw()  # reset's reading
+    for _ in range(150):  # across block boundaries
+        assert env.unwrapped._draw("actuation") == act.standard_normal(3).tolist()
+        assert env.unwrapped._draw("sensor") == sensor_draw()
 
 
 def test_success_terminates_on_true_state() -> None:
