@@ -451,8 +451,8 @@ class World:
     # ------------------------------------------------------------------ state
     def robot_pose(self) -> FloatArray:
         """``(3,)`` true robot pose ``[x, y, θ]`` (θ unwrapped, as integrated)."""
-        st = self.body_state()
-        return np.array([st[0, 1], st[0, 2], st[0, 0]])
+        robot = self._state_rows()[0]
+        return np.array([robot[1], robot[2], robot[0]])
 
     def part_positions(self) -> FloatArray:
         """``(p, 2)`` true part centres."""
@@ -848,6 +848,28 @@ class World:
             fastest = held_speed if held_speed > fastest else fastest
         moving = 0.0  # the fastest free part (closing speeds add)
         resting = True
+        free = not self._touching  # the gaps matter only then (and with every part at rest)
+        if free:  # each mover's gap: the walls first, then every other part in order
+            xmin, ymin, xmax, ymax = self._workspace
+            rad0 = radii[0]
+            gap0 = rx - xmin
+            g = xmax - rx
+            gap0 = g if g < gap0 else gap0
+            g = ry - ymin
+            gap0 = g if g < gap0 else gap0
+            g = ymax - ry
+            gap0 = g if g < gap0 else gap0
+            gap0 = gap0 - rad0
+            if held is not None:
+                qx, qy, radh = q[1], q[2], radii[held_row]
+                gaph = qx - xmin
+                g = xmax - qx
+                gaph = g if g < gaph else gaph
+                g = qy - ymin
+                gaph = g if g < gaph else gaph
+                g = ymax - qy
+                gaph = g if g < gaph else gaph
+                gaph = gaph - radh
         for j in range(1, len(rows)):
             if j == held_row:
                 continue
@@ -858,33 +880,23 @@ class World:
                 resting = False
                 m = vj + spin * radii[j]
                 moving = m if m > moving else moving
+            if free:
+                ox, oy, orad = row[1], row[2], radii[j]
+                g = hypot(ox - rx, oy - ry) - orad - rad0
+                gap0 = g if g < gap0 else gap0
+                if held is not None:
+                    g = hypot(ox - qx, oy - qy) - orad - radh
+                    gaph = g if g < gaph else gaph
         closing = fastest + moving
         n = min(full, max(MIN_SUBSTEPS, math.ceil(closing * tau / SUBSTEP_TRAVEL)))
-        if self._touching or not resting:
+        if not free or not resting:
             return 0, n
-        xmin, ymin, xmax, ymax = self._workspace
         t_free = math.inf
-        movers = [(rx, ry, radii[0], speed)]
-        if held is not None:
-            movers.append((q[1], q[2], radii[held_row], held_speed))
-        for x, y, rad, v in movers:
-            if v <= 0.0:
-                continue
-            gap = x - xmin
-            g = xmax - x
-            gap = g if g < gap else gap
-            g = y - ymin
-            gap = g if g < gap else gap
-            g = ymax - y
-            gap = g if g < gap else gap
-            gap = gap - rad
-            for j in range(1, len(rows)):
-                if j == held_row:
-                    continue
-                o = rows[j]
-                g = hypot(o[1] - x, o[2] - y) - radii[j] - rad
-                gap = g if g < gap else gap
-            t = (gap - FREE_FLIGHT_MARGIN) / v
+        if not speed <= 0.0:  # a mover that does not move is skipped
+            t = (gap0 - FREE_FLIGHT_MARGIN) / speed
+            t_free = t if t < t_free else t_free
+        if held is not None and not held_speed <= 0.0:
+            t = (gaph - FREE_FLIGHT_MARGIN) / held_speed
             t_free = t if t < t_free else t_free
         if t_free == math.inf:
             return n, n
