@@ -555,21 +555,33 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
         return rows.pop()
 
     def _success(self) -> bool:
-        """:func:`parts_env.metrics.success` of the true state, with an early ``False``.
+        """:func:`parts_env.metrics.success` of the true state, decided in Python floats.
 
-        A part whose offset from its goal exceeds ``goal_tol`` by a relative 1e-9 along an
-        axis is not at its goal: ``np.hypot`` (accurate to about an ulp, far below 1e-9) of
-        that offset exceeds ``goal_tol``. Otherwise the test is ``success`` itself.
+        A part is at its goal when ``np.hypot(ex, ey) <= goal_tol`` (``e`` its offset, the
+        same float64 differences). ``np.hypot`` is accurate to about an ulp, far below the
+        relative 1e-9 used here, so ``ex² + ey²`` (rounded: three roundings) above
+        ``goal_tol² (1 + 1e-9)`` means not at the goal and below ``goal_tol² (1 - 1e-9)``
+        at the goal; in the band between (or for a NaN, or a goal_tol under 1e-100, where
+        the squares could underflow) the test is ``success`` itself.
         """
         world = self._require_world()
         task = self.task
-        bound = task.goal_tol * (1.0 + 1e-9)
+        tol = task.goal_tol
+        if not tol >= 1e-100:
+            return success(world.part_positions(), task)
+        tol2 = tol * tol
+        inside, outside = tol2 * (1.0 - 1e-9), tol2 * (1.0 + 1e-9)
         rows = world._state_rows()
+        sure = True
         for j, (gx, gy) in enumerate(task.goals or ()):
             row = rows[j + 1]
-            if abs(row[1] - gx) > bound or abs(row[2] - gy) > bound:
+            ex, ey = row[1] - gx, row[2] - gy
+            d2 = ex * ex + ey * ey
+            if d2 > outside:
                 return False
-        return success(world.part_positions(), task)
+            if not d2 < inside:
+                sure = False
+        return True if sure else success(world.part_positions(), task)
 
     def _reward(self, vec: NDArray[np.float32]) -> float:
         """``compute_reward`` of this step's observation, without its input handling.

@@ -325,6 +325,21 @@ def test_step_reward_and_success_are_the_reference_to_the_bit(reward_type: str) 
         assert term is success(env.true_state().parts, env.unwrapped.task)
 
 
+def test_step_success_at_the_goal_tolerance() -> None:
+    """The step's success test is ``metrics.success`` for offsets at and about ``goal_tol``."""
+    env = PartsRearrangeEnv(n_parts=2, noise="none")
+    tol = env.unwrapped.base_task.goal_tol
+    rng = np.random.default_rng(3)
+    ang = rng.uniform(-np.pi, np.pi, 200)
+    for k, a in enumerate(ang):
+        r = tol * (1.0 + rng.choice([0.0, -1e-16, 1e-16, -1e-9, 1e-9, -1e-6, 1e-3, -0.5]))
+        off = [r * np.cos(a), r * np.sin(a)] if k % 4 else [r, 0.0]
+        layout = {"robot": [15.0, 15.0, 0.0], "parts": [[5.0 + off[0], 5.0 + off[1]], [25.0, 25.0]],
+                  "goals": [[5.0, 5.0], [25.0, 25.0 + tol * (k % 3 == 0)]]}  # fmt: skip
+        _, info = env.reset(options={"layout": layout})
+        assert env.unwrapped._success() is info["is_success"]  # reset's is metrics.success
+
+
 def test_a_subclass_compute_reward_is_the_step_reward() -> None:
     class Shifted(PartsRearrangeEnv):
         def compute_reward(self, achieved_goal, desired_goal, info):  # type: ignore[no-untyped-def]
