@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import operator
+import struct
 from collections.abc import Mapping
 from typing import Any, NamedTuple, SupportsFloat
 
@@ -51,6 +53,8 @@ def side_stream(seed: int) -> np.random.SeedSequence:
     ``parts-bench episode --seed``)."""
     return np.random.SeedSequence(seed, spawn_key=(len(ENV_STREAMS),))
 
+
+_F32 = struct.Struct("f")  # a float32 rounding (PartsRearrangeEnv._reward)
 
 #: Steps of standard draws a stream prefetches (``PartsRearrangeEnv._draw``).
 _DRAW_BLOCK = 64
@@ -606,7 +610,10 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
         if self.reward_type == "dense":
             # np.mean(dist, axis=-1): np.add.reduce with mean's arguments, over the count
             total = np.add.reduce(dist, axis=-1, dtype=None, out=None, keepdims=False, where=True)
-            return float(np.float32(-(total / p)))
+            r = float(-(total / p))
+            if abs(r) < 3e38:  # to float32 and back: struct's C cast (float)r is numpy's
+                return float(_F32.unpack(_F32.pack(r))[0])
+            return float(np.float32(r))  # (struct refuses an overflow, numpy gives inf)
         return -0.0 if bool((dist <= self.task.goal_tol).all()) else -1.0
 
     def _observe(self) -> tuple[ObsDict, int]:
@@ -629,7 +636,7 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
             # zero product's sign would be the BLAS's: then L @ z itself.
             diag = self._noise_diag
             if diag is not None:
-                noise = [d * v for d, v in zip(diag, z_list, strict=True)]
+                noise = list(map(operator.mul, diag, z_list))  # the same length, 3 + 2p
                 if 0.0 in noise:
                     noise = (self._noise_L @ np.array(z_list)).tolist()
             else:

@@ -340,6 +340,18 @@ def test_step_success_at_the_goal_tolerance() -> None:
         assert env.unwrapped._success() is info["is_success"]  # reset's is metrics.success
 
 
+def test_float32_rounding_by_struct_is_numpys() -> None:
+    """The reward's float32 rounding (``struct``'s C cast) is numpy's, ties to even too."""
+    from parts_env.env import _F32
+
+    rng = np.random.default_rng(4)
+    f32 = rng.uniform(-200, 200, 2000).astype(np.float32).astype(np.float64)
+    ulp = np.spacing(f32.astype(np.float32)).astype(np.float64)
+    xs = [*rng.uniform(-200, 200, 2000), *(f32 + ulp / 2), *(f32 - ulp / 2), -0.0, 0.0, 1e-45]
+    for x in xs:
+        assert _F32.unpack(_F32.pack(float(x)))[0].hex() == float(np.float32(x)).hex()
+
+
 def test_a_subclass_compute_reward_is_the_step_reward() -> None:
     class Shifted(PartsRearrangeEnv):
         def compute_reward(self, achieved_goal, desired_goal, info):  # type: ignore[no-untyped-def]
