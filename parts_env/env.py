@@ -280,9 +280,7 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
         self._meas_L = _psd_sqrt(task.meas_cov)
         self._part_L = _psd_sqrt(task.part_meas_cov)
         self._proc_L = _psd_sqrt(task.proc_cov)
-        self._proc_L_rows: list[tuple[float, float, float]] = [
-            (float(a), float(b), float(c)) for a, b, c in self._proc_L.tolist()
-        ]
+        self._proc_L_rows = [tuple(row) for row in self._proc_L.tolist()]  # 3 floats each
         self._exact = task.meas_var == 0 and task.meas_var_heading == 0
         # one matrix maps the reading's standard draws to its noise (block diagonal)
         p = task.n_parts
@@ -290,6 +288,22 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
         self._noise_L[:3, :3] = self._meas_L
         for j in range(p):
             self._noise_L[3 + 2 * j : 5 + 2 * j, 3 + 2 * j : 5 + 2 * j] = self._part_L
+        self._lo = np.asarray(task.sensor_low, dtype=float)
+        self._hi = np.asarray(task.sensor_high, dtype=float)
+        self._init_step_constants(task)
+        self._world: World | None = None
+        self._goals_flat = np.zeros(2 * task.n_parts, dtype=np.float32)
+        self._elapsed = 0
+        self._layout_rng: np.random.Generator | None = None
+        self._meas_rng = np.random.default_rng(0)
+        self._act_rng = np.random.default_rng(0)
+        self._overlay: Any = None
+        self._caption: str | None = None
+        self._renderer: Any = None
+
+    def _init_step_constants(self, task: Task) -> None:
+        """The step's constants of the task (the same for every episode of this env)."""
+        p = task.n_parts
         # (state row, state column, noise index) of each reading x, y, x1, y1, ...
         self._xy_map: list[tuple[int, int, int]] = [
             (r, c, 2 * r + c - 1 + (r > 0)) for r in range(1 + p) for c in (1, 2)
@@ -297,8 +311,6 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
         # a diagonal noise matrix's product, as Python floats (see _observe)
         diagonal = np.count_nonzero(self._noise_L - np.diag(np.diag(self._noise_L))) == 0
         self._noise_diag: list[float] | None = np.diag(self._noise_L).tolist() if diagonal else None
-        self._lo = np.asarray(task.sensor_low, dtype=float)
-        self._hi = np.asarray(task.sensor_high, dtype=float)
         lox, loy = (float(v) for v in self._lo)
         hix, hiy = (float(v) for v in self._hi)
         self._lo_xy, self._hi_xy = (lox, loy), (hix, hiy)
@@ -313,16 +325,7 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
         # subclass overrides compute_reward
         self._own_reward = type(self).compute_reward is PartsRearrangeEnv.compute_reward
         self._goals64 = np.zeros(2 * p)
-        self._world: World | None = None
-        self._goals_flat = np.zeros(2 * task.n_parts, dtype=np.float32)
-        self._elapsed = 0
-        self._layout_rng: np.random.Generator | None = None
-        self._meas_rng = np.random.default_rng(0)
-        self._act_rng = np.random.default_rng(0)
-        self._drawn: dict[str, list[list[float]]] = {}  # _draws' prefetched rows, by stream
-        self._overlay: Any = None
-        self._caption: str | None = None
-        self._renderer: Any = None
+        self._drawn: dict[str, list[list[float]]] = {}  # _draw's prefetched rows, by stream
 
     # ------------------------------------------------------------------ API
     def reset(

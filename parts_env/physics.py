@@ -827,11 +827,10 @@ class World:
         held = self.held
         rows = self._state_rows()
         radii = self._radii_list
-        hypot = math.hypot
-        robot = rows[0]
+        hypot, robot = math.hypot, rows[0]
         rx, ry = robot[1], robot[2]
-        # in contact the robot's velocity is the last substep's, not the command
-        # (``b if b > a else a`` is ``max(a, b)``, ``b if b < a else a`` is ``min(a, b)``)
+        # in contact the robot's velocity is the last substep's, not the command (below,
+        # ``b if b > a else a`` is ``max(a, b)``, ``b if b < a else a`` is ``min(a, b)``)
         speed = hypot(vx, vy)
         s2 = hypot(robot[3], robot[4])
         speed = s2 if s2 > speed else speed
@@ -852,24 +851,10 @@ class World:
         if free:  # each mover's gap: the walls first, then every other part in order
             xmin, ymin, xmax, ymax = self._workspace
             rad0 = radii[0]
-            gap0 = rx - xmin
-            g = xmax - rx
-            gap0 = g if g < gap0 else gap0
-            g = ry - ymin
-            gap0 = g if g < gap0 else gap0
-            g = ymax - ry
-            gap0 = g if g < gap0 else gap0
-            gap0 = gap0 - rad0
+            gap0 = min(rx - xmin, xmax - rx, ry - ymin, ymax - ry) - rad0
             if held is not None:
                 qx, qy, radh = q[1], q[2], radii[held_row]
-                gaph = qx - xmin
-                g = xmax - qx
-                gaph = g if g < gaph else gaph
-                g = qy - ymin
-                gaph = g if g < gaph else gaph
-                g = ymax - qy
-                gaph = g if g < gaph else gaph
-                gaph = gaph - radh
+                gaph = min(qx - xmin, xmax - qx, qy - ymin, ymax - qy) - radh
         for j in range(1, len(rows)):
             if j == held_row:
                 continue
