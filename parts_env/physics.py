@@ -456,7 +456,10 @@ class World:
 
     def part_positions(self) -> FloatArray:
         """``(p, 2)`` true part centres."""
-        return self.body_state()[1:, 1:3].copy()
+        if self._state is None:  # straight from the native rows (a fresh C-ordered array)
+            self._state_rows()
+            return self._native_view()[self._order[1:], 1:3]
+        return self._state[1:, 1:3].copy()
 
     def body_state(self) -> FloatArray:
         """``(1 + p, 6)`` state of the robot (row 0) and the parts: angle, x, y, vx, vy, ω.
@@ -466,16 +469,19 @@ class World:
         """
         if self._state is None:
             self._state_rows()  # a fresh read if the world changed
-            if self._set_fresh:  # the set buffer holds the native state (last written)
-                native = self._set_rows
-            elif self._get_data is None:
-                native = np.frombuffer(self._batch.float_buf(), dtype=np.float64).reshape(-1, 6)
-            else:  # the last read's buffer (unchanged until the next read)
-                floats = self._batch._float_arr
-                buffer = _cp_ffi.buffer(floats.arr, floats.num * 8)
-                native = np.frombuffer(buffer, dtype=np.float64).reshape(-1, 6)
-            self._state = native[self._order]
+            self._state = self._native_view()[self._order]
         return self._state
+
+    def _native_view(self) -> FloatArray:
+        """``(bodies, 6)`` every body's state in native order, as the cache has it: a view
+        of the set buffer (last written, or refreshed) or of the last read's buffer."""
+        if self._set_fresh:
+            return self._set_rows
+        if self._get_data is None:
+            return np.frombuffer(self._batch.float_buf(), dtype=np.float64).reshape(-1, 6)
+        floats = self._batch._float_arr  # unchanged until the next read
+        buffer = _cp_ffi.buffer(floats.arr, floats.num * 8)
+        return np.frombuffer(buffer, dtype=np.float64).reshape(-1, 6)
 
     def _state_rows(self) -> list[list[float]]:
         """:meth:`body_state` as Python floats, ``1 + p`` rows of 6 (the cache: read-only).
