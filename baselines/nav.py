@@ -75,7 +75,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from baselines.detour import plan_engage, plan_move
-from estimators.belief import prob_within_disk_and_eigvals, resolution_sd, sd_at_most
+from estimators.belief import prob_within_disk_and_sharp, resolution_sd
 from parts_env import control
 from parts_env.control import Subtask
 from parts_env.geometry import goal_distances, heading_vector, wrap_angle
@@ -313,6 +313,8 @@ class NavigationController:
         self._progress: list[float] = []
         self._prev_window_mean: float | None = None
         self._skip: deque[tuple[int, int]] = deque()
+        self._limit_key: tuple[float, float, float] | None = None
+        self._limit = math.nan
 
     # ------------------------------------------------------------------ protocol
     def reset(self, obs: dict[str, NDArray[np.float32]], task: Task) -> None:
@@ -827,26 +829,49 @@ class NavigationController:
         """Sort the parts into placed / to do / pending by the placement rule."""
         task = self.task
         p = task.n_parts
+        doubted: list[int] = []
+        pending: list[int] = []
         if self.placement == "literal":
-            placed = np.array([self._is_placed(parts, i) for i in range(p)])
-            doubted = ~placed
+            for i in range(p):
+                if not self._is_placed(parts, i):
+                    doubted.append(i)
         else:
-            prob, eigvals = prob_within_disk_and_eigvals(
-                parts, cov, task.goals_array, task.goal_tol
+            # sd = sqrt(λ_max) at most the resolution, decided on eigh's eigenvalues (exactly
+            # as eigvalsh would decide it: sd_at_most), with the probabilities
+            prob, sharp = prob_within_disk_and_sharp(
+                parts, cov, task.goals_array, task.goal_tol, self._sharp_limit()
             )
             self.place_probs = prob
-            # sd = sqrt(λ_max) at most the resolution, decided on eigh's eigenvalues (exactly
-            # as eigvalsh would decide it: sd_at_most)
-            limit = self.resolve_fraction * resolution_sd(task.goal_tol, self.place_prob)
-            sharp = sd_at_most(cov, limit, eigvals)
-            placed = prob >= self.place_prob
-            doubted = ~placed & ((prob <= self.doubt_prob) | (sharp & (prob < self.keep_prob)))
-        for i in np.flatnonzero(doubted):
-            if self._attempts.get(int(i), 0) >= self.max_attempts and i not in self._given_up:
-                self._given_up.add(int(i))
-                self._event("give_up", int(i))
-        self._todo = {int(i) for i in np.flatnonzero(doubted)} - self._given_up
-        self._pending = {int(i) for i in np.flatnonzero(~placed & ~doubted)} - self._given_up
+            place, doubt, keep = self.place_prob, self.doubt_prob, self.keep_prob
+            # placed: q >= place; doubted: not placed and (q <= doubt or (sharp and q < keep));
+            # pending: the rest (Python's float comparisons are numpy's, NaN included)
+            for i, (q, s) in enumerate(zip(prob.tolist(), sharp.tolist(), strict=True)):
+                if q >= place:
+                    continue
+                if q <= doubt or (s and q < keep):
+                    doubted.append(i)
+                else:
+                    pending.append(i)
+        for i in doubted:
+            if self._attempts.get(i, 0) >= self.max_attempts and i not in self._given_up:
+                self._given_up.add(i)
+                self._event("give_up", i)
+        self._todo = set(doubted) - self._given_up
+        self._pending = set(pending) - self._given_up
+
+    def _sharp_limit(self) -> float:
+        """``resolve_fraction · resolution_sd(goal_tol, place_prob)``, the sd at most which a
+        belief is sharp, computed once per value of its three inputs.
+
+        Returns
+        -------
+        float
+        """
+        key = (self.task.goal_tol, self.place_prob, self.resolve_fraction)
+        if key != self._limit_key:
+            self._limit = self.resolve_fraction * resolution_sd(key[0], key[1])
+            self._limit_key = key
+        return self._limit
 
     def _act_wait(self, pose: NDArray[np.float64], parts: NDArray[np.float64]) -> Any:
         """Hold still, ``hold_gap`` clear of the nearest part, while placements verify."""

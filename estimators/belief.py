@@ -13,10 +13,19 @@ importing this module never imports numba). It does the numpy reference's
 (:func:`_ray_exponents_numpy`) arithmetic operation for operation (IEEE ``+ − × ÷ √``,
 compiled without fast-math, no fused multiply-adds), so the probabilities are bit-identical
 (tested); ``exp`` and the mean stay numpy's calls on arrays of the same shapes.
+
+With numba the rows' bookkeeping (the point-mass and :data:`SURE_SD` tests, the gathering of
+the remaining rows, :func:`sd_at_most`'s decision) runs in one more kernel
+(:func:`_disk_rows_loops`), the same comparisons and IEEE operations as the numpy code; the
+symmetrisation, ``eigh``, the clip of the eigenvalues at 0, ``exp``, the mean over the rays
+and the final clip stay numpy's calls on arrays of the same shapes, so the results keep their
+bits (tested against the numpy path). :func:`prob_within_disk_and_sharp` is the controller's
+call: both results at once, on float arrays it trusts to have the documented shapes.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -24,7 +33,13 @@ from numpy.typing import ArrayLike, NDArray
 
 from estimators.jit import compiled
 
-__all__ = ["prob_within_disk", "prob_within_disk_and_eigvals", "resolution_sd", "sd_at_most"]
+__all__ = [
+    "prob_within_disk",
+    "prob_within_disk_and_eigvals",
+    "prob_within_disk_and_sharp",
+    "resolution_sd",
+    "sd_at_most",
+]
 
 #: Directions of the ray integral in :func:`prob_within_disk` (periodic trapezoid rule).
 N_RAYS = 256
@@ -104,6 +119,125 @@ def _ray_exponents_loops(
     return e1, e2, hit
 
 
+def _disk_rows_loops(
+    vals: NDArray[np.float64],
+    vecs: NDArray[np.float64],
+    eigvals: NDArray[np.float64],
+    mean: NDArray[np.float64],
+    centre: NDArray[np.float64],
+    rays: NDArray[np.float64],
+    radius: float,
+    radius2: float,
+    sure_sd: float,
+    point_var: float,
+    sd_below: float,
+    sd_above: float,
+) -> tuple[
+    NDArray[np.float64],
+    NDArray[np.int8],
+    NDArray[np.int64],
+    NDArray[np.float64],
+    NDArray[np.float64],
+    NDArray[np.bool_],
+]:
+    """The rows' bookkeeping of :func:`prob_within_disk_and_eigvals` and :func:`sd_at_most`
+    after ``eigh`` (numba's source), comparison for comparison and operation for operation.
+
+    Parameters
+    ----------
+    vals : (n, 2) ndarray
+        The eigenvalues clipped at 0 (``np.clip(eigvals, 0.0, None)``).
+    vecs : (n, 2, 2) ndarray
+        ``eigh``'s eigenvectors.
+    eigvals : (n, 2) ndarray
+        ``eigh``'s eigenvalues, ascending, not clipped.
+    mean, centre : (n, 2) ndarray
+    rays : (2, R) ndarray
+        :data:`_RAYS`.
+    radius, radius2 : float
+        The disk's radius and ``radius**2``.
+    sure_sd, point_var : float
+        :data:`SURE_SD` and :data:`POINT_MASS_VAR`.
+    sd_below, sd_above : float
+        :func:`sd_at_most`'s ``threshold * (1 ∓ SD_MARGIN)`` (NaN: every row undecided).
+
+    Returns
+    -------
+    out : (n,) ndarray
+        The probability of the rows that the point-mass or the :data:`SURE_SD` test decides
+        (the other rows unset).
+    sharp : (n,) int8 ndarray
+        :func:`sd_at_most`'s decision from ``eigvals``: 1 true, 0 false, 2 undecided (to be
+        decided by ``eigvalsh``).
+    rest : (k,) int64 ndarray
+        The rows left to the ray quadrature, ascending.
+    e1, e2 : (k, R) ndarray
+        :func:`_ray_exponents_loops`'s exponents of those rows.
+    hit : (k, R) bool ndarray
+        Whether each ray meets the disk.
+    """
+    n, m = vals.shape[0], rays.shape[1]
+    out = np.empty(n)
+    sharp = np.empty(n, dtype=np.int8)
+    rest = np.empty(n, dtype=np.int64)
+    k = 0
+    for j in range(n):
+        # prob_within_disk_and_eigvals: point mass, then outside, then inside (assigned last)
+        o0 = mean[j, 0] - centre[j, 0]
+        o1 = mean[j, 1] - centre[j, 1]
+        ss = o0 * o0 + o1 * o1
+        v1 = vals[j, 1]
+        if v1 < point_var:
+            out[j] = 1.0 if ss <= radius2 else 0.0
+        else:
+            floor = v1 if (v1 >= 1e-300 or v1 != v1) else 1e-300  # np.maximum(v1, 1e-300)
+            margin = (np.sqrt(ss) - radius) / np.sqrt(floor)
+            if margin <= -sure_sd:
+                out[j] = 1.0
+            elif margin >= sure_sd:
+                out[j] = 0.0
+            else:
+                rest[k] = j
+                k += 1
+        # sd_at_most on eigh's eigenvalues
+        low, high = eigvals[j, 0], eigvals[j, 1]
+        sd = np.sqrt(high)
+        below = sd < sd_below
+        above = sd > sd_above
+        psd = np.isfinite(high) and high > 0.0 and low >= -high
+        sharp[j] = (1 if below else 0) if ((below or above) and psd) else 2
+    e1 = np.empty((k, m))
+    e2 = np.empty((k, m))
+    hit = np.empty((k, m), dtype=np.bool_)
+    for q in range(k):
+        # _ray_exponents_loops on row rest[q], with sqrt_vals = np.sqrt(vals[rest])
+        j = rest[q]
+        w00 = vecs[j, 0, 0] * np.sqrt(vals[j, 0])
+        w01 = vecs[j, 0, 1] * np.sqrt(vals[j, 1])
+        w10 = vecs[j, 1, 0] * np.sqrt(vals[j, 0])
+        w11 = vecs[j, 1, 1] * np.sqrt(vals[j, 1])
+        o0 = mean[j, 0] - centre[j, 0]
+        o1 = mean[j, 1] - centre[j, 1]
+        cc = (o0 * o0 + o1 * o1) - radius2
+        for r in range(m):
+            lu0 = w00 * rays[0, r] + w01 * rays[1, r]
+            lu1 = w10 * rays[0, r] + w11 * rays[1, r]
+            a = lu0 * lu0 + lu1 * lu1
+            b = o0 * lu0 + o1 * lu1
+            disc = b * b - a * cc
+            h = disc > 0 and a > 0
+            root = np.sqrt(disc) if h else 0.0
+            a_safe = a if a > 0 else 1.0
+            s1 = (-b - root) / a_safe
+            s2 = (-b + root) / a_safe
+            s1 = s1 if (s1 >= 0.0 or s1 != s1) else 0.0
+            s2 = s2 if (s2 >= 0.0 or s2 != s2) else 0.0
+            e1[q, r] = -0.5 * (s1 * s1)
+            e2[q, r] = -0.5 * (s2 * s2)
+            hit[q, r] = h
+    return out, sharp, rest[:k], e1, e2, hit
+
+
 def _ray_exponents(
     vecs: NDArray[np.float64],
     sqrt_vals: NDArray[np.float64],
@@ -120,8 +254,18 @@ def _ray_exponents(
 
 def _kernel() -> Any:
     """The compiled ray kernel, or None without numba."""
-    kernels = compiled(_ray_exponents_loops)
+    kernels = compiled(_ray_exponents_loops, _disk_rows_loops)
     return None if kernels is None else kernels[0]
+
+
+def _rows_kernel() -> Any:
+    """The compiled :func:`_disk_rows_loops`, or None without numba, or while
+    :func:`_kernel` is None (a test's reference run patches that one: then every
+    probability takes the numpy path)."""
+    if _kernel() is None:
+        return None
+    kernels = compiled(_ray_exponents_loops, _disk_rows_loops)
+    return None if kernels is None else kernels[1]
 
 
 def prob_within_disk(
@@ -178,6 +322,10 @@ def prob_within_disk_and_eigvals(
         )
     if not (np.isfinite(radius) and radius > 0):
         raise ValueError(f"radius must be a finite float > 0, got {radius!r}")
+    rows = _rows_kernel()
+    if rows is not None:
+        out, eigvals, _, _ = _compiled_rows(rows, m, c, g, radius, math.nan)
+        return out, eigvals
     c = 0.5 * (c + np.swapaxes(c, -1, -2))
     vals, vecs = np.linalg.eigh(c)
     eigvals = vals
@@ -200,6 +348,123 @@ def prob_within_disk_and_eigvals(
         mass = np.where(hit, np.exp(e1) - np.exp(e2), 0.0)
         out[rest] = np.clip(mass.mean(axis=1), 0.0, 1.0)
     return out, eigvals
+
+
+def _compiled_rows(
+    rows: Any,
+    m: NDArray[np.float64],
+    c: NDArray[np.float64],
+    g: NDArray[np.float64],
+    radius: float,
+    threshold: float,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.int8]]:
+    """:func:`prob_within_disk_and_eigvals` past its checks, with the compiled bookkeeping
+    ``rows`` (:func:`_disk_rows_loops`), and :func:`sd_at_most`'s decision from ``eigh``'s
+    eigenvalues.
+
+    Parameters
+    ----------
+    rows : numba function
+        :func:`_rows_kernel`.
+    m : (n, 2) ndarray
+        Means.
+    c : (n, 2, 2) ndarray
+        Covariances.
+    g : (n, 2) ndarray
+        Centres (a broadcast view is fine).
+    radius : float
+    threshold : float
+        :func:`sd_at_most`'s threshold (NaN: not wanted, every row undecided).
+
+    Returns
+    -------
+    out : (n,) ndarray
+        The probabilities.
+    eigvals : (n, 2) ndarray
+        ``eigh``'s eigenvalues of the symmetrised covariances.
+    sym : (n, 2, 2) ndarray
+        The symmetrised covariances.
+    sharp : (n,) int8 ndarray
+        1 / 0 where the eigenvalues decide ``sd <= threshold``, 2 where ``eigvalsh`` must.
+    """
+    sym = 0.5 * (c + np.swapaxes(c, -1, -2))
+    eigvals, vecs = np.linalg.eigh(sym)
+    vals = np.clip(eigvals, 0.0, None)
+    out, sharp, rest, e1, e2, hit = rows(
+        vals, vecs, eigvals, m, g, _RAYS, radius, radius**2, SURE_SD, POINT_MASS_VAR,
+        threshold * (1.0 - SD_MARGIN), threshold * (1.0 + SD_MARGIN),
+    )  # fmt: skip
+    if len(rest):
+        mass = np.where(hit, np.exp(e1) - np.exp(e2), 0.0)
+        out[rest] = np.clip(mass.mean(axis=1), 0.0, 1.0)
+    return out, eigvals, sym, sharp
+
+
+def prob_within_disk_and_sharp(
+    mean: NDArray[np.float64],
+    cov: NDArray[np.float64],
+    centre: NDArray[np.float64],
+    radius: float,
+    threshold: float,
+) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """``prob_within_disk_and_eigvals(mean, cov, centre, radius)[0]`` and
+    ``sd_at_most(cov, threshold, eigvals)`` from its eigenvalues, with the same bits: the
+    controller's per-step call (one decomposition, no conversions of arrays it trusts).
+
+    Parameters
+    ----------
+    mean : (n, 2) float64 ndarray
+    cov : (n, 2, 2) float64 ndarray
+    centre : (n, 2) float64 ndarray
+        One centre per row (other shapes or dtypes take the general path).
+    radius : float
+        ``> 0``.
+    threshold : float
+        The sd threshold of :func:`sd_at_most`.
+
+    Returns
+    -------
+    prob : (n,) ndarray
+        :func:`prob_within_disk`.
+    sharp : (n,) bool ndarray
+        :func:`sd_at_most`.
+    """
+    rows = _rows_kernel()
+    n = mean.shape[0] if isinstance(mean, np.ndarray) and mean.ndim == 2 else -1
+    if (
+        rows is None
+        or not (isinstance(cov, np.ndarray) and isinstance(centre, np.ndarray))
+        or mean.shape != (n, 2)
+        or cov.shape != (n, 2, 2)
+        or centre.shape != (n, 2)
+        or not (mean.dtype == cov.dtype == centre.dtype == np.float64)
+        or not (math.isfinite(radius) and radius > 0)
+    ):
+        prob, eigvals = prob_within_disk_and_eigvals(mean, cov, centre, radius)
+        return prob, sd_at_most(cov, threshold, eigvals)
+    out, _, sym, state = _compiled_rows(rows, mean, cov, centre, radius, threshold)
+    sharp = state == 1
+    undecided = state == 2
+    if undecided.any():
+        sharp[undecided] = _sd_by_eigvalsh(sym[undecided], threshold)
+    return out, sharp
+
+
+def _sd_by_eigvalsh(sym: NDArray[np.float64], threshold: float) -> NDArray[np.bool_]:
+    """``sqrt(max(eigvalsh(sym))) <= threshold`` row by row (:func:`sd_at_most`'s rows that
+    ``eigh``'s eigenvalues leave undecided).
+
+    Parameters
+    ----------
+    sym : (k, 2, 2) ndarray
+        Symmetrised covariances (``0.5 (C + Cᵀ)``).
+    threshold : float
+
+    Returns
+    -------
+    (k,) bool ndarray
+    """
+    return np.asarray(np.sqrt(np.max(np.linalg.eigvalsh(sym), 1)) <= threshold)
 
 
 def sd_at_most(
@@ -241,8 +506,7 @@ def sd_at_most(
         undecided = ~((out | above) & psd)
     if np.any(undecided):
         cu = c[undecided]
-        sym = 0.5 * (cu + np.swapaxes(cu, 1, 2))
-        out[undecided] = np.sqrt(np.max(np.linalg.eigvalsh(sym), 1)) <= threshold
+        out[undecided] = _sd_by_eigvalsh(0.5 * (cu + np.swapaxes(cu, 1, 2)), threshold)
     return out
 
 

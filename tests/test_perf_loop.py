@@ -3,6 +3,9 @@
 * :func:`estimators.belief._ray_exponents` (numba) against the numpy reference
   :func:`~estimators.belief._ray_exponents_numpy`, and :func:`prob_within_disk` on both;
 * :func:`estimators.belief.sd_at_most` against ``sqrt(max(eigvalsh(·))) <= threshold``;
+* :func:`estimators.belief.prob_within_disk_and_sharp` (the compiled rows' bookkeeping)
+  against the numpy path of :func:`~estimators.belief.prob_within_disk_and_eigvals` and
+  :func:`~estimators.belief.sd_at_most`;
 * the parts tracker's ring-buffer lost-track windows against the list windows they replace
   (a reference subclass below, the former code).
 """
@@ -109,6 +112,45 @@ def test_sd_at_most_decides_as_eigvalsh() -> None:
         assert np.array_equal(belief.sd_at_most(cov, threshold, vals), want)
         assert np.array_equal(belief.sd_at_most(cov, threshold), want)
     assert want.any() and not want.all()
+
+
+@pytest.mark.parametrize("sure_sd", [9.0, np.inf, 0.0])
+def test_prob_within_disk_and_sharp_same_bits_as_the_numpy_path(
+    monkeypatch: pytest.MonkeyPatch, sure_sd: float
+) -> None:
+    pytest.importorskip("numba")
+    rng = np.random.default_rng(14)
+    threshold = 0.1
+    mean, cov = _beliefs(rng, 400)
+    # sds on the threshold to round-off (sd_at_most's eigvalsh rows), point masses near the
+    # boundary, an indefinite and a negative covariance
+    near = threshold**2 * (1.0 + rng.integers(-8, 9, size=40) * np.finfo(float).eps)
+    cov[200:240] = near[:, None, None] * np.eye(2)
+    cov[240:250] = 1e-13 * np.eye(2)
+    mean[240:250] = rng.normal(scale=1e-3, size=(10, 2)) + np.array([0.25, 0.0])
+    cov[250], cov[251] = [[-1.0, 0.0], [0.0, 1e-4]], -np.eye(2)
+    centre = rng.normal(scale=0.05, size=(400, 2))
+    monkeypatch.setattr(belief, "SURE_SD", sure_sd)
+    blocks = [(k, k + m) for m in (1, 2, 3, 6, 7) for k in range(0, 390, 13)] + [(0, 400)]
+    with np.errstate(invalid="ignore"):  # sqrt of the negative covariance's λ_max
+        fast = [
+            belief.prob_within_disk_and_sharp(mean[a:b], cov[a:b], centre[a:b], 0.25, threshold)
+            for a, b in blocks
+        ]
+    assert belief._rows_kernel() is not None  # the compiled path ran
+    monkeypatch.setattr(belief, "_kernel", lambda: None)  # the numpy path
+    assert belief._rows_kernel() is None
+    for (a, b), (prob, sharp) in zip(blocks, fast, strict=True):
+        ref, vals = belief.prob_within_disk_and_eigvals(mean[a:b], cov[a:b], centre[a:b], 0.25)
+        with np.errstate(invalid="ignore"):
+            want = belief.sd_at_most(cov[a:b], threshold, vals)
+        assert prob.dtype == ref.dtype and prob.tobytes() == ref.tobytes()
+        assert sharp.dtype == want.dtype and sharp.tobytes() == want.tobytes()
+    whole = fast[-1]
+    assert whole[1].any() and not whole[1].all()
+    assert np.any(whole[0] == 0.0)
+    # the quadrature ran where the shortcut leaves rows (SURE_SD = 0 leaves none)
+    assert np.any((whole[0] > 0.0) & (whole[0] < 1.0)) == (sure_sd > 0.0)
 
 
 class _ListWindows(PartsTracker):
