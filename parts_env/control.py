@@ -963,18 +963,18 @@ def displacement_to_action(delta: ArrayLike, task: Task, grip: bool) -> NDArray[
     >>> displacement_to_action([0.3, 0.0, -0.15], task, grip=True).tolist()
     [0.5, 0.0, -0.5, 1.0]
     """
+    # Python floats: the same IEEE divisions, hypot and comparisons as on numpy's float64
+    # scalars, without a small array per operation
     dl = np.asarray(delta, dtype=float)
-    if dl.shape != (3,) or not np.all(np.isfinite(dl)):
+    if dl.shape != (3,):
         raise ValueError(f"delta must be a finite (3,) array (dx, dy, dtheta), got {dl!r}")
-    a = np.array(
-        [
-            dl[0] / task.step_length,
-            dl[1] / task.step_length,
-            dl[2] / task.max_turn,
-        ]
-    )
-    planar = math.hypot(a[0], a[1])
-    excess = max(planar, abs(a[2])) - 1.0
+    d0, d1, d2 = dl.tolist()
+    if not (math.isfinite(d0) and math.isfinite(d1) and math.isfinite(d2)):
+        raise ValueError(f"delta must be a finite (3,) array (dx, dy, dtheta), got {dl!r}")
+    step, turn = float(task.step_length), float(task.max_turn)
+    a0, a1, a2 = d0 / step, d1 / step, d2 / turn
+    planar = math.hypot(a0, a1)
+    excess = max(planar, abs(a2)) - 1.0
     if excess > ACTION_TOLERANCE:
         raise ValueError(
             f"displacement {dl.tolist()} exceeds the step limits (step_length "
@@ -982,9 +982,11 @@ def displacement_to_action(delta: ArrayLike, task: Task, grip: bool) -> NDArray[
             f"{1.0 + excess:.6g}; only nav_displacement outputs (or smaller) are valid"
         )
     if planar > 1.0:
-        a[:2] /= planar
-    a[2] = min(max(a[2], -1.0), 1.0)
-    out = np.empty(4, dtype=np.float32)
-    out[:3] = a
-    out[3] = 1.0 if grip else -1.0
-    return np.clip(out, np.float32(-1.0), np.float32(1.0))
+        a0, a1 = a0 / planar, a1 / planar
+    a2 = min(max(a2, -1.0), 1.0)
+    # the clip to [-1, 1] before the cast to float32 rather than after: the cast rounds
+    # monotonically and ±1 are float32s, so it commutes with the clip (bounds ±1, finite
+    # values: no NaN or signed-zero case)
+    a0 = min(max(a0, -1.0), 1.0)
+    a1 = min(max(a1, -1.0), 1.0)
+    return np.array((a0, a1, a2, 1.0 if grip else -1.0), dtype=np.float32)

@@ -7,6 +7,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -61,8 +62,11 @@ def split_observation(observation: NDArray[np.floating], n_parts: int) -> Observ
         raise ValueError(
             f"observation must have shape ({n},) for n_parts={n_parts} (4 + 3p), got {o.shape}"
         )
-    onehot = o[4 : 4 + n_parts]
-    held = int(np.argmax(onehot)) if onehot.max(initial=0.0) > 0.5 else None
+    # held: argmax of the one-hot if its max (with initial 0, NaN-propagating) exceeds 0.5; on
+    # Python floats: the first largest entry, none when an entry is NaN
+    hot = o[4 : 4 + n_parts].tolist()
+    top = max(hot, default=0.0)
+    held = hot.index(top) if top > 0.5 and not any(map(math.isnan, hot)) else None
     return ObservationParts(
         robot=o[0:3].copy(),
         gripper_closed=bool(o[3] > 0.5),

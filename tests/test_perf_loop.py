@@ -6,6 +6,9 @@
 * :func:`estimators.belief.prob_within_disk_and_sharp` (the compiled rows' bookkeeping)
   against the numpy path of :func:`~estimators.belief.prob_within_disk_and_eigvals` and
   :func:`~estimators.belief.sd_at_most`;
+* :func:`parts_env.control.displacement_to_action` and
+  :func:`parts_env.spaces.split_observation` (on Python floats) against their former array
+  code (references below);
 * the parts tracker's ring-buffer lost-track windows against the list windows they replace
   (a reference subclass below, the former code).
 """
@@ -27,9 +30,10 @@ from estimators.parts import (
     _mahalanobis2,
     _median_axis1,
 )
+from parts_env.control import ACTION_TOLERANCE, displacement_to_action
 from parts_env.geometry import wrap_angle, wrap_angle_scalar
-from parts_env.spaces import ObservationParts
-from parts_env.task import make_task
+from parts_env.spaces import ObservationParts, split_observation
+from parts_env.task import Task, make_task
 
 
 def _beliefs(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -151,6 +155,69 @@ def test_prob_within_disk_and_sharp_same_bits_as_the_numpy_path(
     assert np.any(whole[0] == 0.0)
     # the quadrature ran where the shortcut leaves rows (SURE_SD = 0 leaves none)
     assert np.any((whole[0] > 0.0) & (whole[0] < 1.0)) == (sure_sd > 0.0)
+
+
+def _action_reference(delta: np.ndarray, task: Task, grip: bool) -> np.ndarray:
+    """The former :func:`displacement_to_action` (numpy arrays and scalars)."""
+    dl = np.asarray(delta, dtype=float)
+    if dl.shape != (3,) or not np.all(np.isfinite(dl)):
+        raise ValueError("delta")
+    a = np.array([dl[0] / task.step_length, dl[1] / task.step_length, dl[2] / task.max_turn])
+    planar = math.hypot(a[0], a[1])
+    if max(planar, abs(a[2])) - 1.0 > ACTION_TOLERANCE:
+        raise ValueError("excess")
+    if planar > 1.0:
+        a[:2] /= planar
+    a[2] = min(max(a[2], -1.0), 1.0)
+    out = np.empty(4, dtype=np.float32)
+    out[:3] = a
+    out[3] = 1.0 if grip else -1.0
+    return np.clip(out, np.float32(-1.0), np.float32(1.0))
+
+
+def test_displacement_to_action_has_the_array_codes_bits() -> None:
+    task = make_task(6, noise="medium")
+    lim = np.array([task.step_length, task.step_length, task.max_turn])
+    rng = np.random.default_rng(15)
+    n = 4000
+    ang = rng.uniform(-np.pi, np.pi, n)
+    # on the limits to a few ulps and within / beyond ACTION_TOLERANCE
+    r = 1.0 + rng.integers(-4, 5, n) * 1e-16 + rng.choice([0.0, 5e-7, 2e-6], n)
+    edge = np.c_[r * np.cos(ang), r * np.sin(ang), rng.choice([-1.0, 1.0], n) * r] * lim
+    tiny = rng.choice([0.0, -0.0, 1e-40, -1e-45, 3e-39, 1e-300], (n, 3)) * lim
+    deltas = np.concatenate([rng.uniform(-1.2, 1.2, (n, 3)) * lim, edge, tiny])
+    deltas = np.concatenate([deltas, [[np.nan, 0.0, 0.0], [0.0, np.inf, 0.0]]])
+    for k, d in enumerate(deltas):
+        try:
+            want = _action_reference(d, task, bool(k % 2))
+        except ValueError:
+            with pytest.raises(ValueError):
+                displacement_to_action(d, task, bool(k % 2))
+            continue
+        got = displacement_to_action(d, task, bool(k % 2))
+        assert got.dtype == want.dtype and got.shape == want.shape
+        assert got.tobytes() == want.tobytes()
+
+
+def test_split_observation_has_the_array_codes_fields() -> None:
+    rng = np.random.default_rng(16)
+    special = [0.0, 1.0, 0.5, 0.50001, np.nan, np.inf, -np.inf, -0.0, 2.0, -1.0]
+    weights = [0.5, 0.2, 0.05, 0.05, 0.04, 0.04, 0.04, 0.04, 0.02, 0.02]
+    for k in range(3000):
+        p = int(rng.integers(0, 7))
+        v = rng.normal(size=4 + 3 * p).astype(np.float32)
+        v[4 : 4 + p] = rng.choice(special, size=p, p=weights)
+        if k % 3 == 0 and p:
+            v[4 : 4 + p] = 0.0
+            v[4 + rng.integers(0, p)] = 1.0
+        o = np.asarray(v, dtype=float)
+        onehot = o[4 : 4 + p]  # the former code
+        held = int(np.argmax(onehot)) if onehot.max(initial=0.0) > 0.5 else None
+        got = split_observation(v, p)
+        assert got.held == held and type(got.held) is type(held)
+        assert got.gripper_closed == bool(o[3] > 0.5)
+        assert got.robot.tobytes() == o[0:3].tobytes()
+        assert got.parts.tobytes() == o[4 + p :].reshape(p, 2).tobytes()
 
 
 class _ListWindows(PartsTracker):
