@@ -119,6 +119,22 @@ def _ray_exponents_loops(
     return e1, e2, hit
 
 
+def _symmetrised_loops(cov: NDArray[np.float64], out: NDArray[np.float64]) -> None:
+    """``out = 0.5 * (cov + swapaxes(cov, -1, -2))`` (numba's source): the same two IEEE
+    operations per entry.
+
+    Parameters
+    ----------
+    cov : (n, 2, 2) ndarray
+    out : (n, 2, 2) ndarray
+        Written.
+    """
+    for k in range(cov.shape[0]):
+        for i in range(2):
+            for j in range(2):
+                out[k, i, j] = 0.5 * (cov[k, i, j] + cov[k, j, i])
+
+
 def _disk_rows_loops(
     vals: NDArray[np.float64],
     vecs: NDArray[np.float64],
@@ -132,16 +148,16 @@ def _disk_rows_loops(
     point_var: float,
     sd_below: float,
     sd_above: float,
-) -> tuple[
-    NDArray[np.float64],
-    NDArray[np.int8],
-    NDArray[np.int64],
-    NDArray[np.float64],
-    NDArray[np.float64],
-    NDArray[np.bool_],
-]:
+    out: NDArray[np.float64],
+    sharp: NDArray[np.bool_],
+    rows: NDArray[np.int64],
+    exps: NDArray[np.float64],
+    hit: NDArray[np.bool_],
+) -> tuple[int, int]:
     """The rows' bookkeeping of :func:`prob_within_disk_and_eigvals` and :func:`sd_at_most`
-    after ``eigh`` (numba's source), comparison for comparison and operation for operation.
+    after ``eigh`` (numba's source), comparison for comparison and operation for operation;
+    it writes into the caller's arrays (a numba-allocated array costs more to return than
+    the whole loop).
 
     Parameters
     ----------
@@ -160,27 +176,28 @@ def _disk_rows_loops(
         :data:`SURE_SD` and :data:`POINT_MASS_VAR`.
     sd_below, sd_above : float
         :func:`sd_at_most`'s ``threshold * (1 ∓ SD_MARGIN)`` (NaN: every row undecided).
+    out : (n,) ndarray
+        Written: the probability of the rows that the point-mass or the :data:`SURE_SD` test
+        decides (the other rows are left to the quadrature).
+    sharp : (n,) bool ndarray
+        Written: :func:`sd_at_most`'s decision from ``eigvals`` (False where undecided).
+    rows : (2, n) int64 ndarray
+        Written: ``rows[0, :k]`` the rows left to the quadrature, ``rows[1, :u]`` the rows
+        whose sharp test ``eigvalsh`` decides, both ascending.
+    exps : (2, n, R) ndarray
+        Written: ``exps[0, :k]``, ``exps[1, :k]``: :func:`_ray_exponents_loops`'s ``e1``,
+        ``e2`` of the quadrature rows.
+    hit : (n, R) bool ndarray
+        Written: ``hit[:k]``, whether each ray meets the disk.
 
     Returns
     -------
-    out : (n,) ndarray
-        The probability of the rows that the point-mass or the :data:`SURE_SD` test decides
-        (the other rows unset).
-    sharp : (n,) int8 ndarray
-        :func:`sd_at_most`'s decision from ``eigvals``: 1 true, 0 false, 2 undecided (to be
-        decided by ``eigvalsh``).
-    rest : (k,) int64 ndarray
-        The rows left to the ray quadrature, ascending.
-    e1, e2 : (k, R) ndarray
-        :func:`_ray_exponents_loops`'s exponents of those rows.
-    hit : (k, R) bool ndarray
-        Whether each ray meets the disk.
+    k, u : int
+        The numbers of quadrature rows and of undecided sharp tests.
     """
     n, m = vals.shape[0], rays.shape[1]
-    out = np.empty(n)
-    sharp = np.empty(n, dtype=np.int8)
-    rest = np.empty(n, dtype=np.int64)
     k = 0
+    u = 0
     for j in range(n):
         # prob_within_disk_and_eigvals: point mass, then outside, then inside (assigned last)
         o0 = mean[j, 0] - centre[j, 0]
@@ -197,7 +214,7 @@ def _disk_rows_loops(
             elif margin >= sure_sd:
                 out[j] = 0.0
             else:
-                rest[k] = j
+                rows[0, k] = j
                 k += 1
         # sd_at_most on eigh's eigenvalues
         low, high = eigvals[j, 0], eigvals[j, 1]
@@ -205,13 +222,15 @@ def _disk_rows_loops(
         below = sd < sd_below
         above = sd > sd_above
         psd = np.isfinite(high) and high > 0.0 and low >= -high
-        sharp[j] = (1 if below else 0) if ((below or above) and psd) else 2
-    e1 = np.empty((k, m))
-    e2 = np.empty((k, m))
-    hit = np.empty((k, m), dtype=np.bool_)
+        if (below or above) and psd:
+            sharp[j] = below
+        else:
+            sharp[j] = False
+            rows[1, u] = j
+            u += 1
     for q in range(k):
-        # _ray_exponents_loops on row rest[q], with sqrt_vals = np.sqrt(vals[rest])
-        j = rest[q]
+        # _ray_exponents_loops on row rows[0, q], with sqrt_vals = np.sqrt(vals[rest])
+        j = rows[0, q]
         w00 = vecs[j, 0, 0] * np.sqrt(vals[j, 0])
         w01 = vecs[j, 0, 1] * np.sqrt(vals[j, 1])
         w10 = vecs[j, 1, 0] * np.sqrt(vals[j, 0])
@@ -232,10 +251,10 @@ def _disk_rows_loops(
             s2 = (-b + root) / a_safe
             s1 = s1 if (s1 >= 0.0 or s1 != s1) else 0.0
             s2 = s2 if (s2 >= 0.0 or s2 != s2) else 0.0
-            e1[q, r] = -0.5 * (s1 * s1)
-            e2[q, r] = -0.5 * (s2 * s2)
+            exps[0, q, r] = -0.5 * (s1 * s1)
+            exps[1, q, r] = -0.5 * (s2 * s2)
             hit[q, r] = h
-    return out, sharp, rest[:k], e1, e2, hit
+    return k, u
 
 
 def _ray_exponents(
@@ -254,18 +273,18 @@ def _ray_exponents(
 
 def _kernel() -> Any:
     """The compiled ray kernel, or None without numba."""
-    kernels = compiled(_ray_exponents_loops, _disk_rows_loops)
+    kernels = compiled(_ray_exponents_loops, _disk_rows_loops, _symmetrised_loops)
     return None if kernels is None else kernels[0]
 
 
 def _rows_kernel() -> Any:
-    """The compiled :func:`_disk_rows_loops`, or None without numba, or while
-    :func:`_kernel` is None (a test's reference run patches that one: then every
+    """The compiled ``(_disk_rows_loops, _symmetrised_loops)``, or None without numba, or
+    while :func:`_kernel` is None (a test's reference run patches that one: then every
     probability takes the numpy path)."""
     if _kernel() is None:
         return None
-    kernels = compiled(_ray_exponents_loops, _disk_rows_loops)
-    return None if kernels is None else kernels[1]
+    kernels = compiled(_ray_exponents_loops, _disk_rows_loops, _symmetrised_loops)
+    return None if kernels is None else kernels[1:]
 
 
 def prob_within_disk(
@@ -324,7 +343,7 @@ def prob_within_disk_and_eigvals(
         raise ValueError(f"radius must be a finite float > 0, got {radius!r}")
     rows = _rows_kernel()
     if rows is not None:
-        out, eigvals, _, _ = _compiled_rows(rows, m, c, g, radius, math.nan)
+        out, eigvals, _, _, _ = _compiled_rows(rows, m, c, g, radius, math.nan)
         return out, eigvals
     c = 0.5 * (c + np.swapaxes(c, -1, -2))
     vals, vecs = np.linalg.eigh(c)
@@ -351,20 +370,32 @@ def prob_within_disk_and_eigvals(
 
 
 def _compiled_rows(
-    rows: Any,
+    kernels: Any,
     m: NDArray[np.float64],
     c: NDArray[np.float64],
     g: NDArray[np.float64],
     radius: float,
     threshold: float,
-) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.int8]]:
+) -> tuple[
+    NDArray[np.float64],
+    NDArray[np.float64],
+    NDArray[np.bool_],
+    NDArray[np.int64],
+    NDArray[np.float64],
+]:
     """:func:`prob_within_disk_and_eigvals` past its checks, with the compiled bookkeeping
-    ``rows`` (:func:`_disk_rows_loops`), and :func:`sd_at_most`'s decision from ``eigh``'s
-    eigenvalues.
+    (:func:`_rows_kernel`), and :func:`sd_at_most`'s decision from ``eigh``'s eigenvalues.
+
+    The numpy path's calls on the arrays that decide the bits stay numpy's, on arrays of the
+    same shapes: ``eigh`` of the symmetrised covariances, the clip of the eigenvalues at 0
+    (``np.maximum(x, 0.0)``, which is what ``np.clip(x, 0.0, None)`` calls), ``exp`` of each
+    ``(k, R)`` exponent array (contiguous, as before), the mean over the rays
+    (``np.add.reduce`` over them divided by their number: ``mean``'s two operations) and the
+    clip to ``[0, 1]`` (``ndarray.clip``, which ``np.clip`` calls).
 
     Parameters
     ----------
-    rows : numba function
+    kernels : tuple
         :func:`_rows_kernel`.
     m : (n, 2) ndarray
         Means.
@@ -382,22 +413,33 @@ def _compiled_rows(
         The probabilities.
     eigvals : (n, 2) ndarray
         ``eigh``'s eigenvalues of the symmetrised covariances.
+    sharp : (n,) bool ndarray
+        ``sd <= threshold`` where the eigenvalues decide it (False elsewhere).
+    undecided : (u,) int64 ndarray
+        The rows whose sharp test ``eigvalsh`` must decide, ascending.
     sym : (n, 2, 2) ndarray
         The symmetrised covariances.
-    sharp : (n,) int8 ndarray
-        1 / 0 where the eigenvalues decide ``sd <= threshold``, 2 where ``eigvalsh`` must.
     """
-    sym = 0.5 * (c + np.swapaxes(c, -1, -2))
+    rows_kernel, sym_kernel = kernels
+    n, nr = c.shape[0], _RAYS.shape[1]
+    sym = np.empty((n, 2, 2))
+    sym_kernel(c, sym)
     eigvals, vecs = np.linalg.eigh(sym)
-    vals = np.clip(eigvals, 0.0, None)
-    out, sharp, rest, e1, e2, hit = rows(
+    vals = np.maximum(eigvals, 0.0)
+    out = np.empty(n)
+    sharp = np.empty(n, dtype=np.bool_)
+    rows = np.empty((2, n), dtype=np.int64)
+    exps = np.empty((2, n, nr))
+    hit = np.empty((n, nr), dtype=np.bool_)
+    k, u = rows_kernel(
         vals, vecs, eigvals, m, g, _RAYS, radius, radius**2, SURE_SD, POINT_MASS_VAR,
         threshold * (1.0 - SD_MARGIN), threshold * (1.0 + SD_MARGIN),
+        out, sharp, rows, exps, hit,
     )  # fmt: skip
-    if len(rest):
-        mass = np.where(hit, np.exp(e1) - np.exp(e2), 0.0)
-        out[rest] = np.clip(mass.mean(axis=1), 0.0, 1.0)
-    return out, eigvals, sym, sharp
+    if k:
+        mass = np.where(hit[:k], np.exp(exps[0, :k]) - np.exp(exps[1, :k]), 0.0)
+        out[rows[0, :k]] = (np.add.reduce(mass, axis=1) / nr).clip(0.0, 1.0)
+    return out, eigvals, sharp, rows[1, :u], sym
 
 
 def prob_within_disk_and_sharp(
@@ -442,10 +484,8 @@ def prob_within_disk_and_sharp(
     ):
         prob, eigvals = prob_within_disk_and_eigvals(mean, cov, centre, radius)
         return prob, sd_at_most(cov, threshold, eigvals)
-    out, _, sym, state = _compiled_rows(rows, mean, cov, centre, radius, threshold)
-    sharp = state == 1
-    undecided = state == 2
-    if undecided.any():
+    out, _, sharp, undecided, sym = _compiled_rows(rows, mean, cov, centre, radius, threshold)
+    if len(undecided):
         sharp[undecided] = _sd_by_eigvalsh(sym[undecided], threshold)
     return out, sharp
 
