@@ -78,10 +78,10 @@ from baselines.detour import plan_engage, plan_move
 from estimators.belief import prob_within_disk_and_sharp, resolution_sd
 from parts_env import control
 from parts_env.control import Subtask
-from parts_env.geometry import goal_distances, heading_vector, wrap_angle
+from parts_env.geometry import goal_distances, heading_vector, wrap_angle, wrap_angle_scalar
 from parts_env.law import LAW_FIELDS, LawParams
 from parts_env.potentials import next_part
-from parts_env.spaces import split_observation
+from parts_env.spaces import gripper_state, split_observation
 from parts_env.task import Task
 
 __all__ = ["GRASP_COOLDOWN", "MAX_BOOST", "PLACEMENT_RULES", "NavigationController"]
@@ -314,6 +314,7 @@ class NavigationController:
         self._prev_window_mean: float | None = None
         self._skip: deque[tuple[int, int]] = deque()
         self._limit_key: tuple[float, float, float] | None = None
+        self._last_subtask: Subtask | None = None
         self._limit = math.nan
 
     # ------------------------------------------------------------------ protocol
@@ -399,11 +400,14 @@ class NavigationController:
             ``vx, vy, ω, grip`` in ``[-1, 1]``.
         """
         task = self.task
-        o = split_observation(obs["observation"], task.n_parts)
         if estimate is None:
+            o = split_observation(obs["observation"], task.n_parts)
             pose, parts = o.robot, o.parts
+            closed, held = o.gripper_closed, o.held
             cov = np.zeros((task.n_parts, 2, 2))
         else:
+            # only the exact fields of the observation (split_observation's)
+            closed, held = gripper_state(obs["observation"], task.n_parts)
             pose = np.asarray(estimate.robot_mean, dtype=float)
             parts = np.asarray(estimate.parts_mean, dtype=float)
             cov = np.asarray(estimate.parts_cov, dtype=float)
@@ -411,15 +415,15 @@ class NavigationController:
         while self._skip and self._skip[0][0] <= self._step:
             self._skip.popleft()
         self._parts = parts.copy()
-        if self._unwedge > 0 and (o.held is not None or not o.gripper_closed):
-            return self._act_unwedge(pose, parts, o.held)
+        if self._unwedge > 0 and (held is not None or not closed):
+            return self._act_unwedge(pose, parts, held)
         if self._detour is not None:
-            along = self._follow_detour(pose, parts, o.held)
+            along = self._follow_detour(pose, parts, held)
             if along is not None:
                 return along
-        if o.held is not None:
-            return self._act_move(pose, parts, o.held)
-        if o.gripper_closed:
+        if held is not None:
+            return self._act_move(pose, parts, held)
+        if closed:
             # closed with nothing held: the grasp failed; reopen and re-approach
             self._event("grasp_failed", -1 if self.target is None else self.target)
             self._on_goal = False
@@ -500,12 +504,13 @@ class NavigationController:
         self._hold = None
         i = self.target
         self.phase = "engage"
-        self.subtask = Subtask("engage", i)
+        self.subtask = self._subtask("engage", i)
         self._law_now = self._boosted(i)
         delta = control.nav_displacement(pose[None, :], parts, task, self._law_now, self.subtask)[0]
         offset = parts[i] - pose[:2]
         gap = float(np.hypot(*offset)) - float(task.robot_part_contact[i])
-        bearing_err = float(wrap_angle(math.atan2(offset[1], offset[0]) - pose[2]))
+        # wrap_angle_scalar: wrap_angle's formula and bits on one float
+        bearing_err = wrap_angle_scalar(math.atan2(offset[1], offset[0]) - float(pose[2]))
         if self._stalled(gap):
             along = self._start_detour(pose, parts, i, held=False)
             if along is not None:
@@ -581,7 +586,7 @@ class NavigationController:
         onto = self._onto_goal(gripper_pose[:2], parts, held)
         if onto is not None:
             return onto
-        self.subtask = Subtask("move", held, d)
+        self.subtask = self._subtask("move", held, d)
         self._law_now = self._boosted(held)
         delta = control.nav_displacement(
             gripper_pose[None, :], parts, task, self._law_now, self.subtask
@@ -905,8 +910,10 @@ class NavigationController:
         if again and pose is not None:
             dist = [float(np.hypot(*(parts[j] - pose[:2]))) for j in again]
             i: int | None = again[int(np.argmin(dist))]
-        else:
+        elif any(j not in skipped for j in todo):
             i = next_part(parts, self.task, self._law_at(0), exclude=skipped, candidates=todo)
+        else:
+            i = None  # no candidate (e.g. waiting on pending parts): next_part's answer
         if i is None and self._skip and todo:
             self._skip.clear()
             i = next_part(parts, self.task, self._law_at(0), candidates=todo)
@@ -915,6 +922,35 @@ class NavigationController:
         self.target = i
         if i is not None:
             self._event("select", i)
+
+    def _subtask(
+        self, phase: Literal["engage", "move"], part: int, grasp_distance: float | None = None
+    ) -> Subtask:
+        """``Subtask(phase, part, grasp_distance)``: the previous step's object while its
+        fields are the same (a frozen value; the control law then finds its packed constants
+        by identity, :func:`parts_env.control._packed`).
+
+        Parameters
+        ----------
+        phase : {"engage", "move"}
+        part : int
+        grasp_distance : float or None
+            Move only.
+
+        Returns
+        -------
+        Subtask
+        """
+        last = self._last_subtask
+        if (
+            last is None
+            or last.phase != phase
+            or last.part != part
+            or last.grasp_distance != grasp_distance
+        ):
+            last = Subtask(phase, part, grasp_distance)
+            self._last_subtask = last
+        return last
 
     def _release(self) -> None:
         self.phase = "select"

@@ -75,6 +75,8 @@ def wrap_angle_scalar(theta: float) -> float:
 def heading_vector(theta: ArrayLike) -> NDArray[np.float64]:
     """``u(θ) = (cos θ, sin θ)``; shape ``theta.shape + (2,)``."""
     t = np.asarray(theta, dtype=float)
+    if t.ndim == 0:  # one angle: the same two calls, assembled without np.stack
+        return np.array([np.cos(t), np.sin(t)])
     return np.stack([np.cos(t), np.sin(t)], axis=-1)
 
 

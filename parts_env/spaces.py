@@ -20,6 +20,7 @@ __all__ = [
     "ObservationParts",
     "action_space",
     "action_velocity",
+    "gripper_state",
     "make_observation_space",
     "observation_size",
     "split_observation",
@@ -41,6 +42,45 @@ class ObservationParts(NamedTuple):
     parts: NDArray[np.float64]  #: (p, 2) noisy part positions
 
 
+def gripper_state(observation: NDArray[np.floating], n_parts: int) -> tuple[bool, int | None]:
+    """The exact fields of a flat ``observation`` vector: ``(gripper_closed, held)``, as
+    :func:`split_observation` has them, without converting the noisy readings.
+
+    Parameters
+    ----------
+    observation : (4 + 3p,) ndarray
+        ``obs["observation"]``.
+    n_parts : int
+        ``p``.
+
+    Returns
+    -------
+    gripper_closed : bool
+        ``observation[3] > 0.5``.
+    held : int or None
+        The argmax of the one-hot ``observation[4 : 4 + p]`` if its largest entry exceeds 0.5
+        (and none is NaN), else None.
+
+    Raises
+    ------
+    ValueError
+        If the vector does not have length ``4 + 3p``.
+    """
+    o = np.asarray(observation)
+    n = observation_size(n_parts)
+    if o.shape != (n,):
+        raise ValueError(
+            f"observation must have shape ({n},) for n_parts={n_parts} (4 + 3p), got {o.shape}"
+        )
+    # held: argmax of the one-hot if its max (with initial 0, NaN-propagating) exceeds 0.5; on
+    # Python floats (exact for any float dtype): the first largest entry, none when an entry is
+    # NaN
+    hot = o[4 : 4 + n_parts].tolist()
+    top = max(hot, default=0.0)
+    held = hot.index(top) if top > 0.5 and not any(map(math.isnan, hot)) else None
+    return bool(o[3] > 0.5), held
+
+
 def split_observation(observation: NDArray[np.floating], n_parts: int) -> ObservationParts:
     """Split a flat ``observation`` vector into its fields.
 
@@ -57,19 +97,10 @@ def split_observation(observation: NDArray[np.floating], n_parts: int) -> Observ
         If the vector does not have length ``4 + 3p``.
     """
     o = np.asarray(observation, dtype=float)
-    n = observation_size(n_parts)
-    if o.shape != (n,):
-        raise ValueError(
-            f"observation must have shape ({n},) for n_parts={n_parts} (4 + 3p), got {o.shape}"
-        )
-    # held: argmax of the one-hot if its max (with initial 0, NaN-propagating) exceeds 0.5; on
-    # Python floats: the first largest entry, none when an entry is NaN
-    hot = o[4 : 4 + n_parts].tolist()
-    top = max(hot, default=0.0)
-    held = hot.index(top) if top > 0.5 and not any(map(math.isnan, hot)) else None
+    closed, held = gripper_state(o, n_parts)
     return ObservationParts(
         robot=o[0:3].copy(),
-        gripper_closed=bool(o[3] > 0.5),
+        gripper_closed=closed,
         held=held,
         parts=o[4 + n_parts :].reshape(n_parts, 2).copy(),
     )

@@ -6,9 +6,10 @@
 * :func:`estimators.belief.prob_within_disk_and_sharp` (the compiled rows' bookkeeping)
   against the numpy path of :func:`~estimators.belief.prob_within_disk_and_eigvals` and
   :func:`~estimators.belief.sd_at_most`;
-* :func:`parts_env.control.displacement_to_action` and
-  :func:`parts_env.spaces.split_observation` (on Python floats) against their former array
-  code (references below);
+* :func:`parts_env.control.displacement_to_action`,
+  :func:`parts_env.spaces.split_observation` / :func:`~parts_env.spaces.gripper_state` (on
+  Python floats) and :func:`parts_env.geometry.heading_vector` of one angle against their
+  former array code (references below);
 * the parts tracker's ring-buffer lost-track windows against the list windows they replace
   (a reference subclass below, the former code).
 """
@@ -31,8 +32,8 @@ from estimators.parts import (
     _median_axis1,
 )
 from parts_env.control import ACTION_TOLERANCE, displacement_to_action
-from parts_env.geometry import wrap_angle, wrap_angle_scalar
-from parts_env.spaces import ObservationParts, split_observation
+from parts_env.geometry import heading_vector, wrap_angle, wrap_angle_scalar
+from parts_env.spaces import ObservationParts, gripper_state, split_observation
 from parts_env.task import Task, make_task
 
 
@@ -216,8 +217,23 @@ def test_split_observation_has_the_array_codes_fields() -> None:
         got = split_observation(v, p)
         assert got.held == held and type(got.held) is type(held)
         assert got.gripper_closed == bool(o[3] > 0.5)
+        assert gripper_state(v, p) == (got.gripper_closed, got.held)  # on the float32 vector
         assert got.robot.tobytes() == o[0:3].tobytes()
         assert got.parts.tobytes() == o[4 + p :].reshape(p, 2).tobytes()
+
+
+def test_heading_vector_of_one_angle_has_the_stacked_bits() -> None:
+    rng = np.random.default_rng(17)
+    angles = np.concatenate([rng.uniform(-10.0, 10.0, 2000), [0.0, -0.0, np.pi, -np.pi]])
+    for a in angles:
+        t = np.asarray(a)
+        want = np.stack([np.cos(t), np.sin(t)], axis=-1)  # the former code
+        for theta in (a, float(a), t):
+            got = heading_vector(theta)
+            assert got.dtype == want.dtype and got.shape == want.shape == (2,)
+            assert got.tobytes() == want.tobytes()
+    many = heading_vector(angles)
+    assert many.tobytes() == np.stack([np.cos(angles), np.sin(angles)], axis=-1).tobytes()
 
 
 class _ListWindows(PartsTracker):
