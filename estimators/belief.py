@@ -14,13 +14,16 @@ importing this module never imports numba). It does the numpy reference's
 compiled without fast-math, no fused multiply-adds), so the probabilities are bit-identical
 (tested); ``exp`` and the mean stay numpy's calls on arrays of the same shapes.
 
-With numba the rows' bookkeeping (the point-mass and :data:`SURE_SD` tests, the gathering of
-the remaining rows, :func:`sd_at_most`'s decision) runs in one more kernel
-(:func:`_disk_rows_loops`), the same comparisons and IEEE operations as the numpy code; the
-symmetrisation, ``eigh``, the clip of the eigenvalues at 0, ``exp``, the mean over the rays
-and the final clip stay numpy's calls on arrays of the same shapes, so the results keep their
-bits (tested against the numpy path). :func:`prob_within_disk_and_sharp` is the controller's
-call: both results at once, on float arrays it trusts to have the documented shapes.
+With numba the symmetrisation (:func:`_symmetrised_loops`), the rows' bookkeeping (the
+point-mass and :data:`SURE_SD` tests, the choice of the remaining rows, :func:`sd_at_most`'s
+decision; :func:`_disk_rows_loops`) and those rows' ray exponents (:func:`_ray_rows_loops`)
+run in three more kernels that write into the caller's arrays, the same comparisons and IEEE
+operations as the numpy code;
+``eigh``, the clip of the eigenvalues at 0, ``exp``, the mean over the rays and the final
+clip stay numpy's calls on arrays of the same shapes (:func:`_compiled_rows`), so the results
+keep their bits (tested against the numpy path). :func:`prob_within_disk_and_sharp` is the
+controller's call: both results at once, on float arrays it trusts to have the documented
+shapes.
 """
 
 from __future__ import annotations
@@ -137,11 +140,9 @@ def _symmetrised_loops(cov: NDArray[np.float64], out: NDArray[np.float64]) -> No
 
 def _disk_rows_loops(
     vals: NDArray[np.float64],
-    vecs: NDArray[np.float64],
     eigvals: NDArray[np.float64],
     mean: NDArray[np.float64],
     centre: NDArray[np.float64],
-    rays: NDArray[np.float64],
     radius: float,
     radius2: float,
     sure_sd: float,
@@ -151,25 +152,19 @@ def _disk_rows_loops(
     out: NDArray[np.float64],
     sharp: NDArray[np.bool_],
     rows: NDArray[np.int64],
-    exps: NDArray[np.float64],
-    hit: NDArray[np.bool_],
 ) -> tuple[int, int]:
     """The rows' bookkeeping of :func:`prob_within_disk_and_eigvals` and :func:`sd_at_most`
     after ``eigh`` (numba's source), comparison for comparison and operation for operation;
     it writes into the caller's arrays (a numba-allocated array costs more to return than
-    the whole loop).
+    the loop).
 
     Parameters
     ----------
     vals : (n, 2) ndarray
         The eigenvalues clipped at 0 (``np.clip(eigvals, 0.0, None)``).
-    vecs : (n, 2, 2) ndarray
-        ``eigh``'s eigenvectors.
     eigvals : (n, 2) ndarray
         ``eigh``'s eigenvalues, ascending, not clipped.
     mean, centre : (n, 2) ndarray
-    rays : (2, R) ndarray
-        :data:`_RAYS`.
     radius, radius2 : float
         The disk's radius and ``radius**2``.
     sure_sd, point_var : float
@@ -177,28 +172,20 @@ def _disk_rows_loops(
     sd_below, sd_above : float
         :func:`sd_at_most`'s ``threshold * (1 ∓ SD_MARGIN)`` (NaN: every row undecided).
     out : (n,) ndarray
-        Written: the probability of the rows that the point-mass or the :data:`SURE_SD` test
-        decides (the other rows are left to the quadrature).
+        Written where the point-mass or the :data:`SURE_SD` test decides the probability.
     sharp : (n,) bool ndarray
         Written: :func:`sd_at_most`'s decision from ``eigvals`` (False where undecided).
     rows : (2, n) int64 ndarray
-        Written: ``rows[0, :k]`` the rows left to the quadrature, ``rows[1, :u]`` the rows
+        Written: ``rows[0, :k]`` the rows left to the ray quadrature, ``rows[1, :u]`` those
         whose sharp test ``eigvalsh`` decides, both ascending.
-    exps : (2, n, R) ndarray
-        Written: ``exps[0, :k]``, ``exps[1, :k]``: :func:`_ray_exponents_loops`'s ``e1``,
-        ``e2`` of the quadrature rows.
-    hit : (n, R) bool ndarray
-        Written: ``hit[:k]``, whether each ray meets the disk.
 
     Returns
     -------
     k, u : int
-        The numbers of quadrature rows and of undecided sharp tests.
     """
-    n, m = vals.shape[0], rays.shape[1]
     k = 0
     u = 0
-    for j in range(n):
+    for j in range(vals.shape[0]):
         # prob_within_disk_and_eigvals: point mass, then outside, then inside (assigned last)
         o0 = mean[j, 0] - centre[j, 0]
         o1 = mean[j, 1] - centre[j, 1]
@@ -221,16 +208,50 @@ def _disk_rows_loops(
         sd = np.sqrt(high)
         below = sd < sd_below
         above = sd > sd_above
-        psd = np.isfinite(high) and high > 0.0 and low >= -high
-        if (below or above) and psd:
+        if (below or above) and (np.isfinite(high) and high > 0.0 and low >= -high):
             sharp[j] = below
         else:
             sharp[j] = False
             rows[1, u] = j
             u += 1
-    for q in range(k):
-        # _ray_exponents_loops on row rows[0, q], with sqrt_vals = np.sqrt(vals[rest])
-        j = rows[0, q]
+    return k, u
+
+
+def _ray_rows_loops(
+    vecs: NDArray[np.float64],
+    vals: NDArray[np.float64],
+    mean: NDArray[np.float64],
+    centre: NDArray[np.float64],
+    rays: NDArray[np.float64],
+    radius2: float,
+    rows: NDArray[np.int64],
+    exps: NDArray[np.float64],
+    hit: NDArray[np.bool_],
+) -> None:
+    """:func:`_ray_exponents_loops` (its statements) on the rows ``rows`` of the beliefs,
+    with ``sqrt_vals = np.sqrt(vals[rows])`` and ``offset = mean[rows] − centre[rows]``
+    (numba's source), written into the caller's arrays.
+
+    Parameters
+    ----------
+    vecs : (n, 2, 2) ndarray
+        ``eigh``'s eigenvectors.
+    vals : (n, 2) ndarray
+        The eigenvalues clipped at 0.
+    mean, centre : (n, 2) ndarray
+    rays : (2, R) ndarray
+        :data:`_RAYS`.
+    radius2 : float
+        ``radius**2``.
+    rows : (k,) int64 ndarray
+        The rows left to the quadrature.
+    exps : (2, >= k, R) ndarray
+        Written: ``exps[0, :k]``, ``exps[1, :k]``, the exponents ``e1``, ``e2``.
+    hit : (>= k, R) bool ndarray
+        Written: ``hit[:k]``, whether each ray meets the disk.
+    """
+    for q in range(rows.shape[0]):
+        j = rows[q]
         w00 = vecs[j, 0, 0] * np.sqrt(vals[j, 0])
         w01 = vecs[j, 0, 1] * np.sqrt(vals[j, 1])
         w10 = vecs[j, 1, 0] * np.sqrt(vals[j, 0])
@@ -238,7 +259,7 @@ def _disk_rows_loops(
         o0 = mean[j, 0] - centre[j, 0]
         o1 = mean[j, 1] - centre[j, 1]
         cc = (o0 * o0 + o1 * o1) - radius2
-        for r in range(m):
+        for r in range(rays.shape[1]):
             lu0 = w00 * rays[0, r] + w01 * rays[1, r]
             lu1 = w10 * rays[0, r] + w11 * rays[1, r]
             a = lu0 * lu0 + lu1 * lu1
@@ -254,7 +275,6 @@ def _disk_rows_loops(
             exps[0, q, r] = -0.5 * (s1 * s1)
             exps[1, q, r] = -0.5 * (s2 * s2)
             hit[q, r] = h
-    return k, u
 
 
 def _ray_exponents(
@@ -273,17 +293,18 @@ def _ray_exponents(
 
 def _kernel() -> Any:
     """The compiled ray kernel, or None without numba."""
-    kernels = compiled(_ray_exponents_loops, _disk_rows_loops, _symmetrised_loops)
+    kernels = compiled(_ray_exponents_loops, _disk_rows_loops, _ray_rows_loops, _symmetrised_loops)
     return None if kernels is None else kernels[0]
 
 
 def _rows_kernel() -> Any:
-    """The compiled ``(_disk_rows_loops, _symmetrised_loops)``, or None without numba, or
+    """The compiled ``(_disk_rows_loops, _ray_rows_loops, _symmetrised_loops)``, or None
+    without numba, or
     while :func:`_kernel` is None (a test's reference run patches that one: then every
     probability takes the numpy path)."""
     if _kernel() is None:
         return None
-    kernels = compiled(_ray_exponents_loops, _disk_rows_loops, _symmetrised_loops)
+    kernels = compiled(_ray_exponents_loops, _disk_rows_loops, _ray_rows_loops, _symmetrised_loops)
     return None if kernels is None else kernels[1:]
 
 
@@ -420,7 +441,7 @@ def _compiled_rows(
     sym : (n, 2, 2) ndarray
         The symmetrised covariances.
     """
-    rows_kernel, sym_kernel = kernels
+    rows_kernel, ray_kernel, sym_kernel = kernels
     n, nr = c.shape[0], _RAYS.shape[1]
     sym = np.empty((n, 2, 2))
     sym_kernel(c, sym)
@@ -429,15 +450,16 @@ def _compiled_rows(
     out = np.empty(n)
     sharp = np.empty(n, dtype=np.bool_)
     rows = np.empty((2, n), dtype=np.int64)
-    exps = np.empty((2, n, nr))
-    hit = np.empty((n, nr), dtype=np.bool_)
+    radius2 = radius**2
     k, u = rows_kernel(
-        vals, vecs, eigvals, m, g, _RAYS, radius, radius**2, SURE_SD, POINT_MASS_VAR,
-        threshold * (1.0 - SD_MARGIN), threshold * (1.0 + SD_MARGIN),
-        out, sharp, rows, exps, hit,
+        vals, eigvals, m, g, radius, radius2, SURE_SD, POINT_MASS_VAR,
+        threshold * (1.0 - SD_MARGIN), threshold * (1.0 + SD_MARGIN), out, sharp, rows,
     )  # fmt: skip
     if k:
-        mass = np.where(hit[:k], np.exp(exps[0, :k]) - np.exp(exps[1, :k]), 0.0)
+        exps = np.empty((2, k, nr))
+        hit = np.empty((k, nr), dtype=np.bool_)
+        ray_kernel(vecs, vals, m, g, _RAYS, radius2, rows[0, :k], exps, hit)
+        mass = np.where(hit, np.exp(exps[0]) - np.exp(exps[1]), 0.0)
         out[rows[0, :k]] = (np.add.reduce(mass, axis=1) / nr).clip(0.0, 1.0)
     return out, eigvals, sharp, rows[1, :u], sym
 
