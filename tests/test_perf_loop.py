@@ -3,6 +3,13 @@
 * :func:`estimators.belief._ray_exponents` (numba) against the numpy reference
   :func:`~estimators.belief._ray_exponents_numpy`, and :func:`prob_within_disk` on both;
 * :func:`estimators.belief.sd_at_most` against ``sqrt(max(eigvalsh(·))) <= threshold``;
+* :func:`estimators.belief.prob_within_disk_and_sharp` (the compiled rows' bookkeeping)
+  against the numpy path of :func:`~estimators.belief.prob_within_disk_and_eigvals` and
+  :func:`~estimators.belief.sd_at_most`;
+* :func:`parts_env.control.displacement_to_action`,
+  :func:`parts_env.spaces.split_observation` / :func:`~parts_env.spaces.gripper_state` (on
+  Python floats) and :func:`parts_env.geometry.heading_vector` of one angle against their
+  former array code (references below);
 * the parts tracker's ring-buffer lost-track windows against the list windows they replace
   (a reference subclass below, the former code).
 """
@@ -24,9 +31,10 @@ from estimators.parts import (
     _mahalanobis2,
     _median_axis1,
 )
-from parts_env.geometry import wrap_angle, wrap_angle_scalar
-from parts_env.spaces import ObservationParts
-from parts_env.task import make_task
+from parts_env.control import ACTION_TOLERANCE, displacement_to_action
+from parts_env.geometry import heading_vector, wrap_angle, wrap_angle_scalar
+from parts_env.spaces import ObservationParts, gripper_state, split_observation
+from parts_env.task import Task, make_task
 
 
 def _beliefs(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -109,6 +117,123 @@ def test_sd_at_most_decides_as_eigvalsh() -> None:
         assert np.array_equal(belief.sd_at_most(cov, threshold, vals), want)
         assert np.array_equal(belief.sd_at_most(cov, threshold), want)
     assert want.any() and not want.all()
+
+
+@pytest.mark.parametrize("sure_sd", [9.0, np.inf, 0.0])
+def test_prob_within_disk_and_sharp_same_bits_as_the_numpy_path(
+    monkeypatch: pytest.MonkeyPatch, sure_sd: float
+) -> None:
+    pytest.importorskip("numba")
+    rng = np.random.default_rng(14)
+    threshold = 0.1
+    mean, cov = _beliefs(rng, 400)
+    # sds on the threshold to round-off (sd_at_most's eigvalsh rows), point masses near the
+    # boundary, an indefinite and a negative covariance
+    near = threshold**2 * (1.0 + rng.integers(-8, 9, size=40) * np.finfo(float).eps)
+    cov[200:240] = near[:, None, None] * np.eye(2)
+    cov[240:250] = 1e-13 * np.eye(2)
+    mean[240:250] = rng.normal(scale=1e-3, size=(10, 2)) + np.array([0.25, 0.0])
+    cov[250], cov[251] = [[-1.0, 0.0], [0.0, 1e-4]], -np.eye(2)
+    centre = rng.normal(scale=0.05, size=(400, 2))
+    monkeypatch.setattr(belief, "SURE_SD", sure_sd)
+    blocks = [(k, k + m) for m in (1, 2, 3, 6, 7) for k in range(0, 390, 13)] + [(0, 400)]
+    with np.errstate(invalid="ignore"):  # sqrt of the negative covariance's λ_max
+        fast = [
+            belief.prob_within_disk_and_sharp(mean[a:b], cov[a:b], centre[a:b], 0.25, threshold)
+            for a, b in blocks
+        ]
+    assert belief._rows_kernel() is not None  # the compiled path ran
+    monkeypatch.setattr(belief, "_kernel", lambda: None)  # the numpy path
+    assert belief._rows_kernel() is None
+    for (a, b), (prob, sharp) in zip(blocks, fast, strict=True):
+        ref, vals = belief.prob_within_disk_and_eigvals(mean[a:b], cov[a:b], centre[a:b], 0.25)
+        with np.errstate(invalid="ignore"):
+            want = belief.sd_at_most(cov[a:b], threshold, vals)
+        assert prob.dtype == ref.dtype and prob.tobytes() == ref.tobytes()
+        assert sharp.dtype == want.dtype and sharp.tobytes() == want.tobytes()
+    whole = fast[-1]
+    assert whole[1].any() and not whole[1].all()
+    assert np.any(whole[0] == 0.0)
+    # the quadrature ran where the shortcut leaves rows (SURE_SD = 0 leaves none)
+    assert np.any((whole[0] > 0.0) & (whole[0] < 1.0)) == (sure_sd > 0.0)
+
+
+def _action_reference(delta: np.ndarray, task: Task, grip: bool) -> np.ndarray:
+    """The former :func:`displacement_to_action` (numpy arrays and scalars)."""
+    dl = np.asarray(delta, dtype=float)
+    if dl.shape != (3,) or not np.all(np.isfinite(dl)):
+        raise ValueError("delta")
+    a = np.array([dl[0] / task.step_length, dl[1] / task.step_length, dl[2] / task.max_turn])
+    planar = math.hypot(a[0], a[1])
+    if max(planar, abs(a[2])) - 1.0 > ACTION_TOLERANCE:
+        raise ValueError("excess")
+    if planar > 1.0:
+        a[:2] /= planar
+    a[2] = min(max(a[2], -1.0), 1.0)
+    out = np.empty(4, dtype=np.float32)
+    out[:3] = a
+    out[3] = 1.0 if grip else -1.0
+    return np.clip(out, np.float32(-1.0), np.float32(1.0))
+
+
+def test_displacement_to_action_has_the_array_codes_bits() -> None:
+    task = make_task(6, noise="medium")
+    lim = np.array([task.step_length, task.step_length, task.max_turn])
+    rng = np.random.default_rng(15)
+    n = 4000
+    ang = rng.uniform(-np.pi, np.pi, n)
+    # on the limits to a few ulps and within / beyond ACTION_TOLERANCE
+    r = 1.0 + rng.integers(-4, 5, n) * 1e-16 + rng.choice([0.0, 5e-7, 2e-6], n)
+    edge = np.c_[r * np.cos(ang), r * np.sin(ang), rng.choice([-1.0, 1.0], n) * r] * lim
+    tiny = rng.choice([0.0, -0.0, 1e-40, -1e-45, 3e-39, 1e-300], (n, 3)) * lim
+    deltas = np.concatenate([rng.uniform(-1.2, 1.2, (n, 3)) * lim, edge, tiny])
+    deltas = np.concatenate([deltas, [[np.nan, 0.0, 0.0], [0.0, np.inf, 0.0]]])
+    for k, d in enumerate(deltas):
+        try:
+            want = _action_reference(d, task, bool(k % 2))
+        except ValueError:
+            with pytest.raises(ValueError):
+                displacement_to_action(d, task, bool(k % 2))
+            continue
+        got = displacement_to_action(d, task, bool(k % 2))
+        assert got.dtype == want.dtype and got.shape == want.shape
+        assert got.tobytes() == want.tobytes()
+
+
+def test_split_observation_has_the_array_codes_fields() -> None:
+    rng = np.random.default_rng(16)
+    special = [0.0, 1.0, 0.5, 0.50001, np.nan, np.inf, -np.inf, -0.0, 2.0, -1.0]
+    weights = [0.5, 0.2, 0.05, 0.05, 0.04, 0.04, 0.04, 0.04, 0.02, 0.02]
+    for k in range(3000):
+        p = int(rng.integers(0, 7))
+        v = rng.normal(size=4 + 3 * p).astype(np.float32)
+        v[4 : 4 + p] = rng.choice(special, size=p, p=weights)
+        if k % 3 == 0 and p:
+            v[4 : 4 + p] = 0.0
+            v[4 + rng.integers(0, p)] = 1.0
+        o = np.asarray(v, dtype=float)
+        onehot = o[4 : 4 + p]  # the former code
+        held = int(np.argmax(onehot)) if onehot.max(initial=0.0) > 0.5 else None
+        got = split_observation(v, p)
+        assert got.held == held and type(got.held) is type(held)
+        assert got.gripper_closed == bool(o[3] > 0.5)
+        assert gripper_state(v, p) == (got.gripper_closed, got.held)  # on the float32 vector
+        assert got.robot.tobytes() == o[0:3].tobytes()
+        assert got.parts.tobytes() == o[4 + p :].reshape(p, 2).tobytes()
+
+
+def test_heading_vector_of_one_angle_has_the_stacked_bits() -> None:
+    rng = np.random.default_rng(17)
+    angles = np.concatenate([rng.uniform(-10.0, 10.0, 2000), [0.0, -0.0, np.pi, -np.pi]])
+    for a in angles:
+        t = np.asarray(a)
+        want = np.stack([np.cos(t), np.sin(t)], axis=-1)  # the former code
+        for theta in (a, float(a), t):
+            got = heading_vector(theta)
+            assert got.dtype == want.dtype and got.shape == want.shape == (2,)
+            assert got.tobytes() == want.tobytes()
+    many = heading_vector(angles)
+    assert many.tobytes() == np.stack([np.cos(angles), np.sin(angles)], axis=-1).tobytes()
 
 
 class _ListWindows(PartsTracker):
