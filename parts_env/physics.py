@@ -227,6 +227,16 @@ class StepEvents(NamedTuple):
     grasp_touch: int  #: robot-part contacts that ended in grasping that part (0 or 1)
 
 
+#: What :meth:`World._init_batch` sets up: the :mod:`pymunk.batch` buffers and their cffi
+#: bindings (not picklable) and the state cache built on them; a pickled world drops them
+#: and rebuilds them cold.
+_BATCH_ATTRIBUTES = (
+    "_batch", "_batch_fields", "_set_fields", "_ids_bytes", "_order", "_robot_row",
+    "_control_row", "_row_getter", "_set_rows", "_set_buf", "_set_fresh", "_body_ids",
+    "_radii_list", "_workspace", "_state", "_rows", "_native_flat", "_get_data", "_set_data",
+)  # fmt: skip
+
+
 class World:
     """The pymunk world of one episode.
 
@@ -441,24 +451,16 @@ class World:
         replay the actions since (:class:`baselines.rl.checkpoint.ReplayableEnv`).
         """
         state = dict(self.__dict__)
-        for name in ("_batch", "_set_buf", "_ids_bytes", "_order", "_native", "_set_rows"):
+        for name in _BATCH_ATTRIBUTES:
             state.pop(name, None)
-        state["_state"] = None
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
-        """Restore a pickled world; the batch buffers are rebuilt (a copied body gets a new
-        ``id``, so the native order is read again on the next :meth:`body_state`)."""
+        """Restore a pickled world; the batch buffers and the state cache are rebuilt cold
+        by :meth:`_init_batch` (a copied body gets a new ``id``, so the native order is read
+        again on the next read of the state)."""
         self.__dict__.update(state)
-        self._batch = pymunk.batch.Buffer()
-        self._ids_bytes = b""
-        self._order = np.zeros(0, dtype=int)
-        self._control_row = 0
-        self._native = np.zeros((0, 6))
-        self._set_rows = np.zeros((0, 6))
-        self._set_buf = pymunk.batch.Buffer()
-        self._body_ids = np.array([self.robot.id] + [b.id for b in self.part_bodies])
-        self._state = None
+        self._init_batch()
 
     # ------------------------------------------------------------------ callbacks
     def _key(self, arbiter: pymunk.Arbiter) -> tuple[int, int]:
