@@ -227,6 +227,20 @@ class StepEvents(NamedTuple):
     grasp_touch: int  #: robot-part contacts that ended in grasping that part (0 or 1)
 
 
+def _batched_data(fields: Any, buffer: Any) -> Any:
+    """The ``pmBatchedData`` that :mod:`pymunk.batch`'s get/set functions build on each call
+    (``fields`` of the bodies, ``buffer``'s arrays), built once; None where this pymunk build
+    lays it out otherwise (the public calls are used then)."""
+    try:
+        data = _cp_ffi.new("pmBatchedData *")
+        data.fields = fields.value
+        data.floatArray = buffer._float_arr
+        data.intArray = buffer._int_arr
+    except (AttributeError, TypeError):  # pragma: no cover - other pymunk builds
+        return None
+    return data
+
+
 #: What :meth:`World._init_batch` sets up: the :mod:`pymunk.batch` buffers and their cffi
 #: bindings (not picklable) and the state cache built on them; a pickled world drops them
 #: and rebuilds them cold.
@@ -410,17 +424,10 @@ class World:
         self._rows: list[list[float]] | None = None
         self._native_flat: list[float] = []
         # pymunk.batch's get/set functions set up a pmBatchedData per call: set up once here
-        self._get_data: Any = None
         self._set_data: Any = None
-        if _cp_each_body is not None:
-            try:
-                data = _cp_ffi.new("pmBatchedData *")
-                data.fields = self._batch_fields.value
-                data.floatArray = self._batch._float_arr
-                data.intArray = self._batch._int_arr
-                self._get_data = data
-            except (AttributeError, TypeError):  # pragma: no cover - other pymunk builds
-                self._get_data = None
+        self._get_data: Any = (
+            None if _cp_each_body is None else _batched_data(self._batch_fields, self._batch)
+        )
 
     def _bind_set_buffer(self, n_bodies: int) -> None:
         """A fresh ``(n_bodies, 6)`` set buffer (native order) and its pymunk binding."""
@@ -428,16 +435,9 @@ class World:
         self._set_buf = pymunk.batch.Buffer()
         self._set_buf.set_float_buf(self._set_rows)
         self._set_fresh = False
-        self._set_data = None
-        if self._get_data is not None:
-            try:
-                data = _cp_ffi.new("pmBatchedData *")
-                data.fields = self._set_fields.value
-                data.floatArray = self._set_buf._float_arr
-                data.intArray = self._set_buf._int_arr
-                self._set_data = data
-            except (AttributeError, TypeError):  # pragma: no cover - other pymunk builds
-                self._set_data = None
+        self._set_data = (
+            None if self._get_data is None else _batched_data(self._set_fields, self._set_buf)
+        )
 
     # ------------------------------------------------------------------ pickling
     def __getstate__(self) -> dict[str, Any]:
