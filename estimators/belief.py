@@ -7,17 +7,16 @@ controller's placement rule asks it of every part's posterior, "is part ``i`` wi
 :func:`sd_at_most` decides ``sqrt(λ_max) <= threshold`` with them exactly as LAPACK's
 ``eigvalsh`` would (the controller's "sharp belief" test), without a second decomposition.
 
-The ray quadrature's elementwise part (everything but ``exp`` and the mean over the rays)
-runs in a numba kernel when numba is installed (:func:`_ray_exponents`, loaded lazily:
-importing this module never imports numba). It does the numpy reference's
-(:func:`_ray_exponents_numpy`) arithmetic operation for operation (IEEE ``+ − × ÷ √``,
+The ray quadrature's reference is numpy (:func:`_ray_exponents_numpy`). With numba
+(loaded lazily: importing this module never imports numba) its elementwise part runs in a
+kernel that does the reference's arithmetic operation for operation (IEEE ``+ − × ÷ √``,
 compiled without fast-math, no fused multiply-adds), so the probabilities are bit-identical
 (tested); ``exp`` and the mean stay numpy's calls on arrays of the same shapes.
 
 With numba the symmetrisation (:func:`_symmetrised_loops`), the rows' bookkeeping (the
 point-mass and :data:`SURE_SD` tests, the choice of the remaining rows, :func:`sd_at_most`'s
 decision; :func:`_disk_rows_loops`) and those rows' ray exponents (:func:`_ray_rows_loops`)
-run in three more kernels that write into the caller's arrays, the same comparisons and IEEE
+run in three kernels that write into the caller's arrays, the same comparisons and IEEE
 operations as the numpy code;
 ``eigh``, the clip of the eigenvalues at 0, ``exp``, the mean over the rays and the final
 clip stay numpy's calls on arrays of the same shapes (:func:`_compiled_rows`), so the results
@@ -80,46 +79,6 @@ def _ray_exponents_numpy(
     s1 = np.clip((-b - root) / a_safe, 0.0, None)
     s2 = np.clip((-b + root) / a_safe, 0.0, None)
     return -0.5 * s1**2, -0.5 * s2**2, hit
-
-
-def _ray_exponents_loops(
-    vecs: NDArray[np.float64],
-    sqrt_vals: NDArray[np.float64],
-    rays: NDArray[np.float64],
-    offset: NDArray[np.float64],
-    radius2: float,
-) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]]:
-    """:func:`_ray_exponents_numpy` as loops (numba's source), operation for operation: the
-    einsum products left to right, its sums over two terms; squares as products; the clip
-    at 0 as ``np.maximum`` (which keeps a NaN)."""
-    n, m = vecs.shape[0], rays.shape[1]
-    e1 = np.empty((n, m))
-    e2 = np.empty((n, m))
-    hit = np.empty((n, m), dtype=np.bool_)
-    for k in range(n):
-        w00 = vecs[k, 0, 0] * sqrt_vals[k, 0]
-        w01 = vecs[k, 0, 1] * sqrt_vals[k, 1]
-        w10 = vecs[k, 1, 0] * sqrt_vals[k, 0]
-        w11 = vecs[k, 1, 1] * sqrt_vals[k, 1]
-        o0, o1 = offset[k, 0], offset[k, 1]
-        cc = (o0 * o0 + o1 * o1) - radius2
-        for r in range(m):
-            lu0 = w00 * rays[0, r] + w01 * rays[1, r]
-            lu1 = w10 * rays[0, r] + w11 * rays[1, r]
-            a = lu0 * lu0 + lu1 * lu1
-            b = o0 * lu0 + o1 * lu1
-            disc = b * b - a * cc
-            h = disc > 0 and a > 0
-            root = np.sqrt(disc) if h else 0.0
-            a_safe = a if a > 0 else 1.0
-            s1 = (-b - root) / a_safe
-            s2 = (-b + root) / a_safe
-            s1 = s1 if (s1 >= 0.0 or s1 != s1) else 0.0
-            s2 = s2 if (s2 >= 0.0 or s2 != s2) else 0.0
-            e1[k, r] = -0.5 * (s1 * s1)
-            e2[k, r] = -0.5 * (s2 * s2)
-            hit[k, r] = h
-    return e1, e2, hit
 
 
 def _symmetrised_loops(cov: NDArray[np.float64], out: NDArray[np.float64]) -> None:
@@ -228,9 +187,11 @@ def _ray_rows_loops(
     exps: NDArray[np.float64],
     hit: NDArray[np.bool_],
 ) -> None:
-    """:func:`_ray_exponents_loops` (its statements) on the rows ``rows`` of the beliefs,
-    with ``sqrt_vals = np.sqrt(vals[rows])`` and ``offset = mean[rows] − centre[rows]``
-    (numba's source), written into the caller's arrays.
+    """:func:`_ray_exponents_numpy` as loops on the rows ``rows`` of the beliefs, with
+    ``sqrt_vals = np.sqrt(vals[rows])`` and ``offset = mean[rows] − centre[rows]`` (numba's
+    source), operation for operation: the einsum products left to right, its sums over two
+    terms; squares as products; the clip at 0 as a comparison that keeps a NaN. Written
+    into the caller's arrays.
 
     Parameters
     ----------
@@ -277,35 +238,10 @@ def _ray_rows_loops(
             hit[q, r] = h
 
 
-def _ray_exponents(
-    vecs: NDArray[np.float64],
-    sqrt_vals: NDArray[np.float64],
-    rays: NDArray[np.float64],
-    offset: NDArray[np.float64],
-    radius2: float,
-) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]]:
-    """The compiled :func:`_ray_exponents_loops` (numba), else the numpy reference."""
-    kernel = _kernel()
-    if kernel is None:
-        return _ray_exponents_numpy(vecs, sqrt_vals, rays, offset, radius2)
-    return tuple(kernel(vecs, sqrt_vals, rays, offset, radius2))
-
-
-def _kernel() -> Any:
-    """The compiled ray kernel, or None without numba."""
-    kernels = compiled(_ray_exponents_loops, _disk_rows_loops, _ray_rows_loops, _symmetrised_loops)
-    return None if kernels is None else kernels[0]
-
-
 def _rows_kernel() -> Any:
     """The compiled ``(_disk_rows_loops, _ray_rows_loops, _symmetrised_loops)``, or None
-    without numba, or
-    while :func:`_kernel` is None (a test's reference run patches that one: then every
-    probability takes the numpy path)."""
-    if _kernel() is None:
-        return None
-    kernels = compiled(_ray_exponents_loops, _disk_rows_loops, _ray_rows_loops, _symmetrised_loops)
-    return None if kernels is None else kernels[1:]
+    without numba (then every probability takes the numpy reference path)."""
+    return compiled(_disk_rows_loops, _ray_rows_loops, _symmetrised_loops)
 
 
 def prob_within_disk(
@@ -382,7 +318,7 @@ def prob_within_disk_and_eigvals(
     out[inside] = 1.0
     rest = ~(point | outside | inside)
     if np.any(rest):
-        e1, e2, hit = _ray_exponents(
+        e1, e2, hit = _ray_exponents_numpy(
             vecs[rest], np.sqrt(vals[rest]), _RAYS, offset[rest], radius**2
         )
         mass = np.where(hit, np.exp(e1) - np.exp(e2), 0.0)

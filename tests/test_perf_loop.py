@@ -1,6 +1,6 @@
 """The closed loop's faster paths give the same bits as their references (issue 11).
 
-* :func:`estimators.belief._ray_exponents` (numba) against the numpy reference
+* :func:`estimators.belief._ray_rows_loops` (numba) against the numpy reference
   :func:`~estimators.belief._ray_exponents_numpy`, and :func:`prob_within_disk` on both;
 * :func:`estimators.belief.sd_at_most` against ``sqrt(max(eigvalsh(·))) <= threshold``;
 * :func:`estimators.belief.prob_within_disk_and_sharp` (the compiled rows' bookkeeping)
@@ -55,19 +55,26 @@ def test_ray_exponents_compiled_bitwise_equal_to_numpy() -> None:
     pytest.importorskip("numba")
     rng = np.random.default_rng(11)
     mean, cov = _beliefs(rng, 400)
+    centre = rng.normal(scale=0.05, size=(400, 2))
     c = 0.5 * (cov + np.swapaxes(cov, 1, 2))
     vals, vecs = np.linalg.eigh(c)
     vals = np.clip(vals, 0.0, None)
-    sv = np.sqrt(vals)
+    kernels = belief._rows_kernel()
+    assert kernels is not None  # the compiled path runs
+    ray_kernel = kernels[1]
+    nr = belief._RAYS.shape[1]
     # the batch sizes of the controller (numpy's einsum picks its loops by shape) and one big
     for lo, hi in [*((k, k + m) for m in range(1, 7) for k in range(0, 300, 10)), (0, 400)]:
-        args = (vecs[lo:hi], sv[lo:hi], belief._RAYS, mean[lo:hi], 0.25**2)
-        ref = belief._ray_exponents_numpy(*args)
-        fast = belief._ray_exponents(*args)
-        for r, f in zip(ref, fast, strict=True):
+        rows = np.arange(lo, hi, dtype=np.int64)
+        ref = belief._ray_exponents_numpy(
+            vecs[rows], np.sqrt(vals[rows]), belief._RAYS, mean[rows] - centre[rows], 0.25**2
+        )
+        exps = np.empty((2, len(rows), nr))
+        hit = np.empty((len(rows), nr), dtype=np.bool_)
+        ray_kernel(vecs, vals, mean, centre, belief._RAYS, 0.25**2, rows, exps, hit)
+        for r, f in zip(ref, (exps[0], exps[1], hit), strict=True):
             assert r.dtype == f.dtype and r.shape == f.shape
             assert r.tobytes() == f.tobytes()
-    assert belief._kernel() is not None  # the compiled path ran
 
 
 def test_prob_within_disk_same_bits_on_both_paths(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -79,7 +86,7 @@ def test_prob_within_disk_same_bits_on_both_paths(monkeypatch: pytest.MonkeyPatc
     fast, vals = belief.prob_within_disk_and_eigvals(mean, cov, centre, 0.25)
     small = [belief.prob_within_disk(mean[k : k + 6], cov[k : k + 6], centre[k : k + 6], 0.25)
              for k in range(0, 300, 6)]  # fmt: skip
-    monkeypatch.setattr(belief, "_kernel", lambda: None)
+    monkeypatch.setattr(belief, "_rows_kernel", lambda: None)
     slow = belief.prob_within_disk(mean, cov, centre, 0.25)
     assert fast.tobytes() == slow.tobytes()
     for k, p in zip(range(0, 300, 6), small, strict=True):
@@ -143,7 +150,7 @@ def test_prob_within_disk_and_sharp_same_bits_as_the_numpy_path(
             for a, b in blocks
         ]
     assert belief._rows_kernel() is not None  # the compiled path ran
-    monkeypatch.setattr(belief, "_kernel", lambda: None)  # the numpy path
+    monkeypatch.setattr(belief, "_rows_kernel", lambda: None)  # the numpy path
     assert belief._rows_kernel() is None
     for (a, b), (prob, sharp) in zip(blocks, fast, strict=True):
         ref, vals = belief.prob_within_disk_and_eigvals(mean[a:b], cov[a:b], centre[a:b], 0.25)
