@@ -390,17 +390,7 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
         terminated = self._success()
         truncated = (not terminated) and self._elapsed >= task.max_episode_steps
         obs, saturated = self._observe()
-        c = events.contacts
-        info = {  # _info's dict; the events are this step's own (no copies needed)
-            "is_success": terminated,
-            "contacts": c,
-            "touched": events.touched,
-            "grasped": events.grasped,
-            "grasp_failed": events.grasp_failed,
-            "grasp_touch": events.grasp_touch,
-            "saturated": saturated,
-            "cost": float(c["robot_part"] + c["held_part"] + c["part_part"]),
-        }
+        info = self._info(events, terminated, saturated)
         if self._own_reward:
             reward = self._reward(obs["observation"])
         else:
@@ -722,11 +712,13 @@ class PartsRearrangeEnv(gym.Env[dict[str, Any], Any]):
         return out, saturated
 
     def _info(self, events: StepEvents, success: bool, saturated: int) -> dict[str, Any]:
+        """The ``info`` of a step or a reset: the events' own containers, which the world
+        builds anew for every step (and ``reset`` for its own), so they are not copied."""
         c = events.contacts
         return {
             "is_success": bool(success),
-            "contacts": dict(c),
-            "touched": list(events.touched),
+            "contacts": c,
+            "touched": events.touched,
             "grasped": events.grasped,
             "grasp_failed": bool(events.grasp_failed),
             "grasp_touch": int(events.grasp_touch),
