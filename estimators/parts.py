@@ -692,14 +692,14 @@ class PartsTracker:
             w = (nu + 2.0) / (nu + d2)
         return um, uc
 
-    def _all_explained(self, idx: NDArray[np.intp]) -> bool:
+    def _all_explained(self, idx: NDArray[np.intp], median_cov: FloatArray) -> bool:
         """Whether every window median of the parts ``idx`` is certainly explained by its
-        belief (:func:`_medians_explained_loops`, compiled when numba is installed): then
-        the batched test below would pass no part on, and skipping it changes nothing."""
+        belief (:func:`_medians_explained_loops`, compiled when numba is installed; the
+        median's covariance ``median_cov`` is ``π/2 · R / window``): then the batched test
+        of :meth:`_lost_track` would pass no part on, and skipping it changes nothing."""
         kernels = _explained_kernel()
         fn = _medians_explained_loops if kernels is None else kernels[0]
-        scale = MEDIAN_EFFICIENCY * self.r / (self.lost_after + 2)
-        return bool(fn(self._lost_buf, idx, self.mean, self.cov, scale, LOST_NIS_WINDOW))
+        return bool(fn(self._lost_buf, idx, self.mean, self.cov, median_cov, LOST_NIS_WINDOW))
 
     def _lost_track(self, z: FloatArray) -> None:
         """Re-initialise a part whose last ``lost_after + 2`` readings have a median that the
@@ -715,15 +715,18 @@ class PartsTracker:
         self._lost_pos = (self._lost_pos + 1) % window
         np.minimum(self._lost_count + 1, window, out=self._lost_count)
         idx = np.flatnonzero(self._lost_count == window)
-        if not idx.size or self._all_explained(idx):
+        if not idx.size:
+            return
+        median_cov = MEDIAN_EFFICIENCY * self.r / window
+        if self._all_explained(idx, median_cov):
             return
         med_all = _median_axis1(self._lost_buf[idx])
-        cov_all = MEDIAN_EFFICIENCY * self.r / window + self.cov[idx]
+        cov_all = median_cov + self.cov[idx]
         d2_all = _mahalanobis2(med_all - self.mean[idx], cov_all)
         for j in idx[d2_all > LOST_NIS_WINDOW * (1.0 - 1e-9)]:
             readings = self._window(j)
             med = np.median(readings, axis=0)
-            cov = MEDIAN_EFFICIENCY * self.r / window + self.cov[j]
+            cov = median_cov + self.cov[j]
             d = med - self.mean[j]
             if float(d @ np.linalg.solve(cov, d)) <= LOST_NIS_WINDOW:
                 continue
