@@ -22,6 +22,16 @@ the placement probabilities, and the navigation law's exponents and gains, ``law
   ``d̂ = ||b̂_i − r̂||`` clipped to the reachable ``[c_ri, c_ri + grasp_reach]`` and bearing
   ``δ̂ = atan2(b̂_i − r̂) − θ̂``; in move it runs the move law on the gripper-frame pose
   ``(x, y, θ + δ̂)``, so the carried part is predicted at ``q̂ = r̂ + d̂ u(θ̂ + δ̂)``.
+* **close in** (``close_in_gap``, off by default): in engage, once the estimated gap is
+  above ``grasp_gap`` but within one full step of ``close_in_gap``, one straight step to
+  that gap (turning as the law does), if it keeps :data:`STRAIGHT_CLEARANCE` from the other
+  parts and the walls. The law's clearance cap shortens every step near the part, and each
+  of those steps carries the full actuation noise: the robot dithers within reach of a push.
+* **straight carry** (``straight_reach``, 0 by default): in move (and on the grasp step), a
+  carried part whose goal is within ``straight_reach`` of its estimate is carried in
+  straight full-length translation steps, no turn. A translation moves the held part by the
+  command plus the actuation noise whatever the heading error; a turn moves it by an amount
+  that depends on the grasp offset, which the estimate knows only roughly.
 * **release**: in move, when the carried part's estimate ``b̂_i`` (the estimator's, which
   tracks it rigidly with the gripper) is within ``release_fraction · goal_tol`` of the goal.
   Within one full step of the goal the move law hands over to a straight final step onto the
@@ -39,6 +49,12 @@ the placement probabilities, and the navigation law's exponents and gains, ``law
   controller is *done* when every part is placed or given up (``gave_up`` says which).
   ``placement="literal"`` is the seed's rule: placed when the estimate's mean is within
   ``goal_tol``, with the hysteresis ``unplace_tol`` for released parts.
+* **idle** (``idle="wait"``, the default): when only pending parts are left the robot holds
+  still (above) until their readings decide. ``idle="correct"`` takes the pending part the
+  belief finds least likely placed instead (chosen afresh every step): the environment ends
+  the episode the moment every part truly lies within ``goal_tol``, so waiting only pays when
+  something is out, and a marginal placement takes hundreds of readings to confirm
+  (docs/DESIGN.md, "Closing the loop under noise").
 * **stall**: progress (the gap in engage, ``||q̂ − g_i||`` in move) is averaged over windows
   of ``stall_window`` steps; if a window's mean is not below the previous window's mean by
   ``stall_progress``, the subtask is abandoned (in move the part is released where it is) and
@@ -84,7 +100,7 @@ from parts_env.potentials import next_part
 from parts_env.spaces import gripper_state, split_observation
 from parts_env.task import Task
 
-__all__ = ["GRASP_COOLDOWN", "MAX_BOOST", "PLACEMENT_RULES", "NavigationController"]
+__all__ = ["GRASP_COOLDOWN", "IDLE_RULES", "MAX_BOOST", "PLACEMENT_RULES", "NavigationController"]
 
 #: Steps to wait after a failed grasp before closing the gripper again.
 GRASP_COOLDOWN = 3
@@ -108,6 +124,9 @@ Phase = Literal["select", "engage", "move", "wait", "done"]
 Placement = Literal["belief", "literal"]
 #: Placement rules of :class:`NavigationController`.
 PLACEMENT_RULES: tuple[str, ...] = ("belief", "literal")
+Idle = Literal["wait", "correct"]
+#: What :class:`NavigationController` does when only pending placements are left.
+IDLE_RULES: tuple[str, ...] = ("wait", "correct")
 
 
 @dataclass
@@ -159,6 +178,20 @@ def _check_arguments(
             raise ValueError(f"{name} must be a finite float >= 0, got {value!r}")
 
 
+def _check_closing(*, close_in_gap: float | None, grasp_gap: float, idle: str) -> None:
+    """Raise ``ValueError`` naming the closing option of :class:`NavigationController` that
+    is out of range, its value and the range."""
+    if close_in_gap is not None and not (
+        math.isfinite(close_in_gap) and 0.0 <= close_in_gap < grasp_gap
+    ):
+        raise ValueError(
+            f"close_in_gap must be None or a float in [0, grasp_gap={grasp_gap!r}), got "
+            f"{close_in_gap!r}"
+        )
+    if idle not in IDLE_RULES:
+        raise ValueError(f"idle must be one of {IDLE_RULES}, got {idle!r}")
+
+
 def _law_argument(law: LawParams | Mapping[str, Any] | None) -> LawParams | None:
     """The ``law`` argument of :class:`NavigationController` as a :class:`LawParams` (a
     mapping, e.g. from a method's JSON ``policy_kwargs``, gives its fields)."""
@@ -208,6 +241,17 @@ class NavigationController:
     detour : bool
         After a repeated stall on a part, follow a grid path round the obstacles (module
         docstring, **detour**; the default). False: the escape rule alone, as the seed has it.
+    close_in_gap : float or None
+        In engage, close in on the part with one straight step to this estimated gap
+        (``0 <= close_in_gap < grasp_gap``; module docstring, **close in**). None: the
+        law's approach (the default).
+    straight_reach : float
+        Carry a part whose goal is within this distance of its estimate in straight
+        translation steps (module docstring, **straight carry**; ``>= 0``). 0: the law
+        carries it, with one straight final step (the default).
+    idle : {"wait", "correct"}
+        What the robot does when only pending placements are left (module docstring,
+        **idle**).
 
     Attributes
     ----------
@@ -257,14 +301,19 @@ class NavigationController:
         stall_progress: float = 0.05,
         law: LawParams | Mapping[str, Any] | None = None,
         detour: bool = True,
+        close_in_gap: float | None = None,
+        straight_reach: float = 0.0,
+        idle: Idle = "wait",
     ) -> None:
         _check_arguments(
             placement=placement, place_prob=place_prob, doubt_prob=doubt_prob,
             keep_prob=keep_prob, resolve_fraction=resolve_fraction, max_attempts=max_attempts,
             release_fraction=release_fraction, stall_window=stall_window,
             nonnegative={"hold_gap": hold_gap, "grasp_gap": grasp_gap,
-                         "unplace_tol": unplace_tol, "stall_progress": stall_progress},
+                         "unplace_tol": unplace_tol, "stall_progress": stall_progress,
+                         "straight_reach": straight_reach},
         )  # fmt: skip
+        _check_closing(close_in_gap=close_in_gap, grasp_gap=grasp_gap, idle=idle)
         self.placement: Placement = placement
         self.place_prob = float(place_prob)
         self.doubt_prob = float(doubt_prob)
@@ -272,20 +321,17 @@ class NavigationController:
         self.resolve_fraction = float(resolve_fraction)
         self.max_attempts = int(max_attempts)
         self.hold_gap = float(hold_gap)
-        #: ``δ_e``: the estimated gap at which the gripper closes (the engage subtask ends)
         self.grasp_gap = float(grasp_gap)
-        #: a carried part is released within ``release_fraction · goal_tol`` of its goal
         self.release_fraction = float(release_fraction)
-        #: the literal rule's hysteresis: a released part stays placed until its estimate is
-        #: farther than this from its goal (at least ``goal_tol``, checked at reset)
         self.unplace_tol = float(unplace_tol)
-        #: steps over which progress is averaged, and the least decrease between windows
         self.stall_window = int(stall_window)
         self.stall_progress = float(stall_progress)
         self._law_arg = _law_argument(law)
         self.law: LawParams | None = self._law_arg
-        #: plan a grid path round the obstacles after a part's repeated stall (the detour)
         self.detour = bool(detour)
+        self.close_in_gap = None if close_in_gap is None else float(close_in_gap)
+        self.straight_reach = float(straight_reach)
+        self.idle: Idle = idle
         self._detour: _Detour | None = None
         self._attempts: dict[int, int] = {}
         self._given_up: set[int] = set()
@@ -511,6 +557,8 @@ class NavigationController:
         gap = float(np.hypot(*offset)) - float(task.robot_part_contact[i])
         # wrap_angle_scalar: wrap_angle's formula and bits on one float
         bearing_err = wrap_angle_scalar(math.atan2(offset[1], offset[0]) - float(pose[2]))
+        if self.close_in_gap is not None:
+            delta = self._close_in(pose, parts, i, offset, gap, delta)
         if self._stalled(gap):
             along = self._start_detour(pose, parts, i, held=False)
             if along is not None:
@@ -701,6 +749,29 @@ class NavigationController:
         self._start_subtask()
 
     # ------------------------------------------------------------------ helpers
+    def _close_in(
+        self,
+        pose: NDArray[np.float64],
+        parts: NDArray[np.float64],
+        i: int,
+        offset: NDArray[np.float64],
+        gap: float,
+        delta: NDArray[np.float64],
+    ) -> NDArray[np.float64]:
+        """The law's step ``delta`` replaced by one straight step to ``close_in_gap`` (its
+        turn kept) when the estimated ``gap`` is above ``grasp_gap`` and within one full
+        step of it, and the step keeps :data:`STRAIGHT_CLEARANCE`; else ``delta``."""
+        task = self.task
+        target = self.close_in_gap
+        assert target is not None
+        if not (self.grasp_gap < gap <= task.step_length + target):
+            return delta
+        dist = math.hypot(float(offset[0]), float(offset[1]))
+        step = (gap - target) / dist * offset
+        if not self._clear(pose[:2] + step, parts, skip=i):
+            return delta
+        return np.array([step[0], step[1], delta[2]])
+
     def _estimate_grasp(
         self, pose: NDArray[np.float64], parts: NDArray[np.float64], i: int
     ) -> None:
@@ -718,14 +789,23 @@ class NavigationController:
     ) -> NDArray[np.float32] | None:
         """The straight step that carries part ``i`` onto its goal (a pure translation of
         robot and part), if the goal is within one full step and the step keeps
-        :data:`STRAIGHT_CLEARANCE`; else None. Used on the grasp step (the gripper closes at
-        the start of the step, so the part moves with it) and as the move's final step."""
+        :data:`STRAIGHT_CLEARANCE`; a full straight step towards it if the goal is within
+        ``straight_reach`` (the straight carry); else None. Used on the grasp step (the
+        gripper closes at the start of the step, so the part moves with it) and in move."""
         task = self.task
         goal = task.goals_array[i]
         to_goal = goal - parts[i]
-        if float(np.hypot(*to_goal)) > task.step_length or not self._clear(
-            robot + to_goal, parts, skip=i, carried=(goal, i)
-        ):
+        dist = math.hypot(float(to_goal[0]), float(to_goal[1]))
+        if dist > task.step_length:
+            # the straight carry: a full step towards the goal, no turn
+            if dist > self.straight_reach:
+                return None
+            step = to_goal * (task.step_length / dist)
+            if not self._clear(robot + step, parts, skip=i, carried=(parts[i] + step, i)):
+                return None
+            self.subtask = None
+            return self._action(np.array([*step, 0.0]), grip=True)
+        if not self._clear(robot + to_goal, parts, skip=i, carried=(goal, i)):
             return None
         self.subtask = None
         self._on_goal = True
@@ -863,6 +943,13 @@ class NavigationController:
                 self._event("give_up", i)
         self._todo = set(doubted) - self._given_up
         self._pending = set(pending) - self._given_up
+        if self.idle == "correct" and not self._todo and self._pending:
+            # nothing doubted: take the pending part least likely placed (decided afresh
+            # every step, as the doubts are)
+            probs = self.place_probs
+            j = min(self._pending, key=lambda k: (probs[k] if probs is not None else 0.0, k))
+            self._todo = {j}
+            self._pending.discard(j)
 
     def _sharp_limit(self) -> float:
         """``resolve_fraction · resolution_sd(goal_tol, place_prob)``, the sd at most which a

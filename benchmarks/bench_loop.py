@@ -13,6 +13,9 @@ The closed-loop issue's two checks (not CI tests: they take minutes)::
     python benchmarks/bench_loop.py --parts 3 --noise medium --estimator kalman --episodes 200
     python benchmarks/bench_loop.py --parts 6 --noise none --difficulty easy medium hard \\
         --episodes 100
+    # with a suite's [policy_defaults] (loop-v2: the closing options; docs/DESIGN.md)
+    python benchmarks/bench_loop.py --parts 3 --noise medium --estimator kalman --episodes 200 \\
+        --policy-of loop-v2
     # the same without the controller's detour (the seed's escape rule alone; docs/MODEL.md §3.5)
     python benchmarks/bench_loop.py --parts 6 --noise none --difficulty easy medium hard \\
         --episodes 100 --no-detour
@@ -22,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import json
 import os
 import sys
 import time
@@ -38,19 +42,20 @@ ENTROPY = int.from_bytes(hashlib.sha256(b"parts-rearrange/bench_loop").digest()[
 OUTCOMES = ("success", "policy_stop", "give_up", "truncated")
 
 
-def _episode(args: tuple[int, str, str, str, int, int, str, bool]) -> dict[str, Any]:
+def _episode(args: tuple[int, str, str, str, int, int, str, bool, str]) -> dict[str, Any]:
     from baselines.nav import NavigationController
     from estimators.base import make_estimator
     from leaderboard.episode import run_episode
     from parts_env.env import PartsRearrangeEnv
 
-    n_parts, difficulty, noise, estimator, env_seed, est_seed, placement, detour = args
+    n_parts, difficulty, noise, estimator, env_seed, est_seed, placement, detour, extra = args
     env = PartsRearrangeEnv(
         n_parts=n_parts, difficulty=None if n_parts == 1 else difficulty, noise=noise
     )
     kwargs = {"n_particles": 100} if estimator in ("sir-pf", "opt-pf") else {}
     est = make_estimator(estimator, **kwargs)
-    policy = NavigationController(placement=placement, detour=detour)  # type: ignore[arg-type]
+    kw = {"placement": placement, "detour": detour, **json.loads(extra)}
+    policy = NavigationController(**kw)
     res = run_episode(
         env, policy, est, seed=env_seed, estimator_rng=np.random.default_rng(est_seed)
     )
@@ -77,11 +82,31 @@ def main(argv: list[str] | None = None) -> int:
         default=True,
         help="the controller's grid-path detour (docs/MODEL.md §3.5; on by default)",
     )
+    ap.add_argument(
+        "--controller",
+        default="{}",
+        help='more NavigationController keywords as JSON, e.g. \'{"idle": "correct"}\'',
+    )
+    ap.add_argument(
+        "--policy-of",
+        metavar="SUITE",
+        help="start from this suite's [policy_defaults] (e.g. loop-v2); --placement, --detour "
+        "and --controller given explicitly win",
+    )
     ap.add_argument("--episodes", type=int, default=200)
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--entropy", type=int, default=ENTROPY)
     args = ap.parse_args(argv)
     from tqdm import tqdm
+
+    if args.policy_of:
+        from leaderboard.suites import load_suite
+
+        base = dict(load_suite(args.policy_of).policy_defaults)
+        base.update(json.loads(args.controller))
+        args.placement = base.pop("placement", args.placement)
+        args.detour = base.pop("detour", args.detour)
+        args.controller = json.dumps(base, sort_keys=True)
 
     jobs = []
     for di, diff in enumerate(args.difficulty):
@@ -98,6 +123,7 @@ def main(argv: list[str] | None = None) -> int:
                     int(est_ss.generate_state(1, np.uint64)[0]),
                     args.placement,
                     args.detour,
+                    args.controller,
                 )
             )
     t0 = time.perf_counter()
@@ -106,8 +132,8 @@ def main(argv: list[str] | None = None) -> int:
     wall = time.perf_counter() - t0
     print(
         f"\nnav({args.estimator}), p = {args.parts}, noise {args.noise}, placement "
-        f"{args.placement}, detour {args.detour}, {args.episodes} episodes per difficulty, "
-        f"entropy {args.entropy}"
+        f"{args.placement}, detour {args.detour}, controller {args.controller}, "
+        f"{args.episodes} episodes per difficulty, entropy {args.entropy}"
     )
     head = "| difficulty | " + " | ".join(OUTCOMES) + " | median steps | collisions/ep |"
     print(head)

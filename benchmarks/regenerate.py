@@ -11,7 +11,8 @@ It runs, with the runner's resume (a killed run continues where it stopped):
   ``withheld-v2`` (the eq. 9 truth with the command withheld: the closed-loop PFs against the
   random-walk Kalman filter and the EKF), then ``parts-bench reproduce`` (``paper-v2`` and
   ``crlb-v3``: Figs 1–6, ``summary.md``, which also reads the ``withheld-v2`` records);
-* ``filters-v2``, ``robust-v2`` and ``loop-v1`` for the built-in estimators and the
+* ``filters-v2``, ``robust-v2``, ``loop-v1`` and ``loop-v2`` (loop-v1's cells with the
+  controller's closing options) for the built-in estimators and, on the first two, the
   third-party example ``docs/examples/gated_kalman.py``;
 * ``rl-v1``: the controller's row and the committed RL models (``baselines/models/``; skipped
   with a message when the ``rl`` extra is missing);
@@ -77,7 +78,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--fresh", action="store_true", help="move the old records aside first")
     ap.add_argument(
-        "--only", nargs="+", help="a subset: withheld reproduce filters robust loop rl board"
+        "--only",
+        nargs="+",
+        help="a subset: withheld reproduce filters robust loop (both loop suites) loop-v2 rl board",
     )
     args = ap.parse_args(argv)
     from leaderboard.publish import write_board
@@ -105,10 +108,11 @@ def main(argv: list[str] | None = None) -> int:
         "filters": ("filters-v2", FILTERS),
         "robust": ("robust-v2", ROBUST),
         "loop": ("loop-v1", LOOP),
+        "loop-v2": ("loop-v2", LOOP),
         "rl": ("rl-v1", None),
     }
     for key, (suite, methods) in runs.items():
-        if key not in want:
+        if key not in want and key.split("-")[0] not in want:
             continue
         ms = _rl_methods() if methods is None else methods
         s = run_suite(suite, ms, fn, out_dir=RESULTS, workers=args.workers)

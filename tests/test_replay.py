@@ -71,6 +71,7 @@ def _suite_methods() -> dict[str, tuple[MethodSpec, ...]]:
         "filters-v2": reg.FILTERS,
         "robust-v2": reg.ROBUST,
         "loop-v1": reg.LOOP,
+        "loop-v2": reg.LOOP,
         "rl-v1": rl_nav,
     }
 
