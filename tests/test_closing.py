@@ -11,6 +11,7 @@ import pytest
 from baselines.nav import NavigationController
 from estimators.base import Estimate
 from parts_env.env import PartsRearrangeEnv
+from tests.test_placement import _obs_holding as _holding
 
 
 def _setup(p: int = 2, seed: int = 3):
@@ -27,14 +28,6 @@ def _estimate(task, parts, robot, cov=None):
         parts_mean=np.asarray(parts, dtype=float),
         parts_cov=np.zeros((p, 2, 2)) if cov is None else np.asarray(cov, dtype=float),
     )
-
-
-def _holding(obs, task, held):
-    flat = obs["observation"].copy()
-    flat[3] = 1.0
-    flat[4 : 4 + task.n_parts] = 0.0
-    flat[4 + held] = 1.0
-    return {**obs, "observation": flat}
 
 
 def _planar(action, task):
