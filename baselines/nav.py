@@ -795,7 +795,7 @@ class NavigationController:
         task = self.task
         goal = task.goals_array[i]
         to_goal = goal - parts[i]
-        dist = math.hypot(float(to_goal[0]), float(to_goal[1]))
+        dist = float(np.hypot(*to_goal))  # np.hypot, as before: the same comparison bits
         if dist > task.step_length:
             # the straight carry: a full step towards the goal, no turn
             if dist > self.straight_reach:
