@@ -946,8 +946,9 @@ class NavigationController:
         if self.idle == "correct" and not self._todo and self._pending:
             # nothing doubted: take the pending part least likely placed (decided afresh
             # every step, as the doubts are)
-            probs = self.place_probs
-            j = min(self._pending, key=lambda k: (probs[k] if probs is not None else 0.0, k))
+            probs = self.place_probs  # set: only the belief rule has pending parts
+            assert probs is not None
+            j = min(self._pending, key=lambda k: (probs[k], k))
             self._todo = {j}
             self._pending.discard(j)
 

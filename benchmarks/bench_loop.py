@@ -75,11 +75,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--noise", default="medium")
     ap.add_argument("--difficulty", nargs="+", default=["medium"])
     ap.add_argument("--estimator", default="kalman")
-    ap.add_argument("--placement", default="belief", choices=["belief", "literal"])
+    # None: the --policy-of suite's value, else belief / on (an explicit value always wins)
+    ap.add_argument("--placement", default=None, choices=["belief", "literal"])
     ap.add_argument(
         "--detour",
         action=argparse.BooleanOptionalAction,
-        default=True,
+        default=None,
         help="the controller's grid-path detour (docs/MODEL.md §3.5; on by default)",
     )
     ap.add_argument(
@@ -99,14 +100,17 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     from tqdm import tqdm
 
+    base: dict[str, Any] = {"placement": "belief", "detour": True}
     if args.policy_of:
         from leaderboard.suites import load_suite
 
-        base = dict(load_suite(args.policy_of).policy_defaults)
-        base.update(json.loads(args.controller))
-        args.placement = base.pop("placement", args.placement)
-        args.detour = base.pop("detour", args.detour)
-        args.controller = json.dumps(base, sort_keys=True)
+        base.update(load_suite(args.policy_of).policy_defaults)
+    base.update(json.loads(args.controller))
+    for name in ("placement", "detour"):
+        if getattr(args, name) is None:
+            setattr(args, name, base[name])
+        base.pop(name)
+    args.controller = json.dumps(base, sort_keys=True)
 
     jobs = []
     for di, diff in enumerate(args.difficulty):

@@ -52,9 +52,6 @@ def test_close_in_is_one_straight_step_to_the_gap(gap):
     c = float(task.robot_part_contact[0])
     u = np.array([0.6, -0.8])
     robot = np.r_[parts[0] - (c + gap) * u, math.atan2(u[1], u[0]) + 0.2]
-    law = NavigationController()
-    law.reset(obs, task)
-    law.act(_estimate(task, parts, robot), obs)  # the same step without the option
     ctrl = NavigationController(close_in_gap=0.3)
     ctrl.reset(obs, task)
     a = ctrl.act(_estimate(task, parts, robot), obs)
