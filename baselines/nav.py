@@ -22,14 +22,16 @@ the placement probabilities, and the navigation law's exponents and gains, ``law
   ``d̂ = ||b̂_i − r̂||`` clipped to the reachable ``[c_ri, c_ri + grasp_reach]`` and bearing
   ``δ̂ = atan2(b̂_i − r̂) − θ̂``; in move it runs the move law on the gripper-frame pose
   ``(x, y, θ + δ̂)``, so the carried part is predicted at ``q̂ = r̂ + d̂ u(θ̂ + δ̂)``.
-* **close in** (``close_in_gap``, off by default): in engage, once the estimated gap is
-  above ``grasp_gap`` but within one full step of ``close_in_gap``, one straight step to
-  that gap (turning as the law does), if it keeps :data:`STRAIGHT_CLEARANCE` from the other
-  parts and the walls. The law's clearance cap shortens every step near the part, and each
-  of those steps carries the full actuation noise: the robot dithers within reach of a push.
-* **straight carry** (``straight_reach``, 0 by default): in move (and on the grasp step), a
-  carried part whose goal is within ``straight_reach`` of its estimate is carried in
-  straight full-length translation steps, no turn. A translation moves the held part by the
+* **close in** (ours, like the next two; ``close_in=True``, ``close_in_gap = 0.3``; the
+  options are the defaults since package 0.2.0, and :data:`CLOSING_OFF` turns all three off):
+  in engage, once the estimated gap is above ``grasp_gap`` but within one full step of
+  ``close_in_gap``, one straight step to that gap (turning as the law does), if it keeps
+  :data:`STRAIGHT_CLEARANCE` from the other parts and the walls. The law's clearance cap
+  shortens every step near the part, and each of those steps carries the full actuation
+  noise: the robot dithers within reach of a push.
+* **straight carry** (``straight_reach = 1.8``; 0 turns it off): in move (and on the grasp
+  step), a carried part whose goal is within ``straight_reach`` of its estimate is carried
+  in straight full-length translation steps, no turn. A translation moves the held part by the
   command plus the actuation noise whatever the heading error; a turn moves it by an amount
   that depends on the grasp offset, which the estimate knows only roughly.
 * **release**: in move, when the carried part's estimate ``b̂_i`` (the estimator's, which
@@ -49,9 +51,9 @@ the placement probabilities, and the navigation law's exponents and gains, ``law
   controller is *done* when every part is placed or given up (``gave_up`` says which).
   ``placement="literal"`` is the seed's rule: placed when the estimate's mean is within
   ``goal_tol``, with the hysteresis ``unplace_tol`` for released parts.
-* **idle** (``idle="wait"``, the default): when only pending parts are left the robot holds
-  still (above) until their readings decide. ``idle="correct"`` takes the pending part the
-  belief finds least likely placed instead (chosen afresh every step): the environment ends
+* **idle** (``idle="correct"``, the default): when only pending parts are left the robot
+  takes the one the belief finds least likely placed (chosen afresh every step) and corrects
+  it; ``idle="wait"`` holds still (above) until their readings decide. The environment ends
   the episode the moment every part truly lies within ``goal_tol``, so waiting only pays when
   something is out, and a marginal placement takes hundreds of readings to confirm
   (docs/DESIGN.md, "Closing the loop under noise").
@@ -127,6 +129,15 @@ PLACEMENT_RULES: tuple[str, ...] = ("belief", "literal")
 Idle = Literal["wait", "correct"]
 #: What :class:`NavigationController` does when only pending placements are left.
 IDLE_RULES: tuple[str, ...] = ("wait", "correct")
+#: The keyword arguments that turn the closing options off: the controller of package 0.1
+#: and of the suites before ``loop-v2`` (the law's approach, the law's carry, idle waiting,
+#: 30 releases per part). ``NavigationController(**CLOSING_OFF)``.
+CLOSING_OFF: dict[str, Any] = {
+    "close_in": False,
+    "straight_reach": 0.0,
+    "idle": "wait",
+    "max_attempts": 30,
+}
 
 
 @dataclass
@@ -178,15 +189,23 @@ def _check_arguments(
             raise ValueError(f"{name} must be a finite float >= 0, got {value!r}")
 
 
-def _check_closing(*, close_in_gap: float | None, grasp_gap: float, idle: str) -> None:
+def _check_closing(*, close_in: bool, close_in_gap: float, grasp_gap: float, idle: str) -> None:
     """Raise ``ValueError`` naming the closing option of :class:`NavigationController` that
     is out of range, its value and the range."""
-    if close_in_gap is not None and not (
-        math.isfinite(close_in_gap) and 0.0 <= close_in_gap < grasp_gap
+    if not isinstance(close_in, bool):
+        raise ValueError(f"close_in must be True or False, got {close_in!r}")
+    if close_in_gap is None:
+        raise ValueError(
+            "close_in_gap must be a float in [0, grasp_gap), got None; to turn the close-in "
+            "step off pass close_in=False"
+        )
+    if not (
+        isinstance(close_in_gap, int | float)
+        and math.isfinite(close_in_gap)
+        and 0.0 <= close_in_gap < grasp_gap
     ):
         raise ValueError(
-            f"close_in_gap must be None or a float in [0, grasp_gap={grasp_gap!r}), got "
-            f"{close_in_gap!r}"
+            f"close_in_gap must be a float in [0, grasp_gap={grasp_gap!r}), got {close_in_gap!r}"
         )
     if idle not in IDLE_RULES:
         raise ValueError(f"idle must be one of {IDLE_RULES}, got {idle!r}")
@@ -241,17 +260,18 @@ class NavigationController:
     detour : bool
         After a repeated stall on a part, follow a grid path round the obstacles (module
         docstring, **detour**; the default). False: the escape rule alone, as the seed has it.
-    close_in_gap : float or None
-        In engage, close in on the part with one straight step to this estimated gap
-        (``0 <= close_in_gap < grasp_gap``; module docstring, **close in**). None: the
-        law's approach (the default).
+    close_in : bool
+        In engage, close in on the part with one straight step to ``close_in_gap`` (module
+        docstring, **close in**; the default). False: the law's approach all the way.
+    close_in_gap : float
+        The estimated gap the close-in step ends at (``0 <= close_in_gap < grasp_gap``).
     straight_reach : float
         Carry a part whose goal is within this distance of its estimate in straight
         translation steps (module docstring, **straight carry**; ``>= 0``). 0: the law
-        carries it, with one straight final step (the default).
+        carries it, with one straight final step.
     idle : {"wait", "correct"}
         What the robot does when only pending placements are left (module docstring,
-        **idle**).
+        **idle**; ``"correct"``, the default, corrects one; ``"wait"`` holds still).
 
     Attributes
     ----------
@@ -292,7 +312,7 @@ class NavigationController:
         doubt_prob: float = 0.05,
         keep_prob: float = 0.5,
         resolve_fraction: float = 1.0,
-        max_attempts: int = 30,
+        max_attempts: int = 100,
         hold_gap: float = 1.5,
         grasp_gap: float = 0.5,
         release_fraction: float = 0.6,
@@ -301,9 +321,10 @@ class NavigationController:
         stall_progress: float = 0.05,
         law: LawParams | Mapping[str, Any] | None = None,
         detour: bool = True,
-        close_in_gap: float | None = None,
-        straight_reach: float = 0.0,
-        idle: Idle = "wait",
+        close_in: bool = True,
+        close_in_gap: float = 0.3,
+        straight_reach: float = 1.8,
+        idle: Idle = "correct",
     ) -> None:
         _check_arguments(
             placement=placement, place_prob=place_prob, doubt_prob=doubt_prob,
@@ -313,7 +334,7 @@ class NavigationController:
                          "unplace_tol": unplace_tol, "stall_progress": stall_progress,
                          "straight_reach": straight_reach},
         )  # fmt: skip
-        _check_closing(close_in_gap=close_in_gap, grasp_gap=grasp_gap, idle=idle)
+        _check_closing(close_in=close_in, close_in_gap=close_in_gap, grasp_gap=grasp_gap, idle=idle)
         self.placement: Placement = placement
         self.place_prob = float(place_prob)
         self.doubt_prob = float(doubt_prob)
@@ -329,7 +350,8 @@ class NavigationController:
         self._law_arg = _law_argument(law)
         self.law: LawParams | None = self._law_arg
         self.detour = bool(detour)
-        self.close_in_gap = None if close_in_gap is None else float(close_in_gap)
+        self.close_in = close_in
+        self.close_in_gap = float(close_in_gap)
         self.straight_reach = float(straight_reach)
         self.idle: Idle = idle
         self._detour: _Detour | None = None
@@ -557,7 +579,7 @@ class NavigationController:
         gap = float(np.hypot(*offset)) - float(task.robot_part_contact[i])
         # wrap_angle_scalar: wrap_angle's formula and bits on one float
         bearing_err = wrap_angle_scalar(math.atan2(offset[1], offset[0]) - float(pose[2]))
-        if self.close_in_gap is not None:
+        if self.close_in:
             delta = self._close_in(pose, parts, i, offset, gap, delta)
         if self._stalled(gap):
             along = self._start_detour(pose, parts, i, held=False)
@@ -763,7 +785,6 @@ class NavigationController:
         step of it, and the step keeps :data:`STRAIGHT_CLEARANCE`; else ``delta``."""
         task = self.task
         target = self.close_in_gap
-        assert target is not None
         if not (self.grasp_gap < gap <= task.step_length + target):
             return delta
         dist = math.hypot(float(offset[0]), float(offset[1]))

@@ -60,7 +60,7 @@ def test_close_in_is_one_straight_step_to_the_gap(gap):
     d = _planar(a, task)
     np.testing.assert_allclose(d[0] * u[1] - d[1] * u[0], 0.0, atol=1e-6)  # along u
     assert d @ u > 0
-    b = NavigationController()
+    b = NavigationController(close_in=False)
     b.reset(obs, task)
     a_law = b.act(_estimate(task, parts, robot), obs)
     assert a[2] == pytest.approx(a_law[2])  # the heading rate is the law's
@@ -68,15 +68,16 @@ def test_close_in_is_one_straight_step_to_the_gap(gap):
     assert np.hypot(*(parts[0] - robot[:2] - _planar(a_law, task))) - c > 0.3 + 1e-3
 
 
-def test_close_in_is_off_by_default_and_out_of_its_band():
-    """Beyond one step of the gap (or within grasp_gap) the option leaves the law's step."""
+def test_close_in_leaves_the_law_out_of_its_band():
+    """Beyond one step of the gap (or within grasp_gap) the close-in step leaves the law's
+    step as it is (close_in=False: the law's approach)."""
     _env, obs, task = _setup(2)
     parts = _free_scene(task)
     c = float(task.robot_part_contact[0])
     for gap in (0.3 + task.step_length + 0.05, 0.45):
         robot = np.r_[parts[0] - (c + gap) * np.array([1.0, 0.0]), 0.0]
         acts = []
-        for kw in ({}, {"close_in_gap": 0.3}):
+        for kw in ({"close_in": False}, {"close_in_gap": 0.3}):
             ctrl = NavigationController(**kw)
             ctrl.reset(obs, task)
             acts.append(ctrl.act(_estimate(task, parts, robot), obs))
@@ -103,7 +104,7 @@ def test_straight_carry_translates_towards_the_goal():
     far = NavigationController(straight_reach=1.4)  # the goal beyond its reach: the law
     far.reset(obs, task)
     a_far = far.act(_estimate(task, parts, robot), held)
-    law = NavigationController()
+    law = NavigationController(straight_reach=0.0)
     law.reset(obs, task)
     np.testing.assert_array_equal(a_far, law.act(_estimate(task, parts, robot), held))
 
@@ -117,13 +118,13 @@ def test_idle_correct_takes_the_least_likely_pending_part():
     cov = np.broadcast_to(0.15**2 * np.eye(2), (3, 2, 2)).copy()
     robot = np.r_[np.array(task.workspace[:2]) + 2.0, 0.0]
     est = _estimate(task, goals + off, robot, cov)
-    wait = NavigationController()
+    wait = NavigationController(idle="wait")
     wait.reset(obs, task)
     wait.act(est, obs)
     probs = wait.place_probs
     assert probs is not None and np.all((probs > 0.05) & (probs < 0.95))  # all pending
     assert wait.phase == "wait" and wait.target is None
-    ctrl = NavigationController(idle="correct")
+    ctrl = NavigationController()  # idle="correct", the default
     ctrl.reset(obs, task)
     ctrl.act(est, obs)
     assert ctrl.phase == "engage" and ctrl.target == int(np.argmin(probs)) == 1
@@ -133,6 +134,8 @@ def test_idle_correct_takes_the_least_likely_pending_part():
     "kwargs",
     [
         {"close_in_gap": 0.5},  # not below grasp_gap
+        {"close_in_gap": None},  # off is close_in=False
+        {"close_in": 1},
         {"close_in_gap": -0.1},
         {"close_in_gap": float("nan")},
         {"straight_reach": -1.0},
@@ -145,12 +148,12 @@ def test_bad_closing_arguments_name_the_value(kwargs):
 
 
 def test_noise_free_episode_succeeds_with_the_closing_options():
-    """Fed the truth of a noise-free world, the options still place every part without a
-    collision (the straight steps keep STRAIGHT_CLEARANCE)."""
+    """Fed the truth of a noise-free world, the defaults (the closing options) place every
+    part without a collision (the straight steps keep STRAIGHT_CLEARANCE)."""
     from leaderboard.episode import run_episode
 
     env = PartsRearrangeEnv(n_parts=4, noise="none")
-    ctrl = NavigationController(close_in_gap=0.3, straight_reach=1.8, idle="correct")
+    ctrl = NavigationController()
     res = run_episode(env, ctrl, None, seed=11)
     assert res.outcome == "success"
     assert res.summary["collisions_by_kind"]["robot_part"] == 0

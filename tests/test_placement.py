@@ -60,12 +60,13 @@ def test_rule_is_exact_on_a_point_mass_belief(eps):
 
 def test_uncertain_parts_are_pending_and_the_controller_waits():
     """A belief centred on the goal but too wide to confirm is pending: with nothing else
-    to do the controller holds still (phase "wait"), and is done once the belief sharpens."""
+    to do the controller with idle="wait" holds still (phase "wait"), and is done once the
+    belief sharpens."""
     _env, obs, task = _setup(2)
     goals = task.goals_array
     sd = 0.2
     wide = np.broadcast_to(sd**2 * np.eye(2), (2, 2, 2)).copy()
-    ctrl = NavigationController()
+    ctrl = NavigationController(idle="wait")
     ctrl.reset(obs, task)
     ctrl.act(_estimate(task, goals, wide), obs)
     p_in = 1 - np.exp(-(task.goal_tol**2) / (2 * sd**2))  # Rayleigh CDF at the centre
@@ -81,7 +82,7 @@ def test_a_sharp_belief_off_the_goal_is_doubted_and_taken():
     the part is taken again even though P is above doubt_prob."""
     _env, obs, task = _setup(1)
     goal = task.goals_array[0]
-    ctrl = NavigationController()
+    ctrl = NavigationController(idle="wait")  # a pending part is then left alone
     ctrl.reset(obs, task)
     cov = (0.08**2 * np.eye(2))[None]
     ctrl.act(_estimate(task, [goal + np.array([0.27, 0.0])], cov), obs)
@@ -178,7 +179,7 @@ def test_every_shipped_suite_states_its_placement_rule():
 
 
 def test_a_suite_without_a_bound_records_no_crlb_gap(tmp_path):
-    """``bound = "none"`` (robust-v2, rl-v1) is honoured: no crlb_gap of any kind; the same
+    """``bound = "none"`` (robust-v3, rl-v1) is honoured: no crlb_gap of any kind; the same
     episode under ``bound = "env"`` has one (so the test fails if the key stops mattering)."""
     import dataclasses
 
@@ -186,7 +187,7 @@ def test_a_suite_without_a_bound_records_no_crlb_gap(tmp_path):
     from leaderboard.records import MethodSpec
     from leaderboard.suites import load_suite
 
-    suite = load_suite("filters-v2", quick=True)
+    suite = load_suite("filters-v3", quick=True)
     episode = suite.episodes()[0]
     method = MethodSpec(estimator="kalman")
     with_bound = evaluate_episode(method, dataclasses.replace(episode, bound="env"))
