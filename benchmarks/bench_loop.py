@@ -13,9 +13,12 @@ The closed-loop issue's two checks (not CI tests: they take minutes)::
     python benchmarks/bench_loop.py --parts 3 --noise medium --estimator kalman --episodes 200
     python benchmarks/bench_loop.py --parts 6 --noise none --difficulty easy medium hard \\
         --episodes 100
-    # with a suite's [policy_defaults] (loop-v2: the closing options; docs/DESIGN.md)
+    # with a suite's [policy_defaults] (loop-v2: the closing options, which are the defaults)
     python benchmarks/bench_loop.py --parts 3 --noise medium --estimator kalman --episodes 200 \\
         --policy-of loop-v2
+    # the controller with its closing options off (baselines.nav.CLOSING_OFF; docs/DESIGN.md)
+    python benchmarks/bench_loop.py --parts 3 --noise medium --estimator kalman --episodes 200 \\
+        --controller '{"close_in": false, "straight_reach": 0, "idle": "wait", "max_attempts": 30}'
     # the same without the controller's detour (the seed's escape rule alone; docs/MODEL.md §3.5)
     python benchmarks/bench_loop.py --parts 6 --noise none --difficulty easy medium hard \\
         --episodes 100 --no-detour

@@ -7,8 +7,14 @@ Used for the closed-loop work's "no more collisions than before" check::
 
     git worktree add /tmp/base <base-commit>
     (cd /tmp/base && python -c "..." )   # run the suite's methods with the old code
-    python benchmarks/compare_records.py /tmp/base-results/loop-v1-dev.jsonl \\
-        leaderboard/results/loop-v1-dev.jsonl --metrics collisions dry success
+    python benchmarks/compare_records.py /tmp/base-results/loop-v2-dev.jsonl \\
+        leaderboard/results/loop-v2-dev.jsonl --metrics collisions dry success
+
+Two methods of one file (the controller with its closing options off against the defaults,
+on ``loop-v2``'s shared episodes)::
+
+    python benchmarks/compare_records.py leaderboard/results/loop-v2-dev.jsonl \\
+        leaderboard/results/loop-v2-dev.jsonl --pair "nav-off(kalman)" "nav(kalman)"
 """
 
 from __future__ import annotations
@@ -52,20 +58,39 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("before")
     ap.add_argument("after")
     ap.add_argument("--metrics", nargs="+", default=["collisions", "dry", "success"])
+    ap.add_argument(
+        "--pair",
+        nargs=2,
+        action="append",
+        metavar=("BEFORE_LABEL", "AFTER_LABEL"),
+        help="compare this method of BEFORE with that method of AFTER (repeatable); "
+        "default: every label present in both",
+    )
     args = ap.parse_args(argv)
     from leaderboard.stats import paired_difference
 
     a, b = _load(args.before), _load(args.after)
-    for key in sorted(set(a) & set(b)):
-        ids = sorted(set(a[key]) & set(b[key]))
-        label, cell = key
-        print(f"\n{label}  {cell}  ({len(ids)} paired episodes)")
-        for which, recs in (("before", a[key]), ("after", b[key])):
+    cells = sorted({c for _, c in a} | {c for _, c in b})
+    if args.pair:
+        pairs = [((x, c), (y, c)) for x, y in args.pair for c in cells]
+        found = {lab for lab, _ in a} | {lab for lab, _ in b}
+        missing = [lab for pair in args.pair for lab in pair if lab not in found]
+        if missing:
+            raise SystemExit(f"--pair: no records of {missing}; labels found: {sorted(found)}")
+    else:
+        pairs = [(k, k) for k in sorted(set(a) & set(b))]
+    for ka, kb in pairs:
+        if ka not in a or kb not in b:
+            continue
+        ids = sorted(set(a[ka]) & set(b[kb]))
+        label = kb[0] if ka[0] == kb[0] else f"{ka[0]} -> {kb[0]}"
+        print(f"\n{label}  {kb[1]}  ({len(ids)} paired episodes)")
+        for which, recs in (("before", a[ka]), ("after", b[kb])):
             c = Counter(recs[i]["outcome"] for i in ids)
             print(f"  outcomes {which}: " + ", ".join(f"{k} {v}" for k, v in sorted(c.items())))
         for metric in args.metrics:
-            x = np.array([_num(b[key][i].get(metric)) for i in ids])
-            y = np.array([_num(a[key][i].get(metric)) for i in ids])
+            x = np.array([_num(b[kb][i].get(metric)) for i in ids])
+            y = np.array([_num(a[ka][i].get(metric)) for i in ids])
             ci = paired_difference(x, y)
             print(
                 f"  {metric:12s} before {np.nanmean(y):9.3f}  after {np.nanmean(x):9.3f}  "

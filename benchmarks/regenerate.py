@@ -7,13 +7,14 @@ One command for all of ``leaderboard/results/`` (run it whenever a change moves 
 
 It runs, with the runner's resume (a killed run continues where it stopped):
 
-* ``paper-v2``'s extra rows (the truth-fed ``oracle`` reference and ``sir-pf``), and
+* ``paper-v3``'s extra rows (the truth-fed ``oracle`` reference and ``sir-pf``), and
   ``withheld-v2`` (the eq. 9 truth with the command withheld: the closed-loop PFs against the
-  random-walk Kalman filter and the EKF), then ``parts-bench reproduce`` (``paper-v2`` and
+  random-walk Kalman filter and the EKF), then ``parts-bench reproduce`` (``paper-v3`` and
   ``crlb-v3``: Figs 1–6, ``summary.md``, which also reads the ``withheld-v2`` records);
-* ``filters-v2``, ``robust-v2``, ``loop-v1`` and ``loop-v2`` (loop-v1's cells with the
-  controller's closing options) for the built-in estimators and, on the first two, the
-  third-party example ``docs/examples/gated_kalman.py``;
+* ``filters-v3``, ``robust-v3`` and ``loop-v2`` for the built-in estimators and, on the
+  first two, the third-party example ``docs/examples/gated_kalman.py``; on ``loop-v2`` also
+  the controller with its closing options off (``baselines.nav.CLOSING_OFF``, the
+  controller of the suites before it), paired with the defaults on the same episodes;
 * ``rl-v1``: the controller's row and the committed RL models (``baselines/models/``; skipped
   with a message when the ``rl`` extra is missing);
 * ``parts-bench board`` over the records: ``leaderboard/LEADERBOARD.md`` and
@@ -33,6 +34,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from baselines.nav import CLOSING_OFF  # noqa: E402
 from leaderboard.records import MethodSpec  # noqa: E402
 
 RESULTS = ROOT / "leaderboard" / "results"
@@ -48,13 +50,23 @@ FILTERS = (
     MethodSpec(estimator=GATED),
 )
 ROBUST = (*FILTERS[:2], MethodSpec(estimator="sir-pf"), *FILTERS[2:])
-# paper-v2's rows beyond the reproduction's own methods (the truth-fed reference, sir-pf)
+# paper-v3's rows beyond the reproduction's own methods (the truth-fed reference, sir-pf)
 PAPER_EXTRA = (MethodSpec(estimator="oracle"), MethodSpec(estimator="sir-pf"))
 LOOP = (
     MethodSpec(estimator="oracle"),
     MethodSpec(estimator="kalman"),
     MethodSpec(estimator="sir-pf"),
     MethodSpec(estimator="opt-pf", estimator_kwargs=CI),
+    # the closing options off: the controller of package 0.1 on the same episodes
+    *(
+        MethodSpec(
+            policy_kwargs=CLOSING_OFF,
+            name=f"nav-off({est}{', control-input' if kw else ''})",
+            estimator=est,
+            estimator_kwargs=kw,
+        )
+        for est, kw in (("oracle", {}), ("kalman", {}), ("opt-pf", CI))
+    ),
 )
 RL_MODELS = (
     ("baselines/models/ppo-p1/ppo.zip", "opt-pf", CI, None),
@@ -80,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--only",
         nargs="+",
-        help="a subset: withheld reproduce filters robust loop (both loop suites) loop-v2 rl board",
+        help="a subset: paper-extra withheld reproduce filters robust loop rl board",
     )
     args = ap.parse_args(argv)
     from leaderboard.publish import write_board
@@ -97,18 +109,17 @@ def main(argv: list[str] | None = None) -> int:
     want = set(args.only or steps)
     fn = "leaderboard.evaluate:evaluate_episode"
     if "paper-extra" in want:
-        s = run_suite("paper-v2", PAPER_EXTRA, fn, out_dir=RESULTS, workers=args.workers)
-        print(f"regenerate: paper-v2 (extra rows): {s.ok} ok, {s.error} error")
+        s = run_suite("paper-v3", PAPER_EXTRA, fn, out_dir=RESULTS, workers=args.workers)
+        print(f"regenerate: paper-v3 (extra rows): {s.ok} ok, {s.error} error")
     if "withheld" in want:  # before reproduce: its summary reads these records
         s = run_suite("withheld-v2", WITHHELD_METHODS, fn, out_dir=RESULTS, workers=args.workers)
         print(f"regenerate: withheld-v2: {s.ok} ok, {s.error} error, {s.timeout} timeout")
     if "reproduce" in want:  # runs its own methods (resumed when present), then summarises
         reproduce(RESULTS, workers=args.workers)
     runs = {
-        "filters": ("filters-v2", FILTERS),
-        "robust": ("robust-v2", ROBUST),
-        "loop": ("loop-v1", LOOP),
-        "loop-v2": ("loop-v2", LOOP),
+        "filters": ("filters-v3", FILTERS),
+        "robust": ("robust-v3", ROBUST),
+        "loop": ("loop-v2", LOOP),
         "rl": ("rl-v1", None),
     }
     for key, (suite, methods) in runs.items():

@@ -9,7 +9,7 @@ run
 board
     Build the leaderboard from records.
 reproduce
-    Reproduce the paper's experiments (paper-v2 and crlb-v3): figures and summary.md.
+    Reproduce the paper's experiments (paper-v3 and crlb-v3): figures and summary.md.
 train
     Train a Stable-Baselines3 policy (the ``rl`` extra).
 zoo-sidecar

@@ -4,7 +4,7 @@ Schema version 1 (:data:`SCHEMA_VERSION`); every line is one JSON object with th
 
 ===============  ========================================================================
 ``schema``       ``1``
-``suite``        suite name, e.g. ``"paper-v2"``
+``suite``        suite name, e.g. ``"paper-v3"``
 ``suite_version`` int, the suite file's ``version``
 ``suite_sha256`` SHA-256 of the suite's definition (:func:`leaderboard.suites.suite_sha256`)
 ``kwargs``       ``{"estimator", "policy"}``: the keyword arguments each was built with (the

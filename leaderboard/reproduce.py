@@ -1,6 +1,6 @@
 """``parts-bench reproduce``: the paper's experiments, figures and claims from records.
 
-:func:`reproduce` runs ``paper-v2`` (seed Figs 1–3) for the paper's methods and the two
+:func:`reproduce` runs ``paper-v3`` (seed Figs 1–3) for the paper's methods and the two
 that answer the motion-model question, with the suite's noise-free reference runs, and
 ``crlb-v3`` (seed Figs 4–6, the eq. 9 truth of :mod:`leaderboard.eq9`) for the seed's
 particle filter; then :func:`summarize` derives, from the records only,
@@ -14,7 +14,7 @@ particle filter; then :func:`summarize` derives, from the records only,
   velocity known, does the seed's closed-loop motion model beat a Kalman filter with the
   control input?";
 * how the episodes ended (:mod:`leaderboard.outcome`): outcome shares per cell and method
-  of both suites, and a caveat on every claim resting on ``dry``/``kh`` of paper-v2 cells
+  of both suites, and a caveat on every claim resting on ``dry``/``kh`` of paper-v3 cells
   in which truncated episodes are more than half (marked † in Figs 1–3 too).
 
 :func:`summarize` is deterministic (fixed bootstrap seeds, records sorted by episode), so
@@ -92,7 +92,7 @@ PF = MethodSpec(policy="nav", estimator="opt-pf", estimator_kwargs={"motion": "c
 KALMAN = MethodSpec(policy="nav", estimator="kalman")
 PF_CI = MethodSpec(policy="nav", estimator="opt-pf", estimator_kwargs={"motion": "control-input"})
 
-#: ``paper-v2`` methods: the paper's two, and the two that answer the motion-model question.
+#: ``paper-v3`` methods: the paper's two, and the two that answer the motion-model question.
 PAPER_METHODS: tuple[MethodSpec, ...] = (RAW, PF, KALMAN, PF_CI)
 #: ``crlb-v3`` methods: the seed's particle filter.
 CRLB_METHODS: tuple[MethodSpec, ...] = (PF,)
@@ -108,7 +108,7 @@ MARKED: float = 0.20
 KURTOSIS_RANGE: tuple[float, float] = (1.5, 2.0)
 
 HELD, NOT_HELD, INCONCLUSIVE = "held", "not held", "inconclusive"
-_PAPER, _CRLB, _WITHHELD = "paper-v2", "crlb-v3", "withheld-v2"
+_PAPER, _CRLB, _WITHHELD = "paper-v3", "crlb-v3", "withheld-v2"
 _TABLE_METRICS = ("dry_ratio", "kh_ratio", "collisions", "rmse_robot", "crlb_gap", "success")
 
 Rec = dict[str, Any]
@@ -124,7 +124,7 @@ def crlb_unavailable() -> str | None:
         return "leaderboard.eq9 (the eq. 9 truth process) is not installed in this checkout"
     try:
         mod = importlib.import_module("leaderboard.eq9")
-    except Exception as exc:  # a half-written module must not stop the paper-v2 part
+    except Exception as exc:  # a half-written module must not stop the paper-v3 part
         return f"leaderboard.eq9 fails to import: {type(exc).__name__}: {exc}"
     if not callable(getattr(mod, "evaluate_eq9", None)):
         return "leaderboard.eq9 has no evaluate_eq9(method, episode)"
@@ -141,7 +141,7 @@ def _episode_seconds(path: Path) -> dict[str, float]:
 
 
 def _suite_plan(timing: dict[str, Any]) -> list[tuple[str, tuple[MethodSpec, ...]]]:
-    """The suites :func:`reproduce` runs, with their methods: paper-v2, and crlb-v3 unless
+    """The suites :func:`reproduce` runs, with their methods: paper-v3, and crlb-v3 unless
     :func:`crlb_unavailable` says why not (then a message, and the reason in ``timing``)."""
     plan: list[tuple[str, tuple[MethodSpec, ...]]] = [(_PAPER, PAPER_METHODS)]
     reason = crlb_unavailable()
@@ -180,7 +180,7 @@ def reproduce(
     Parameters
     ----------
     out_dir : path-like
-        Records go to ``OUT_DIR/paper-v2-dev.jsonl`` and ``OUT_DIR/crlb-v3-dev.jsonl``
+        Records go to ``OUT_DIR/paper-v3-dev.jsonl`` and ``OUT_DIR/crlb-v3-dev.jsonl``
         (``-quick`` in the names with ``quick``), the figures to ``OUT_DIR/figures/``, the
         summary to ``OUT_DIR/summary.md`` and the timing split to ``OUT_DIR/timing.json``.
         Records already there are reused (resume).
@@ -571,7 +571,7 @@ _UNCHECKED_REASONS: dict[str, dict[str, str]] = {
 def _claims_unchecked(
     by_label: Mapping[str, Mapping[int, Rec]], noises: Sequence[str]
 ) -> tuple[Verdict, Verdict, Verdict]:
-    """The seed's three claims that round one did not check, on paper-v2:
+    """The seed's three claims that round one did not check, on paper-v3:
 
     (f) at low noise the PF's performance does not change with difficulty (``dry``/``kh`` or
     their ratios, hard and medium against easy; unpaired: the arrangements differ);
@@ -743,15 +743,15 @@ def _claim_gap(paper: Sequence[Rec], crlb: Sequence[Rec]) -> Verdict:
     full bound; the seed's own eq. 10 bound is shown beside it (the claim holds there, because
     that bound is invalid and shrinks relative to the error as the noise falls)."""
     s_c, ev_c = _gap_verdict(crlb, f"{_CRLB} (eq. 9 truth, Figs 4–6)")
-    s_p, ev_p = _gap_verdict(paper, "paper-v2 (env truth, F̃ = I)")
+    s_p, ev_p = _gap_verdict(paper, "paper-v3 (env truth, F̃ = I)")
     s_s, ev_s = _seed_gap_evidence(crlb)
     ev = ev_c + ev_s + ev_p
     if s_c is not None:
         status = s_c
-        src = f"{_CRLB}, the paper's setting (paper-v2 shown as a second check)"
+        src = f"{_CRLB}, the paper's setting (paper-v3 shown as a second check)"
     elif s_p is not None:
         status = s_p
-        src = f"paper-v2 only (no {_CRLB} gaps in the records)"
+        src = f"paper-v3 only (no {_CRLB} gaps in the records)"
     else:
         return Verdict("c", INCONCLUSIVE, "no crlb_gap at both low and high noise", ev)
     word = {
@@ -1571,7 +1571,7 @@ def _withheld_intro(known: str) -> list[str]:
     return [
         "## The central finding, in two parts",
         "",
-        "1. **With the command known** (paper-v2, the environment's truth `r + τu + η`, in "
+        "1. **With the command known** (paper-v3, the environment's truth `r + τu + η`, in "
         "the closed loop: `u` is the command the controller computed from the estimator's own "
         "estimate, and the estimator is handed it): the control-input Kalman filter is the "
         "exact filter between contacts, by construction, so the seed's closed-loop model "
@@ -1690,7 +1690,7 @@ def _withheld_bounds(by_label: Mapping[str, Mapping[int, Rec]], noises: Sequence
 
 
 def _withheld_section(recs: Sequence[Rec], name: str | None, known: str) -> list[str]:
-    """The central finding in two parts: the command known (paper-v2: the Kalman filter is
+    """The central finding in two parts: the command known (paper-v3: the Kalman filter is
     exact by construction) and withheld (withheld-v2: what the closed-loop model buys)."""
     md = _withheld_intro(known)
     ok = _ok(recs)
@@ -1728,9 +1728,9 @@ def _withheld_section(recs: Sequence[Rec], name: str | None, known: str) -> list
 
 def _consistency_section(paper: Sequence[Rec]) -> list[str]:
     """Mean NEES (divided by the dimension) and share of steps inside the per-step 95 % χ²
-    interval, per method and noise level, from the paper-v2 records that carry them."""
+    interval, per method and noise level, from the paper-v3 records that carry them."""
     recs = [r for r in _ok(paper) if "nees_robot" in r["metrics"]]
-    md = ["## Consistency: NEES of the robot pose and of the parts (paper-v2)", ""]
+    md = ["## Consistency: NEES of the robot pose and of the parts (paper-v3)", ""]
     if not recs:
         return [*md, "(no record carries a NEES)", ""]
     lo3, hi3 = chi2_interval(3)
@@ -1793,7 +1793,7 @@ def _load_selected(src: Path, quick: bool | None) -> _Selected:
     Returns
     -------
     _Selected
-        paper-v2 (with the reference ratios added), crlb-v3 and withheld-v2 records.
+        paper-v3 (with the reference ratios added), crlb-v3 and withheld-v2 records.
     """
     res = read_records(src)
     allrecs = latest_records(res.records)
@@ -1823,7 +1823,7 @@ def _summary_header(sel: _Selected, quick: bool | None) -> list[str]:
         f"difference is significant when its CI excludes 0; 'markedly' means a reduction of "
         f"at least {100 * MARKED:.0f} % of the baseline's mean on the same pairs.",
         "",
-        f"- paper-v2 records: {f'`{paper_name}`, {len(sel.paper)}' if paper_name else 'none'}",
+        f"- paper-v3 records: {f'`{paper_name}`, {len(sel.paper)}' if paper_name else 'none'}",
         f"- {_CRLB} records: {f'`{crlb_name}`, {len(sel.crlb)}' if crlb_name else 'none'}",
     ]
     if quick:
@@ -1844,7 +1844,7 @@ def _figs_1_3_section(
     fig_dir: Path,
     figures: bool,
 ) -> tuple[list[str], list[str]]:
-    """Figs 1–3: their tables, the paper-v2 outcome table, and the figures (if ``figures``).
+    """Figs 1–3: their tables, the paper-v3 outcome table, and the figures (if ``figures``).
 
     Returns
     -------
@@ -1854,10 +1854,10 @@ def _figs_1_3_section(
         ``"figN.png (noise LEVEL)"`` of each figure of the section (drawn or, without
         ``figures``, that would be drawn).
     """
-    md = ["## Figs 1–3: dry and kh against difficulty (paper-v2)", ""]
+    md = ["## Figs 1–3: dry and kh against difficulty (paper-v3)", ""]
     drawn: list[str] = []
     if not paper:
-        return [*md, "No paper-v2 records: Figs 1–3 not drawn.", ""], drawn
+        return [*md, "No paper-v3 records: Figs 1–3 not drawn.", ""], drawn
     table, series = _task_section(paper, name)
     md += table
     md += ["", *_outcome_table(cells, name)]
@@ -2000,18 +2000,18 @@ def _kurtosis_section(paper: Sequence[Rec], crlb_ok: Sequence[Rec]) -> tuple[lis
     md : list of str
         The section's markdown lines.
     verdict : Verdict
-        Claim (e), decided on paper-v2, with the crlb-v3 evidence appended.
+        Claim (e), decided on paper-v3, with the crlb-v3 evidence appended.
     """
     md = ["## Posterior kurtosis (excess)", ""]
     kurt = _kurtosis_by_noise(r for r in _ok(paper) if r["method"]["label"] == PF.label)
-    where = ["paper-v2 (one value per episode: the mean over its steps)"] if kurt else []
+    where = ["paper-v3 (one value per episode: the mean over its steps)"] if kurt else []
     ck = {k: v for k, v in _kurtosis_by_noise(crlb_ok).items() if v}
     kurt = {k: v for k, v in kurt.items() if v}
-    v_e = _claim_kurtosis(kurt, ", ".join(where) or "paper-v2")
+    v_e = _claim_kurtosis(kurt, ", ".join(where) or "paper-v3")
     if ck:
         extra = _claim_kurtosis(ck, _CRLB)
         v_e.evidence += [f"{_CRLB}:", *extra.evidence[1:]]
-    kurt_rows = _kurtosis_rows((("paper-v2", kurt), (_CRLB, ck)))
+    kurt_rows = _kurtosis_rows((("paper-v3", kurt), (_CRLB, ck)))
     if not kurt_rows:
         return [*md, "No `kurtosis_excess` in the particle filter's records.", ""], v_e
     md += [
@@ -2061,7 +2061,7 @@ def _claims(
         The claim's text and its verdict, in the order (a) … (h).
     """
     v_a, v_b = _claim_pf_vs_raw(by_label, noises)
-    # (a), (b) rest on dry and kh (or their ratios: the reference runs too) of paper-v2 cells
+    # (a), (b) rest on dry and kh (or their ratios: the reference runs too) of paper-v3 cells
     with_refs = _ratio_metrics(by_label)[0] == "dry_ratio"
     pair = (PF.label, RAW.label)
     v_a.caveat = _truncation_caveat(paper_cells, pair, ("low",), references=with_refs)
@@ -2132,7 +2132,7 @@ def _question_section(
 
 
 def _failures_section(sel: _Selected) -> list[str]:
-    """The paper-v2 and crlb-v3 error/timeout records and the episode-time table."""
+    """The paper-v3 and crlb-v3 error/timeout records and the episode-time table."""
     bad = [r for r in [*sel.paper, *sel.crlb] if r["status"] != "ok"]
     md = ["## Failures and episode time", ""]
     if bad:
@@ -2166,7 +2166,7 @@ def summarize(
     Parameters
     ----------
     records_dir : path-like
-        A folder of ``*.jsonl`` record files (or one file): ``paper-v2`` and ``crlb-v3``
+        A folder of ``*.jsonl`` record files (or one file): ``paper-v3`` and ``crlb-v3``
         records, of the full run or of its quick subset.
     out_dir : path-like, optional
         Where ``summary.md`` and ``figures/`` go (default ``records_dir``).
@@ -2230,8 +2230,8 @@ def add_reproduce_parser(subparsers: Any) -> argparse.ArgumentParser:
     """
     p: argparse.ArgumentParser = subparsers.add_parser(
         "reproduce",
-        help="run the paper's experiments (paper-v2, crlb-v3); write Figs 1-6 and summary.md",
-        description="Run paper-v2 for nav(raw), nav(opt-pf, closed-loop), nav(kalman), "
+        help="run the paper's experiments (paper-v3, crlb-v3); write Figs 1-6 and summary.md",
+        description="Run paper-v3 for nav(raw), nav(opt-pf, closed-loop), nav(kalman), "
         "nav(opt-pf, control-input) and the noise-free reference, and crlb-v3 for "
         "nav(opt-pf, closed-loop); then write OUT/figures/fig1..6.png and OUT/summary.md "
         "(each claim of the paper held / not held / inconclusive) from the records only. "

@@ -57,14 +57,14 @@ __all__ = [
 #: The reproduction's figures (``parts-bench reproduce``): file stem -> (suite, caption).
 FIGURE_CAPTIONS: dict[str, tuple[str, str]] = {
     "fig1": (
-        "paper-v2",
+        "paper-v3",
         "Fig. 1, low noise: dry/dry(noise-free) and kh/max(kh(noise-free), ε_g/ρ) against "
         "the arrangement's difficulty, mean and 95 % bootstrap CI over arrangements per "
         "method. An open marker with † means more than half of that cell's episodes hit "
         "the step limit, so its values measure the cap.",
     ),
-    "fig2": ("paper-v2", "Fig. 2: as Fig. 1, at medium noise."),
-    "fig3": ("paper-v2", "Fig. 3: as Fig. 1, at high noise."),
+    "fig2": ("paper-v3", "Fig. 2: as Fig. 1, at medium noise."),
+    "fig3": ("paper-v3", "Fig. 3: as Fig. 1, at high noise."),
     "fig4": (
         "crlb-v3",
         "Fig. 4, low noise (eq. 9 truth): the closed-loop particle filter's position RMSE "

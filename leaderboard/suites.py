@@ -4,7 +4,7 @@ A suite file (read with :mod:`tomllib`) has
 
 .. code-block:: toml
 
-    name = "paper-v2"
+    name = "paper-v3"
     version = 1
     description = "..."
     truth = "env"            # "env" (pymunk environment) | "eq9" (the seed's CRLB truth)
@@ -747,7 +747,7 @@ def list_suites() -> list[str]:
 
 
 def load_suite(name_or_path: str | os.PathLike[str], *, quick: bool = False) -> Suite:
-    """Load a shipped suite by name (``"paper-v2"``) or a TOML file by path.
+    """Load a shipped suite by name (``"paper-v3"``) or a TOML file by path.
 
     Parameters
     ----------
@@ -762,7 +762,7 @@ def load_suite(name_or_path: str | os.PathLike[str], *, quick: bool = False) -> 
 
     Examples
     --------
-    >>> s = load_suite("paper-v2")
+    >>> s = load_suite("paper-v3")
     >>> s.n_episodes("dev")
     120
     """

@@ -44,7 +44,7 @@ NOISE_LEVELS: dict[str, float] = {"none": 0.0, "low": 0.2, "medium": 1.0, "high"
 PROCESS_VARIANCE: float = 0.06
 #: Task difficulty (seed §5 formula) per named level.
 DIFFICULTY_LEVELS: dict[str, float] = {"easy": 23.0, "medium": 26.0, "hard": 30.0}
-#: Measurement noise distributions (docs/MODEL.md §4.4; ``robust-v2``).
+#: Measurement noise distributions (docs/MODEL.md §4.4; ``robust-v3``).
 NOISE_MODELS: tuple[str, ...] = ("gaussian", "student_t", "outliers")
 
 FloatArray = NDArray[np.float64]

@@ -65,12 +65,11 @@ def _suite_methods() -> dict[str, tuple[MethodSpec, ...]]:
     reg = _regenerate()
     rl_nav = tuple(m for m in reg._rl_methods() if m.policy == "nav")
     return {
-        "paper-v2": (*PAPER_METHODS, *reg.PAPER_EXTRA),
+        "paper-v3": (*PAPER_METHODS, *reg.PAPER_EXTRA),
         "crlb-v3": CRLB_METHODS,
         "withheld-v2": WITHHELD_METHODS,
-        "filters-v2": reg.FILTERS,
-        "robust-v2": reg.ROBUST,
-        "loop-v1": reg.LOOP,
+        "filters-v3": reg.FILTERS,
+        "robust-v3": reg.ROBUST,
         "loop-v2": reg.LOOP,
         "rl-v1": rl_nav,
     }

@@ -68,7 +68,7 @@ def _rec(
 def paper_records(
     effect: dict[str, tuple[float, float]], n_arr: int = 6, seed: int = 1
 ) -> list[dict[str, Any]]:
-    """paper-v2 records: ``effect[noise] = (raw factor, pf factor)`` on dry and kh (the
+    """paper-v3 records: ``effect[noise] = (raw factor, pf factor)`` on dry and kh (the
     reference has dry 1 and kh 0.1, below the 0.25 floor, so kh_ratio = kh / 0.25)."""
     rng = np.random.default_rng(seed)
     out: list[dict[str, Any]] = []
@@ -100,7 +100,7 @@ def paper_records(
                     metrics["kurtosis_excess"] = 1.75 + 0.05 * jit[j]
                 out.append(
                     _rec(
-                        "paper-v2", m, index, {"difficulty": d, "noise": noise}, [sc, a, 0], metrics
+                        "paper-v3", m, index, {"difficulty": d, "noise": noise}, [sc, a, 0], metrics
                     )
                 )
             index += 1
@@ -108,7 +108,7 @@ def paper_records(
         for a in range(n_arr):
             out.append(
                 _rec(
-                    "paper-v2",
+                    "paper-v3",
                     RAW,
                     index,
                     {"difficulty": d, "noise": "none"},
@@ -174,7 +174,7 @@ CLEAR = {"low": (1.10, 1.02), "medium": (3.0, 1.2), "high": (6.0, 2.0)}
 
 
 def test_clear_pf_win_marks_claims_held_and_draws_figures(tmp_path: Path) -> None:
-    write(tmp_path / "paper-v2-dev.jsonl", paper_records(CLEAR))
+    write(tmp_path / "paper-v3-dev.jsonl", paper_records(CLEAR))
     write(tmp_path / "crlb-v3-dev.jsonl", crlb_records())
     path = summarize(tmp_path, tmp_path / "out")
     md = path.read_text()
@@ -197,7 +197,7 @@ def test_no_pf_effect_marks_claims_not_held(tmp_path: Path) -> None:
         if r["method"]["label"] == PF.label:
             r["metrics"]["kurtosis_excess"] = 0.0 + 0.01 * (r["episode"]["index"] % 3)
             r["metrics"]["rmse_robot"] *= 2.0
-    write(tmp_path / "paper-v2-dev.jsonl", recs)
+    write(tmp_path / "paper-v3-dev.jsonl", recs)
     md = summarize(tmp_path).read_text()
     v = verdicts(md)
     assert v["b"] == "not held"
@@ -214,7 +214,7 @@ def test_summary_is_deterministic_and_order_free(tmp_path: Path) -> None:
     recs = paper_records(CLEAR, n_arr=3) + crlb_records(n_runs=4)
     recs.append(
         _rec(
-            "paper-v2",
+            "paper-v3",
             MethodSpec("nav", "sir-pf"),
             0,
             {"difficulty": "easy", "noise": "low"},
@@ -265,9 +265,9 @@ def test_crlb_curves_align_and_combine_in_squared_domain() -> None:
 
 TINY = textwrap.dedent(
     """
-    name = "paper-v2"
+    name = "paper-v3"
     version = 1
-    description = "tiny stand-in for paper-v2: p = 2, one cell, one arrangement"
+    description = "tiny stand-in for paper-v3: p = 2, one cell, one arrangement"
     truth = "env"
     bound = "env"
     time_budget_s = 60.0
@@ -343,7 +343,7 @@ def test_crlb_records_without_per_step_keys_are_reported(tmp_path: Path) -> None
     recs = crlb_records(n_runs=3)
     for r in recs:
         r["metrics"] = {"rmse_robot": 1.0, "crlb_gap": 1.0}
-    write(tmp_path / "paper-v2-dev.jsonl", paper_records(CLEAR, n_arr=2))
+    write(tmp_path / "paper-v3-dev.jsonl", paper_records(CLEAR, n_arr=2))
     write(tmp_path / "crlb-v3-dev.jsonl", recs)
     md = summarize(tmp_path, figures=False).read_text()
     assert "lack the per-step keys" in md and "`sq_err`" in md
@@ -357,7 +357,7 @@ def test_reproduce_orchestrates_both_suites_and_skips_crlb_when_missing(
     import leaderboard.runner as runner
 
     calls: list[tuple[str, list[str], bool]] = []
-    data = {"paper-v2": paper_records(CLEAR, n_arr=2), "crlb-v3": crlb_records(n_runs=3)}
+    data = {"paper-v3": paper_records(CLEAR, n_arr=2), "crlb-v3": crlb_records(n_runs=3)}
 
     def fake_run_suite(suite: str, methods: Any, fn: str, **kw: Any) -> runner.RunSummary:
         assert fn == rp.EPISODE_FN and kw["workers"] == 2
@@ -369,22 +369,22 @@ def test_reproduce_orchestrates_both_suites_and_skips_crlb_when_missing(
     monkeypatch.setattr(runner, "run_suite", fake_run_suite)
     monkeypatch.setattr(rp, "crlb_unavailable", lambda: None)
     path = rp.reproduce(tmp_path / "a", workers=2)
-    assert [c[0] for c in calls] == ["paper-v2", "crlb-v3"]
+    assert [c[0] for c in calls] == ["paper-v3", "crlb-v3"]
     assert calls[0][1] == [RAW.label, PF.label, KALMAN.label, PF_CI.label]
     assert calls[1][1] == [PF.label]
     timing = json.loads((tmp_path / "a" / "timing.json").read_text())
-    assert set(timing["suites"]) == {"paper-v2", "crlb-v3"}
+    assert set(timing["suites"]) == {"paper-v3", "crlb-v3"}
     assert verdicts(path.read_text())["d"] == "held"
     assert "timing (wall" in capsys.readouterr().out
 
     calls.clear()
     monkeypatch.setattr(rp, "crlb_unavailable", lambda: "leaderboard.eq9 is not installed")
     path = rp.reproduce(tmp_path / "b", quick=True, progress=False)
-    assert [c[0] for c in calls] == ["paper-v2"] and calls[0][2] is True
+    assert [c[0] for c in calls] == ["paper-v3"] and calls[0][2] is True
     assert "skipping crlb-v3" in capsys.readouterr().err
     md = path.read_text()
     assert "Not drawn" in md and verdicts(md)["d"] == "inconclusive"
-    assert "`paper-v2 (dev)`" in md and "the quick subset" in md and verdicts(md)["b"] == "held"
+    assert "`paper-v3 (dev)`" in md and "the quick subset" in md and verdicts(md)["b"] == "held"
 
 
 def test_truncation_dominated_cells_are_marked_in_summary_and_figures(tmp_path: Path) -> None:
@@ -398,7 +398,7 @@ def test_truncation_dominated_cells_are_marked_in_summary_and_figures(tmp_path: 
         trunc = r["method"]["label"] == RAW.label and c == {"difficulty": "easy", "noise": "low"}
         r["metrics"]["outcome"] = "truncated" if trunc else "policy_stop"
         r["metrics"]["policy_done"] = not trunc
-    write(tmp_path / "paper-v2-dev.jsonl", recs)
+    write(tmp_path / "paper-v3-dev.jsonl", recs)
     md = summarize(tmp_path, figures=False).read_text()
     assert "| low | easy (23) | nav(raw) | 6 |" in md  # the Figs 1-3 table, unchanged
     assert (
@@ -475,7 +475,7 @@ def _withheld_records(rw_factor: float, ekf_factor: float, n: int = 12) -> list[
 
 
 def test_withheld_section_states_what_the_closed_loop_model_buys(tmp_path: Path) -> None:
-    write(tmp_path / "paper-v2-dev.jsonl", paper_records(CLEAR, n_arr=2))
+    write(tmp_path / "paper-v3-dev.jsonl", paper_records(CLEAR, n_arr=2))
     md = summarize(tmp_path, figures=False).read_text()
     assert "## The central finding, in two parts" in md and "no withheld-v2 records" in md
     write(tmp_path / "withheld-v2-dev.jsonl", _withheld_records(1.5, 1.0))
@@ -505,7 +505,7 @@ def test_the_three_claims_round_one_left_unchecked(tmp_path: Path) -> None:
     """(f) no change with difficulty at low noise, (g) the improvement does not fall with
     noise, (h) fewer collisions: decided from the records, each way."""
     recs = paper_records(CLEAR)
-    write(tmp_path / "paper-v2-dev.jsonl", recs)
+    write(tmp_path / "paper-v3-dev.jsonl", recs)
     v = _verdicts_fh(summarize(tmp_path, figures=False).read_text())
     # CLEAR: the PF's gain grows with noise; equal collisions; no difficulty effect
     assert v == {"f": "held", "g": "held", "h": "inconclusive"}, v
@@ -520,7 +520,7 @@ def test_the_three_claims_round_one_left_unchecked(tmp_path: Path) -> None:
         if r["method"]["label"] == RAW.label and m and cell["noise"] == "high":
             for key in ("dry", "kh"):  # raw as good as the PF at high noise: the gain falls
                 m[key] /= 3.0
-    write(tmp_path / "paper-v2-dev.jsonl", recs)
+    write(tmp_path / "paper-v3-dev.jsonl", recs)
     v = _verdicts_fh(summarize(tmp_path, figures=False).read_text())
     assert v == {"f": "not held", "g": "not held", "h": "held"}, v
 
@@ -530,7 +530,7 @@ def test_claims_c_and_d_are_restated_with_the_seed_bound_and_without_the_transie
 ) -> None:
     from leaderboard.reproduce import _seed_gap
 
-    write(tmp_path / "paper-v2-dev.jsonl", paper_records(CLEAR, n_arr=2))
+    write(tmp_path / "paper-v3-dev.jsonl", paper_records(CLEAR, n_arr=2))
     write(tmp_path / "crlb-v3-dev.jsonl", crlb_records())
     md = summarize(tmp_path, figures=False).read_text()
     assert "against the seed's own (invalid) eq. 10 bound the claim is" in md

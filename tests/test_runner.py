@@ -214,8 +214,8 @@ def test_done_keys_and_retry_semantics() -> None:
 
 # ----------------------------------------------------------------------------- suites
 def test_shipped_suites() -> None:
-    assert {"paper-v2", "crlb-v3", "robust-v2"} <= set(list_suites())
-    paper = load_suite("paper-v2")
+    assert {"paper-v3", "crlb-v3", "robust-v3"} <= set(list_suites())
+    paper = load_suite("paper-v3")
     eps = paper.episodes()
     assert paper.n_episodes() == len(eps) == 9 * 10 + 3 * 10
     assert {e.cell["n_parts"] for e in eps} == {6}
@@ -236,7 +236,7 @@ def test_shipped_suites() -> None:
     assert load_suite("withheld-v2").per_step is False
     assert len({e.arrangement_seed for e in ceps}) == 1  # one arrangement
     assert len({e.env_seed for e in ceps}) == 100  # M noise replicates
-    robust = load_suite("robust-v2")
+    robust = load_suite("robust-v3")
     assert robust.bound == "none" and "crlb_gap" not in robust.metrics
     assert set(robust.grid["noise_model"]) == {"student_t", "outliers"}
     for name in list_suites():
@@ -267,10 +267,10 @@ def test_quick_table_must_describe_a_subset(tmp_path: Path) -> None:
 
 
 def test_seeds_are_deterministic_and_the_test_split_hides_its_entropy() -> None:
-    paper = load_suite("paper-v2")
-    a, b = paper.episodes()[5], load_suite("paper-v2").episodes()[5]
+    paper = load_suite("paper-v3")
+    a, b = paper.episodes()[5], load_suite("paper-v3").episodes()[5]
     assert a == b
-    assert a.entropy == dev_entropy("paper-v2", 2)
+    assert a.entropy == dev_entropy("paper-v3", 3)
     seeds = a.record_seeds()
     assert seeds["entropy"] == str(a.entropy) and seeds["spawn_key"] == list(a.seed_key)
     assert seeds["env_streams"] == {"layout": [0], "sensor": [1], "actuation": [2]}
@@ -291,7 +291,7 @@ def test_seeds_are_deterministic_and_the_test_split_hides_its_entropy() -> None:
 
 
 def test_test_entropy_from_the_environment(monkeypatch: pytest.MonkeyPatch) -> None:
-    paper = load_suite("paper-v2", quick=True)
+    paper = load_suite("paper-v3", quick=True)
     monkeypatch.setenv("PARTS_BENCH_TEST_ENTROPY", "12345")
     assert paper.episodes("test")[0].env_seed == paper.episodes("test", 12345)[0].env_seed
     assert len({MethodSpec("nav", "raw"), MethodSpec("nav", "raw")}) == 1  # hashable
@@ -306,8 +306,8 @@ def test_suite_validation(tmp_path: Path) -> None:
     bad.write_text('name = "x"\nversion = 1\nmetrics = ["dyr"]\n')
     with pytest.raises(ValueError, match="did you mean"):
         load_suite(bad)
-    with pytest.raises(ValueError, match="did you mean 'paper-v2'"):
-        load_suite("paper-v3")
+    with pytest.raises(ValueError, match="did you mean 'paper-v3'"):
+        load_suite("paper-v4")
 
 
 # ----------------------------------------------------------------------------- runner

@@ -114,9 +114,9 @@ def test_reproduction_figures_go_to_their_suite_with_a_caption(tmp_path: Path) -
     fig.write_bytes((RESULTS / "figures" / "fig2.png").read_bytes())
     other = tmp_path / "mine.png"
     other.write_bytes(fig.read_bytes())
-    recs = [_rec("paper-v2", "nav(raw)", "raw", i, "medium", 1.0 + i) for i in range(4)]
+    recs = [_rec("paper-v3", "nav(raw)", "raw", i, "medium", 1.0 + i) for i in range(4)]
     page = render_site(build_board(recs, n_boot=50), [fig, other])
-    paper = page.split('id="suite-paper-v2"', 1)[1].split("</section>", 1)[0]
+    paper = page.split('id="suite-paper-v3"', 1)[1].split("</section>", 1)[0]
     assert FIGURE_CAPTIONS["fig2"][1] in paper
     closing = page.split('<section id="figures">', 1)[1]
     assert "<figcaption>mine.png</figcaption>" in closing
@@ -238,11 +238,11 @@ def test_every_suite_has_its_section_summary_and_figures_rendered(browser: Any) 
 
 def test_following_the_filters_link_shows_the_best_method_at_high_noise(browser: Any) -> None:
     browser.execute_script("window.scrollTo(0, 0)")
-    browser.find_element("css selector", 'nav#top a[href="#suite-filters-v2"]').click()
+    browser.find_element("css selector", 'nav#top a[href="#suite-filters-v3"]').click()
     cell = browser.execute_script(
         """
         var td = document.querySelector(
-            '#suite-filters-v2 table.summary td[data-cell="noise=high"]');
+            '#suite-filters-v3 table.summary td[data-cell="noise=high"]');
         var r = td.getBoundingClientRect();
         return {top: r.top, bottom: r.bottom, text: td.innerText,
                 best: td.querySelector(".best").innerText};
@@ -258,7 +258,7 @@ def test_following_the_filters_link_shows_the_best_method_at_high_noise(browser:
 def test_the_cell_filter_shows_one_cell_at_a_time(browser: Any) -> None:
     shown = browser.execute_script(
         """
-        var s = document.getElementById("suite-filters-v2");
+        var s = document.getElementById("suite-filters-v3");
         s.querySelector('.cellfilter button[data-cell="noise=high"]').click();
         var rows = Array.from(s.querySelectorAll("table.sortable tr[data-cell]"));
         return rows.filter(function (r) { return r.offsetParent !== null; })

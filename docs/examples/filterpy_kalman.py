@@ -24,9 +24,9 @@ covariance match ``kalman``'s to 1e-6 on the same episodes.
 
 Run it on a suite and compare it with the committed baselines::
 
-    parts-bench run --suite filters-v2 --quick \\
+    parts-bench run --suite filters-v3 --quick \\
         --estimator docs/examples/filterpy_kalman.py:FilterpyKalman --workers 2 --out my-results
-    parts-bench board leaderboard/results/filters-v2-dev.jsonl my-results/filters-v2-dev.jsonl \\
+    parts-bench board leaderboard/results/filters-v3-dev.jsonl my-results/filters-v3-dev.jsonl \\
         --out-md my-board.md --out-html my-board.html
 """
 

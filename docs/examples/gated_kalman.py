@@ -10,9 +10,9 @@ step, by which the carried part moves).
 
 Run it on a suite and compare it with the committed baselines::
 
-    parts-bench run --suite robust-v2 --estimator docs/examples/gated_kalman.py:GatedKalman \\
+    parts-bench run --suite robust-v3 --estimator docs/examples/gated_kalman.py:GatedKalman \\
         --workers 2 --out my-results
-    parts-bench board leaderboard/results/robust-v2-dev.jsonl my-results/robust-v2-dev.jsonl \\
+    parts-bench board leaderboard/results/robust-v3-dev.jsonl my-results/robust-v3-dev.jsonl \\
         --out-md my-board.md --out-html my-board.html
 """
 
