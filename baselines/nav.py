@@ -22,8 +22,9 @@ the placement probabilities, and the navigation law's exponents and gains, ``law
   ``d̂ = ||b̂_i − r̂||`` clipped to the reachable ``[c_ri, c_ri + grasp_reach]`` and bearing
   ``δ̂ = atan2(b̂_i − r̂) − θ̂``; in move it runs the move law on the gripper-frame pose
   ``(x, y, θ + δ̂)``, so the carried part is predicted at ``q̂ = r̂ + d̂ u(θ̂ + δ̂)``.
-* **close in** (ours, like the next two; ``close_in=True``, ``close_in_gap = 0.3``; the
-  options are the defaults since package 0.2.0, and :data:`CLOSING_OFF` turns all three off):
+* **close in** (ours, as are the straight carry and ``idle="correct"`` below;
+  ``close_in=True``, ``close_in_gap = 0.3``; the three are the defaults since package 0.2.0,
+  and :data:`CLOSING_OFF` turns them off):
   in engage, once the estimated gap is above ``grasp_gap`` but within one full step of
   ``close_in_gap``, one straight step to that gap (turning as the law does), if it keeps
   :data:`STRAIGHT_CLEARANCE` from the other parts and the walls. The law's clearance cap
@@ -102,7 +103,14 @@ from parts_env.potentials import next_part
 from parts_env.spaces import gripper_state, split_observation
 from parts_env.task import Task
 
-__all__ = ["GRASP_COOLDOWN", "IDLE_RULES", "MAX_BOOST", "PLACEMENT_RULES", "NavigationController"]
+__all__ = [
+    "CLOSING_OFF",
+    "GRASP_COOLDOWN",
+    "IDLE_RULES",
+    "MAX_BOOST",
+    "PLACEMENT_RULES",
+    "NavigationController",
+]
 
 #: Steps to wait after a failed grasp before closing the gripper again.
 GRASP_COOLDOWN = 3
@@ -129,9 +137,9 @@ PLACEMENT_RULES: tuple[str, ...] = ("belief", "literal")
 Idle = Literal["wait", "correct"]
 #: What :class:`NavigationController` does when only pending placements are left.
 IDLE_RULES: tuple[str, ...] = ("wait", "correct")
-#: The keyword arguments that turn the closing options off: the controller of package 0.1
-#: and of the suites before ``loop-v2`` (the law's approach, the law's carry, idle waiting,
-#: 30 releases per part). ``NavigationController(**CLOSING_OFF)``.
+#: The keyword arguments that turn the closing options off: the controller as it was before
+#: them (the suites up to ``loop-v1``; the law's approach, the law's carry, idle waiting, 30
+#: releases per part). ``NavigationController(**CLOSING_OFF)``.
 CLOSING_OFF: dict[str, Any] = {
     "close_in": False,
     "straight_reach": 0.0,

@@ -34,6 +34,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from baselines.labels import method_label  # noqa: E402
 from baselines.nav import CLOSING_OFF  # noqa: E402
 from leaderboard.records import MethodSpec  # noqa: E402
 
@@ -57,11 +58,11 @@ LOOP = (
     MethodSpec(estimator="kalman"),
     MethodSpec(estimator="sir-pf"),
     MethodSpec(estimator="opt-pf", estimator_kwargs=CI),
-    # the closing options off: the controller of package 0.1 on the same episodes
+    # the closing options off (the controller before them) on the same episodes
     *(
         MethodSpec(
             policy_kwargs=CLOSING_OFF,
-            name=f"nav-off({est}{', control-input' if kw else ''})",
+            name=method_label("nav-off", est, kw),
             estimator=est,
             estimator_kwargs=kw,
         )
