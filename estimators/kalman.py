@@ -81,6 +81,10 @@ class KalmanEstimator:
     part_process_var : float, optional
         Process variance per axis per step of a free part (default 0 for ``static``,
         ``task.proc_var`` for ``random-walk``).
+    carry_model : {"rigid", "joint"}
+        Model of the carried part (:class:`estimators.parts.PartsTracker`): rigid with the
+        robot's estimate (default), or the joint filter of the gripper and the grasp arm
+        that reads the robot and the part.
     """
 
     def __init__(
@@ -89,15 +93,17 @@ class KalmanEstimator:
         motion: str = "control-input",
         part_model: str = "static",
         part_process_var: float | None = None,
+        carry_model: str = "rigid",
     ) -> None:
         # validate now (fail at construction, not at reset)
         if motion not in KALMAN_MOTIONS:
             raise ValueError(f"motion must be one of {list(KALMAN_MOTIONS)}, got {motion!r}")
-        PartsTracker.check_arguments(part_model, part_process_var)
+        PartsTracker.check_arguments(part_model, part_process_var, carry_model=carry_model)
         self.motion = motion
         self._map: Any = None
         self.part_model = part_model
         self.part_process_var = part_process_var
+        self.carry_model = carry_model
         self._task: Task | None = None
         self._mean = np.zeros(3)
         self._cov = np.eye(3)
@@ -118,7 +124,10 @@ class KalmanEstimator:
         self._mean[2] = float(wrap_angle(self._mean[2]))
         self._cov = self._r.copy()
         self._parts = PartsTracker(
-            task, model=self.part_model, part_process_var=self.part_process_var
+            task,
+            model=self.part_model,
+            part_process_var=self.part_process_var,
+            carry_model=self.carry_model,
         )
         parts_mean, parts_cov = self._parts.reset(o, self._mean, self._cov)
         return Estimate(self._mean.copy(), self._cov.copy(), parts_mean, parts_cov)

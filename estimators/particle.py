@@ -1326,6 +1326,10 @@ class ParticleEstimator:
     part_process_var : float, optional
         Process variance per axis per step of a free part (default 0 for ``static``,
         ``task.proc_var`` for ``random-walk``).
+    carry_model : {"rigid", "joint"}
+        Model of the carried part (:class:`estimators.parts.PartsTracker`): rigid with the
+        robot's estimate (default), or the joint filter of the gripper and the grasp arm
+        that reads the robot and the part.
     recovery_sigma : float or None
         See :class:`ParticleFilter`.
     lost_after : int
@@ -1353,6 +1357,7 @@ class ParticleEstimator:
         threshold: float = 0.5,
         part_model: str = "static",
         part_process_var: float | None = None,
+        carry_model: str = "rigid",
         recovery_sigma: float | None = 100.0,
         lost_after: int = 3,
         backend: str = "auto",
@@ -1375,9 +1380,10 @@ class ParticleEstimator:
             PoseNoise(np.eye(3), np.eye(3)),
             **{**self.options, "backend": "numpy"},
         )
-        PartsTracker.check_arguments(part_model, part_process_var)
+        PartsTracker.check_arguments(part_model, part_process_var, carry_model=carry_model)
         self.part_model = part_model
         self.part_process_var = part_process_var
+        self.carry_model = carry_model
         self.motion = motion
         self._map: ClosedLoopMap | None = None
         self._filter: ParticleFilter | None = None
@@ -1408,7 +1414,10 @@ class ParticleEstimator:
             self._filter.bind_closed_loop(self._map)
         res = self._filter.reset(o.robot[None, :], [rng])
         self._parts = PartsTracker(
-            task, model=self.part_model, part_process_var=self.part_process_var
+            task,
+            model=self.part_model,
+            part_process_var=self.part_process_var,
+            carry_model=self.carry_model,
         )
         cov = self._floor(res.cov[0])
         pm, pc = self._parts.reset(o, res.mean[0], cov)

@@ -15,7 +15,21 @@ batched over the parts (docs/DESIGN.md, "The parts model"):
      position covariance and ``J = [I₂, ∂R(Δθ)o/∂θ]`` (``o`` the grasp offset). The grasp
      and the release act at the start of a control step (the environment's order), so a part
      taken this step already moves with the gripper and a part released this step is already
-     static.
+     static. That is ``carry_model="rigid"`` (the default): the part's own readings update
+     it, the robot's do not.
+   * ``carry_model="joint"``: the carried part is the gripper position plus the grasp arm,
+     ``b = r + a``, and the tracker filters ``s = [r, a]`` jointly (4-D Gaussian) through the
+     carry: started on the grasp step from the robot filter's previous estimate and the
+     part's belief (``a = b − r``, the two independent), predicted by ``r ← r + Δ_xy + η_xy``,
+     ``a ← R(Δθ + η_θ) a`` (linearised in ``η``), and updated with the robot's position
+     reading (``H = [I 0]``) and the part's (``H = [I I]``), each under the task's
+     likelihood. Both readings carry the shared actuation noise, so the carried part is
+     known from two readings a step; in a translation the filter is exact (a dense solve of
+     every reading, tests). Its robot estimate is the tracker's own (the robot filter is
+     not changed). It needs the commanded displacement: a step without it (``delta=None``)
+     uses the rigid model. Measured on the closed loop at high noise (kalman, p = 6):
+     rmse_parts 0.82 against 0.86 for ``rigid``; most carries are a few steps long, so the
+     arm's uncertainty at the grasp dominates (docs/ESTIMATORS.md).
    * A free part the robot (or the carried part) may have **pushed** this step: along the
      contact normal ``n`` the push leaves the part at ``max(y, y_p + c)`` (``y`` its
      coordinate along ``n``, ``y_p`` the pusher's, ``c`` the sum of radii; the physics
@@ -67,6 +81,7 @@ from parts_env.spaces import ObservationParts
 from parts_env.task import Task
 
 __all__ = [
+    "CARRY_MODELS",
     "LOST_NIS",
     "PART_MODELS",
     "T_ITERATIONS",
@@ -78,6 +93,9 @@ FloatArray = NDArray[np.float64]
 
 #: Models of a free part: static between contacts, or the seed's random walk.
 PART_MODELS: tuple[str, ...] = ("static", "random-walk")
+#: Models of the carried part: rigid with the robot filter's estimate, or a joint filter of
+#: the gripper position and the grasp arm that reads both the robot and the part.
+CARRY_MODELS: tuple[str, ...] = ("rigid", "joint")
 #: 0.999 quantile of χ² with 2 degrees of freedom (a reading the belief does not explain).
 LOST_NIS = -2.0 * math.log(1e-3)
 #: 1 − 1e-6 quantile of χ²₂: the lost-track test on the window median (about one false
@@ -328,6 +346,12 @@ class PartsTracker:
         ``task.proc_var`` for ``random-walk``.
     lost_after : int
         The lost-track window is ``lost_after + 2`` readings (``0`` disables the rule).
+    carry_model : {"rigid", "joint"}
+        Model of the carried part (module docstring). ``rigid`` (default): predicted
+        rigidly from the robot filter's estimate and updated with the part's reading alone.
+        ``joint``: a joint Gaussian of the gripper position and the grasp arm, updated with
+        the robot's position reading and the part's (it needs the commanded displacement;
+        a step without it falls back to ``rigid``).
     variance_floor : float
         Variance used in place of an exactly zero noise variance (> 0; default
         :data:`~estimators.model.VARIANCE_FLOOR`).
@@ -349,9 +373,10 @@ class PartsTracker:
         model: str = "static",
         part_process_var: float | None = None,
         lost_after: int = 3,
+        carry_model: str = "rigid",
         variance_floor: float = VARIANCE_FLOOR,
     ) -> None:
-        self.check_arguments(model, part_process_var, lost_after)
+        self.check_arguments(model, part_process_var, lost_after, carry_model)
         if not (math.isfinite(variance_floor) and variance_floor > 0):
             raise ValueError(f"variance_floor must be a finite float > 0, got {variance_floor!r}")
         self.variance_floor = float(variance_floor)
@@ -363,7 +388,11 @@ class PartsTracker:
         self.push = model == "static"
         self.lost_after = int(lost_after)
         self.r = floored_cov(task.part_meas_cov, self.variance_floor)
+        self.r_robot = floored_cov(task.meas_cov, self.variance_floor)[:2, :2].copy()
         self.q_pose = floored_cov(task.proc_cov, self.variance_floor)
+        self.carry_model = carry_model
+        #: The joint carry filter: (part, mean (4,), cov (4, 4)) of [gripper xy, arm xy].
+        self._joint: tuple[int, FloatArray, FloatArray] | None = None
         self.radii = np.asarray(task.radii, dtype=float)
         self.kind = task.noise_model
         lo, hi = task.sensor_low, task.sensor_high
@@ -380,9 +409,16 @@ class PartsTracker:
         self._reset_window(p)
 
     @staticmethod
-    def check_arguments(model: str, part_process_var: float | None, lost_after: int = 3) -> None:
+    def check_arguments(
+        model: str,
+        part_process_var: float | None,
+        lost_after: int = 3,
+        carry_model: str = "rigid",
+    ) -> None:
         """Raise ``ValueError`` on arguments the tracker would refuse (estimators check their
         keywords at construction with it, before any task exists)."""
+        if carry_model not in CARRY_MODELS:
+            raise ValueError(f"carry_model must be one of {CARRY_MODELS}, got {carry_model!r}")
         if model not in PART_MODELS:
             raise ValueError(f"model must be one of {PART_MODELS}, got {model!r}")
         if part_process_var is not None and not (
@@ -419,6 +455,7 @@ class PartsTracker:
         self.held = obs.held
         self._robot_prev = np.array(robot_mean, dtype=float)
         self._robot_cov_prev = np.array(robot_cov, dtype=float)
+        self._joint = None
         self._reset_window(len(self.mean))
         return self.mean.copy(), self.cov.copy()
 
@@ -472,12 +509,20 @@ class PartsTracker:
         held = obs.held
         self.held = held
         self.cov = self.cov + self.q_free
-        if held is not None:
+        joint = held is not None and self.carry_model == "joint" and delta is not None
+        if held is not None and joint:
+            self._predict_joint(held, d)
+        elif held is not None:
             self._predict_carried(held, d, robot_cov)
+        if not joint:
+            self._joint = None
         self.push_prob = np.zeros(len(self.mean))
         if self.push:
             self._predict_pushes(held, robot_mean, robot_cov)
-        self._update(np.asarray(obs.parts, dtype=float))
+        z = np.asarray(obs.parts, dtype=float)
+        self._update(z)
+        if held is not None and joint:
+            self._update_joint(held, np.asarray(obs.robot[:2], dtype=float), z[held])
         self._robot_prev = robot_mean.copy()
         self._robot_cov_prev = robot_cov.copy()
         return self.mean.copy(), self.cov.copy()
@@ -500,6 +545,98 @@ class PartsTracker:
             + jac @ self.q_pose @ jac.T
         )
         self.cov[i] = 0.5 * (cov + cov.T)
+
+    def _predict_joint(self, i: int, d: FloatArray) -> None:
+        """Predict the joint carry filter of part ``i`` (module docstring), started from the
+        robot filter's previous estimate and the part's belief on the first step of a carry,
+        and write its marginal of the part (gripper + arm) to the part's belief.
+
+        State ``s = [r, a]``: the gripper position and the arm ``a = b − r`` in the world
+        frame. ``r ← r + Δ_xy + η_xy``, ``a ← R(Δθ + η_θ) a``; linearised in ``η``,
+        ``F = diag(I, R)`` and ``G = [[I₂, 0], [0, ∂(R a)/∂θ]]`` on ``Σ_η``."""
+        if self._joint is None or self._joint[0] != i:
+            r0 = self._robot_prev[:2]
+            p_r = self._robot_cov_prev[:2, :2]
+            mean = np.concatenate([r0, self.mean[i] - r0])
+            cov = np.block([[p_r, -p_r], [-p_r, self.cov[i] + p_r]])
+        else:
+            _, mean, cov = self._joint
+        c, s = math.cos(d[2]), math.sin(d[2])
+        rot = np.array([[c, -s], [s, c]])
+        f = np.eye(4)
+        f[2:, 2:] = rot
+        arm = rot @ mean[2:]
+        g = np.zeros((4, 3))
+        g[0, 0] = g[1, 1] = 1.0
+        g[2, 2], g[3, 2] = -arm[1], arm[0]
+        mean = np.concatenate([mean[:2] + d[:2], arm])
+        cov = f @ cov @ f.T + g @ self.q_pose @ g.T
+        cov = 0.5 * (cov + cov.T)
+        self._joint = (i, mean, cov)
+        self._joint_to_part()
+
+    def _update_joint(self, i: int, z_robot: FloatArray, z_part: FloatArray) -> None:
+        """Update the joint carry filter with the robot's position reading (``H = [I 0]``)
+        and the carried part's (``H = [I I]``), one after the other (independent noises),
+        each with the task's likelihood; then the part's belief is its marginal. A part the
+        lost-track rule re-initialised this step restarts the arm from its new belief."""
+        assert self._joint is not None
+        _, mean, cov = self._joint
+        if self.lost_after and self._lost_count[i] == 0:
+            p_r = cov[:2, :2]
+            mean = np.concatenate([mean[:2], self.mean[i] - mean[:2]])
+            cov = np.block([[p_r, -p_r], [-p_r, self.cov[i] + p_r]])
+        h_robot = np.hstack([np.eye(2), np.zeros((2, 2))])
+        h_part = np.hstack([np.eye(2), np.eye(2)])
+        mean, cov = self._robust_update(mean, cov, z_robot, h_robot, self.r_robot)
+        mean, cov = self._robust_update(mean, cov, z_part, h_part, self.r)
+        self._joint = (i, mean, cov)
+        self._joint_to_part()
+
+    def _joint_to_part(self) -> None:
+        """The carried part's belief: the joint filter's marginal of ``r + a``."""
+        assert self._joint is not None
+        i, mean, cov = self._joint
+        h = np.hstack([np.eye(2), np.eye(2)])
+        self.mean[i] = h @ mean
+        c = h @ cov @ h.T
+        self.cov[i] = 0.5 * (c + c.T)
+
+    def _robust_update(
+        self, mean: FloatArray, cov: FloatArray, z: FloatArray, h: FloatArray, r: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """One reading ``z = H s + ν`` of a single state under the task's likelihood, as
+        :meth:`_update` treats the parts' readings (Gaussian: Kalman; outliers: the
+        two-component posterior collapsed; Student-t: the variational scale mixture)."""
+        if self.kind == "outliers" and self._eps > 0:
+            s = h @ cov @ h.T + r
+            e = z - h @ mean
+            nis = float(e @ np.linalg.solve(s, e))
+            log_in = (
+                math.log1p(-self._eps)
+                - math.log(2.0 * math.pi)
+                - 0.5 * math.log(float(np.linalg.det(s)))
+                - 0.5 * nis
+            )
+            log_out = math.log(self._eps) + self._log_u
+            w = 1.0 / (1.0 + math.exp(min(max(log_out - log_in, -700.0), 700.0)))
+            um, uc = kf_update(mean, cov, z, r, observation=h)
+            m = w * um + (1.0 - w) * mean
+            du, dm = um - m, mean - m
+            c = w * (uc + np.outer(du, du)) + (1.0 - w) * (cov + np.outer(dm, dm))
+            return m, 0.5 * (c + c.T)
+        if self.kind == "student_t":
+            nu = self._dof
+            scale = r * (nu - 2.0) / nu
+            inv_scale = np.linalg.inv(scale)
+            wt = 1.0
+            for _ in range(T_ITERATIONS):
+                um, uc = kf_update(mean, cov, z, scale / wt, observation=h)
+                e = z - h @ um
+                d2 = float(e @ inv_scale @ e) + float(np.trace(inv_scale @ h @ uc @ h.T))
+                wt = (nu + 2.0) / (nu + d2)
+            return um, uc
+        return kf_update(mean, cov, z, r, observation=h)
 
     def _predict_pushes(
         self, held: int | None, robot_mean: FloatArray, robot_cov: FloatArray

@@ -191,6 +191,129 @@ def test_carried_part_under_rotation_equals_the_exact_linearised_model():
         ref_prev = rm
 
 
+def ob_robot(robot_xy, parts, held=None):
+    return ObservationParts(
+        robot=np.r_[robot_xy, 0.0],
+        gripper_closed=held is not None,
+        held=held,
+        parts=np.asarray(parts, dtype=float).reshape(-1, 2),
+    )
+
+
+def dense_carry_posterior(m0, p0, z0, r_part, r_robot, deltas, q, z_robot, z_part):
+    """Posterior of the carried part ``b_K`` by one dense Gaussian conditioning on every
+    reading: latent ``x = [r_0, b_0, η_1..η_K]`` with independent priors ``N(m0, p0)``,
+    ``N(z0, R_part)``, ``N(0, Q)``; ``r_k = r_0 + Σ_{j≤k}(Δ_j + η_j)``,
+    ``b_k = b_0 + Σ_{j≤k}(Δ_j + η_j)`` (translation only: the arm ``b − r`` is constant);
+    readings ``z_r,k = r_k + ν``, ``z_b,k = b_k + ν'``."""
+    k_steps = len(deltas)
+    n = 4 + 2 * k_steps
+    mu = np.r_[m0, z0, np.zeros(2 * k_steps)]
+    sig = np.zeros((n, n))
+    sig[:2, :2], sig[2:4, 2:4] = p0, r_part
+    for j in range(k_steps):
+        sig[4 + 2 * j : 6 + 2 * j, 4 + 2 * j : 6 + 2 * j] = q
+    rows, offs, noise = [], [], []
+    for k in range(1, k_steps + 1):
+        walk = np.zeros((2, n))
+        for j in range(k):
+            walk[:, 4 + 2 * j : 6 + 2 * j] = np.eye(2)
+        shift = sum(d[:2] for d in deltas[:k])
+        for start, r in ((0, r_robot), (2, r_part)):
+            a = walk.copy()
+            a[:, start : start + 2] += np.eye(2)
+            rows.append(a)
+            offs.append(shift)
+            noise.append(r)
+    a_mat = np.vstack(rows)
+    c = np.concatenate(offs)
+    y = np.concatenate([v for pair in zip(z_robot, z_part, strict=True) for v in pair])
+    rn = np.zeros((len(y), len(y)))
+    for i, r in enumerate(noise):
+        rn[2 * i : 2 * i + 2, 2 * i : 2 * i + 2] = r
+    t = rows[-1]  # b_K = the last part reading's row
+    s = a_mat @ sig @ a_mat.T + rn
+    gain = t @ sig @ a_mat.T @ np.linalg.inv(s)
+    mean = t @ mu + offs[-1] + gain @ (y - a_mat @ mu - c)
+    cov = t @ sig @ t.T - gain @ a_mat @ sig @ t.T
+    return mean, cov
+
+
+def test_joint_carry_equals_the_dense_solve_of_robot_and_part_readings():
+    """``carry_model="joint"``: the carried part's belief after every step of a translation
+    carry equals the dense posterior given the robot's position readings and the part's."""
+    rng = np.random.default_rng(17)
+    task = Task(n_parts=1, meas_var=1.0, proc_var=0.06, proc_var_heading=0.0)
+    q = task.proc_var * np.eye(2)
+    m0, p0 = np.array([8.0, 9.0]), np.diag([0.3, 0.2])
+    r_true, b_true = m0 + rng.normal(size=2) * 0.5, np.array([10.5, 9.5])
+    z0 = b_true + rng.normal(size=2)
+    tr = PartsTracker(task, carry_model="joint", variance_floor=1e-15, lost_after=0)
+    tr.reset(ob_robot(m0, [z0]), np.r_[m0, 0.0], np.diag([*np.diag(p0), 0.01]))
+    deltas, z_robot, z_part = [], [], []
+    rigid = PartsTracker(task, variance_floor=1e-15, lost_after=0)
+    rigid.reset(ob_robot(m0, [z0]), np.r_[m0, 0.0], np.diag([*np.diag(p0), 0.01]))
+    for _ in range(15):
+        d = np.r_[rng.uniform(-0.6, 0.6, 2), 0.0]
+        eta = rng.normal(size=2) * math.sqrt(task.proc_var)
+        r_true, b_true = r_true + d[:2] + eta, b_true + d[:2] + eta
+        deltas.append(d)
+        z_robot.append(r_true + rng.normal(size=2))
+        z_part.append(b_true + rng.normal(size=2))
+        o = ob_robot(z_robot[-1], [z_part[-1]], held=0)
+        robot_mean = np.r_[rng.normal(size=2) * 5.0, 0.0]  # unused after the grasp step
+        m, c = tr.step(o, robot_mean, np.eye(3), delta=d)
+        ref_m, ref_c = dense_carry_posterior(
+            m0, p0, z0, task.part_meas_cov, task.meas_cov[:2, :2], deltas, q, z_robot, z_part
+        )
+        np.testing.assert_allclose(m[0], ref_m, atol=1e-8, rtol=0)
+        np.testing.assert_allclose(c[0], ref_c, atol=1e-8, rtol=0)
+        _, cr = rigid.step(o, np.r_[m0, 0.0], np.diag([*np.diag(p0), 0.01]), delta=d)
+    # the robot's readings matter: the rigid model (part readings only) is less certain
+    assert np.trace(cr[0]) > 1.2 * np.trace(c[0])
+
+
+def test_joint_carry_ignores_an_outlier_reading_of_the_part_and_of_the_robot():
+    task = Task(n_parts=1, meas_var=1.0, noise_model="outliers", outlier_prob=0.05)
+    tr = PartsTracker(task, carry_model="joint")
+    robot = np.array([10.0, 10.0, 0.0])
+    tr.reset(ob_robot(robot[:2], [[12.2, 10.0]]), robot, np.diag([0.2, 0.2, 0.01]))
+    d = np.array([0.3, 0.0, 0.0])
+    good = ob_robot(robot[:2] + d[:2], [[12.5, 10.0]], held=0)
+    m_good, _ = copy_step(tr, good, robot + d, d)
+    for far in (ob_robot(robot[:2] + d[:2], [[45.0, 3.0]], held=0),
+                ob_robot([40.0, 38.0], [[12.5, 10.0]], held=0)):  # fmt: skip
+        m_far, c_far = copy_step(tr, far, robot + d, d)
+        # an outlier carries no information: the belief is the prediction, not dragged
+        assert np.hypot(*(m_far[0] - m_good[0])) < 0.5
+        assert np.all(np.isfinite(c_far))
+
+
+def copy_step(tr, o, robot_mean, d):
+    import copy
+
+    t = copy.deepcopy(tr)
+    return t.step(o, robot_mean, np.diag([0.2, 0.2, 0.01]), delta=d)
+
+
+def test_joint_carry_without_the_command_falls_back_to_the_rigid_model():
+    task = Task(n_parts=1, meas_var=1.0)
+    robot = np.array([10.0, 10.0, 0.0])
+    beliefs = []
+    for model in ("joint", "rigid"):
+        tr = PartsTracker(task, carry_model=model)
+        tr.reset(ob_robot(robot[:2], [[12.2, 10.0]]), robot, np.diag([0.2, 0.2, 0.01]))
+        beliefs.append(tr.step(ob_robot([10.4, 10.1], [[12.6, 10.0]], held=0), robot + 0.3,
+                               np.diag([0.2, 0.2, 0.01])))  # fmt: skip
+    for a, b in zip(*beliefs, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_carry_model_is_checked():
+    with pytest.raises(ValueError, match=r"carry_model must be one of \('rigid', 'joint'\)"):
+        PartsTracker(Task(n_parts=1), carry_model="fused")
+
+
 # ------------------------------------------------------------------ c. pushes
 def push_task():
     # a reading variance of 1e12 makes the update negligible (gain ~1e-12): the step's result
