@@ -197,11 +197,14 @@ def _check_arguments(
             raise ValueError(f"{name} must be a finite float >= 0, got {value!r}")
 
 
-def _check_closing(*, close_in: bool, close_in_gap: float, grasp_gap: float, idle: str) -> None:
-    """Raise ``ValueError`` naming the closing option of :class:`NavigationController` that
-    is out of range, its value and the range."""
-    if not isinstance(close_in, bool):
-        raise ValueError(f"close_in must be True or False, got {close_in!r}")
+def _check_closing(
+    *, close_in: bool, close_in_gap: float, grasp_gap: float, idle: str, stop: bool = True
+) -> None:
+    """Raise ``ValueError`` naming the closing or stop option of
+    :class:`NavigationController` that is out of range, its value and the range."""
+    for name, flag in (("close_in", close_in), ("stop", stop)):
+        if not isinstance(flag, bool):
+            raise ValueError(f"{name} must be True or False, got {flag!r}")
     if close_in_gap is None:
         raise ValueError(
             "close_in_gap must be a float in [0, grasp_gap), got None; to turn the close-in "
@@ -280,6 +283,11 @@ class NavigationController:
     idle : {"wait", "correct"}
         What the robot does when only pending placements are left (module docstring,
         **idle**; ``"correct"``, the default, corrects one; ``"wait"`` holds still).
+    stop : bool
+        Report :attr:`done` once every part is placed or given up (the seed's ``t_f``; the
+        default). False: never report it, so the episode runs until the environment ends
+        it (true success or truncation), as for a trained policy; the controller keeps
+        verifying its placements and re-takes a part its belief comes to doubt.
 
     Attributes
     ----------
@@ -333,6 +341,7 @@ class NavigationController:
         close_in_gap: float = 0.3,
         straight_reach: float = 1.8,
         idle: Idle = "correct",
+        stop: bool = True,
     ) -> None:
         _check_arguments(
             placement=placement, place_prob=place_prob, doubt_prob=doubt_prob,
@@ -342,7 +351,8 @@ class NavigationController:
                          "unplace_tol": unplace_tol, "stall_progress": stall_progress,
                          "straight_reach": straight_reach},
         )  # fmt: skip
-        _check_closing(close_in=close_in, close_in_gap=close_in_gap, grasp_gap=grasp_gap, idle=idle)
+        _check_closing(close_in=close_in, close_in_gap=close_in_gap, grasp_gap=grasp_gap, idle=idle,
+                       stop=stop)  # fmt: skip
         self.placement: Placement = placement
         self.place_prob = float(place_prob)
         self.doubt_prob = float(doubt_prob)
@@ -353,14 +363,12 @@ class NavigationController:
         self.grasp_gap = float(grasp_gap)
         self.release_fraction = float(release_fraction)
         self.unplace_tol = float(unplace_tol)
-        self.stall_window = int(stall_window)
-        self.stall_progress = float(stall_progress)
+        self.stall_window, self.stall_progress = int(stall_window), float(stall_progress)
         self._law_arg = _law_argument(law)
         self.law: LawParams | None = self._law_arg
         self.detour = bool(detour)
-        self.close_in = close_in
-        self.close_in_gap = float(close_in_gap)
-        self.straight_reach = float(straight_reach)
+        self.close_in, self.close_in_gap = close_in, float(close_in_gap)
+        self.straight_reach, self.stop = float(straight_reach), stop
         self.idle: Idle = idle
         self._detour: _Detour | None = None
         self._attempts: dict[int, int] = {}
@@ -448,9 +456,10 @@ class NavigationController:
         """True once every part looks placed on the estimate (the seed's ``t_f``).
 
         The harness ends the episode there: the robot stops when it believes the task is
-        finished, and ``kh`` is measured on the true state at that moment.
+        finished, and ``kh`` is measured on the true state at that moment. Always False
+        with ``stop=False``.
         """
-        return self.phase == "done"
+        return self.stop and self.phase == "done"
 
     @property
     def task(self) -> Task:

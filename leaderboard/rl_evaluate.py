@@ -29,32 +29,15 @@ __all__ = ["METRICS", "compare", "evaluate", "main"]
 METRICS: tuple[str, ...] = ("success", "dry", "kh", "collisions", "steps")
 
 
-class _NoStop:
-    """The analytic controller without its ``done`` stop: the episode runs until the env
-    ends it (true success or truncation), as it does for a trained policy by default."""
-
-    label = "nav-nostop"
-    done = False
-
-    def __init__(self) -> None:
-        from baselines.nav import NavigationController
-
-        self.inner = NavigationController()
-
-    def reset(self, obs: Any, task: Any) -> None:
-        self.inner.reset(obs, task)
-
-    def act(self, estimate: Any, obs: Any) -> Any:
-        return self.inner.act(estimate, obs)
-
-
 def _make_policy(policy: str, done_tol: float | None) -> tuple[Any, str, dict[str, Any]]:
     if policy == "nav":
         from baselines.nav import NavigationController
 
         return NavigationController(), "opt-pf", {"motion": "control-input"}
     if policy == "nav-nostop":
-        return _NoStop(), "opt-pf", {"motion": "control-input"}
+        from baselines.nav import NavigationController
+
+        return NavigationController(stop=False), "opt-pf", {"motion": "control-input"}
     from baselines.rl.policy import load_policy
 
     pol = load_policy(policy, done_tol=done_tol)

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
+from typing import Any
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -120,3 +123,42 @@ def test_detour_finishes_a_pocket(detour: bool) -> None:
         assert "detour" in names
     else:
         assert not r.success and "detour" not in names
+
+
+class _AllAtGoals:
+    """An estimator that believes every part sits on its goal (true robot pose)."""
+
+    def __init__(self, env: Any) -> None:
+        from leaderboard.methods import OracleEstimator
+
+        self._oracle = OracleEstimator(env)
+        self._goals = env.unwrapped.task.goals_array
+
+    def _fake(self, est: Any) -> Any:
+        return dataclasses.replace(est, parts_mean=np.array(self._goals, dtype=float))
+
+    def reset(self, obs: Any, task: Any, *, rng: np.random.Generator) -> Any:
+        return self._fake(self._oracle.reset(obs, task, rng=rng))
+
+    def step(self, action: Any, obs: Any) -> Any:
+        return self._fake(self._oracle.step(action, obs))
+
+
+def test_stop_false_never_reports_done_and_the_env_ends_the_episode() -> None:
+    """``stop=False``: the all-placed stop is not reported, so the harness runs the episode
+    until the env ends it; with the default the same belief is ``done`` at once."""
+    from parts_env.env import PartsRearrangeEnv
+
+    outcomes = {}
+    for stop in (True, False):
+        env = PartsRearrangeEnv(n_parts=2, difficulty="medium", noise="none")
+        env.reset(seed=3)  # the goals, for the fake belief
+        ctrl = NavigationController(stop=stop)
+        res = run_episode(
+            env, ctrl, _AllAtGoals(env), seed=3, estimator_rng=np.random.default_rng(3)
+        )
+        outcomes[stop] = (res.outcome, res.summary["steps"])
+    assert outcomes[True] == ("policy_stop", 0)
+    assert outcomes[False] == ("truncated", env.unwrapped.task.max_episode_steps)
+    with pytest.raises(ValueError, match="stop must be True or False, got 'false'"):
+        NavigationController(stop="false")  # type: ignore[arg-type]
