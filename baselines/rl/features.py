@@ -54,20 +54,22 @@ def _frame(task: Task) -> tuple[NDArray[np.float64], float]:
     return np.array([(x0 + x1) / 2, (y0 + y1) / 2]), max(x1 - x0, y1 - y0) / 2
 
 
-def feature_size(n_parts: int) -> int:
-    """Length of the ``observation`` feature vector: ``5 + p + 6 p``."""
-    return 5 + n_parts + 6 * n_parts
+def feature_size(n_parts: int, controller_action: bool = False) -> int:
+    """Length of the ``observation`` feature vector: ``5 + p + 6 p`` (``+ 4`` with the
+    controller's action of a residual policy, :mod:`baselines.rl.residual`)."""
+    return 5 + n_parts + 6 * n_parts + (4 if controller_action else 0)
 
 
-def feature_space(task: Task) -> spaces.Dict:
-    """Observation space of :func:`features` (bounds wide enough for the sensor range)."""
+def feature_space(task: Task, controller_action: bool = False) -> spaces.Dict:
+    """Observation space of :func:`features` (bounds wide enough for the sensor range;
+    ``controller_action``: the input of a residual policy)."""
     p = task.n_parts
     centre, half = _frame(task)
     lo = (np.asarray(task.sensor_low) - centre) / half
     hi = (np.asarray(task.sensor_high) - centre) / half
     span = float(np.max(hi - lo))
     lim = float(max(np.max(np.abs(lo)), np.max(np.abs(hi)), span)) + 1.0
-    n = feature_size(p)
+    n = feature_size(p, controller_action)
     goal = spaces.Box(-lim, lim, shape=(2 * p,), dtype=np.float32)
     return spaces.Dict(
         {
@@ -84,14 +86,16 @@ def features(obs: dict[str, Any], task: Task) -> ObsDict:
     Parameters
     ----------
     obs : dict
-        ``observation`` ``(4 + 3p,)``, ``achieved_goal`` ``(2p,)``, ``desired_goal`` ``(2p,)``.
+        ``observation`` ``(4 + 3p,)``, ``achieved_goal`` ``(2p,)``, ``desired_goal`` ``(2p,)``;
+        optionally ``controller_action`` ``(4,)`` (a residual policy's input,
+        :mod:`baselines.rl.residual`), appended as it is to the feature vector.
     task : Task
 
     Returns
     -------
     dict
-        ``observation`` ``(5 + 7p,)``, ``achieved_goal`` ``(2p,)``, ``desired_goal`` ``(2p,)``,
-        float32.
+        ``observation`` ``(5 + 7p,)`` (``(9 + 7p,)`` with ``controller_action``),
+        ``achieved_goal`` ``(2p,)``, ``desired_goal`` ``(2p,)``, float32.
     """
     p = task.n_parts
     centre, half = _frame(task)
@@ -110,6 +114,8 @@ def features(obs: dict[str, Any], task: Task) -> ObsDict:
         [(parts - centre) / half, rel / half, np.stack([bx / nrm, by / nrm], axis=1)], axis=1
     )  # (p, 6)
     vec = np.concatenate([(r - centre) / half, [c, s, o[3]], o[4 : 4 + p], per_part.reshape(-1)])
+    if "controller_action" in obs:
+        vec = np.concatenate([vec, np.asarray(obs["controller_action"], dtype=np.float64)])
     ag = (np.asarray(obs["achieved_goal"], dtype=np.float64).reshape(p, 2) - centre) / half
     dg = (np.asarray(obs["desired_goal"], dtype=np.float64).reshape(p, 2) - centre) / half
     return {
@@ -140,7 +146,9 @@ class FeatureWrapper(gym.Wrapper):
         if not (math.isfinite(reward_scale) and reward_scale > 0):
             raise ValueError(f"reward_scale must be a finite float > 0, got {reward_scale!r}")
         self.reward_scale = float(reward_scale)
-        self.observation_space = feature_space(env.unwrapped.task)  # type: ignore[attr-defined]
+        base = env.observation_space
+        with_action = isinstance(base, spaces.Dict) and "controller_action" in base.spaces
+        self.observation_space = feature_space(env.unwrapped.task, with_action)  # type: ignore[attr-defined]
 
     def _task(self) -> Task:
         return self.env.unwrapped.task  # type: ignore[attr-defined]

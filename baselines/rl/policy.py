@@ -116,6 +116,10 @@ class SB3Policy:
         works, but is not what the policy learned to read).
     recurrent : bool
         True for RecurrentPPO (state kept across ``act``).
+    residual : float
+        The sidecar's ``residual`` scale (0: none). A residual model acts as
+        :func:`baselines.rl.residual.combine` of the analytic controller's action on the
+        same estimate and its own output, and sees the controller's action as an input.
     """
 
     def __init__(
@@ -138,6 +142,12 @@ class SB3Policy:
         self.estimator_kwargs: dict[str, Any] = dict(metadata.get("estimator_kwargs") or {})
         self.label: str = str(metadata.get("label") or self._default_label())
         self.recurrent = self.algo == "recurrentppo"
+        self.residual = float(metadata.get("residual") or 0.0)
+        self._controller: Any = None
+        if self.residual:
+            from baselines.nav import NavigationController
+
+            self._controller = NavigationController()
         self._task: Task | None = None
         self._space: Any = None
         self._state: Any = None
@@ -161,9 +171,18 @@ class SB3Policy:
         self._state = None
         self._start = True
         self.done = False
+        if self._controller is not None:
+            self._controller.reset(obs, task)
 
-    def observation(self, estimate: Any, obs: dict[str, Any]) -> dict[str, NDArray[np.float32]]:
-        """The network input for ``estimate`` (None: the raw observation) and ``obs``."""
+    def observation(
+        self,
+        estimate: Any,
+        obs: dict[str, Any],
+        controller_action: NDArray[np.floating] | None = None,
+    ) -> dict[str, NDArray[np.float32]]:
+        """The network input for ``estimate`` (None: the raw observation) and ``obs``; a
+        residual policy also takes the controller's action ``(4,)`` (:meth:`act` passes
+        it)."""
         if self._task is None:
             raise RuntimeError("call reset(obs, task) before act()")
         belief = (
@@ -171,11 +190,20 @@ class SB3Policy:
             if estimate is None
             else belief_observation(obs, estimate, self._task, self._space)[0]
         )
+        if controller_action is not None:
+            from baselines.rl.residual import CONTROLLER_KEY
+
+            belief = {**belief, CONTROLLER_KEY: np.asarray(controller_action, dtype=np.float32)}
+        elif self.residual:
+            raise ValueError("a residual policy's input needs the controller's action")
         return features(belief, self._task)
 
     def act(self, estimate: Any, obs: dict[str, NDArray[np.float32]]) -> NDArray[np.float32]:
         """The model's action for this step, ``(4,)`` float32 in ``[-1, 1]``."""
-        x = self.observation(estimate, obs)
+        a_c = None
+        if self._controller is not None:
+            a_c = np.asarray(self._controller.act(estimate, obs), dtype=np.float32)
+        x = self.observation(estimate, obs, a_c)
         if self.done_tol is not None:
             assert self._task is not None
             d = (x["achieved_goal"] - x["desired_goal"]).reshape(-1, 2)
@@ -199,6 +227,10 @@ class SB3Policy:
         else:
             action, _ = self.model.predict(x, deterministic=self.deterministic)
         self._start = False
+        if a_c is not None:
+            from baselines.rl.residual import combine
+
+            return combine(a_c, action, self.residual)
         return np.clip(np.asarray(action, dtype=np.float32).reshape(4), -1.0, 1.0)
 
 

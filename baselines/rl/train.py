@@ -13,7 +13,8 @@ comparison), ``sac [--her]`` (``HerReplayBuffer``, future strategy). Hyperparame
 from ``baselines/hyperparams/parts_rearrange.yml`` (rl-zoo3 format; :data:`HYPERPARAMS` is the
 same table, used when PyYAML is missing).
 
-Outputs in ``--out DIR``: ``ALGO.zip`` (``ppo``, ``sac``, ``recurrentppo``) and its sidecar
+Outputs in ``--out DIR``: ``ALGO.zip`` (``ppo``, ``sac``, ``recurrentppo``; ``ppo-residual``
+and the like with ``--residual``) and its sidecar
 ``ALGO.json`` (algorithm, estimator, env settings, seed, steps, CPU time: what
 :func:`baselines.rl.policy.load_policy` needs), ``best/best_model.zip`` (+ sidecar: the best
 periodic evaluation), ``eval/evaluations.npz``, ``progress.csv``, TensorBoard event files
@@ -231,9 +232,10 @@ def make_env(
     seed: int | None = None,
     monitor: bool = True,
     preplaced: float = 0.0,
+    residual: float = 0.0,
 ) -> Any:
-    """One training env: ``gym.make`` → ``EstimatorWrapper`` → [``ShapingWrapper``] →
-    ``FeatureWrapper`` → ``Monitor``.
+    """One training env: ``gym.make`` → ``EstimatorWrapper`` → [``ResidualWrapper``] →
+    [``ShapingWrapper``] → ``FeatureWrapper`` → ``Monitor``.
 
     Parameters
     ----------
@@ -247,6 +249,9 @@ def make_env(
         Curriculum: the fraction of episodes that start with one part on its goal
         (:class:`~baselines.rl.curriculum.PrePlacedCurriculum`, below the estimator wrapper;
         0: none).
+    residual : float
+        ``> 0``: the policy's action is a residual on the analytic controller's, scaled by
+        this (:class:`~baselines.rl.residual.ResidualWrapper`); 0: none.
     """
     import gymnasium as gym
 
@@ -265,6 +270,10 @@ def make_env(
 
         env = PrePlacedCurriculum(env, preplaced)
     env = EstimatorWrapper(env, estimator, estimator_kwargs or None, seed=seed)
+    if residual:
+        from baselines.rl.residual import ResidualWrapper
+
+        env = ResidualWrapper(env, residual)
     if shaping == "potential":
         env = ShapingWrapper(env, gamma=gamma, **{**SHAPING_DEFAULTS, **(shaping_kwargs or {})})
     elif shaping != "none":
@@ -370,6 +379,9 @@ class TrainConfig:
         ``"none"`` or ``"potential"`` (:class:`baselines.rl.features.ShapingWrapper`).
     preplaced
         Share of training episodes that start with parts already placed (curriculum).
+    residual
+        ``> 0``: residual RL on the analytic controller, the residual scaled by this
+        (:mod:`baselines.rl.residual`; PPO or SAC without HER); 0: off.
     hyperparams_file, overrides
         The rl-zoo3 file (default :data:`DEFAULT_HYPERPARAMS_FILE`) and replacements.
     torch_threads, cpu_budget_s, progress, verbose
@@ -408,6 +420,7 @@ class TrainConfig:
     shaping: str = "none"
     shaping_kwargs: dict[str, Any] | None = None
     preplaced: float = 0.0
+    residual: float = 0.0
     hyperparams_file: str | Path | None = None
     overrides: dict[str, Any] | None = None
     torch_threads: int = 1
@@ -429,6 +442,15 @@ class TrainConfig:
                 "shaping is not a function of the goals alone, so HER's relabelled rewards "
                 "would drop it; use --shaping none with --her"
             )
+        if self.residual:
+            from baselines.rl.residual import check_scale
+
+            check_scale(self.residual)
+            if self.her:
+                raise ValueError(
+                    "--residual cannot be used with --her (a relabelled goal would not be the "
+                    "one the controller acted on)"
+                )
         if self.steps < 1:
             raise ValueError(f"steps must be >= 1, got {self.steps}")
         if self.vec_env not in ("dummy", "subproc"):
@@ -449,6 +471,12 @@ class TrainConfig:
         """The algorithm's name and the saved model's file stem (:data:`ALGOS`)."""
         return "recurrentppo" if self.recurrent else self.algo
 
+    @property
+    def stem(self) -> str:
+        """The saved model's file stem and the label's policy name: :attr:`name`, with
+        ``-residual`` for a residual policy (``ppo-residual.zip``)."""
+        return f"{self.name}-residual" if self.residual else self.name
+
 
 class _Settings(NamedTuple):
     """What :func:`train` derives from a :class:`TrainConfig` before it starts."""
@@ -464,7 +492,10 @@ class _Settings(NamedTuple):
 
 def _settings(cfg: TrainConfig) -> _Settings:
     hp = hyperparameters(cfg.name, cfg.her, cfg.hyperparams_file)
-    hp.update(cfg.overrides or {})
+    for k, v in (cfg.overrides or {}).items():
+        # --hp takes the file's "dict(...)" strings too, parsed as the file's are
+        kwargs_string = k in ("policy_kwargs", "replay_buffer_kwargs") and isinstance(v, str)
+        hp[k] = _literal_kwargs(v) if kwargs_string else v
     n = int(cfg.n_envs if cfg.n_envs is not None else hp.pop("n_envs", 1))
     hp.pop("n_envs", None)
     if n < 1:
@@ -508,6 +539,7 @@ def _vec_envs(cfg: TrainConfig, st: _Settings, replayable: bool = False) -> tupl
         max_episode_steps=st.max_episode_steps or None,
         reward_scale=st.reward_scale,
         gamma=float(st.hp.get("gamma", 0.99)),
+        residual=cfg.residual,
     )
 
     def factory(rank: int, training: bool) -> Callable[[], Any]:
@@ -625,7 +657,7 @@ def _sidecar(
         "format": 1,
         "algo": cfg.name,
         "her": bool(cfg.her),
-        "label": model_label(cfg.name, cfg.estimator, st.est_kwargs),
+        "label": model_label(cfg.stem, cfg.estimator, st.est_kwargs),
         "estimator": cfg.estimator,
         "estimator_kwargs": st.est_kwargs,
         "env_id": "PartsRearrange-v2",
@@ -641,6 +673,7 @@ def _sidecar(
         "shaping": cfg.shaping,
         "shaping_kwargs": dict(st.shaping_kwargs or {}),
         "preplaced": cfg.preplaced,
+        "residual": cfg.residual,
         "seed": cfg.seed,
         "steps": int(model.num_timesteps),
         "steps_requested": int(cfg.steps),
@@ -693,6 +726,7 @@ _IDENTITY_OPTIONS: dict[str, str] = {
     "shaping": "--shaping",
     "shaping_kwargs": "--shaping-kwargs",
     "preplaced": "--preplaced",
+    "residual": "--residual",
     "policy": "--hyperparams",
     "hyperparams": "--hyperparams / --hp",
     "eval_freq": "--eval-freq",
@@ -725,6 +759,8 @@ def _identity(cfg: TrainConfig, st: _Settings) -> dict[str, Any]:
         "eval_freq": cfg.eval_freq,
         "eval_episodes": cfg.eval_episodes,
     }
+    if cfg.residual:  # only when on, so the checkpoints of earlier runs stay resumable
+        ident["residual"] = cfg.residual
     out: dict[str, Any] = json.loads(json.dumps(ident, sort_keys=True, default=str))
     return out
 
@@ -869,7 +905,7 @@ def train(
         venv.close()
         eval_env.close()
     meta = _sidecar(cfg, st, model, clock, out_dir)
-    path = out_dir / f"{cfg.name}.zip"
+    path = out_dir / f"{cfg.stem}.zip"
     model.save(path)
     _write_json(path.with_suffix(".json"), meta)
     best = out_dir / "best" / "best_model.zip"
@@ -1011,6 +1047,14 @@ def _add_reward_arguments(p: argparse.ArgumentParser) -> None:
         "(default 0; evaluation always runs the full task)",
     )
     p.add_argument(
+        "--residual",
+        type=float,
+        default=0.0,
+        metavar="SCALE",
+        help="residual RL: the action is the analytic controller's plus SCALE (in (0, 1]) "
+        "times the policy's output, which also sees the controller's action (default 0: off)",
+    )
+    p.add_argument(
         "--shaping-kwargs",
         type=_json_dict,
         default=None,
@@ -1082,6 +1126,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         shaping=args.shaping,
         shaping_kwargs=args.shaping_kwargs,
         preplaced=args.preplaced,
+        residual=args.residual,
         hyperparams_file=args.hyperparams,
         overrides=args.hp,
         torch_threads=args.torch_threads,
