@@ -17,6 +17,8 @@ It runs, with the runner's resume (a killed run continues where it stopped):
   controller of the suites before it), paired with the defaults on the same episodes;
 * ``rl-v1``: the controller's row and the committed RL models (``baselines/models/``; skipped
   with a message when the ``rl`` extra is missing);
+* ``rl-v2``: the controller's rows, with its all-placed stop and without it
+  (``stop=False``), and the committed residual-PPO models (p = 2, 3);
 * ``parts-bench board`` over the records: ``leaderboard/LEADERBOARD.md`` and
   ``leaderboard/site/index.html``.
 """
@@ -29,6 +31,7 @@ import os
 import shutil
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -69,6 +72,21 @@ LOOP = (
         for est, kw in (("oracle", {}), ("kalman", {}), ("opt-pf", CI))
     ),
 )
+# rl-v2's controller rows: the all-placed stop, and without it (runs until the env ends it)
+RL2 = (
+    MethodSpec(estimator="opt-pf", estimator_kwargs=CI),
+    MethodSpec(
+        policy_kwargs={"stop": False},
+        name=method_label("nav-nostop", "opt-pf", CI),
+        estimator="opt-pf",
+        estimator_kwargs=CI,
+    ),
+)
+# rl-v2's learned rows: residual PPO on the controller (docs/RL.md, "rl-v2"), one model per p
+RL2_MODELS = (
+    ("baselines/models/ppo-residual-p2/ppo-residual.zip", "ppo-residual-p2(opt-pf, control-input)"),
+    ("baselines/models/ppo-residual-p3/ppo-residual.zip", "ppo-residual-p3(opt-pf, control-input)"),
+)
 RL_MODELS = (
     ("baselines/models/ppo-p1/ppo.zip", "opt-pf", CI, None),
     ("baselines/models/rppo-p1/recurrentppo.zip", "raw", {}, None),
@@ -86,6 +104,18 @@ def _rl_methods() -> tuple[MethodSpec, ...]:
     return tuple(out)
 
 
+def _rl2_methods() -> tuple[MethodSpec, ...]:
+    if importlib.util.find_spec("stable_baselines3") is None:
+        print("regenerate: rl-v2 without its RL rows (install the rl extra)", file=sys.stderr)
+        return RL2
+    learned = [
+        MethodSpec(policy=policy, estimator="opt-pf", estimator_kwargs=CI, name=name)
+        for policy, name in RL2_MODELS
+        if (ROOT / policy).is_file()
+    ]
+    return (*RL2, *learned)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--workers", type=int, default=2)
@@ -93,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--only",
         nargs="+",
-        help="a subset: paper-extra withheld reproduce filters robust loop rl board",
+        help="a subset: paper-extra withheld reproduce filters robust loop rl rl2 board",
     )
     args = ap.parse_args(argv)
     from leaderboard.publish import write_board
@@ -106,7 +136,9 @@ def main(argv: list[str] | None = None) -> int:
         shutil.move(str(RESULTS), str(old))
         print(f"regenerate: old records moved to {old}")
     RESULTS.mkdir(parents=True, exist_ok=True)
-    steps = ("paper-extra", "withheld", "reproduce", "filters", "robust", "loop", "rl", "board")
+    steps = (
+        "paper-extra", "withheld", "reproduce", "filters", "robust", "loop", "rl", "rl2", "board"
+    )  # fmt: skip
     want = set(args.only or steps)
     fn = "leaderboard.evaluate:evaluate_episode"
     if "paper-extra" in want:
@@ -117,16 +149,17 @@ def main(argv: list[str] | None = None) -> int:
         print(f"regenerate: withheld-v2: {s.ok} ok, {s.error} error, {s.timeout} timeout")
     if "reproduce" in want:  # runs its own methods (resumed when present), then summarises
         reproduce(RESULTS, workers=args.workers)
-    runs = {
-        "filters": ("filters-v3", FILTERS),
-        "robust": ("robust-v3", ROBUST),
-        "loop": ("loop-v2", LOOP),
-        "rl": ("rl-v1", None),
+    runs: dict[str, tuple[str, Callable[[], tuple[MethodSpec, ...]]]] = {
+        "filters": ("filters-v3", lambda: FILTERS),
+        "robust": ("robust-v3", lambda: ROBUST),
+        "loop": ("loop-v2", lambda: LOOP),
+        "rl": ("rl-v1", _rl_methods),
+        "rl2": ("rl-v2", _rl2_methods),
     }
     for key, (suite, methods) in runs.items():
-        if key not in want and key.split("-")[0] not in want:
+        if key not in want:
             continue
-        ms = _rl_methods() if methods is None else methods
+        ms = methods()
         s = run_suite(suite, ms, fn, out_dir=RESULTS, workers=args.workers)
         print(f"regenerate: {suite}: {s.ok} ok, {s.error} error, {s.timeout} timeout")
     if "board" in want:

@@ -72,6 +72,7 @@ def _suite_methods() -> dict[str, tuple[MethodSpec, ...]]:
         "robust-v3": reg.ROBUST,
         "loop-v2": reg.LOOP,
         "rl-v1": rl_nav,
+        "rl-v2": reg.RL2,
     }
 
 
