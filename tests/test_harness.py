@@ -522,3 +522,31 @@ def test_board_writes_next_to_the_records_not_over_the_committed_board(
     with contextlib.redirect_stdout(io.StringIO()):
         assert main(["board", str(res), "--out", str(workspace / "elsewhere")]) == 0
     assert (workspace / "elsewhere" / "LEADERBOARD.md").is_file()
+
+
+def test_verify_passes_round_off_and_refuses_more(workspace: Path) -> None:
+    """Another CPU's kernels round differently (about 1e-14 relative): a float metric off
+    by round-off reproduces (reported as such); off by 1e-6, or a count off by one, does
+    not, and the reason names that metric."""
+    from leaderboard.verify import ROUNDOFF_RTOL, verify_records
+
+    suite = str(workspace / "tiny-v1.toml")
+    run_suite(suite, [MethodSpec("nav", "kalman")], FN, out_dir=workspace / "res", progress=False)
+    genuine = [r for r in read_records(workspace / "res").records if not r["episode"]["reference"]]
+    rec = genuine[0]
+    key = next(k for k, v in sorted(rec["metrics"].items()) if isinstance(v, float) and v > 0.1)
+    count = next(k for k, v in sorted(rec["metrics"].items()) if type(v) is int)
+    lines: list[str] = []
+
+    def nudged(name: str, value: object) -> dict[str, object]:
+        out = json.loads(json.dumps(rec))
+        out["metrics"][name] = value
+        return out
+
+    v = rec["metrics"][key]
+    ok = verify_records([nudged(key, v * (1 + 1e-3 * ROUNDOFF_RTOL))], 1, suite_files=[suite],
+                        progress=lines.append)  # fmt: skip
+    assert ok == [] and "ok (round-off: largest relative difference" in lines[-1]
+    for name, value in ((key, v * (1 + 1e-6)), (count, rec["metrics"][count] + 1)):
+        refused = verify_records([nudged(name, value)], 1, suite_files=[suite])
+        assert len(refused) == 1 and refused[0]["reason"].startswith(f"episode 0: {name}:")
