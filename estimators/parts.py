@@ -108,6 +108,10 @@ T_ITERATIONS = 5
 #: Below this push probability a part is left alone by the push stage.
 PUSH_PROB_MIN = 1e-9
 
+#: Observation matrices of the joint carry filter's state ``[r, a]``: the robot's position
+#: reading sees ``r``, the carried part's sees ``r + a``.
+_H_ROBOT = np.hstack([np.eye(2), np.zeros((2, 2))])
+_H_PART = np.hstack([np.eye(2), np.eye(2)])
 _SQRT2 = math.sqrt(2.0)
 _INV_SQRT2PI = 1.0 / math.sqrt(2.0 * math.pi)
 
@@ -555,10 +559,7 @@ class PartsTracker:
         frame. ``r ← r + Δ_xy + η_xy``, ``a ← R(Δθ + η_θ) a``; linearised in ``η``,
         ``F = diag(I, R)`` and ``G = [[I₂, 0], [0, ∂(R a)/∂θ]]`` on ``Σ_η``."""
         if self._joint is None or self._joint[0] != i:
-            r0 = self._robot_prev[:2]
-            p_r = self._robot_cov_prev[:2, :2]
-            mean = np.concatenate([r0, self.mean[i] - r0])
-            cov = np.block([[p_r, -p_r], [-p_r, self.cov[i] + p_r]])
+            mean, cov = self._joint_start(i, self._robot_prev[:2], self._robot_cov_prev[:2, :2])
         else:
             _, mean, cov = self._joint
         c, s = math.cos(d[2]), math.sin(d[2])
@@ -583,60 +584,27 @@ class PartsTracker:
         assert self._joint is not None
         _, mean, cov = self._joint
         if self.lost_after and self._lost_count[i] == 0:
-            p_r = cov[:2, :2]
-            mean = np.concatenate([mean[:2], self.mean[i] - mean[:2]])
-            cov = np.block([[p_r, -p_r], [-p_r, self.cov[i] + p_r]])
-        h_robot = np.hstack([np.eye(2), np.zeros((2, 2))])
-        h_part = np.hstack([np.eye(2), np.eye(2)])
-        mean, cov = self._robust_update(mean, cov, z_robot, h_robot, self.r_robot)
-        mean, cov = self._robust_update(mean, cov, z_part, h_part, self.r)
-        self._joint = (i, mean, cov)
+            mean, cov = self._joint_start(i, mean[:2], cov[:2, :2])
+        m, c = mean[None], cov[None]
+        m, c = self._likelihood_update(m, c, z_robot[None], self.r_robot, _H_ROBOT)
+        m, c = self._likelihood_update(m, c, z_part[None], self.r, _H_PART)
+        self._joint = (i, m[0], c[0])
         self._joint_to_part()
+
+    def _joint_start(self, i: int, r: FloatArray, p_r: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """The joint state ``[r, a = b − r]`` of the gripper ``N(r, P_r)`` and part ``i``'s
+        belief ``N(b, P_b)``, the two independent: mean ``(4,)`` and covariance
+        ``[[P_r, −P_r], [−P_r, P_b + P_r]]``."""
+        mean = np.concatenate([r, self.mean[i] - r])
+        return mean, np.block([[p_r, -p_r], [-p_r, self.cov[i] + p_r]])
 
     def _joint_to_part(self) -> None:
         """The carried part's belief: the joint filter's marginal of ``r + a``."""
         assert self._joint is not None
         i, mean, cov = self._joint
-        h = np.hstack([np.eye(2), np.eye(2)])
-        self.mean[i] = h @ mean
-        c = h @ cov @ h.T
+        self.mean[i] = _H_PART @ mean
+        c = _H_PART @ cov @ _H_PART.T
         self.cov[i] = 0.5 * (c + c.T)
-
-    def _robust_update(
-        self, mean: FloatArray, cov: FloatArray, z: FloatArray, h: FloatArray, r: FloatArray
-    ) -> tuple[FloatArray, FloatArray]:
-        """One reading ``z = H s + ν`` of a single state under the task's likelihood, as
-        :meth:`_update` treats the parts' readings (Gaussian: Kalman; outliers: the
-        two-component posterior collapsed; Student-t: the variational scale mixture)."""
-        if self.kind == "outliers" and self._eps > 0:
-            s = h @ cov @ h.T + r
-            e = z - h @ mean
-            nis = float(e @ np.linalg.solve(s, e))
-            log_in = (
-                math.log1p(-self._eps)
-                - math.log(2.0 * math.pi)
-                - 0.5 * math.log(float(np.linalg.det(s)))
-                - 0.5 * nis
-            )
-            log_out = math.log(self._eps) + self._log_u
-            w = 1.0 / (1.0 + math.exp(min(max(log_out - log_in, -700.0), 700.0)))
-            um, uc = kf_update(mean, cov, z, r, observation=h)
-            m = w * um + (1.0 - w) * mean
-            du, dm = um - m, mean - m
-            c = w * (uc + np.outer(du, du)) + (1.0 - w) * (cov + np.outer(dm, dm))
-            return m, 0.5 * (c + c.T)
-        if self.kind == "student_t":
-            nu = self._dof
-            scale = r * (nu - 2.0) / nu
-            inv_scale = np.linalg.inv(scale)
-            wt = 1.0
-            for _ in range(T_ITERATIONS):
-                um, uc = kf_update(mean, cov, z, scale / wt, observation=h)
-                e = z - h @ um
-                d2 = float(e @ inv_scale @ e) + float(np.trace(inv_scale @ h @ uc @ h.T))
-                wt = (nu + 2.0) / (nu + d2)
-            return um, uc
-        return kf_update(mean, cov, z, r, observation=h)
 
     def _predict_pushes(
         self, held: int | None, robot_mean: FloatArray, robot_cov: FloatArray
@@ -783,21 +751,36 @@ class PartsTracker:
 
     # ------------------------------------------------------------------ update
     def _update(self, z: FloatArray) -> None:
-        m, c, r = self.mean, self.cov, self.r
-        if self.kind == "student_t":
-            new_m, new_c = self._update_student_t(z)
-        elif self.kind == "outliers" and self._eps > 0:
-            new_m, new_c = self._update_outliers(z)
-        else:
-            new_m, new_c = kf_update(m, c, z, r)
-        self.mean, self.cov = new_m, new_c
+        self.mean, self.cov = self._likelihood_update(self.mean, self.cov, z, self.r)
         if self.lost_after:
             self._lost_track(z)
 
-    def _update_outliers(self, z: FloatArray) -> tuple[FloatArray, FloatArray]:
-        m, c, r = self.mean, self.cov, self.r
-        nis = _mahalanobis2(z - m, c + r)
-        s = c + r
+    def _likelihood_update(
+        self,
+        m: FloatArray,
+        c: FloatArray,
+        z: FloatArray,
+        r: FloatArray,
+        h: FloatArray | None = None,
+    ) -> tuple[FloatArray, FloatArray]:
+        """Readings ``z = H s + ν`` (``H = I`` when ``h`` is None) of a stack of Gaussian
+        states ``(n, d)``, ``(n, d, d)`` under the task's likelihood (module docstring,
+        stage 2); ``z`` is ``(n, 2)``, ``r`` ``(2, 2)``, ``h`` ``(2, d)``."""
+        if self.kind == "student_t":
+            return self._update_student_t(m, c, z, r, h)
+        if self.kind == "outliers" and self._eps > 0:
+            return self._update_outliers(m, c, z, r, h)
+        return kf_update(m, c, z, r, observation=h)
+
+    def _update_outliers(
+        self, m: FloatArray, c: FloatArray, z: FloatArray, r: FloatArray, h: FloatArray | None
+    ) -> tuple[FloatArray, FloatArray]:
+        if h is None:
+            nis = _mahalanobis2(z - m, c + r)
+            s = c + r
+        else:
+            s = h @ c @ h.T + r
+            nis = _mahalanobis2(z - m @ h.T, s)
         log_in = (
             math.log1p(-self._eps)
             - math.log(2.0 * math.pi)
@@ -806,7 +789,7 @@ class PartsTracker:
         )
         log_out = math.log(self._eps) + self._log_u
         pi_in = 1.0 / (1.0 + np.exp(np.clip(log_out - log_in, -700.0, 700.0)))
-        um, uc = kf_update(m, c, z, r)
+        um, uc = kf_update(m, c, z, r, observation=h)
         w = pi_in[:, None]
         mean = w * um + (1.0 - w) * m
         du, dm = um - mean, m - mean
@@ -815,17 +798,21 @@ class PartsTracker:
         )
         return mean, 0.5 * (cov + np.swapaxes(cov, -1, -2))
 
-    def _update_student_t(self, z: FloatArray) -> tuple[FloatArray, FloatArray]:
+    def _update_student_t(
+        self, m: FloatArray, c: FloatArray, z: FloatArray, r: FloatArray, h: FloatArray | None
+    ) -> tuple[FloatArray, FloatArray]:
         nu = self._dof
-        scale = self.r * (nu - 2.0) / nu  # Λ: the t's scale matrix for variance R
+        scale = r * (nu - 2.0) / nu  # Λ: the t's scale matrix for variance R
         inv_scale = np.linalg.inv(scale)
         w = np.ones(len(z))
-        m, c = self.mean, self.cov
         for _ in range(T_ITERATIONS):
             r_eff = scale[None] / w[:, None, None]
-            um, uc = kf_update(m, c, z, r_eff)
-            e = z - um
-            d2 = np.einsum("ni,ij,nj->n", e, inv_scale, e) + np.einsum("ij,nji->n", inv_scale, uc)
+            um, uc = kf_update(m, c, z, r_eff, observation=h)
+            if h is None:
+                e, ucz = z - um, uc
+            else:
+                e, ucz = z - um @ h.T, h @ uc @ h.T
+            d2 = np.einsum("ni,ij,nj->n", e, inv_scale, e) + np.einsum("ij,nji->n", inv_scale, ucz)
             w = (nu + 2.0) / (nu + d2)
         return um, uc
 
