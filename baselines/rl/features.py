@@ -31,6 +31,7 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
+from baselines.rl.residual import CONTROLLER_KEY
 from estimators.wrapper import belief_observation
 from parts_env.geometry import goal_distances
 from parts_env.task import Task
@@ -114,8 +115,8 @@ def features(obs: dict[str, Any], task: Task) -> ObsDict:
         [(parts - centre) / half, rel / half, np.stack([bx / nrm, by / nrm], axis=1)], axis=1
     )  # (p, 6)
     vec = np.concatenate([(r - centre) / half, [c, s, o[3]], o[4 : 4 + p], per_part.reshape(-1)])
-    if "controller_action" in obs:
-        vec = np.concatenate([vec, np.asarray(obs["controller_action"], dtype=np.float64)])
+    if CONTROLLER_KEY in obs:
+        vec = np.concatenate([vec, np.asarray(obs[CONTROLLER_KEY], dtype=np.float64)])
     ag = (np.asarray(obs["achieved_goal"], dtype=np.float64).reshape(p, 2) - centre) / half
     dg = (np.asarray(obs["desired_goal"], dtype=np.float64).reshape(p, 2) - centre) / half
     return {
@@ -147,7 +148,7 @@ class FeatureWrapper(gym.Wrapper):
             raise ValueError(f"reward_scale must be a finite float > 0, got {reward_scale!r}")
         self.reward_scale = float(reward_scale)
         base = env.observation_space
-        with_action = isinstance(base, spaces.Dict) and "controller_action" in base.spaces
+        with_action = isinstance(base, spaces.Dict) and CONTROLLER_KEY in base.spaces
         self.observation_space = feature_space(env.unwrapped.task, with_action)  # type: ignore[attr-defined]
 
     def _task(self) -> Task:

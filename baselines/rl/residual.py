@@ -76,25 +76,22 @@ class ResidualWrapper(gym.Wrapper):
         controller's input).
     scale : float
         Largest residual per action component, in ``(0, 1]``.
-    controller_kwargs : dict, optional
-        Keyword arguments of the :class:`~baselines.nav.NavigationController` (default its
-        defaults).
 
     Attributes
     ----------
     controller : NavigationController
+        With its defaults: the controller :class:`~baselines.rl.policy.SB3Policy` runs at
+        evaluation (the sidecar records no controller settings).
     controller_action : (4,) float32 ndarray
         The controller's action for the coming step (also ``obs["controller_action"]``).
     """
 
-    def __init__(
-        self, env: gym.Env, scale: float, controller_kwargs: dict[str, Any] | None = None
-    ) -> None:
+    def __init__(self, env: gym.Env, scale: float) -> None:
         super().__init__(env)
         from baselines.nav import NavigationController
 
         self.scale = check_scale(scale)
-        self.controller = NavigationController(**(controller_kwargs or {}))
+        self.controller = NavigationController()
         base = env.observation_space
         if not isinstance(base, spaces.Dict) or not hasattr(env, "estimate"):
             raise TypeError(
