@@ -13,7 +13,8 @@ It runs, with the runner's resume (a killed run continues where it stopped):
   ``crlb-v3``: Figs 1–6, ``summary.md``, which also reads the ``withheld-v2`` records);
 * ``filters-v3``, ``robust-v3`` and ``loop-v2`` for the built-in estimators and, on the
   first two, the third-party example ``docs/examples/gated_kalman.py``; on ``loop-v2`` also
-  the controller with its closing options off (``baselines.nav.CLOSING_OFF``, the
+  the estimators with the grasp outcome as a measurement (``grasp_update=True``) and the
+  controller with its closing options off (``baselines.nav.CLOSING_OFF``, the
   controller of the suites before it), paired with the defaults on the same episodes;
 * ``rl-v1``: the controller's row and the committed RL models (``baselines/models/``; skipped
   with a message when the ``rl`` extra is missing);
@@ -45,6 +46,7 @@ RESULTS = ROOT / "leaderboard" / "results"
 GATED = "docs/examples/gated_kalman.py:GatedKalman"
 CI = {"motion": "control-input"}
 CL = {"motion": "closed-loop"}
+GRASP = {"grasp_update": True}
 
 FILTERS = (
     MethodSpec(estimator="raw"),
@@ -61,6 +63,10 @@ LOOP = (
     MethodSpec(estimator="kalman"),
     MethodSpec(estimator="sir-pf"),
     MethodSpec(estimator="opt-pf", estimator_kwargs=CI),
+    # the grasp outcome as a measurement of the robot's pose (estimators/grasp.py)
+    MethodSpec(estimator="kalman", estimator_kwargs=GRASP),
+    MethodSpec(estimator="sir-pf", estimator_kwargs=GRASP),
+    MethodSpec(estimator="opt-pf", estimator_kwargs={**CI, **GRASP}),
     # the closing options off (the controller before them) on the same episodes
     *(
         MethodSpec(

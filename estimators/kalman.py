@@ -17,6 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from estimators.base import Estimate
+from estimators.grasp import check_grasp_update, grasp_attempt, grasp_moment_update
 from estimators.kf import kf_predict, kf_predict_cov, kf_update
 from estimators.model import (
     FD_STEP,
@@ -85,6 +86,10 @@ class KalmanEstimator:
         Model of the carried part (:class:`estimators.parts.PartsTracker`): rigid with the
         robot's estimate (default), or the joint filter of the gripper and the grasp arm
         that reads the robot and the part.
+    grasp_update : bool
+        Update the pose belief by each grasp outcome (part taken or not) as a measurement
+        of the pose at the closing, by moment matching (:mod:`estimators.grasp`; default
+        False).
     """
 
     def __init__(
@@ -94,8 +99,10 @@ class KalmanEstimator:
         part_model: str = "static",
         part_process_var: float | None = None,
         carry_model: str = "rigid",
+        grasp_update: bool = False,
     ) -> None:
         # validate now (fail at construction, not at reset)
+        self.grasp_update = check_grasp_update(grasp_update)
         if motion not in KALMAN_MOTIONS:
             raise ValueError(f"motion must be one of {list(KALMAN_MOTIONS)}, got {motion!r}")
         PartsTracker.check_arguments(part_model, part_process_var, carry_model=carry_model)
@@ -108,6 +115,8 @@ class KalmanEstimator:
         self._mean = np.zeros(3)
         self._cov = np.eye(3)
         self._parts: PartsTracker | None = None
+        self._closed = False
+        self._last_parts: tuple[FloatArray, FloatArray] | None = None
 
     def reset(self, obs: dict[str, Any], task: Task, *, rng: np.random.Generator) -> Estimate:
         """Initialise from ``obs`` (``rng`` is unused: the filter is deterministic)."""
@@ -130,6 +139,7 @@ class KalmanEstimator:
             carry_model=self.carry_model,
         )
         parts_mean, parts_cov = self._parts.reset(o, self._mean, self._cov)
+        self._closed, self._last_parts = o.gripper_closed, (parts_mean, parts_cov)
         return Estimate(self._mean.copy(), self._cov.copy(), parts_mean, parts_cov)
 
     def bind_closed_loop(self, fn: Any) -> None:
@@ -159,6 +169,12 @@ class KalmanEstimator:
             raise RuntimeError("call reset(obs, task, rng=...) before step()")
         task = self._task
         o = parse_observation(obs, task.n_parts)
+        attempted, taken = grasp_attempt(action, self._closed, o.held)
+        if self.grasp_update and attempted and self._last_parts is not None:
+            # the grasp was decided on the pose at the start of the step (before its motion)
+            self._mean, self._cov = grasp_moment_update(
+                self._mean, self._cov, *self._last_parts, task, taken
+            )
         delta: FloatArray | None = None
         if self.motion == "control-input":
             if action is None:
@@ -175,4 +191,5 @@ class KalmanEstimator:
         m, p = kf_update(m, p, o.robot, self._r, angle_index=2)
         self._mean, self._cov = m, p
         parts_mean, parts_cov = self._parts.step(o, m, p, delta)
+        self._closed, self._last_parts = o.gripper_closed, (parts_mean, parts_cov)
         return Estimate(m.copy(), p.copy(), parts_mean, parts_cov)

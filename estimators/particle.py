@@ -56,6 +56,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from estimators.base import Estimate
+from estimators.grasp import check_grasp_update, grasp_attempt, grasp_log_likelihood
 from estimators.model import (
     VARIANCE_FLOOR,
     command_displacement,
@@ -948,6 +949,27 @@ class ParticleFilter:
             self._moments(s)
         return self._resample(s)
 
+    def reweight(self, loglik: NDArray[np.floating]) -> None:
+        """Multiply the current particles' weights by a likelihood, ``logw += loglik``, and
+        renormalise: a measurement of the pose the particles hold now (before the next
+        step's prediction), e.g. a grasp outcome (:mod:`estimators.grasp`). The next
+        :meth:`step` weighs, resamples or not (by its ESS), and moves on from these weights.
+
+        Parameters
+        ----------
+        loglik : (B, N) array_like
+            Finite log-likelihoods.
+        """
+        ll = np.asarray(loglik, dtype=float)
+        if ll.shape != self.logw.shape:
+            raise ValueError(f"loglik must have shape {self.logw.shape}, got {ll.shape}")
+        if not np.isfinite(ll).all():
+            raise ValueError("loglik must be finite (floor the likelihood above zero)")
+        lw = self.logw + ll
+        mx = lw.max(axis=-1, keepdims=True)
+        lw -= mx + np.log(np.exp(lw - mx).sum(axis=-1, keepdims=True))
+        self.logw[...] = lw
+
     # -------------------------------------------------------------------- the stages
     def _predict(self, delta: NDArray[np.floating] | None) -> tuple[FloatArray, FloatArray | None]:
         """Stage 1, the motion model ``f = f(x_{k−1})`` (validated before any draw).
@@ -1330,6 +1352,9 @@ class ParticleEstimator:
         Model of the carried part (:class:`estimators.parts.PartsTracker`): rigid with the
         robot's estimate (default), or the joint filter of the gripper and the grasp arm
         that reads the robot and the part.
+    grasp_update : bool
+        Weigh the particles by each grasp outcome (part taken or not) as a measurement of
+        the pose at the closing (:mod:`estimators.grasp`; default False, the seed's filter).
     recovery_sigma : float or None
         See :class:`ParticleFilter`.
     lost_after : int
@@ -1358,10 +1383,12 @@ class ParticleEstimator:
         part_model: str = "static",
         part_process_var: float | None = None,
         carry_model: str = "rigid",
+        grasp_update: bool = False,
         recovery_sigma: float | None = 100.0,
         lost_after: int = 3,
         backend: str = "auto",
     ) -> None:
+        self.grasp_update = check_grasp_update(grasp_update)
         self.n_particles = _check_positive_int("n_particles", n_particles)
         self.backend = resolve_backend(backend)
         self.proposal = self.proposal_name if proposal is None else proposal
@@ -1389,6 +1416,8 @@ class ParticleEstimator:
         self._filter: ParticleFilter | None = None
         self._task: Task | None = None
         self._parts: PartsTracker | None = None
+        self._closed = False
+        self._last_parts: tuple[FloatArray, FloatArray] | None = None
 
     def bind_closed_loop(self, fn: ClosedLoopMap) -> None:
         """Bind the controller's closed-loop map ``poses (M, 3) -> (M, 3)`` (x + τu(x))."""
@@ -1421,6 +1450,7 @@ class ParticleEstimator:
         )
         cov = self._floor(res.cov[0])
         pm, pc = self._parts.reset(o, res.mean[0], cov)
+        self._closed, self._last_parts = o.gripper_closed, (pm, pc)
         return self._estimate(res, cov, pm, pc)
 
     def step(self, action: NDArray[np.floating] | None, obs: dict[str, Any]) -> Estimate:
@@ -1439,9 +1469,15 @@ class ParticleEstimator:
                 "it (action=None); use motion='closed-loop'"
             )
         delta = None if action is None else command_displacement(action, task)[None, :]
+        attempted, taken = grasp_attempt(action, self._closed, o.held)
+        if self.grasp_update and attempted and self._last_parts is not None:
+            pm0, pc0 = self._last_parts
+            x = self._filter.x[0].T  # the poses at the closing (before this step's motion)
+            self._filter.reweight(grasp_log_likelihood(x, pm0, pc0, task, taken)[None, :])
         res = self._filter.step(o.robot[None, :], delta)
         cov = self._floor(res.cov[0])
         pm, pc = self._parts.step(o, res.mean[0], cov, None if delta is None else delta[0])
+        self._closed, self._last_parts = o.gripper_closed, (pm, pc)
         return self._estimate(res, cov, pm, pc)
 
     def _floor(self, cov: FloatArray) -> FloatArray:
