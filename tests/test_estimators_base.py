@@ -213,7 +213,7 @@ class _Forwarding(KalmanEstimator):
 
 def test_unknown_keywords_name_what_the_class_takes():
     with pytest.raises(TypeError, match=r"takes no keyword\(s\) \['n_particles'\]; it takes "
-                       r"\['carry_model', 'motion', 'part_model', "
+                       r"\['carry_model', 'grasp_update', 'motion', 'part_model', "
                        r"'part_process_var'\]"):  # fmt: skip
         make_estimator("kalman", n_particles=100)
     # a constructor with **kwargs may keep them (no keyword can be called unknown) or
