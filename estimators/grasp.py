@@ -289,9 +289,9 @@ def grasp_moment_update(
     chol = np.linalg.cholesky(c)
     pm = np.asarray(parts_mean, dtype=float)
     pc = np.asarray(parts_cov, dtype=float)
-    # a part out of reach of every grid point (by 8 sd of pose and part, beyond the grid's
-    # own extent of about 7.1 sd) is in the zone of none: it changes no factor and is left
-    # out (the taken part always stays)
+    # a part out of reach of every grid point (by 8 sd of pose and part; the grid's points
+    # lie within 7.5 sd of the mean in x, y) is in the zone of none, to Φ(−8) ≈ 6e-16: it
+    # changes no factor and is left out (the taken part always stays)
     spread = 8.0 * (np.sqrt(np.trace(c[:2, :2])) + np.sqrt(np.trace(pc, axis1=1, axis2=2)))
     clear = np.hypot(*(pm - m[:2]).T) - np.asarray(task.robot_part_contact) - task.grasp_reach
     near = clear <= spread
