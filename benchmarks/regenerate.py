@@ -97,6 +97,11 @@ RL_MODELS = (
     ("baselines/models/ppo-p1/ppo.zip", "opt-pf", CI, None),
     ("baselines/models/rppo-p1/recurrentppo.zip", "raw", {}, None),
     ("baselines/models/ppo-p2/ppo.zip", "opt-pf", CI, "ppo-p2(opt-pf, control-input)"),
+    # belief against memory at equal environment steps (3M each; docs/RL.md)
+    ("baselines/models/ppo-p1-3m/ppo.zip", "opt-pf", CI, "ppo-3m-p1(opt-pf, control-input)"),
+    ("baselines/models/rppo-p1-3m/recurrentppo.zip", "raw", {}, "recurrentppo-3m-p1(raw)"),
+    ("baselines/models/ppo-p2-3m/ppo.zip", "opt-pf", CI, "ppo-3m-p2(opt-pf, control-input)"),
+    ("baselines/models/rppo-p2-3m/recurrentppo.zip", "raw", {}, "recurrentppo-3m-p2(raw)"),
 )
 
 
@@ -106,6 +111,9 @@ def _rl_methods() -> tuple[MethodSpec, ...]:
         print("regenerate: rl-v1 without its RL rows (install the rl extra)", file=sys.stderr)
         return tuple(out)
     for policy, est, kw, name in RL_MODELS:
+        if not (ROOT / policy).is_file():
+            print(f"regenerate: rl-v1 without {policy} (not trained here)", file=sys.stderr)
+            continue
         out.append(MethodSpec(policy=policy, estimator=est, estimator_kwargs=kw, name=name))
     return tuple(out)
 
