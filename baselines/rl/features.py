@@ -31,6 +31,7 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
+from baselines.rl.imitation import SUBTASK_KEY
 from baselines.rl.residual import CONTROLLER_KEY
 from estimators.wrapper import belief_observation
 from parts_env.geometry import goal_distances
@@ -55,22 +56,27 @@ def _frame(task: Task) -> tuple[NDArray[np.float64], float]:
     return np.array([(x0 + x1) / 2, (y0 + y1) / 2]), max(x1 - x0, y1 - y0) / 2
 
 
-def feature_size(n_parts: int, controller_action: bool = False) -> int:
+def feature_size(n_parts: int, controller_action: bool = False, subtask: bool = False) -> int:
     """Length of the ``observation`` feature vector: ``5 + p + 6 p`` (``+ 4`` with the
-    controller's action of a residual policy, :mod:`baselines.rl.residual`)."""
-    return 5 + n_parts + 6 * n_parts + (4 if controller_action else 0)
+    controller's action of a residual policy, :mod:`baselines.rl.residual`; ``+ p + 6``
+    with the controller's subtask, :mod:`baselines.rl.imitation`)."""
+    extra = (4 if controller_action else 0) + (n_parts + 6 if subtask else 0)
+    return 5 + n_parts + 6 * n_parts + extra
 
 
-def feature_space(task: Task, controller_action: bool = False) -> spaces.Dict:
+def feature_space(
+    task: Task, controller_action: bool = False, subtask: bool = False
+) -> spaces.Dict:
     """Observation space of :func:`features` (bounds wide enough for the sensor range;
-    ``controller_action``: the input of a residual policy)."""
+    ``controller_action``: the input of a residual policy; ``subtask``: the controller's
+    subtask)."""
     p = task.n_parts
     centre, half = _frame(task)
     lo = (np.asarray(task.sensor_low) - centre) / half
     hi = (np.asarray(task.sensor_high) - centre) / half
     span = float(np.max(hi - lo))
     lim = float(max(np.max(np.abs(lo)), np.max(np.abs(hi)), span)) + 1.0
-    n = feature_size(p, controller_action)
+    n = feature_size(p, controller_action, subtask)
     goal = spaces.Box(-lim, lim, shape=(2 * p,), dtype=np.float32)
     return spaces.Dict(
         {
@@ -89,7 +95,8 @@ def features(obs: dict[str, Any], task: Task) -> ObsDict:
     obs : dict
         ``observation`` ``(4 + 3p,)``, ``achieved_goal`` ``(2p,)``, ``desired_goal`` ``(2p,)``;
         optionally ``controller_action`` ``(4,)`` (a residual policy's input,
-        :mod:`baselines.rl.residual`), appended as it is to the feature vector.
+        :mod:`baselines.rl.residual`) and ``controller_subtask`` ``(p + 6,)``
+        (:mod:`baselines.rl.imitation`), appended as they are to the feature vector.
     task : Task
 
     Returns
@@ -117,6 +124,8 @@ def features(obs: dict[str, Any], task: Task) -> ObsDict:
     vec = np.concatenate([(r - centre) / half, [c, s, o[3]], o[4 : 4 + p], per_part.reshape(-1)])
     if CONTROLLER_KEY in obs:
         vec = np.concatenate([vec, np.asarray(obs[CONTROLLER_KEY], dtype=np.float64)])
+    if SUBTASK_KEY in obs:
+        vec = np.concatenate([vec, np.asarray(obs[SUBTASK_KEY], dtype=np.float64)])
     ag = (np.asarray(obs["achieved_goal"], dtype=np.float64).reshape(p, 2) - centre) / half
     dg = (np.asarray(obs["desired_goal"], dtype=np.float64).reshape(p, 2) - centre) / half
     return {
@@ -149,7 +158,9 @@ class FeatureWrapper(gym.Wrapper):
         self.reward_scale = float(reward_scale)
         base = env.observation_space
         with_action = isinstance(base, spaces.Dict) and CONTROLLER_KEY in base.spaces
-        self.observation_space = feature_space(env.unwrapped.task, with_action)  # type: ignore[attr-defined]
+        with_subtask = isinstance(base, spaces.Dict) and SUBTASK_KEY in base.spaces
+        task = env.unwrapped.task  # type: ignore[attr-defined]
+        self.observation_space = feature_space(task, with_action, with_subtask)
 
     def _task(self) -> Task:
         return self.env.unwrapped.task  # type: ignore[attr-defined]

@@ -143,8 +143,9 @@ class SB3Policy:
         self.label: str = str(metadata.get("label") or self._default_label())
         self.recurrent = self.algo == "recurrentppo"
         self.residual = float(metadata.get("residual") or 0.0)
+        self.subtask = bool(metadata.get("subtask", False))
         self._controller: Any = None
-        if self.residual:
+        if self.residual or self.subtask:
             from baselines.nav import NavigationController
 
             self._controller = NavigationController()
@@ -179,10 +180,12 @@ class SB3Policy:
         estimate: Any,
         obs: dict[str, Any],
         controller_action: NDArray[np.floating] | None = None,
+        subtask: Any = None,
     ) -> dict[str, NDArray[np.float32]]:
         """The network input for ``estimate`` (None: the raw observation) and ``obs``; a
-        residual policy also takes the controller's action ``(4,)`` (:meth:`act` passes
-        it)."""
+        residual policy also takes the controller's action ``(4,)``, a subtask policy the
+        controller that has just acted, whose subtask it reads
+        (:func:`baselines.rl.imitation.subtask_features`; :meth:`act` passes them)."""
         if self._task is None:
             raise RuntimeError("call reset(obs, task) before act()")
         belief = (
@@ -196,14 +199,23 @@ class SB3Policy:
             belief = {**belief, CONTROLLER_KEY: np.asarray(controller_action, dtype=np.float32)}
         elif self.residual:
             raise ValueError("a residual policy's input needs the controller's action")
+        if subtask is not None:
+            from baselines.rl.imitation import SUBTASK_KEY, subtask_features
+
+            belief = {**belief, SUBTASK_KEY: subtask_features(subtask, belief, self._task)}
+        elif self.subtask:
+            raise ValueError("a subtask policy's input needs the controller's subtask")
         return features(belief, self._task)
 
     def act(self, estimate: Any, obs: dict[str, NDArray[np.float32]]) -> NDArray[np.float32]:
         """The model's action for this step, ``(4,)`` float32 in ``[-1, 1]``."""
-        a_c = None
+        a_c, sub = None, None
         if self._controller is not None:
-            a_c = np.asarray(self._controller.act(estimate, obs), dtype=np.float32)
-        x = self.observation(estimate, obs, a_c)
+            a = np.asarray(self._controller.act(estimate, obs), dtype=np.float32)
+            a_c = a if self.residual else None
+            if self.subtask:
+                sub = self._controller
+        x = self.observation(estimate, obs, a_c, sub)
         if self.done_tol is not None:
             assert self._task is not None
             d = (x["achieved_goal"] - x["desired_goal"]).reshape(-1, 2)

@@ -233,9 +233,11 @@ def make_env(
     monitor: bool = True,
     preplaced: float = 0.0,
     residual: float = 0.0,
+    expert: bool = False,
+    subtask: bool = False,
 ) -> Any:
-    """One training env: ``gym.make`` → ``EstimatorWrapper`` → [``ResidualWrapper``] →
-    [``ShapingWrapper``] → ``FeatureWrapper`` → ``Monitor``.
+    """One training env: ``gym.make`` → ``EstimatorWrapper`` → [``ResidualWrapper`` or
+    ``ExpertWrapper``] → [``ShapingWrapper``] → ``FeatureWrapper`` → ``Monitor``.
 
     Parameters
     ----------
@@ -252,6 +254,10 @@ def make_env(
     residual : float
         ``> 0``: the policy's action is a residual on the analytic controller's, scaled by
         this (:class:`~baselines.rl.residual.ResidualWrapper`); 0: none.
+    expert, subtask : bool
+        Add :class:`~baselines.rl.imitation.ExpertWrapper` (the controller's action on the
+        belief, for DAgger; with ``subtask`` also its subtask in the observation, the
+        policy's input); not with ``residual``.
     """
     import gymnasium as gym
 
@@ -270,10 +276,7 @@ def make_env(
 
         env = PrePlacedCurriculum(env, preplaced)
     env = EstimatorWrapper(env, estimator, estimator_kwargs or None, seed=seed)
-    if residual:
-        from baselines.rl.residual import ResidualWrapper
-
-        env = ResidualWrapper(env, residual)
+    env = _controller_wrapper(env, residual, expert, subtask)
     if shaping == "potential":
         env = ShapingWrapper(env, gamma=gamma, **{**SHAPING_DEFAULTS, **(shaping_kwargs or {})})
     elif shaping != "none":
@@ -283,6 +286,23 @@ def make_env(
         from stable_baselines3.common.monitor import Monitor
 
         env = Monitor(env, info_keywords=("is_success",))
+    return env
+
+
+def _controller_wrapper(env: Any, residual: float, expert: bool, subtask: bool) -> Any:
+    """``env`` under the wrapper that runs the analytic controller on the belief, if any."""
+    if residual and (expert or subtask):
+        raise ValueError(
+            "expert=True and subtask=True run their own controller; not with a residual"
+        )
+    if residual:
+        from baselines.rl.residual import ResidualWrapper
+
+        return ResidualWrapper(env, residual)
+    if expert or subtask:
+        from baselines.rl.imitation import ExpertWrapper
+
+        return ExpertWrapper(env, subtask=subtask)
     return env
 
 
@@ -365,7 +385,8 @@ class TrainConfig:
     estimator, estimator_kwargs
         The belief the policy sees (:class:`estimators.wrapper.EstimatorWrapper`).
     steps, seed, out
-        Environment steps, the seed of every stream, the output folder.
+        PPO's environment steps (0 with ``dagger``: the DAgger policy, no PPO), the seed of
+        every stream, the output folder.
     n_envs, vec_env
         Training envs (default the hyperparameter file's) in one process (``"dummy"``) or
         in subprocesses (``"subproc"``).
@@ -382,6 +403,15 @@ class TrainConfig:
     residual
         ``> 0``: residual RL on the analytic controller, the residual scaled by this
         (:mod:`baselines.rl.residual`; PPO or SAC without HER); 0: off.
+    subtask
+        The policy also sees the analytic controller's subtask (its target part and phase,
+        :func:`baselines.rl.imitation.subtask_features`); at evaluation
+        :class:`~baselines.rl.policy.SB3Policy` runs the controller for it. PPO only, not
+        with ``residual``.
+    dagger, dagger_episodes
+        ``> 0``: before PPO, that many rounds of DAgger from the analytic controller (round 0
+        the controller drives, then the policy; :mod:`baselines.rl.imitation`), each of
+        ``dagger_episodes`` episodes; 0: off. PPO without ``recurrent`` or ``residual``.
     hyperparams_file, overrides
         The rl-zoo3 file (default :data:`DEFAULT_HYPERPARAMS_FILE`) and replacements.
     torch_threads, cpu_budget_s, progress, verbose
@@ -421,6 +451,9 @@ class TrainConfig:
     shaping_kwargs: dict[str, Any] | None = None
     preplaced: float = 0.0
     residual: float = 0.0
+    subtask: bool = False
+    dagger: int = 0
+    dagger_episodes: int = 40
     hyperparams_file: str | Path | None = None
     overrides: dict[str, Any] | None = None
     torch_threads: int = 1
@@ -451,8 +484,18 @@ class TrainConfig:
                     "--residual cannot be used with --her (a relabelled goal would not be the "
                     "one the controller acted on)"
                 )
-        if self.steps < 1:
-            raise ValueError(f"steps must be >= 1, got {self.steps}")
+        if self.dagger:
+            self._check_dagger()
+        if self.subtask and (self.algo != "ppo" or self.recurrent or self.residual):
+            raise ValueError(
+                "--subtask feeds the controller's subtask to a feed-forward PPO policy: it "
+                "needs --algo ppo without --recurrent and without --residual"
+            )
+        if self.steps < (0 if self.dagger else 1):
+            raise ValueError(
+                f"steps must be >= 1 (>= 0 with --dagger: 0 saves the DAgger policy without "
+                f"PPO), got {self.steps}"
+            )
         if self.vec_env not in ("dummy", "subproc"):
             raise ValueError(f"vec_env must be 'dummy' or 'subproc', got {self.vec_env!r}")
         if self.n_envs is not None and self.n_envs < 1:
@@ -464,6 +507,17 @@ class TrainConfig:
         if not isinstance(self.resume, (bool, str, Path)) or self.resume == "":
             raise ValueError(
                 f"resume must be True, False or a checkpoint path, got {self.resume!r}"
+            )
+
+    def _check_dagger(self) -> None:
+        if not (isinstance(self.dagger, int) and self.dagger >= 0):
+            raise ValueError(f"dagger must be an int >= 0 (0: off), got {self.dagger!r}")
+        if not (isinstance(self.dagger_episodes, int) and self.dagger_episodes >= 1):
+            raise ValueError(f"dagger_episodes must be an int >= 1, got {self.dagger_episodes!r}")
+        if self.algo != "ppo" or self.recurrent or self.residual:
+            raise ValueError(
+                "--dagger warm-starts a feed-forward PPO policy: it needs --algo ppo without "
+                "--recurrent and without --residual"
             )
 
     @property
@@ -521,15 +575,9 @@ def _settings(cfg: TrainConfig) -> _Settings:
     )
 
 
-def _vec_envs(cfg: TrainConfig, st: _Settings, replayable: bool = False) -> tuple[Any, Any]:
-    """The training envs (seeds ``seed + rank``) and the evaluation env (no shaping, no
-    curriculum: it runs the task itself); with ``replayable`` each env is wrapped in
-    :class:`~baselines.rl.checkpoint.ReplayableEnv` (it can be checkpointed mid-episode)."""
-    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
-
-    from baselines.rl.checkpoint import ReplayableEnv
-
-    env_kwargs: dict[str, Any] = dict(
+def _env_kwargs(cfg: TrainConfig, st: _Settings) -> dict[str, Any]:
+    """The :func:`make_env` keywords every env of a run shares (training, evaluation, DAgger)."""
+    return dict(
         n_parts=cfg.n_parts,
         difficulty=cfg.difficulty,
         noise=cfg.noise,
@@ -540,7 +588,19 @@ def _vec_envs(cfg: TrainConfig, st: _Settings, replayable: bool = False) -> tupl
         reward_scale=st.reward_scale,
         gamma=float(st.hp.get("gamma", 0.99)),
         residual=cfg.residual,
+        subtask=cfg.subtask,
     )
+
+
+def _vec_envs(cfg: TrainConfig, st: _Settings, replayable: bool = False) -> tuple[Any, Any]:
+    """The training envs (seeds ``seed + rank``) and the evaluation env (no shaping, no
+    curriculum: it runs the task itself); with ``replayable`` each env is wrapped in
+    :class:`~baselines.rl.checkpoint.ReplayableEnv` (it can be checkpointed mid-episode)."""
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+    from baselines.rl.checkpoint import ReplayableEnv
+
+    env_kwargs = _env_kwargs(cfg, st)
 
     def factory(rank: int, training: bool) -> Callable[[], Any]:
         def _make() -> Any:
@@ -636,6 +696,9 @@ class _Clock:
     cpu_before: float = 0.0
     wall_before: float = 0.0
     resumed_from: list[dict[str, Any]] = dataclasses.field(default_factory=list)
+    #: The DAgger rounds of the run (:class:`baselines.rl.imitation.DaggerRound` as dicts),
+    #: carried through checkpoints.
+    dagger: list[dict[str, Any]] = dataclasses.field(default_factory=list)
 
     def elapsed(self) -> tuple[float, float]:
         """``(cpu, wall)`` seconds of the run so far, earlier segments included."""
@@ -674,6 +737,7 @@ def _sidecar(
         "shaping_kwargs": dict(st.shaping_kwargs or {}),
         "preplaced": cfg.preplaced,
         "residual": cfg.residual,
+        "subtask": bool(cfg.subtask),
         "seed": cfg.seed,
         "steps": int(model.num_timesteps),
         "steps_requested": int(cfg.steps),
@@ -689,6 +753,14 @@ def _sidecar(
         "checkpoint_freq": int(cfg.checkpoint_freq),
         "versions": _versions(),
     }
+    if clock.dagger:
+        meta["dagger"] = {
+            "rounds": int(cfg.dagger),
+            "episodes_per_round": int(cfg.dagger_episodes),
+            "steps": sum(int(r["steps"]) for r in clock.dagger),
+            "cpu_time_s": round(sum(float(r["cpu_time_s"]) for r in clock.dagger), 1),
+            "log": list(clock.dagger),
+        }
     if clock.resumed_from:
         # CPU and wall time count the segments up to each checkpoint resumed from, not the
         # work a killed process did after its last checkpoint (the resumed run redid it)
@@ -727,6 +799,8 @@ _IDENTITY_OPTIONS: dict[str, str] = {
     "shaping_kwargs": "--shaping-kwargs",
     "preplaced": "--preplaced",
     "residual": "--residual",
+    "dagger": "--dagger / --dagger-episodes",
+    "subtask": "--subtask",
     "policy": "--hyperparams",
     "hyperparams": "--hyperparams / --hp",
     "eval_freq": "--eval-freq",
@@ -761,6 +835,10 @@ def _identity(cfg: TrainConfig, st: _Settings) -> dict[str, Any]:
     }
     if cfg.residual:  # only when on, so the checkpoints of earlier runs stay resumable
         ident["residual"] = cfg.residual
+    if cfg.dagger:
+        ident["dagger"] = [cfg.dagger, cfg.dagger_episodes]
+    if cfg.subtask:
+        ident["subtask"] = True
     out: dict[str, Any] = json.loads(json.dumps(ident, sort_keys=True, default=str))
     return out
 
@@ -812,6 +890,7 @@ def _checkpointing(
             "cpu_time_s": round(cpu, 3),
             "wall_time_s": round(wall, 3),
             "resumed_from": clock.resumed_from,
+            "dagger": clock.dagger,
             "torch_threads": int(cfg.torch_threads),
             "vec_env": cfg.vec_env,
             "versions": _versions(),
@@ -822,6 +901,40 @@ def _checkpointing(
         warnings.warn(f"checkpoints are off for this run: {message}", RuntimeWarning, stacklevel=2)
 
     return checkpoint_callback(int(cfg.checkpoint_freq), int(model.num_timesteps), write, on_error)
+
+
+#: Offset of the DAgger env's estimator seed and reset seeds from the run's seed (the
+#: training envs use ``seed + rank``, the evaluation env ``seed + 10000`` and resets from
+#: ``seed + 1000000``).
+DAGGER_SEED_OFFSET = 3_000_000
+
+
+def _dagger(cfg: TrainConfig, st: _Settings, model: Any) -> list[dict[str, Any]]:
+    """Run :func:`baselines.rl.imitation.dagger` on ``model`` in its own env (the training
+    stack with the controller's labels, the training shaping); the rounds as dicts."""
+    from baselines.rl.imitation import dagger
+
+    seed = cfg.seed + DAGGER_SEED_OFFSET
+    env = make_env(
+        **_env_kwargs(cfg, st),
+        shaping=cfg.shaping,
+        shaping_kwargs=st.shaping_kwargs,
+        seed=seed,
+        expert=True,
+        monitor=False,
+    )
+    try:
+        rounds = dagger(
+            model,
+            env,
+            rounds=int(cfg.dagger),
+            episodes=int(cfg.dagger_episodes),
+            seed=seed,
+            progress=cfg.progress,
+        )
+    finally:
+        env.close()
+    return [dataclasses.asdict(r) for r in rounds]
 
 
 def _learn(
@@ -845,6 +958,9 @@ def _learn(
             *meta.get("resumed_from", []),
             {"steps": int(meta["steps"]), "cpu_time_s": float(meta["cpu_time_s"])},
         ]
+        clock.dagger = list(meta.get("dagger", []))
+    elif cfg.dagger:
+        clock.dagger = _dagger(cfg, st, objects["model"])
     done = int(resume[1]["steps"]) if resume is not None else 0
     callbacks = _callbacks(
         cfg, st, objects["eval_env"], out_dir, clock.cpu0 - clock.cpu_before, initial=done
@@ -1055,6 +1171,27 @@ def _add_reward_arguments(p: argparse.ArgumentParser) -> None:
         "times the policy's output, which also sees the controller's action (default 0: off)",
     )
     p.add_argument(
+        "--subtask",
+        action="store_true",
+        help="the policy also sees the analytic controller's subtask (target part, phase); "
+        "at evaluation the controller runs inside the policy (PPO only)",
+    )
+    p.add_argument(
+        "--dagger",
+        type=int,
+        default=0,
+        metavar="ROUNDS",
+        help="warm start: ROUNDS rounds of DAgger from the analytic controller before PPO "
+        "(round 0 the controller drives, then the policy; default 0: off)",
+    )
+    p.add_argument(
+        "--dagger-episodes",
+        type=int,
+        default=40,
+        metavar="N",
+        help="episodes per DAgger round (default 40)",
+    )
+    p.add_argument(
         "--shaping-kwargs",
         type=_json_dict,
         default=None,
@@ -1127,6 +1264,9 @@ def cmd_train(args: argparse.Namespace) -> int:
         shaping_kwargs=args.shaping_kwargs,
         preplaced=args.preplaced,
         residual=args.residual,
+        subtask=args.subtask,
+        dagger=args.dagger,
+        dagger_episodes=args.dagger_episodes,
         hyperparams_file=args.hyperparams,
         overrides=args.hp,
         torch_threads=args.torch_threads,
