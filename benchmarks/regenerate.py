@@ -19,7 +19,7 @@ It runs, with the runner's resume (a killed run continues where it stopped):
 * ``rl-v1``: the controller's row and the committed RL models (``baselines/models/``; skipped
   with a message when the ``rl`` extra is missing);
 * ``rl-v2``: the controller's rows, with its all-placed stop and without it
-  (``stop=False``), and the committed residual-PPO models (p = 2, 3);
+  (``stop=False``), and the committed residual-PPO and DAgger models (p = 2, 3);
 * ``parts-bench board`` over the records: ``leaderboard/LEADERBOARD.md`` and
   ``leaderboard/site/index.html``.
 """
@@ -88,10 +88,14 @@ RL2 = (
         estimator_kwargs=CI,
     ),
 )
-# rl-v2's learned rows: residual PPO on the controller (docs/RL.md, "rl-v2"), one model per p
+# rl-v2's learned rows: residual PPO on the controller (docs/RL.md, "rl-v2") and DAgger, one
+# model per p
 RL2_MODELS = (
     ("baselines/models/ppo-residual-p2/ppo-residual.zip", "ppo-residual-p2(opt-pf, control-input)"),
     ("baselines/models/ppo-residual-p3/ppo-residual.zip", "ppo-residual-p3(opt-pf, control-input)"),
+    # DAgger from the controller with its subtask as input, no PPO (docs/RL.md, "DAgger")
+    ("baselines/models/ppo-dagger-p2/ppo.zip", "dagger-subtask-p2(opt-pf, control-input)"),
+    ("baselines/models/ppo-dagger-p3/ppo.zip", "dagger-subtask-p3(opt-pf, control-input)"),
 )
 RL_MODELS = (
     ("baselines/models/ppo-p1/ppo.zip", "opt-pf", CI, None),
@@ -102,6 +106,13 @@ RL_MODELS = (
     ("baselines/models/rppo-p1-3m/recurrentppo.zip", "raw", {}, "recurrentppo-3m-p1(raw)"),
     ("baselines/models/ppo-p2-3m/ppo.zip", "opt-pf", CI, "ppo-3m-p2(opt-pf, control-input)"),
     ("baselines/models/rppo-p2-3m/recurrentppo.zip", "raw", {}, "recurrentppo-3m-p2(raw)"),
+    # DAgger from the controller, then PPO (docs/RL.md, "DAgger from the controller")
+    (
+        "baselines/models/ppo-dagger-p1/ppo.zip",
+        "opt-pf",
+        CI,
+        "ppo-dagger-p1(opt-pf, control-input)",
+    ),
 )
 
 
