@@ -102,7 +102,8 @@ def features(obs: dict[str, Any], task: Task) -> ObsDict:
     Returns
     -------
     dict
-        ``observation`` ``(5 + 7p,)`` (``(9 + 7p,)`` with ``controller_action``),
+        ``observation`` ``(5 + 7p,)`` (``4`` more with ``controller_action``, ``p + 6``
+        more with ``controller_subtask``),
         ``achieved_goal`` ``(2p,)``, ``desired_goal`` ``(2p,)``, float32.
     """
     p = task.n_parts

@@ -82,9 +82,10 @@ def subtask_features(controller: Any, belief: dict[str, Any], task: Any) -> NDAr
     target = controller.target
     if target is None:
         return out
+    from baselines.rl.features import _frame  # (features imports this module)
+
     t = int(target)
-    x0, y0, x1, y1 = task.workspace
-    half = max(x1 - x0, y1 - y0) / 2
+    _, half = _frame(task)
     o = np.asarray(belief["observation"], dtype=np.float64)
     part = o[4 + p + 2 * t : 4 + p + 2 * t + 2]
     goal = np.asarray(belief["desired_goal"], dtype=np.float64)[2 * t : 2 * t + 2]
@@ -149,6 +150,10 @@ class ExpertWrapper(gym.Wrapper):
     def step(self, action: Any) -> tuple[dict[str, Any], SupportsFloat, bool, bool, dict[str, Any]]:
         obs, reward, terminated, truncated, info = self.env.step(action)
         return self._label(obs), reward, terminated, truncated, info
+
+    def compute_reward(self, achieved_goal: Any, desired_goal: Any, info: Any) -> Any:
+        """The wrapped env's reward (the controller does not change it)."""
+        return self.env.compute_reward(achieved_goal, desired_goal, info)  # type: ignore[attr-defined]
 
 
 @dataclass(frozen=True)

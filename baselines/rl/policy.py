@@ -209,13 +209,11 @@ class SB3Policy:
 
     def act(self, estimate: Any, obs: dict[str, NDArray[np.float32]]) -> NDArray[np.float32]:
         """The model's action for this step, ``(4,)`` float32 in ``[-1, 1]``."""
-        a_c, sub = None, None
-        if self._controller is not None:
+        a_c = None
+        if self._controller is not None:  # it acts every step: its state follows the episode
             a = np.asarray(self._controller.act(estimate, obs), dtype=np.float32)
             a_c = a if self.residual else None
-            if self.subtask:
-                sub = self._controller
-        x = self.observation(estimate, obs, a_c, sub)
+        x = self.observation(estimate, obs, a_c, self._controller if self.subtask else None)
         if self.done_tol is not None:
             assert self._task is not None
             d = (x["achieved_goal"] - x["desired_goal"]).reshape(-1, 2)

@@ -29,6 +29,8 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
+from baselines.rl.imitation import ExpertWrapper
+
 __all__ = ["CONTROLLER_KEY", "ResidualWrapper", "check_scale", "combine"]
 
 #: The observation entry that holds the controller's action ``(4,)``.
@@ -66,8 +68,11 @@ def combine(
     return np.clip(a_c + scale * a_r, -1.0, 1.0).astype(np.float32)
 
 
-class ResidualWrapper(gym.Wrapper):
+class ResidualWrapper(ExpertWrapper):
     """The controller's action plus the policy's scaled residual (module docstring).
+
+    The controller runs as in :class:`~baselines.rl.imitation.ExpertWrapper`; this wrapper
+    adds its action to the observation and combines it with the policy's residual.
 
     Parameters
     ----------
@@ -87,38 +92,19 @@ class ResidualWrapper(gym.Wrapper):
     """
 
     def __init__(self, env: gym.Env, scale: float) -> None:
-        super().__init__(env)
-        from baselines.nav import NavigationController
-
         self.scale = check_scale(scale)
-        self.controller = NavigationController()
-        base = env.observation_space
-        if not isinstance(base, spaces.Dict) or not hasattr(env, "estimate"):
-            raise TypeError(
-                "ResidualWrapper goes directly above EstimatorWrapper (it needs its Dict "
-                f"observation and its estimate), got {type(env).__name__}"
-            )
+        super().__init__(env)
+        base = env.observation_space.spaces  # type: ignore[attr-defined]
         box = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
-        self.observation_space = spaces.Dict({**base.spaces, CONTROLLER_KEY: box})
-        self.controller_action = np.zeros(4, dtype=np.float32)
+        self.observation_space = spaces.Dict({**base, CONTROLLER_KEY: box})
 
-    def _with_action(self, obs: dict[str, Any]) -> dict[str, Any]:
-        est = self.env.estimate  # type: ignore[attr-defined]
-        self.controller_action = np.asarray(self.controller.act(est, obs), dtype=np.float32)
-        return {**obs, CONTROLLER_KEY: self.controller_action.copy()}
+    @property
+    def controller_action(self) -> NDArray[np.float32]:
+        """The controller's action for the coming step (:attr:`expert_action`)."""
+        return self.expert_action
 
-    def reset(
-        self, *, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[dict[str, Any], dict[str, Any]]:
-        obs, info = self.env.reset(seed=seed, options=options)
-        self.controller.reset(obs, self.env.unwrapped.task)  # type: ignore[attr-defined]
-        return self._with_action(obs), info
+    def _label(self, obs: dict[str, Any]) -> dict[str, Any]:
+        return {**super()._label(obs), CONTROLLER_KEY: self.expert_action.copy()}
 
     def step(self, action: Any) -> tuple[dict[str, Any], SupportsFloat, bool, bool, dict[str, Any]]:
-        a = combine(self.controller_action, action, self.scale)
-        obs, reward, terminated, truncated, info = self.env.step(a)
-        return self._with_action(obs), reward, terminated, truncated, info
-
-    def compute_reward(self, achieved_goal: Any, desired_goal: Any, info: Any) -> Any:
-        """The wrapped env's reward (the residual does not change it)."""
-        return self.env.compute_reward(achieved_goal, desired_goal, info)  # type: ignore[attr-defined]
+        return super().step(combine(self.expert_action, action, self.scale))
