@@ -82,10 +82,9 @@ def subtask_features(controller: Any, belief: dict[str, Any], task: Any) -> NDAr
     target = controller.target
     if target is None:
         return out
-    from baselines.rl.features import _frame  # (features imports this module)
-
     t = int(target)
-    _, half = _frame(task)
+    x0, y0, x1, y1 = task.workspace
+    half = max(x1 - x0, y1 - y0) / 2  # features._frame's scale (features imports this module)
     o = np.asarray(belief["observation"], dtype=np.float64)
     part = o[4 + p + 2 * t : 4 + p + 2 * t + 2]
     goal = np.asarray(belief["desired_goal"], dtype=np.float64)[2 * t : 2 * t + 2]
