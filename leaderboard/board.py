@@ -226,8 +226,14 @@ def _pick_baselines(
         if label in methods:
             out[name] = label
             continue
-        cands = sorted(lbl for lbl, spec in methods.items() if spec.get("estimator") == name)
-        out[name] = cands[0] if cands else None
+        # the analytic controller's row first (a learned policy on the same estimator is
+        # what is compared with it), then by label
+        cands = sorted(
+            (spec.get("policy", "nav") != "nav", lbl)
+            for lbl, spec in methods.items()
+            if spec.get("estimator") == name
+        )
+        out[name] = cands[0][1] if cands else None
     return out
 
 

@@ -550,3 +550,26 @@ def test_verify_passes_round_off_and_refuses_more(workspace: Path) -> None:
     for name, value in ((key, v * (1 + 1e-6)), (count, rec["metrics"][count] + 1)):
         refused = verify_records([nudged(name, value)], 1, suite_files=[suite])
         assert len(refused) == 1 and refused[0]["reason"].startswith(f"episode 0: {name}:")
+
+
+def test_a_suites_baseline_is_the_controllers_row_before_a_learned_one() -> None:
+    """rl-v2 has no ``nav(opt-pf, closed-loop)`` row; its opt-pf baseline must be the
+    controller on opt-pf, not the learned policy whose label sorts first."""
+    from leaderboard.board import _pick_baselines
+
+    nav = {"estimator": "opt-pf", "policy": "nav"}
+    learned = {"estimator": "opt-pf", "policy": "baselines/models/ppo-dagger-p2/ppo.zip"}
+    methods = {
+        "dagger-subtask-p2(opt-pf, control-input)": learned,
+        "nav-nostop(opt-pf, control-input)": nav,
+        "nav(opt-pf, control-input)": nav,
+    }
+    wanted = {"opt-pf": "nav(opt-pf, closed-loop)", "raw": "nav(raw)"}
+    assert _pick_baselines(methods, wanted) == {"opt-pf": "nav(opt-pf, control-input)", "raw": None}
+    only_learned = {"dagger-subtask-p2(opt-pf, control-input)": learned}
+    assert (
+        _pick_baselines(only_learned, wanted)["opt-pf"]
+        == "dagger-subtask-p2(opt-pf, control-input)"
+    )
+    named = {**methods, "nav(opt-pf, closed-loop)": nav}
+    assert _pick_baselines(named, wanted)["opt-pf"] == "nav(opt-pf, closed-loop)"

@@ -1,16 +1,18 @@
-"""DAgger from the controller (baselines.rl.imitation): labels, returns, the fit, runs, and
-the controller's subtask as the policy's input.
+"""DAgger from the controller (baselines.rl.imitation): labels, returns, the fit, runs, the
+controller's subtask as the policy's input, and PPO fine-tuned from a saved model.
 
 References: the labels against the residual stack's controller action with a zero residual
 (an independent path, itself checked against the harness in test_rl_residual.py); the
 returns against the closed form of a geometric sum; the fit against a constant expert; a
 run against itself from the same seed, resumed after a kill, and against a run without
 DAgger (so the comparison can fail); the subtask input in training and at evaluation
-against the subtasks of the controller's harness episode.
+against the subtasks of the controller's harness episode; a fine-tune's starting weights
+against the source model's file, and against a fresh initialisation.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 from typing import Any
@@ -23,6 +25,7 @@ pytest.importorskip("stable_baselines3")
 import gymnasium as gym
 import torch
 from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.save_util import load_from_zip_file
 
 import parts_env  # noqa: F401
@@ -255,3 +258,65 @@ def test_subtask_input_is_the_controllers_in_training_and_at_evaluation() -> Non
     assert res2.outcome == "success" and model.k == len(rec.actions)
     with pytest.raises(ValueError, match="--subtask"):
         TrainConfig(subtask=True, residual=0.3)
+
+
+class _StartWeights(BaseCallback):
+    """Keeps the policy's weights as PPO starts learning."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.weights: dict[str, torch.Tensor] = {}
+
+    def _on_training_start(self) -> None:
+        self.weights = {k: v.clone() for k, v in self.model.policy.state_dict().items()}
+
+    def _on_step(self) -> bool:
+        return True
+
+
+def test_fine_tune_starts_from_the_source_model(tmp_path: Path) -> None:
+    source = train(out=tmp_path / "src", **{**RUN, "steps": 0, "checkpoint_freq": 0})
+    policy_kwargs = {"net_arch": [32, 32], "log_std_init": -1.5}
+    tune = {
+        **RUN,
+        "dagger": 0,
+        "init_from": str(source),
+        "overrides": {**RUN["overrides"], "policy_kwargs": policy_kwargs},
+    }
+    keep = _StartWeights()
+    tuned = train(out=tmp_path / "ft", callbacks=[keep], **tune)
+    want = _policy(source)
+    assert keep.weights.keys() == want.keys()
+    for k in want:  # the source's weights, bar the log-std, which is the run's log_std_init
+        if k == "log_std":
+            assert torch.equal(keep.weights[k], torch.full_like(want[k], -1.5))
+            assert torch.equal(want[k], torch.full_like(want[k], -0.5))
+        else:
+            assert torch.equal(keep.weights[k], want[k]), k
+    meta = json.loads(tuned.with_suffix(".json").read_text())
+    assert meta["init_from"]["sha256"] == hashlib.sha256(source.read_bytes()).hexdigest()
+    assert meta["init_from"]["steps"] == 0 and meta["init_from"]["dagger_steps"] > 0
+    # resumed after a kill at 500 steps: the unbroken run's weights
+    out = tmp_path / "short"
+    train(out=out, **{**tune, "steps": 500})
+    assert _same(_policy(train(out=out, resume=True, **tune)), _policy(tuned))
+    # from a fresh initialisation the weights differ: the comparison can fail
+    fresh = train(out=tmp_path / "fresh", **{**tune, "init_from": None, "checkpoint_freq": 0})
+    assert not _same(_policy(fresh), _policy(tuned))
+
+
+def test_bad_fine_tune_settings_are_refused(tmp_path: Path) -> None:
+    source = train(out=tmp_path / "src", **{**RUN, "steps": 0, "checkpoint_freq": 0})
+    with pytest.raises(ValueError, match="not a file"):
+        TrainConfig(init_from=str(tmp_path / "missing.zip"))
+    with pytest.raises(ValueError, match="run the DAgger alone"):
+        TrainConfig(init_from=str(source), dagger=2)
+    with pytest.raises(ValueError, match="--recurrent"):
+        TrainConfig(init_from=str(source), recurrent=True)
+    other = {**RUN, "dagger": 0, "n_parts": 2, "init_from": str(source), "checkpoint_freq": 0}
+    with pytest.raises(ValueError, match="observation_space"):
+        train(out=tmp_path / "p2", **other)
+    wider = {**RUN["overrides"], "policy_kwargs": {"net_arch": [16, 16]}}
+    with pytest.raises(ValueError, match="net_arch"):
+        train(out=tmp_path / "w", **{**RUN, "dagger": 0, "init_from": str(source),
+                                      "checkpoint_freq": 0, "overrides": wider})  # fmt: skip

@@ -412,6 +412,12 @@ class TrainConfig:
         ``> 0``: before PPO, that many rounds of DAgger from the analytic controller (round 0
         the controller drives, then the policy; :mod:`baselines.rl.imitation`), each of
         ``dagger_episodes`` episodes; 0: off. PPO without ``recurrent`` or ``residual``.
+    init_from
+        A saved feed-forward PPO model (``.zip``, e.g. a ``dagger`` run with ``steps=0``):
+        PPO starts from its policy and value weights instead of a fresh initialisation,
+        except the action log-std, which is the hyperparameters' ``log_std_init`` (a
+        fine-tune sets its own exploration). Its observation and action spaces must be this
+        run's. Not with ``dagger`` (run the DAgger first, then fine-tune from its model).
     hyperparams_file, overrides
         The rl-zoo3 file (default :data:`DEFAULT_HYPERPARAMS_FILE`) and replacements.
     torch_threads, cpu_budget_s, progress, verbose
@@ -454,6 +460,7 @@ class TrainConfig:
     subtask: bool = False
     dagger: int = 0
     dagger_episodes: int = 40
+    init_from: str | Path | None = None
     hyperparams_file: str | Path | None = None
     overrides: dict[str, Any] | None = None
     torch_threads: int = 1
@@ -486,6 +493,8 @@ class TrainConfig:
                 )
         if self.dagger:
             self._check_dagger()
+        if self.init_from is not None:
+            self._check_init_from()
         if self.subtask and (self.algo != "ppo" or self.recurrent or self.residual):
             raise ValueError(
                 "--subtask feeds the controller's subtask to a feed-forward PPO policy: it "
@@ -518,6 +527,23 @@ class TrainConfig:
             raise ValueError(
                 "--dagger warm-starts a feed-forward PPO policy: it needs --algo ppo without "
                 "--recurrent and without --residual"
+            )
+
+    def _check_init_from(self) -> None:
+        if self.algo != "ppo" or self.recurrent or self.residual or self.her:
+            raise ValueError(
+                "--init-from fine-tunes a feed-forward PPO policy: it needs --algo ppo without "
+                "--recurrent and without --residual"
+            )
+        if self.dagger:
+            raise ValueError(
+                "--init-from and --dagger both set the starting weights: run the DAgger alone "
+                "(--dagger ROUNDS --steps 0), then fine-tune from its model with --init-from"
+            )
+        if not Path(self.init_from).is_file():  # type: ignore[arg-type]
+            raise ValueError(
+                f"--init-from needs a saved PPO model file (DIR/ppo.zip), got {self.init_from!r}, "
+                "which is not a file"
             )
 
     @property
@@ -761,6 +787,8 @@ def _sidecar(
             "cpu_time_s": round(sum(float(r["cpu_time_s"]) for r in clock.dagger), 1),
             "log": list(clock.dagger),
         }
+    if cfg.init_from is not None:
+        meta["init_from"] = _init_from_record(cfg)
     if clock.resumed_from:
         # CPU and wall time count the segments up to each checkpoint resumed from, not the
         # work a killed process did after its last checkpoint (the resumed run redid it)
@@ -801,6 +829,7 @@ _IDENTITY_OPTIONS: dict[str, str] = {
     "residual": "--residual",
     "dagger": "--dagger / --dagger-episodes",
     "subtask": "--subtask",
+    "init_from": "--init-from",
     "policy": "--hyperparams",
     "hyperparams": "--hyperparams / --hp",
     "eval_freq": "--eval-freq",
@@ -839,6 +868,8 @@ def _identity(cfg: TrainConfig, st: _Settings) -> dict[str, Any]:
         ident["dagger"] = [cfg.dagger, cfg.dagger_episodes]
     if cfg.subtask:
         ident["subtask"] = True
+    if cfg.init_from is not None:
+        ident["init_from"] = _file_sha256(cfg.init_from)
     out: dict[str, Any] = json.loads(json.dumps(ident, sort_keys=True, default=str))
     return out
 
@@ -937,6 +968,54 @@ def _dagger(cfg: TrainConfig, st: _Settings, model: Any) -> list[dict[str, Any]]
     return [dataclasses.asdict(r) for r in rounds]
 
 
+def _file_sha256(path: str | Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def _init_from(cfg: TrainConfig, model: Any) -> None:
+    """Load the policy and value weights of ``cfg.init_from`` into ``model`` (all but the
+    action log-std, which keeps ``model``'s ``log_std_init``)."""
+    from stable_baselines3 import PPO
+
+    source = PPO.load(str(cfg.init_from), device="cpu")
+    for what in ("observation_space", "action_space"):
+        ours, theirs = getattr(model, what), getattr(source, what)
+        if ours != theirs:
+            raise ValueError(
+                f"--init-from {cfg.init_from}: its {what} is {theirs}, this run's is {ours}; "
+                "train with the source model's task, estimator and --subtask setting"
+            )
+    state = source.policy.state_dict()
+    own = model.policy.state_dict()
+    if set(state) != set(own) or any(state[k].shape != own[k].shape for k in own):
+        shapes = {k: tuple(v.shape) for k, v in state.items()}
+        raise ValueError(
+            f"--init-from {cfg.init_from}: its network {shapes} is not this run's "
+            f"{ {k: tuple(v.shape) for k, v in own.items()} }; pass the source's net_arch in "
+            "--hp policy_kwargs"
+        )
+    if "log_std" in own:
+        state["log_std"] = own["log_std"].clone()
+    model.policy.load_state_dict(state)
+
+
+def _init_from_record(cfg: TrainConfig) -> dict[str, Any]:
+    """The sidecar's record of the starting model: its path, SHA-256, and its own sidecar's
+    steps and CPU time (so a fine-tune's total cost can be read off)."""
+    path = Path(cfg.init_from)  # type: ignore[arg-type]
+    rec: dict[str, Any] = {"path": str(cfg.init_from), "sha256": _file_sha256(path)}
+    side = path.with_suffix(".json")
+    if side.is_file():
+        src = json.loads(side.read_text())
+        rec["steps"] = src.get("steps")
+        rec["cpu_time_s"] = src.get("cpu_time_s")
+        if "dagger" in src:
+            rec["dagger_steps"] = src["dagger"].get("steps")
+    return rec
+
+
 def _learn(
     cfg: TrainConfig,
     st: _Settings,
@@ -961,6 +1040,8 @@ def _learn(
         clock.dagger = list(meta.get("dagger", []))
     elif cfg.dagger:
         clock.dagger = _dagger(cfg, st, objects["model"])
+    elif cfg.init_from is not None:
+        _init_from(cfg, objects["model"])
     done = int(resume[1]["steps"]) if resume is not None else 0
     callbacks = _callbacks(
         cfg, st, objects["eval_env"], out_dir, clock.cpu0 - clock.cpu_before, initial=done
@@ -1192,6 +1273,13 @@ def _add_reward_arguments(p: argparse.ArgumentParser) -> None:
         help="episodes per DAgger round (default 40)",
     )
     p.add_argument(
+        "--init-from",
+        default=None,
+        metavar="MODEL.zip",
+        help="fine-tune: PPO starts from this saved PPO model's weights (e.g. a --dagger "
+        "--steps 0 run), its action log-std reset to the hyperparameters' log_std_init",
+    )
+    p.add_argument(
         "--shaping-kwargs",
         type=_json_dict,
         default=None,
@@ -1267,6 +1355,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         subtask=args.subtask,
         dagger=args.dagger,
         dagger_episodes=args.dagger_episodes,
+        init_from=args.init_from,
         hyperparams_file=args.hyperparams,
         overrides=args.hp,
         torch_threads=args.torch_threads,
