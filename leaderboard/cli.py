@@ -227,8 +227,24 @@ def _add_run(sub: Any) -> None:
         help="root entropy of the test split (or $PARTS_BENCH_TEST_ENTROPY); never stored",
     )
     p.add_argument("--retry-errors", action="store_true", help="rerun error/timeout records")
+    p.add_argument(
+        "--cell",
+        action="append",
+        type=_cell_value,
+        default=None,
+        metavar="KEY=VALUE",
+        help="only the episodes of the cells with this value (repeatable), e.g. n_parts=2 "
+        "for a policy trained for two parts",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_run)
+
+
+def _cell_value(text: str) -> tuple[str, str]:
+    key, sep, value = text.partition("=")
+    if not sep or not key or not value:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE (e.g. n_parts=2), got {text!r}")
+    return key, value
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
@@ -243,6 +259,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         workers=args.workers,
         retry_errors=args.retry_errors,
         progress=not args.no_progress,
+        cells=dict(args.cell or []),
     )
     methods = [_method(args)]
     fn = "leaderboard.evaluate:evaluate_episode"

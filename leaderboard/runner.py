@@ -407,8 +407,10 @@ def _plan(
     entropy: int | str | None,
     *,
     retry_errors: bool,
+    cells: Mapping[str, Any] | None = None,
 ) -> _Plan:
-    """List the run's pairs and leave out those already recorded in ``out_dir``.
+    """List the run's pairs (in ``cells`` only, if given) and leave out those already
+    recorded in ``out_dir``.
 
     Returns
     -------
@@ -421,6 +423,8 @@ def _plan(
         ``checked`` (:func:`_check_existing`).
     """
     tasks = suite.tasks(methods, split, entropy)
+    if cells:
+        tasks = _in_cells(tasks, cells, suite.run_name)
     path = records_path(out_dir, suite.run_name, split)
     existing = read_records(path).records if path.exists() else []
     _check_existing(existing, suite, checked, path)
@@ -447,6 +451,23 @@ def _plan(
         {label: method_kwargs(m, e) for label, (m, e) in firsts.items()},
         {label: plugin_code_sha256(m) for label, (m, _) in firsts.items()},
     )
+
+
+def _in_cells(
+    tasks: list[tuple[MethodSpec, EpisodeSpec]], cells: Mapping[str, Any], suite: str
+) -> list[tuple[MethodSpec, EpisodeSpec]]:
+    """The pairs whose episode's cell has every value of ``cells`` (compared as text)."""
+    keys = sorted({k for _, e in tasks for k in e.cell})
+    for key, value in cells.items():
+        if key not in keys:
+            raise ValueError(f"cells: {suite}'s cells have no key {key!r}; its keys are {keys}")
+        have = sorted({str(e.cell[key]) for _, e in tasks})
+        if str(value) not in have:
+            raise ValueError(
+                f"cells: no episode of {suite} has {key}={value!r}; its values are {have}"
+            )
+    want = {k: str(v) for k, v in cells.items()}
+    return [(m, e) for m, e in tasks if all(str(e.cell[k]) == v for k, v in want.items())]
 
 
 class _Recorder:
@@ -616,6 +637,7 @@ def run_suite(
     start_method: str = "spawn",
     fsync: bool = True,
     kill_grace_s: float = GRACE_S,
+    cells: Mapping[str, Any] | None = None,
 ) -> RunSummary:
     """Run every method on every episode of a suite and append one record per pair.
 
@@ -648,6 +670,10 @@ def run_suite(
         Run again pairs whose latest record is an ``error`` or ``timeout``.
     progress, fsync : bool
         Show a tqdm bar (episodes done, ETA) on stderr; ``fsync`` after each record.
+    cells : mapping, optional
+        Only the episodes whose cell has these values, e.g. ``{"n_parts": 2}`` for a policy
+        trained for two parts (values compare as text, so ``"2"`` matches ``2``). The
+        records are the full run's: a later run without ``cells`` adds the other cells.
 
     Returns
     -------
@@ -657,13 +683,16 @@ def run_suite(
     ------
     ValueError
         Duplicate labels, records in ``out_dir`` that belong to another suite or another
-        method of the same label, or a third-party spec that cannot be imported.
+        method of the same label, a third-party spec that cannot be imported, or ``cells``
+        naming a key the suite's cells lack or a value none of them has.
     RuntimeError
         If the worker pool breaks (a worker died); rerun to resume.
     """
     t_start = time.perf_counter()
     suite, methods, checked = _prepare(suite, methods, quick=quick, workers=workers)
-    plan = _plan(suite, methods, checked, out_dir, split, entropy, retry_errors=retry_errors)
+    plan = _plan(
+        suite, methods, checked, out_dir, split, entropy, retry_errors=retry_errors, cells=cells
+    )
     record = _Recorder(plan, f"{suite.run_name}/{split}", progress=progress, fsync=fsync)
     _execute(
         plan,

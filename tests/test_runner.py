@@ -748,3 +748,45 @@ def test_workers_die_with_a_killed_parent(tmp_path: Path) -> None:
     while time.monotonic() < deadline and any(_alive(w) for w in workers):
         time.sleep(0.1)
     assert not any(_alive(w) for w in workers)
+
+
+def test_a_run_restricted_to_cells_writes_the_full_runs_records_there(tmp_path: Path) -> None:
+    """``cells`` (``parts-bench run --cell KEY=VALUE``) runs only those cells' episodes, and
+    its records are the full run's records of them (a later full run adds the rest)."""
+    suite = _toy_suite(tmp_path)
+    full = run_suite(str(suite), METHODS, toy_episode, out_dir=tmp_path / "full", progress=False)
+    part = run_suite(
+        str(suite), METHODS, toy_episode, out_dir=tmp_path / "part", progress=False,
+        cells={"difficulty": "hard", "noise": "high"},
+    )  # fmt: skip
+    assert (part.total, part.ok) == (2 * 3, 6)  # one cell, no reference (its noise is none)
+    recs = read_records(part.path).records
+    assert {(r["episode"]["cell"]["difficulty"], r["episode"]["cell"]["noise"]) for r in recs} == {
+        ("hard", "high")
+    }
+    mine = set(_canon(part.path))
+    assert mine < set(_canon(full.path))
+    # the reference episodes of a difficulty (noise "none") are a cell of their own
+    ref = run_suite(
+        str(suite), METHODS, toy_episode, out_dir=tmp_path / "ref", progress=False,
+        cells={"noise": "none"},
+    )  # fmt: skip
+    assert ref.ok == 6 and all(r["episode"]["reference"] for r in read_records(ref.path))
+    rest = run_suite(str(suite), METHODS, toy_episode, out_dir=tmp_path / "part", progress=False)
+    assert (rest.skipped, rest.ok) == (6, 24)
+    assert _canon(rest.path) == _canon(full.path)
+    with pytest.raises(ValueError, match=r"have no key 'parts'; its keys are \["):
+        run_suite(str(suite), METHODS, toy_episode, out_dir=tmp_path / "x", cells={"parts": 2})
+    with pytest.raises(ValueError, match=r"no episode of toy-v1 has noise='loud'"):
+        run_suite(str(suite), METHODS, toy_episode, out_dir=tmp_path / "x", cells={"noise": "loud"})
+    assert run_suite(
+        str(suite), METHODS, toy_episode, out_dir=tmp_path / "n", progress=False,
+        cells={"n_parts": 3},  # an int matches the cell's value as text
+    ).ok == 30  # fmt: skip
+    import argparse
+
+    from leaderboard.cli import _cell_value
+
+    assert _cell_value("n_parts=2") == ("n_parts", "2")
+    with pytest.raises(argparse.ArgumentTypeError, match=r"expected KEY=VALUE .* got 'n_parts'"):
+        _cell_value("n_parts")
