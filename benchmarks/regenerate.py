@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import json
 import os
 import shutil
 import sys
@@ -129,16 +130,22 @@ def _rl_methods() -> tuple[MethodSpec, ...]:
     return tuple(out)
 
 
-def _rl2_methods() -> tuple[MethodSpec, ...]:
+def _rl2_learned() -> list[tuple[MethodSpec, int]]:
+    """rl-v2's learned rows, each with the p it was trained for (its sidecar's): a model
+    runs on its own cell only (``run_suite(cells=...)``)."""
     if importlib.util.find_spec("stable_baselines3") is None:
         print("regenerate: rl-v2 without its RL rows (install the rl extra)", file=sys.stderr)
-        return RL2
-    learned = [
-        MethodSpec(policy=policy, estimator="opt-pf", estimator_kwargs=CI, name=name)
-        for policy, name in RL2_MODELS
-        if (ROOT / policy).is_file()
-    ]
-    return (*RL2, *learned)
+        return []
+    out = []
+    for policy, name in RL2_MODELS:
+        path = ROOT / policy
+        if not path.is_file():
+            print(f"regenerate: rl-v2 without {policy} (not trained here)", file=sys.stderr)
+            continue
+        p = int(json.loads(path.with_suffix(".json").read_text())["env_kwargs"]["n_parts"])
+        spec = MethodSpec(policy=policy, estimator="opt-pf", estimator_kwargs=CI, name=name)
+        out.append((spec, p))
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -179,7 +186,7 @@ def main(argv: list[str] | None = None) -> int:
         "robust": ("robust-v3", lambda: ROBUST),
         "loop": ("loop-v2", lambda: LOOP),
         "rl": ("rl-v1", _rl_methods),
-        "rl2": ("rl-v2", _rl2_methods),
+        "rl2": ("rl-v2", lambda: RL2),
     }
     for key, (suite, methods) in runs.items():
         if key not in want:
@@ -187,6 +194,11 @@ def main(argv: list[str] | None = None) -> int:
         ms = methods()
         s = run_suite(suite, ms, fn, out_dir=RESULTS, workers=args.workers)
         print(f"regenerate: {suite}: {s.ok} ok, {s.error} error, {s.timeout} timeout")
+    if "rl2" in want:
+        for spec, p in _rl2_learned():
+            cells = {"n_parts": p}
+            s = run_suite("rl-v2", [spec], fn, out_dir=RESULTS, workers=args.workers, cells=cells)
+            print(f"regenerate: rl-v2 {spec.label} (p = {p}): {s.ok} ok, {s.error} error")
     if "board" in want:
         figures = sorted((RESULTS / "figures").glob("fig*.png"))
         write_board(
