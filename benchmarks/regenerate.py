@@ -97,6 +97,10 @@ RL2_MODELS = (
     # DAgger from the controller with its subtask as input, no PPO (docs/RL.md, "DAgger")
     ("baselines/models/ppo-dagger-p2/ppo.zip", "dagger-subtask-p2(opt-pf, control-input)"),
     ("baselines/models/ppo-dagger-p3/ppo.zip", "dagger-subtask-p3(opt-pf, control-input)"),
+    ("baselines/models/ppo-dagger12-p3/ppo.zip", "dagger12-subtask-p3(opt-pf, control-input)"),
+    ("baselines/models/ppo-dagger-p6/ppo.zip", "dagger-subtask-p6(opt-pf, control-input)"),
+    # PPO fine-tuned from the p = 2 DAgger model (--init-from; docs/RL.md, "Fine-tuning")
+    ("baselines/models/ppo-finetune-p2/ppo.zip", "ppo-finetune-p2(opt-pf, control-input)"),
 )
 RL_MODELS = (
     ("baselines/models/ppo-p1/ppo.zip", "opt-pf", CI, None),
