@@ -405,7 +405,6 @@ def _plan(
     out_dir: str | os.PathLike[str],
     split: str,
     entropy: int | str | None,
-    *,
     retry_errors: bool,
     cells: Mapping[str, Any] | None = None,
 ) -> _Plan:
@@ -671,9 +670,8 @@ def run_suite(
     progress, fsync : bool
         Show a tqdm bar (episodes done, ETA) on stderr; ``fsync`` after each record.
     cells : mapping, optional
-        Only the episodes whose cell has these values, e.g. ``{"n_parts": 2}`` for a policy
-        trained for two parts (values compare as text, so ``"2"`` matches ``2``). The
-        records are the full run's: a later run without ``cells`` adds the other cells.
+        Only the episodes whose cell has these values (compared as text), e.g.
+        ``{"n_parts": 2}``; their records are the full run's.
 
     Returns
     -------
@@ -682,17 +680,15 @@ def run_suite(
     Raises
     ------
     ValueError
-        Duplicate labels, records in ``out_dir`` that belong to another suite or another
-        method of the same label, a third-party spec that cannot be imported, or ``cells``
-        naming a key the suite's cells lack or a value none of them has.
+        Duplicate labels, records in ``out_dir`` of another suite or another method of the
+        same label, a third-party spec that cannot be imported, or a ``cells`` key or value
+        that no cell has.
     RuntimeError
         If the worker pool breaks (a worker died); rerun to resume.
     """
     t_start = time.perf_counter()
     suite, methods, checked = _prepare(suite, methods, quick=quick, workers=workers)
-    plan = _plan(
-        suite, methods, checked, out_dir, split, entropy, retry_errors=retry_errors, cells=cells
-    )
+    plan = _plan(suite, methods, checked, out_dir, split, entropy, retry_errors, cells)
     record = _Recorder(plan, f"{suite.run_name}/{split}", progress=progress, fsync=fsync)
     _execute(
         plan,
