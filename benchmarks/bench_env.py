@@ -4,6 +4,7 @@ Usage::
 
     python benchmarks/bench_env.py [--steps N] [--repeats R] [--parts P]
     python benchmarks/bench_env.py --overlap [--substeps 20 40 60 80 100]
+    python benchmarks/bench_env.py [--overlap --substeps 100] --substep-travel 0.012
 
 The first form prints env steps/s (unwrapped env; random actions, a straight-line drive and,
 at p = 6, the replayed actions of the analytic controller;
@@ -30,6 +31,7 @@ from collections.abc import Callable
 import numpy as np
 import pymunk
 
+import parts_env.physics as physics_module
 from parts_env.env import PartsRearrangeEnv
 from parts_env.physics import PhysicsParams, World, _cp_step, max_interpenetration
 from parts_env.task import Task, make_task
@@ -276,7 +278,18 @@ def main() -> None:
     ap.add_argument("--overlap", action="store_true", help="run the substep study instead")
     ap.add_argument("--substeps", type=int, nargs="+", default=[20, 40, 60, 80, 100])
     ap.add_argument("--seeds", type=int, default=3, help="noise seeds per scenario (--overlap)")
+    ap.add_argument(
+        "--substep-travel",
+        type=float,
+        default=None,
+        help="a study of the v2 substep count: run with this largest closing motion per "
+        "substep instead of physics.SUBSTEP_TRAVEL (changes the dynamics; measurement only)",
+    )
     args = ap.parse_args()
+    if args.substep_travel is not None:
+        if not args.substep_travel > 0:
+            ap.error(f"--substep-travel must be > 0, got {args.substep_travel}")
+        physics_module.SUBSTEP_TRAVEL = args.substep_travel
     if args.overlap:
         overlap_study(args.substeps, 400, args.seeds)
     else:
