@@ -316,6 +316,11 @@ def test_bad_fine_tune_settings_are_refused(tmp_path: Path) -> None:
     other = {**RUN, "dagger": 0, "n_parts": 2, "init_from": str(source), "checkpoint_freq": 0}
     with pytest.raises(ValueError, match="observation_space"):
         train(out=tmp_path / "p2", **other)
+    junk = tmp_path / "junk.zip"
+    junk.write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="cannot be loaded as a PPO model"):
+        train(out=tmp_path / "j", **{**RUN, "dagger": 0, "init_from": str(junk),
+                                      "checkpoint_freq": 0})  # fmt: skip
     wider = {**RUN["overrides"], "policy_kwargs": {"net_arch": [16, 16]}}
     with pytest.raises(ValueError, match="net_arch"):
         train(out=tmp_path / "w", **{**RUN, "dagger": 0, "init_from": str(source),

@@ -979,7 +979,13 @@ def _init_from(cfg: TrainConfig, model: Any) -> None:
     action log-std, which keeps ``model``'s ``log_std_init``)."""
     from stable_baselines3 import PPO
 
-    source = PPO.load(str(cfg.init_from), device="cpu")
+    try:
+        source = PPO.load(str(cfg.init_from), device="cpu")
+    except Exception as exc:  # a zip of another algorithm, or not a model at all
+        raise ValueError(
+            f"--init-from {cfg.init_from}: cannot be loaded as a PPO model "
+            f"({type(exc).__name__}: {exc}); pass a feed-forward PPO model (DIR/ppo.zip)"
+        ) from exc
     for what in ("observation_space", "action_space"):
         ours, theirs = getattr(model, what), getattr(source, what)
         if ours != theirs:
