@@ -43,6 +43,7 @@ from leaderboard.outcome import (
     OUTCOMES,
     outcome_counts,
     share_columns,
+    truncation_dominated,
 )
 from leaderboard.records import identity, identity_label, latest_records
 
@@ -618,14 +619,20 @@ def metric_table(board: Board, suite: str, metric: str) -> tuple[list[str], list
         if blabel is None:
             continue
         head += [f"Δ mean vs {blabel}", f"P(better than {blabel})"]
+    capped = {
+        (e["split"], e["cell"], e["label"])
+        for e in board.outcomes
+        if e["suite"] == suite and truncation_dominated(e)
+    }
     body = []
     for r in board.rows:
         if r.suite != suite or r.metric != metric:
             continue
+        mark = " †" if (r.split, r.cell, r.label) in capped else ""
         cells = [
             r.cell,
             "ref" if r.oracle else ("–" if r.rank is None else str(r.rank)),
-            _label(r),
+            _label(r) + mark,
             r.split,
             str(r.n),
             str(r.failures),
@@ -673,6 +680,14 @@ OUTCOME_NOTE = (
     "came first). Records without an `outcome` field are read from `success` and "
     "`policy_done`. `failed` counts error/timeout records, which are not in the shares. "
     "† marks cells where truncated episodes are more than half."
+)
+
+
+#: Explanation above a suite's metric tables when a row is marked.
+CAPPED_NOTE = (
+    "† after a method: more than half of its episodes in that cell ran to the step limit, so "
+    "its metrics there are mostly the limit's (a policy that moves little has a short path "
+    "and few collisions); read them with its success and the outcome shares."
 )
 
 
@@ -743,7 +758,10 @@ def render_markdown(board: Board) -> str:
         if bl:
             out.append("Baselines: " + ", ".join(f"{k} = `{v}`" for k, v in bl.items()) + ".")
             out.append("")
-        for metric, direction, head, body in metric_tables(board, suite):
+        tables = list(metric_tables(board, suite))
+        if any(row[2].endswith(" †") for *_, body in tables for row in body):
+            out += [CAPPED_NOTE, ""]
+        for metric, direction, head, body in tables:
             out += [f"### {metric} ({direction} is better)", "", _md_table(head, body), ""]
         refs = [r for r in board.references if r["suite"] == suite]
         if refs:

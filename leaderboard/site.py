@@ -35,6 +35,7 @@ import numpy as np
 
 from leaderboard import stats
 from leaderboard.board import (
+    CAPPED_NOTE,
     OUTCOME_NOTE,
     Board,
     Row,
@@ -467,7 +468,10 @@ def _cell_filter(cells: Sequence[str]) -> str:
 
 def _metric_tables(board: Board, suite: str) -> list[str]:
     parts = []
-    for metric, direction, head, body in metric_tables(board, suite):
+    tables = list(metric_tables(board, suite))
+    if any(row[2].endswith(" †") for *_, body in tables for row in body):
+        parts.append(f'<p class="desc">{_e(CAPPED_NOTE)}</p>')
+    for metric, direction, head, body in tables:
         refs = {i for i, row in enumerate(body) if row[1] == "ref"}
         parts.append(
             f'<h4 id="{_slug(suite)}-{_e(metric)}">{_e(metric)} ({direction} is better)</h4>'

@@ -287,3 +287,24 @@ def test_board_outcome_shares_per_cell() -> None:
         "<td>25 % (1/4)</td><td>0 % (0/4)</td><td>25 % (1/4)</td><td>1</td>" in page
     )
     assert "<td>75 % (3/4)</td>" in page and "<td>75 % (3/4) †</td>" in page
+
+
+def test_metric_rows_of_truncation_dominated_cells_are_marked() -> None:
+    """A method whose episodes in a cell mostly ran to the step limit has its metric rows
+    there marked († after the label, and the note above the tables), on the board and the
+    site; its rows in the other cells are not."""
+    board = build_board(board_records(), n_boot=200)
+    md = render_markdown(board)
+    rows = [line for line in md.splitlines() if line.startswith("| noise=")]
+    dry = [r for r in rows if "| dev |" in r and " [" in r]  # metric rows (CIs)
+    high = [r for r in dry if r.startswith("| noise=high |")]
+    low = [r for r in dry if r.startswith("| noise=low |")]
+    assert high and all(("nav(raw) †" in r) or ("nav(kalman) †" in r) for r in high)
+    assert low and not any("†" in r for r in low)
+    assert "† after a method: more than half of its episodes" in md
+    page = render_site(board)
+    assert "nav(raw) †" in page and "† after a method: more than half" in page
+    # without a dominated cell there is neither a mark nor the note
+    calm = [r for r in board_records() if r["episode"]["cell"]["noise"] == "low"]
+    md_low = render_markdown(build_board(calm, n_boot=200))
+    assert "† after a method" not in md_low
