@@ -115,6 +115,32 @@ def test_shaping_is_potential_difference() -> None:
     assert math.isfinite(phi0) and phi0 < 0
 
 
+def test_path_cost_charges_the_commanded_step_length() -> None:
+    """``path_cost`` lowers each step's reward by ``path_cost · τ ||u_xy||`` exactly: a
+    full-speed translation costs ``path_cost · step_length``, a pure turn nothing."""
+
+    def rewards(path_cost: float, action: np.ndarray) -> list[float]:
+        base = EstimatorWrapper(gym.make("PartsRearrange-v2", n_parts=1, noise="medium"), "raw")
+        env = ShapingWrapper(base, gamma=0.99, path_cost=path_cost)
+        env.reset(seed=3)
+        return [float(env.step(action)[1]) for _ in range(5)]
+
+    from parts_env.task import make_task
+
+    task = make_task(n_parts=1, noise="medium")
+    diag = np.array([0.6, 0.8, 0.0, -1.0], dtype=np.float32)  # |(vx, vy)| = 1: full speed
+    cost = np.subtract(rewards(0.0, diag), rewards(2.0, diag))
+    assert cost == pytest.approx([2.0 * task.tau * task.max_speed] * 5, rel=1e-6)
+    turn = np.array([0.0, 0.0, 1.0, -1.0], dtype=np.float32)
+    assert rewards(2.0, turn) == rewards(0.0, turn)
+    with pytest.raises(ValueError, match="path_cost must be a finite number >= 0"):
+        ShapingWrapper(gym.make("PartsRearrange-v2", n_parts=1), path_cost=-1.0)
+    from baselines.rl.train import TrainConfig
+
+    with pytest.raises(ValueError, match="drop path_cost or --residual"):
+        TrainConfig(residual=0.3, shaping="potential", shaping_kwargs={"path_cost": 1.0})
+
+
 def test_rl_suite_loads() -> None:
     from leaderboard.suites import load_suite
 

@@ -35,6 +35,7 @@ from baselines.rl.imitation import SUBTASK_KEY
 from baselines.rl.residual import CONTROLLER_KEY
 from estimators.wrapper import belief_observation
 from parts_env.geometry import goal_distances
+from parts_env.spaces import action_velocity
 from parts_env.task import Task
 
 __all__ = [
@@ -237,7 +238,8 @@ def potential(
 
 
 class ShapingWrapper(gym.Wrapper):
-    """Training reward ``env_weight · r + scale · (γ Φ(s') − Φ(s)) + success_bonus · [term]``.
+    """Training reward ``env_weight · r + scale · (γ Φ(s') − Φ(s)) + success_bonus · [term]
+    − path_cost · τ ||u_xy||``.
 
     Wrap the *belief* env (below :class:`FeatureWrapper`): ``Φ`` reads the belief dict
     (:func:`potential`). ``Φ`` of a terminal state is 0 (Ng et al.'s condition for an
@@ -246,6 +248,9 @@ class ShapingWrapper(gym.Wrapper):
     ``env_weight`` down-weights the env's dense reward (``−mean distance`` per step): at
     full weight it dwarfs the shaping term and the value function's error swamps the
     advantage of approaching the part (measured: no learning in 150k steps; docs/RL.md).
+    ``path_cost`` charges the commanded step length ``τ ||u_xy||`` (workspace units, from
+    the action this wrapper is given: not for a residual policy, whose action is not the
+    command); the benchmark's ``dry`` is the path the robot truly drives.
     """
 
     def __init__(
@@ -255,11 +260,15 @@ class ShapingWrapper(gym.Wrapper):
         scale: float = 1.0,
         env_weight: float = 1.0,
         success_bonus: float = 0.0,
+        path_cost: float = 0.0,
         **potential_kwargs: float,
     ) -> None:
         super().__init__(env)
         if not 0.0 < gamma <= 1.0:
             raise ValueError(f"gamma must lie in (0, 1], got {gamma!r}")
+        if not (math.isfinite(path_cost) and path_cost >= 0.0):
+            raise ValueError(f"path_cost must be a finite number >= 0, got {path_cost!r}")
+        self.path_cost = float(path_cost)
         self.gamma = float(gamma)
         self.scale = float(scale)
         self.env_weight = float(env_weight)
@@ -286,6 +295,10 @@ class ShapingWrapper(gym.Wrapper):
         info = dict(info)
         info["shaping"] = shaping
         total = self.env_weight * float(reward) + shaping
+        if self.path_cost:
+            task = self.env.unwrapped.task  # type: ignore[attr-defined]
+            u = action_velocity(action, task)
+            total -= self.path_cost * task.tau * math.hypot(float(u[0]), float(u[1]))
         if terminated:
             total += self.success_bonus
         return obs, total, terminated, truncated, info

@@ -486,6 +486,11 @@ class TrainConfig:
             from baselines.rl.residual import check_scale
 
             check_scale(self.residual)
+            if (self.shaping_kwargs or {}).get("path_cost"):
+                raise ValueError(
+                    "shaping path_cost charges the command the policy gives, and a residual "
+                    "policy's action is not the command; drop path_cost or --residual"
+                )
             if self.her:
                 raise ValueError(
                     "--residual cannot be used with --her (a relabelled goal would not be the "
@@ -1291,8 +1296,8 @@ def _add_reward_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         metavar="JSON",
         help="ShapingWrapper/potential kwargs (default "
-        '{"scale": 1, "env_weight": 0.01, "success_bonus": 10}; also w_goal, w_bearing, '
-        "grasp_bonus)",
+        '{"scale": 1, "env_weight": 0.01, "success_bonus": 10}; also path_cost, w_goal, '
+        "w_bearing, grasp_bonus)",
     )
 
 
