@@ -691,6 +691,12 @@ CAPPED_NOTE = (
 )
 
 
+def has_capped_rows(tables: Sequence[tuple[str, str, list[str], list[list[str]]]]) -> bool:
+    """Whether any row of :func:`metric_tables`' tables is marked † (its label column), so
+    that :data:`CAPPED_NOTE` belongs above them (``LEADERBOARD.md`` and the site)."""
+    return any(row[2].endswith(" †") for *_, body in tables for row in body)
+
+
 def outcome_table(entries: Sequence[Mapping[str, Any]]) -> tuple[list[str], list[list[str]]]:
     """Header and rows of the outcome-share table (markdown and HTML)."""
     unknown = any(e["unknown"] for e in entries)
@@ -759,7 +765,7 @@ def render_markdown(board: Board) -> str:
             out.append("Baselines: " + ", ".join(f"{k} = `{v}`" for k, v in bl.items()) + ".")
             out.append("")
         tables = list(metric_tables(board, suite))
-        if any(row[2].endswith(" †") for *_, body in tables for row in body):
+        if has_capped_rows(tables):
             out += [CAPPED_NOTE, ""]
         for metric, direction, head, body in tables:
             out += [f"### {metric} ({direction} is better)", "", _md_table(head, body), ""]

@@ -40,6 +40,7 @@ from leaderboard.board import (
     Board,
     Row,
     failure_table,
+    has_capped_rows,
     metric_tables,
     outcome_table,
     preamble,
@@ -469,7 +470,7 @@ def _cell_filter(cells: Sequence[str]) -> str:
 def _metric_tables(board: Board, suite: str) -> list[str]:
     parts = []
     tables = list(metric_tables(board, suite))
-    if any(row[2].endswith(" †") for *_, body in tables for row in body):
+    if has_capped_rows(tables):
         parts.append(f'<p class="desc">{_e(CAPPED_NOTE)}</p>')
     for metric, direction, head, body in tables:
         refs = {i for i, row in enumerate(body) if row[1] == "ref"}
